@@ -1,0 +1,888 @@
+"""Typed vehicle configuration: what LabVIEW's Configuration.VI held, as frozen pydantic models.
+
+One YAML document describes one vehicle: its physical parameters, motors, controller
+values, task periods, trajectory, calibration, safety limits and which driver fills each
+hardware role. Every numeric field carries its unit and allowed range in its metadata
+(``json_schema_extra``), so the JSON schema, the CLI's error messages and the browser's
+config editor all show the same units and ranges. Fields marked ``live_tunable`` may be
+changed while the vehicle is running.
+
+Sources: S0 = ASAC 2011 two-wheeled self-balancing scooter; S1 = Chalmers 2023
+self-driving e-scooter thesis (Project Autobike); Meijaard et al. 2007 for the benchmark.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import yaml
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+from pydantic.fields import FieldInfo
+
+
+class Frozen(BaseModel):
+    """Base of every config model: immutable, no unknown fields, no NaN or infinity."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+
+def num(
+    default: Any = ...,
+    *,
+    unit: str,
+    ge: float | None = None,
+    le: float | None = None,
+    gt: float | None = None,
+    lt: float | None = None,
+    description: str = "",
+    live: bool = False,
+) -> Any:
+    """A numeric field with its unit, range and live-tunability in the schema metadata."""
+    extra: dict[str, Any] = {"unit": unit}
+    if live:
+        extra["live_tunable"] = True
+    return Field(
+        default,
+        ge=ge,
+        le=le,
+        gt=gt,
+        lt=lt,
+        description=description,
+        json_schema_extra=extra,
+    )
+
+
+
+# --------------------------------------------------------------------------- vehicle
+
+
+class ComPart(Frozen):
+    """One part of the centre-of-mass table (S1 eq. (13), tables 1-2)."""
+
+    name: str = Field(min_length=1, max_length=64)
+    mass_kg: float = num(unit="kg", gt=0, le=1000)
+    x_m: float = num(unit="m", ge=-5, le=5, description="Forward of the rear contact point")
+    z_m: float = num(unit="m", ge=-5, le=5, description="Height above the ground")
+
+
+class LeanSteerVehicle(Frozen):
+    """A vehicle balanced by steering (e-scooter, bicycle): the Autobike parameter set (S1 app. C)."""
+
+    kind: Literal["escooter", "bicycle"]
+    inertia_front_kg_m2: float = num(
+        unit="kg m^2", gt=0, le=10, description="Front (steered) assembly inertia about the steer axis"
+    )
+    r_wheel_m: float = num(unit="m", gt=0.01, le=1.0, description="Wheel radius")
+    h_m: float = num(unit="m", gt=0.01, le=3.0, description="Centre-of-mass height")
+    lr_m: float = num(unit="m", gt=0, le=3.0, description="Rear contact to centre of mass, along x")
+    lf_m: float = num(unit="m", gt=0, le=3.0, description="Centre of mass to front contact, along x")
+    c_m: float = num(unit="m", ge=-0.5, le=0.5, description="Trail")
+    m_kg: float = num(unit="kg", gt=0, le=500, description="Total mass")
+    lambda_deg: float = num(
+        unit="deg", gt=0, le=90, description="Fork (steer) axis angle from the horizontal"
+    )
+    imu_height_m: float = num(unit="m", ge=0, le=3.0, description="IMU height above the ground")
+    imu_offset_x_m: float = num(0.0, unit="m", ge=-3, le=3, description="IMU forward of the CoM")
+    imu_offset_y_m: float = num(0.0, unit="m", ge=-3, le=3, description="IMU left of the centre plane")
+    gps_offset_x_m: float = num(0.0, unit="m", ge=-3, le=3, description="GNSS antenna forward of the CoM")
+    gps_offset_y_m: float = num(0.0, unit="m", ge=-3, le=3, description="GNSS antenna left of the centre plane")
+    com_parts: tuple[ComPart, ...] | None = Field(
+        None, description="Optional parts list for the centre-of-mass calculation (S1 eq. (13))"
+    )
+
+    @property
+    def wheelbase_m(self) -> float:
+        """b = lr + lf."""
+        return self.lr_m + self.lf_m
+
+    @property
+    def lambda_rad(self) -> float:
+        return math.radians(self.lambda_deg)
+
+
+class SegwayVehicle(Frozen):
+    """The two-wheeled balancing scooter of S0 (symbols as in the paper)."""
+
+    kind: Literal["segway"]
+    M_W: float = num(unit="kg", gt=0, le=100, description="Mass of each wheel")
+    M_B: float = num(unit="kg", gt=0, le=500, description="Body mass (without rider)")
+    R: float = num(unit="m", gt=0.01, le=1.0, description="Wheel radius")
+    L: float = num(unit="m", gt=0.01, le=3.0, description="Wheel axle to body centre of mass")
+    D: float = num(unit="m", gt=0.05, le=3.0, description="Track width (distance between wheels)")
+    g: float = num(9.8, unit="m/s^2", gt=0, le=20, description="Gravity")
+    rider_mass_kg: float = num(
+        0.0, unit="kg", ge=0, le=150, description="Rider mass added to the body (S0: up to 70 kg)"
+    )
+
+
+class BenchmarkBicycleVehicle(Frozen):
+    """The 25 parameters of the Whipple-Carvallo benchmark bicycle (Meijaard et al. 2007, table 1)."""
+
+    kind: Literal["benchmark-bicycle"]
+    w: float = num(unit="m", gt=0, le=5, description="Wheelbase")
+    c: float = num(unit="m", ge=-1, le=1, description="Trail")
+    lam: float = num(unit="rad", ge=-1.5, le=1.5, description="Steer axis tilt (lambda) from vertical")
+    g: float = num(9.81, unit="m/s^2", gt=0, le=20, description="Gravity")
+    r_R: float = num(unit="m", gt=0, le=2, description="Rear wheel radius")
+    m_R: float = num(unit="kg", gt=0, le=100, description="Rear wheel mass")
+    I_Rxx: float = num(unit="kg m^2", ge=0, le=100)
+    I_Ryy: float = num(unit="kg m^2", ge=0, le=100)
+    x_B: float = num(unit="m", ge=-5, le=5, description="Rear body CoM x")
+    z_B: float = num(unit="m", ge=-5, le=5, description="Rear body CoM z (down positive)")
+    m_B: float = num(unit="kg", gt=0, le=500)
+    I_Bxx: float = num(unit="kg m^2", ge=0, le=100)
+    I_Byy: float = num(unit="kg m^2", ge=0, le=100)
+    I_Bzz: float = num(unit="kg m^2", ge=0, le=100)
+    I_Bxz: float = num(unit="kg m^2", ge=-100, le=100)
+    x_H: float = num(unit="m", ge=-5, le=5, description="Front frame CoM x")
+    z_H: float = num(unit="m", ge=-5, le=5, description="Front frame CoM z (down positive)")
+    m_H: float = num(unit="kg", gt=0, le=100)
+    I_Hxx: float = num(unit="kg m^2", ge=0, le=100)
+    I_Hyy: float = num(unit="kg m^2", ge=0, le=100)
+    I_Hzz: float = num(unit="kg m^2", ge=0, le=100)
+    I_Hxz: float = num(unit="kg m^2", ge=-100, le=100)
+    r_F: float = num(unit="m", gt=0, le=2, description="Front wheel radius")
+    m_F: float = num(unit="kg", gt=0, le=100)
+    I_Fxx: float = num(unit="kg m^2", ge=0, le=100)
+    I_Fyy: float = num(unit="kg m^2", ge=0, le=100)
+
+
+VehicleConfig = Annotated[
+    LeanSteerVehicle | SegwayVehicle | BenchmarkBicycleVehicle, Field(discriminator="kind")
+]
+LEAN_STEER_KINDS = ("escooter", "bicycle")
+
+# --------------------------------------------------------------------------- motors
+
+
+class DriveMotorConfig(Frozen):
+    """Drive (hub) motor behind a VESC (S1: VESC 6 in the front wheel)."""
+
+    gear_ratio: float = num(unit="1", gt=0, le=100, description="Motor turns per wheel turn")
+    motor_poles: int = num(unit="1", ge=2, le=64, description="Motor poles (erpm = rpm * poles / 2)")
+    max_wheel_speed_rad_s: float = num(unit="rad/s", gt=0, le=500)
+    max_current_a: float = num(unit="A", gt=0, le=200, description="Motor current limit")
+    max_brake_current_a: float = num(unit="A", gt=0, le=200, description="Brake current limit")
+
+
+class SteeringMotorConfig(Frozen):
+    """Steering motor in speed mode behind an ESCON, with its encoder (S1: SD3039, ESCON 50/5)."""
+
+    gearbox_ratio: float = num(unit="1", gt=0, le=1000)
+    encoder_counts_per_rev: int = num(unit="counts/rev", ge=1, le=100000)
+    pulley_ratio: float = num(unit="1", gt=0, le=20, description="Motor pulley turns per steer turn")
+    max_steer_angle_deg: float = num(unit="deg", gt=0, le=60)
+    max_steer_rate_rad_s: float = num(unit="rad/s", gt=0, le=20)
+    time_constant_s: float = num(
+        0.02, unit="s", gt=0, le=1, description="Speed-loop lag of the motor and its controller"
+    )
+
+    @property
+    def rad_per_count(self) -> float:
+        """Steering angle per encoder count at the steering axis."""
+        return 2 * math.pi / (self.encoder_counts_per_rev * self.gearbox_ratio * self.pulley_ratio)
+
+
+class WheelMotorsConfig(Frozen):
+    """The segway's two wheel motors (S0), here behind two VESCs."""
+
+    torque_constant_nm_a: float = num(unit="N m/A", gt=0, le=10)
+    max_current_a: float = num(unit="A", gt=0, le=200)
+    gear_ratio: float = num(1.0, unit="1", gt=0, le=100)
+    motor_poles: int = num(unit="1", ge=2, le=64)
+    hall_counts_per_rev: int = num(unit="counts/rev", ge=1, le=10000)
+
+
+class MotorsConfig(Frozen):
+    drive: DriveMotorConfig | None = None
+    steering: SteeringMotorConfig | None = None
+    wheels: WheelMotorsConfig | None = None
+
+
+# --------------------------------------------------------------------------- control
+
+ControllerName = Literal["pd", "cascade", "path", "pole-placement", "backstepping"]
+LEAN_STEER_CONTROLLERS: tuple[str, ...] = ("pd", "cascade", "path")
+SEGWAY_CONTROLLERS: tuple[str, ...] = ("pole-placement", "backstepping")
+
+
+class BalancePD(Frozen):
+    """Balancing PD: steer_rate = Kp (phi_ref - phi) - Kd phi_dot (S1 sec. 2.4, fig. 8)."""
+
+    kp: float = num(unit="1/s", ge=0, le=100, live=True, description="rad/s of steer rate per rad of roll error")
+    kd: float = num(unit="1", ge=0, le=100, live=True, description="rad/s of steer rate per rad/s of roll rate")
+
+
+class RollTracking(Frozen):
+    """Cascade: outer loop to a roll reference, inner balancing loop (S1 sec. 4.1: outer P 1.3, inner P 3)."""
+
+    outer_kp: float = num(unit="1", ge=0, le=100, live=True)
+    inner_kp: float = num(unit="1/s", ge=0, le=100, live=True)
+    inner_kd: float = num(unit="1", ge=0, le=100, live=True)
+    max_roll_ref_deg: float = num(15.0, unit="deg", gt=0, le=45, live=True)
+
+
+class SpeedPI(Frozen):
+    """PI speed controller of the drive motor: current = kp e + ki integral(e)."""
+
+    kp: float = num(unit="A s/m", ge=0, le=1000, live=True)
+    ki: float = num(unit="A/m", ge=0, le=1000, live=True)
+    integral_limit_a: float = num(unit="A", ge=0, le=200, live=True)
+
+
+class PathLQR(Frozen):
+    """Path-tracking LQR weights on lateral and heading error (Autobike form)."""
+
+    q_lateral: float = num(unit="1/m^2", gt=0, le=1e6, live=True)
+    q_heading: float = num(unit="1/rad^2", gt=0, le=1e6, live=True)
+    r: float = num(unit="1/(rad/s)^2", gt=0, le=1e6, live=True)
+
+
+class PolePlacement(Frozen):
+    """Closed-loop poles of the segway's linear model, as [re, im] pairs (S0: -0.7±1i, -8.2±3i)."""
+
+    poles: tuple[tuple[float, float], ...] = Field(
+        min_length=4, max_length=4, json_schema_extra={"unit": "1/s", "live_tunable": True}
+    )
+
+    @field_validator("poles")
+    @classmethod
+    def _stable_conjugate(cls, poles: tuple[tuple[float, float], ...]) -> tuple[tuple[float, float], ...]:
+        for re, _ in poles:
+            if re >= 0:
+                raise ValueError("every pole needs a negative real part")
+        multiset = sorted((re, im) for re, im in poles)
+        conj = sorted((re, -im) for re, im in poles)
+        if multiset != conj:
+            raise ValueError("complex poles must come in conjugate pairs")
+        return poles
+
+
+class Backstepping(Frozen):
+    """Backstepping pitch tracking (S0 eq. (5)-(16))."""
+
+    k1: float = num(unit="1/s", gt=0, le=1000, live=True)
+    k2: float = num(unit="1/s", gt=0, le=1000, live=True)
+    c1: float = num(unit="1/s", ge=0, le=1000, live=True)
+    position_kp: float = num(
+        0.0, unit="rad/m", ge=0, le=10, live=True, description="Pitch reference per metre of position error"
+    )
+    velocity_kp: float = num(
+        0.0, unit="rad s/m", ge=0, le=10, live=True, description="Pitch reference per m/s of speed error"
+    )
+
+
+class ControlConfig(Frozen):
+    active: ControllerName = Field(description="Controller that runs the vehicle")
+    balance: BalancePD | None = None
+    roll_tracking: RollTracking | None = None
+    speed_pi: SpeedPI | None = None
+    path_lqr: PathLQR | None = None
+    pole_placement: PolePlacement | None = None
+    backstepping: Backstepping | None = None
+
+
+# --------------------------------------------------------------------------- tasks
+
+
+class TasksConfig(Frozen):
+    """Task periods (Main.VI's loops)."""
+
+    imu_period_s: float = num(0.01, unit="s", ge=0.0005, le=1.0)
+    gnss_period_s: float = num(0.1, unit="s", ge=0.01, le=10.0)
+    control_period_s: float = num(0.01, unit="s", ge=0.0005, le=1.0)
+    telemetry_period_s: float = num(0.05, unit="s", ge=0.005, le=10.0)
+    recorder_flush_period_s: float = num(1.0, unit="s", ge=0.05, le=1.0)
+
+    @model_validator(mode="after")
+    def _sensor_not_slower_than_needed(self) -> TasksConfig:
+        if self.imu_period_s > self.control_period_s:
+            raise ValueError("imu_period_s must not exceed control_period_s")
+        return self
+
+
+# --------------------------------------------------------------------------- trajectory
+
+
+class LineTrajectory(Frozen):
+    kind: Literal["line"]
+    heading_deg: float = num(0.0, unit="deg", ge=-360, le=360)
+    length_m: float = num(100.0, unit="m", gt=0, le=10000)
+
+
+class CircleTrajectory(Frozen):
+    kind: Literal["circle"]
+    radius_m: float = num(unit="m", gt=0.5, le=10000)
+
+
+class AscendingSineTrajectory(Frozen):
+    kind: Literal["ascending_sine"]
+    amplitude_m: float = num(unit="m", gt=0, le=1000)
+    wavelength_m: float = num(unit="m", gt=0.5, le=10000)
+    length_m: float = num(100.0, unit="m", gt=0, le=10000)
+
+
+class TableTrajectory(Frozen):
+    kind: Literal["table"]
+    points: tuple[tuple[float, float], ...] = Field(
+        min_length=2,
+        max_length=100000,
+        description="X, Y points in metres (local east, north)",
+        json_schema_extra={"unit": "m"},
+    )
+
+    @field_validator("points")
+    @classmethod
+    def _distinct_consecutive(
+        cls, points: tuple[tuple[float, float], ...]
+    ) -> tuple[tuple[float, float], ...]:
+        for i in range(1, len(points)):
+            if points[i] == points[i - 1]:
+                raise ValueError(f"point {i} repeats point {i - 1}: {list(points[i])}")
+        if len(set(points)) < 2:
+            raise ValueError("a table needs at least two distinct points")
+        return points
+
+
+TrajectoryShape = Annotated[
+    LineTrajectory | CircleTrajectory | AscendingSineTrajectory | TableTrajectory,
+    Field(discriminator="kind"),
+]
+
+
+class TrajectoryConfig(Frozen):
+    shape: TrajectoryShape
+    reference_speed_m_s: float = num(unit="m/s", ge=0, le=15, live=True)
+
+
+# --------------------------------------------------------------------------- calibration
+
+CalibrationMethod = Literal["none", "gyro-calibration", "manual", "encoder-reset", "default"]
+
+
+class Provenance(Frozen):
+    obtained_at: str | None = Field(None, description="ISO 8601 time the value was obtained")
+    method: CalibrationMethod = "none"
+
+
+class GyroCalibration(Provenance):
+    bias_x_rad_s: float = num(0.0, unit="rad/s", ge=-1, le=1)
+    bias_y_rad_s: float = num(0.0, unit="rad/s", ge=-1, le=1)
+    bias_z_rad_s: float = num(0.0, unit="rad/s", ge=-1, le=1)
+    noise_x_rad_s: float | None = num(None, unit="rad/s", ge=0, le=1)
+    noise_y_rad_s: float | None = num(None, unit="rad/s", ge=0, le=1)
+    noise_z_rad_s: float | None = num(None, unit="rad/s", ge=0, le=1)
+
+
+class AccelCalibration(Provenance):
+    offset_x_m_s2: float = num(0.0, unit="m/s^2", ge=-5, le=5)
+    offset_y_m_s2: float = num(0.0, unit="m/s^2", ge=-5, le=5)
+    offset_z_m_s2: float = num(0.0, unit="m/s^2", ge=-5, le=5)
+
+
+class EncoderCalibration(Provenance):
+    zero_counts: int = num(0, unit="counts", ge=-10_000_000, le=10_000_000)
+
+
+class CalibrationConfig(Frozen):
+    gyro: GyroCalibration = GyroCalibration()
+    accel: AccelCalibration = AccelCalibration()
+    steering_encoder: EncoderCalibration = EncoderCalibration()
+
+    @property
+    def gyro_present(self) -> bool:
+        return self.gyro.obtained_at is not None and self.gyro.method != "none"
+
+
+# --------------------------------------------------------------------------- safety
+
+
+class StalenessConfig(Frozen):
+    """How old each sensor's newest reading may be before the supervisor stops."""
+
+    imu_s: float = num(0.05, unit="s", gt=0, le=5)
+    gnss_s: float = num(1.0, unit="s", gt=0, le=30)
+    steering_s: float = num(0.05, unit="s", gt=0, le=5)
+    drive_s: float = num(0.2, unit="s", gt=0, le=5)
+    wheels_s: float = num(0.05, unit="s", gt=0, le=5)
+
+
+class SafetyConfig(Frozen):
+    max_roll_deg: float = num(30.0, unit="deg", gt=0, le=60, description="Roll beyond this stops")
+    max_pitch_deg: float = num(25.0, unit="deg", gt=0, le=60, description="S0: no balance beyond 25 deg")
+    steer_stop_limit_deg: float = num(
+        40.0, unit="deg", gt=0, le=60, description="Steering angle at which the loop stops (S1 fig. 68)"
+    )
+    start_max_roll_deg: float = num(20.0, unit="deg", gt=0, le=45)
+    start_max_steer_deg: float = num(20.0, unit="deg", gt=0, le=45)
+    start_max_pitch_deg: float = num(10.0, unit="deg", gt=0, le=45)
+    heartbeat_timeout_s: float = num(0.5, unit="s", ge=0.05, le=5.0)
+    staleness: StalenessConfig = StalenessConfig()
+    max_loop_overruns: int = num(10, unit="cycles", ge=1, le=1000, description="Consecutive overruns that stop")
+    max_speed_m_s: float = num(6.0, unit="m/s", gt=0, le=15)
+    estop_decel_m_s2: float = num(
+        1.5, unit="m/s^2", gt=0, le=10, description="Braking rate of the category 1 stop"
+    )
+    stop_decel_m_s2: float = num(0.8, unit="m/s^2", gt=0, le=10, description="Braking rate of a controlled stop")
+    estop_requires_token: bool = False
+
+
+# --------------------------------------------------------------------------- drivers
+
+
+class SimDriver(Frozen):
+    kind: Literal["sim"]
+
+
+class VescDriver(Frozen):
+    kind: Literal["vesc"]
+    port: str = Field(min_length=1, description="Serial device, e.g. /dev/ttyACM0")
+    baudrate: int = num(115200, unit="baud", ge=1200, le=4_000_000)
+    can_id: int | None = num(None, unit="1", ge=0, le=254, description="Forward over CAN to this id")
+    timeout_s: float = num(0.05, unit="s", gt=0, le=2)
+
+
+class VescPairDriver(Frozen):
+    """Two VESCs for the segway's wheels: the left on the port, the right on the port or over CAN."""
+
+    kind: Literal["vesc-pair"]
+    port: str = Field(min_length=1)
+    baudrate: int = num(115200, unit="baud", ge=1200, le=4_000_000)
+    right_port: str | None = None
+    right_can_id: int | None = num(None, unit="1", ge=0, le=254)
+    timeout_s: float = num(0.05, unit="s", gt=0, le=2)
+
+    @model_validator(mode="after")
+    def _one_right(self) -> VescPairDriver:
+        if (self.right_port is None) == (self.right_can_id is None):
+            raise ValueError("give exactly one of right_port or right_can_id")
+        return self
+
+
+class ZedF9pDriver(Frozen):
+    kind: Literal["zed-f9p"]
+    port: str = Field(min_length=1)
+    baudrate: int = num(38400, unit="baud", ge=1200, le=4_000_000)
+    rate_hz: float = num(10.0, unit="Hz", gt=0, le=25)
+
+
+class Lsm9ds1Driver(Frozen):
+    kind: Literal["lsm9ds1"]
+    bus: Literal["spi", "i2c"]
+    device: str = Field(min_length=1, description="/dev/spidev1.0 or /dev/i2c-1")
+    i2c_address: int = num(0x6B, unit="1", ge=0x03, le=0x77)
+    spi_speed_hz: int = num(1_000_000, unit="Hz", ge=10_000, le=10_000_000)
+    gyro_odr_hz: float = Field(
+        952.0, description="Gyro output data rate (CTRL_REG1_G ODR_G)", json_schema_extra={"unit": "Hz"}
+    )
+    gyro_full_scale_dps: Literal[245, 500, 2000] = 500
+    accel_odr_hz: Literal[10, 50, 119, 238, 476, 952] = 952
+    accel_full_scale_g: Literal[2, 4, 8, 16] = 4
+
+
+    @field_validator("gyro_odr_hz")
+    @classmethod
+    def _gyro_odr(cls, v: float) -> float:
+        if v not in GYRO_ODRS_HZ:
+            raise ValueError(f"the gyro rate must be one of {', '.join(str(r) for r in GYRO_ODRS_HZ)} Hz")
+        return v
+
+
+GYRO_ODRS_HZ = (14.9, 59.5, 119.0, 238.0, 476.0, 952.0)
+
+
+class EsconDriver(Frozen):
+    """ESCON in speed mode: PWM set-point and enable line, encoder through the Linux counter."""
+
+    kind: Literal["escon"]
+    pwm_chip: str = Field("/sys/class/pwm/pwmchip0", min_length=1)
+    pwm_channel: int = num(0, unit="1", ge=0, le=64)
+    pwm_period_ns: int = num(1_000_000, unit="ns", ge=1000, le=100_000_000)
+    pwm_min_duty: float = num(0.1, unit="1", ge=0, le=1, description="Duty for full speed one way")
+    pwm_max_duty: float = num(0.9, unit="1", ge=0, le=1, description="Duty for full speed the other way")
+    max_motor_speed_rpm: float = num(
+        4000.0, unit="rpm", gt=0, le=100000, description="Speed mapped to the duty range ends"
+    )
+    enable_gpio_chip: str = Field("/dev/gpiochip0", min_length=1)
+    enable_gpio_line: int = num(0, unit="1", ge=0, le=1024)
+    gpio_sysfs_root: str = Field("/sys/class/gpio", min_length=1)
+    counter_path: str = Field("/sys/bus/counter/devices/counter0/count0", min_length=1)
+
+    @model_validator(mode="after")
+    def _duty_order(self) -> EsconDriver:
+        if self.pwm_min_duty >= self.pwm_max_duty:
+            raise ValueError("pwm_min_duty must be below pwm_max_duty")
+        return self
+
+
+class GpioEstopDriver(Frozen):
+    kind: Literal["gpio"]
+    gpio_sysfs_root: str = Field("/sys/class/gpio", min_length=1)
+    line: int = num(unit="1", ge=0, le=1024)
+    active_low: bool = True
+    debounce_s: float = num(0.01, unit="s", ge=0, le=1)
+
+
+ImuDriver = Annotated[SimDriver | Lsm9ds1Driver, Field(discriminator="kind")]
+GnssDriver = Annotated[SimDriver | ZedF9pDriver, Field(discriminator="kind")]
+SteeringDriver = Annotated[SimDriver | EsconDriver, Field(discriminator="kind")]
+DriveDriver = Annotated[SimDriver | VescDriver, Field(discriminator="kind")]
+WheelsDriver = Annotated[SimDriver | VescPairDriver, Field(discriminator="kind")]
+EstopDriver = Annotated[SimDriver | GpioEstopDriver, Field(discriminator="kind")]
+
+
+class DriversConfig(Frozen):
+    imu: ImuDriver
+    gnss: GnssDriver | None = None
+    steering: SteeringDriver | None = None
+    drive: DriveDriver | None = None
+    wheels: WheelsDriver | None = None
+    estop: EstopDriver | None = None
+
+
+class SimulationConfig(Frozen):
+    """The simulator behind the ``sim`` drivers."""
+
+    physics_rate_hz: float = num(1000.0, unit="Hz", ge=100, le=20000)
+    seed: int = num(0, unit="1", ge=0, le=2**32 - 1)
+    origin_lat_deg: float = num(57.6896, unit="deg", ge=-90, le=90, description="Simulated GNSS origin")
+    origin_lon_deg: float = num(11.9745, unit="deg", ge=-180, le=180)
+    noise_scale: float = num(1.0, unit="1", ge=0, le=10, description="Multiplies every sensor noise")
+
+
+# --------------------------------------------------------------------------- document
+
+
+class ScooterdeckConfig(Frozen):
+    """One vehicle's whole configuration document."""
+
+    format_version: Literal[1] = 1
+    name: str = Field(min_length=1, max_length=120)
+    vehicle: VehicleConfig
+    motors: MotorsConfig
+    control: ControlConfig
+    tasks: TasksConfig = TasksConfig()
+    trajectory: TrajectoryConfig
+    calibration: CalibrationConfig = CalibrationConfig()
+    safety: SafetyConfig = SafetyConfig()
+    drivers: DriversConfig
+    simulation: SimulationConfig = SimulationConfig()
+
+    @property
+    def is_lean_steer(self) -> bool:
+        return self.vehicle.kind in LEAN_STEER_KINDS
+
+    @model_validator(mode="after")
+    def _consistent(self) -> ScooterdeckConfig:
+        kind = self.vehicle.kind
+        errors: list[str] = []
+        if kind in LEAN_STEER_KINDS:
+            if self.motors.drive is None or self.motors.steering is None:
+                errors.append("motors: a lean-steer vehicle needs motors.drive and motors.steering")
+            if self.control.active not in LEAN_STEER_CONTROLLERS:
+                errors.append(
+                    f"control.active: {self.control.active!r} is not a lean-steer controller "
+                    f"(choices: {', '.join(LEAN_STEER_CONTROLLERS)})"
+                )
+            if self.control.balance is None:
+                errors.append("control.balance: required for a lean-steer vehicle")
+            if self.control.active == "cascade" and self.control.roll_tracking is None:
+                errors.append("control.roll_tracking: required by the cascade controller")
+            if self.control.active == "path" and (
+                self.control.path_lqr is None or self.control.roll_tracking is None
+            ):
+                errors.append("control.path_lqr and control.roll_tracking: required by the path controller")
+            for role in ("gnss", "steering", "drive"):
+                if getattr(self.drivers, role) is None:
+                    errors.append(f"drivers.{role}: required for a lean-steer vehicle")
+            if self.drivers.wheels is not None:
+                errors.append("drivers.wheels: only the segway has wheel motors")
+        elif kind == "segway":
+            if self.motors.wheels is None:
+                errors.append("motors.wheels: the segway needs its wheel motors")
+            if self.control.active not in SEGWAY_CONTROLLERS:
+                errors.append(
+                    f"control.active: {self.control.active!r} is not a segway controller "
+                    f"(choices: {', '.join(SEGWAY_CONTROLLERS)})"
+                )
+            if self.control.active == "pole-placement" and self.control.pole_placement is None:
+                errors.append("control.pole_placement: required by the pole-placement controller")
+            if self.control.active == "backstepping" and self.control.backstepping is None:
+                errors.append("control.backstepping: required by the backstepping controller")
+            if self.drivers.wheels is None:
+                errors.append("drivers.wheels: required for the segway")
+            for role in ("steering", "drive"):
+                if getattr(self.drivers, role) is not None:
+                    errors.append(f"drivers.{role}: the segway has no {role} motor")
+        if errors:
+            raise ValueError("; ".join(errors))
+        return self
+
+
+# --------------------------------------------------------------------------- loading
+
+
+class ConfigError(Exception):
+    """A configuration that cannot be used, with one readable line per problem."""
+
+    def __init__(self, source: str, problems: list[ConfigProblem]) -> None:
+        self.source = source
+        self.problems = problems
+        super().__init__(f"{source}: " + "; ".join(p.text() for p in problems))
+
+
+class ConfigProblem(BaseModel):
+    """One validation error: where, what was given, and what is allowed."""
+
+    model_config = ConfigDict(frozen=True)
+
+    path: str
+    message: str
+    value: Any = None
+    unit: str | None = None
+    allowed: str | None = None
+
+    def text(self) -> str:
+        parts = [f"{self.path or '<document>'}: {self.message}"]
+        if self.value is not None:
+            parts.append(f"got {self.value!r}")
+        if self.unit:
+            parts.append(f"unit {self.unit}")
+        if self.allowed:
+            parts.append(f"allowed {self.allowed}")
+        return ", ".join(parts)
+
+
+def _field_info(loc: Iterable[str | int]) -> tuple[FieldInfo | None, str]:
+    """Find the field a pydantic error location points at, and its path without union tags.
+
+    pydantic puts the discriminator tag of a tagged union into the location
+    (``vehicle.escooter.h_m``); the document itself has no such level, so the returned
+    path drops it (``vehicle.h_m``), as a user editing the YAML would write it.
+    """
+    candidates: list[type[BaseModel]] = [ScooterdeckConfig]
+    info: FieldInfo | None = None
+    path = ""
+    for part in loc:
+        if isinstance(part, int):
+            path += f"[{part}]"
+            continue
+        found: FieldInfo | None = None
+        next_models: list[type[BaseModel]] = []
+        for model in candidates:
+            if part in model.model_fields:
+                found = model.model_fields[part]
+                next_models.extend(_models_in(found.annotation))
+                break
+        if found is None:
+            tagged = [m for m in candidates if part in _tags_of(m)]
+            if tagged:
+                candidates = tagged
+                continue
+            info = None
+            candidates = []
+        else:
+            info = found
+            candidates = next_models
+        path = f"{path}.{part}" if path else str(part)
+    return info, path
+
+
+def _tags_of(model: type[BaseModel]) -> tuple[str, ...]:
+    field = model.model_fields.get("kind")
+    if field is None:
+        return ()
+    args = getattr(field.annotation, "__args__", ())
+    return tuple(a for a in args if isinstance(a, str))
+
+
+def _models_in(annotation: Any) -> list[type[BaseModel]]:
+    out: list[type[BaseModel]] = []
+    stack = [annotation]
+    while stack:
+        a = stack.pop()
+        if isinstance(a, type) and issubclass(a, BaseModel):
+            out.append(a)
+            continue
+        stack.extend(getattr(a, "__args__", ()) or ())
+        origin_meta = getattr(a, "__origin__", None)
+        if origin_meta is not None and hasattr(a, "__metadata__"):
+            stack.append(origin_meta)
+    return out
+
+
+def _allowed(info: FieldInfo | None, ctx: dict[str, Any] | None) -> str | None:
+    bounds: list[str] = []
+    if info is not None:
+        for m in info.metadata:
+            for name, sym in (("ge", ">="), ("gt", ">"), ("le", "<="), ("lt", "<")):
+                v = getattr(m, name, None)
+                if v is not None:
+                    bounds.append(f"{sym} {v}")
+    if bounds:
+        return " and ".join(bounds)
+    if ctx and "expected" in ctx:
+        return str(ctx["expected"])
+    if ctx and "discriminator" in ctx and "expected_tags" in ctx:
+        return str(ctx["expected_tags"])
+    if info is not None:
+        args = getattr(info.annotation, "__args__", None)
+        if args and all(isinstance(a, (str, int, float)) for a in args):
+            return ", ".join(repr(a) for a in args)
+    return None
+
+
+def problems_from(exc: ValidationError) -> list[ConfigProblem]:
+    """Turn pydantic's errors into problems that name the field, value, unit and range."""
+    out: list[ConfigProblem] = []
+    for err in exc.errors(include_url=False):
+        info, path = _field_info(tuple(err["loc"]))
+        extra = info.json_schema_extra if info is not None else None
+        unit = extra.get("unit") if isinstance(extra, dict) else None
+        value = err.get("input")
+        if isinstance(value, dict | list) and err["type"] != "extra_forbidden":
+            value = None
+        out.append(
+            ConfigProblem(
+                path=path,
+                message=err["msg"],
+                value=value,
+                unit=str(unit) if unit else None,
+                allowed=_allowed(info, err.get("ctx")),
+            )
+        )
+    return out
+
+
+def parse_config(data: Any, source: str = "<config>") -> ScooterdeckConfig:
+    """Validate a plain document (from YAML or JSON); raises ConfigError naming every bad field."""
+    if not isinstance(data, dict):
+        raise ConfigError(source, [ConfigProblem(path="", message="the document must be a mapping")])
+    try:
+        return ScooterdeckConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(source, problems_from(exc)) from None
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """A YAML loader that refuses duplicate keys instead of silently keeping the last one."""
+
+
+def _construct_mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+    seen: set[Any] = set()
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=deep)  # type: ignore[no-untyped-call]
+        if key in seen:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"duplicate key {key!r}", key_node.start_mark
+            )
+        seen.add(key)
+    return loader.construct_mapping(node, deep=deep)
+
+
+_UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
+
+
+def load_yaml_text(text: str, source: str = "<config>") -> Any:
+    try:
+        return yaml.load(text, Loader=_UniqueKeyLoader)  # a SafeLoader subclass
+    except yaml.YAMLError as exc:
+        raise ConfigError(source, [ConfigProblem(path="", message=f"not valid YAML: {exc}")]) from None
+
+
+def load_config(path: str | Path) -> ScooterdeckConfig:
+    """Load and validate one YAML config file."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(str(p), [ConfigProblem(path="", message=f"cannot read: {exc.strerror}")]) from None
+    return parse_config(load_yaml_text(text, str(p)), str(p))
+
+
+def config_to_data(config: ScooterdeckConfig) -> dict[str, Any]:
+    """The plain JSON-compatible document of a config (tuples as lists)."""
+    return config.model_dump(mode="json", exclude_none=False)
+
+
+def dump_yaml(config: ScooterdeckConfig) -> str:
+    return yaml.safe_dump(config_to_data(config), sort_keys=False, allow_unicode=True)
+
+
+def config_schema() -> dict[str, Any]:
+    """The JSON schema of the whole document (units, ranges and live-tunable flags included)."""
+    return ScooterdeckConfig.model_json_schema()
+
+
+def flatten(data: Any, prefix: str = "") -> dict[str, Any]:
+    """Flatten a document to dotted paths; lists of scalars stay whole, lists of mappings index."""
+    out: dict[str, Any] = {}
+    if isinstance(data, dict):
+        for k, v in data.items():
+            out.update(flatten(v, f"{prefix}.{k}" if prefix else str(k)))
+    elif isinstance(data, list) and any(isinstance(v, dict) for v in data):
+        for i, v in enumerate(data):
+            out.update(flatten(v, f"{prefix}[{i}]"))
+    else:
+        out[prefix] = data
+    return out
+
+
+class FieldChange(BaseModel):
+    model_config = ConfigDict(frozen=True)
+
+    path: str
+    a: Any
+    b: Any
+
+
+_MISSING = "<absent>"
+
+
+def diff_documents(a: Any, b: Any) -> list[FieldChange]:
+    """Field-by-field difference of two config documents (plain data)."""
+    fa, fb = flatten(a), flatten(b)
+    changes = []
+    for key in sorted(set(fa) | set(fb)):
+        va, vb = fa.get(key, _MISSING), fb.get(key, _MISSING)
+        if va != vb:
+            changes.append(FieldChange(path=key, a=va, b=vb))
+    return changes
+
+
+def live_tunable_paths() -> set[str]:
+    """Dotted paths (without union tags) of every field marked live-tunable."""
+    paths: set[str] = set()
+
+    def walk(model: type[BaseModel], prefix: str) -> None:
+        for name, info in model.model_fields.items():
+            path = f"{prefix}.{name}" if prefix else name
+            extra = info.json_schema_extra
+            if isinstance(extra, dict) and extra.get("live_tunable"):
+                paths.add(path)
+            for sub in _models_in(info.annotation):
+                walk(sub, path)
+
+    walk(ScooterdeckConfig, "")
+    return paths
+
+
+def non_live_changes(a: ScooterdeckConfig, b: ScooterdeckConfig) -> list[str]:
+    """Paths that differ between a and b and may not change while running."""
+    tunable = live_tunable_paths()
+    out = []
+    for change in diff_documents(config_to_data(a), config_to_data(b)):
+        path = change.path
+        if not any(path == t or path.startswith(t + ".") or path.startswith(t + "[") for t in tunable):
+            out.append(path)
+    return out

@@ -1,0 +1,1 @@
+"""Hardware roles, their lifecycle, and the real and simulated drivers that fill them."""

@@ -1,0 +1,247 @@
+"""Typed messages shared by drivers, the loop, the topic bus, the recorder and the server.
+
+One set of models: a driver returns them, the loop publishes them, the recorder writes
+their ``model_json_schema()`` as MCAP channel schemas, the server sends them as JSON.
+Times ``t_s`` are seconds on the loop's monotonic clock (since the runtime started).
+Frames (REP-103 style, right-handed): body x forward, y left, z up; world x east, y north,
+z up. With these axes the thesis' equations hold with their printed signs:
+roll phi about +x is positive when leaning RIGHT; steer delta about +z is positive when
+steering LEFT; yaw psi about +z, counter-clockwise from east; the segway's pitch theta about
++y is positive when leaning FORWARD (S0: theta_ref = 18 deg drives forward).
+"""
+
+from __future__ import annotations
+
+from enum import StrEnum
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict
+
+Vec3 = tuple[float, float, float]
+
+
+class Message(BaseModel):
+    """Base of every message: frozen, no unknown fields."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+# --------------------------------------------------------------------------- raw sensors
+
+
+class ImuSample(Message):
+    """One IMU reading, calibration applied (gyro bias removed, accel offsets removed)."""
+
+    t_s: float
+    gyro_rad_s: Vec3
+    accel_m_s2: Vec3
+
+
+class GnssFix(Message):
+    """One GNSS navigation solution (u-blox NAV-PVT fields)."""
+
+    t_s: float
+    fix_type: int  # 0 no fix, 2 2D, 3 3D, (u-blox numbering)
+    carr_soln: int  # 0 none, 1 RTK float, 2 RTK fixed
+    num_sv: int
+    lat_deg: float
+    lon_deg: float
+    h_acc_m: float
+    speed_m_s: float
+    heading_deg: float
+
+    @property
+    def has_fix(self) -> bool:
+        return self.fix_type >= 2
+
+
+class SteeringReading(Message):
+    """Steering encoder: raw counts and the angle at the steering axis (encoder zero applied)."""
+
+    t_s: float
+    counts: int
+    angle_rad: float
+
+
+class DriveReading(Message):
+    """Drive motor controller telemetry (VESC GET_VALUES subset)."""
+
+    t_s: float
+    erpm: float
+    wheel_speed_rad_s: float
+    motor_current_a: float
+    input_voltage_v: float
+    fault_code: int = 0
+
+
+class WheelsReading(Message):
+    """The segway's two wheels: speed and angle from the Hall sensors."""
+
+    t_s: float
+    left_speed_rad_s: float
+    right_speed_rad_s: float
+    left_angle_rad: float
+    right_angle_rad: float
+
+
+class EstopReading(Message):
+    """The hardware e-stop input (True = pressed)."""
+
+    t_s: float
+    pressed: bool
+
+
+# --------------------------------------------------------------------------- actuator commands
+
+
+class SteeringCommand(Message):
+    """Steering motor set-point in speed mode; disabled means the ESCON enable line is low."""
+
+    t_s: float
+    steer_rate_rad_s: float
+    enabled: bool
+
+
+DriveMode = Literal["current", "rpm", "brake", "release"]
+
+
+class DriveCommand(Message):
+    """Drive motor set-point: motor current (A), electrical rpm, brake current (A), or release."""
+
+    t_s: float
+    mode: DriveMode
+    value: float = 0.0
+
+
+class WheelsCommand(Message):
+    """Segway wheel torques (N m) at the wheels; ``released`` cuts both motors."""
+
+    t_s: float
+    left_torque_nm: float
+    right_torque_nm: float
+    released: bool = False
+
+
+# --------------------------------------------------------------------------- estimates
+
+
+class LeanSteerEstimate(Message):
+    """E-scooter / bicycle state estimate (Autobike states) with its covariance diagonal."""
+
+    t_s: float
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    roll_rad: float
+    roll_rate_rad_s: float
+    steer_rad: float
+    speed_m_s: float
+    covariance_diag: tuple[float, ...]
+
+
+class SegwayEstimate(Message):
+    """Segway pitch filter and wheel odometry estimate."""
+
+    t_s: float
+    pitch_rad: float
+    pitch_rate_rad_s: float
+    gyro_bias_rad_s: float
+    position_m: float
+    speed_m_s: float
+    yaw_rad: float
+    x_m: float
+    y_m: float
+    covariance_diag: tuple[float, ...]
+
+
+class ControllerInternals(Message):
+    """What the controller computed this cycle, for plots and logs."""
+
+    t_s: float
+    controller: str
+    roll_ref_rad: float = 0.0
+    pitch_ref_rad: float = 0.0
+    lateral_error_m: float = 0.0
+    heading_error_rad: float = 0.0
+    speed_ref_m_s: float = 0.0
+    steer_rate_cmd_rad_s: float = 0.0
+    drive_current_a: float = 0.0
+    torque_nm: float = 0.0
+    turn_torque_nm: float = 0.0
+    steer_limit_hit: bool = False
+
+
+class OperatorCommand(Message):
+    """What the operator asks for: speed and turn (lean-steer) or pitch/speed/turn (segway)."""
+
+    t_s: float
+    speed_m_s: float = 0.0
+    turn: float = 0.0  # -1 (full left) .. 1 (full right); lean-steer: roll ref, segway: yaw torque
+    follow_trajectory: bool = False
+
+
+# --------------------------------------------------------------------------- simulation truth
+
+
+class SimTruth(Message):
+    """Ground truth of the simulator (topic /sim/truth): never reaches the estimator."""
+
+    t_s: float
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    roll_rad: float = 0.0
+    roll_rate_rad_s: float = 0.0
+    steer_rad: float = 0.0
+    pitch_rad: float = 0.0
+    pitch_rate_rad_s: float = 0.0
+    speed_m_s: float = 0.0
+    fallen: bool = False
+
+
+# --------------------------------------------------------------------------- supervisor
+
+
+class SupervisorState(StrEnum):
+    IDLE = "IDLE"
+    CALIBRATING = "CALIBRATING"
+    READY = "READY"
+    RUNNING = "RUNNING"
+    STOPPING = "STOPPING"
+    ESTOP = "ESTOP"
+    FAULT = "FAULT"
+
+
+StopCategory = Literal[0, 1, 2]
+
+
+class SupervisorStatus(Message):
+    t_s: float
+    state: SupervisorState
+    reason: str
+    stop_category: StopCategory | None = None
+
+
+class SupervisorEvent(Message):
+    """One transition of the supervisor, with its reason and who caused it."""
+
+    t_s: float
+    previous: SupervisorState
+    state: SupervisorState
+    reason: str
+    source: str  # "operator", "monitor:<name>", "estop:<client>", "driver:<role>", ...
+    stop_category: StopCategory | None = None
+
+
+class LoopStats(Message):
+    """Timing of the control loop over the last telemetry period."""
+
+    t_s: float
+    cycles: int
+    period_s: float
+    lateness_p50_s: float
+    lateness_p99_s: float
+    lateness_max_s: float
+    compute_p99_s: float
+    overruns: int
+    consecutive_overruns: int
