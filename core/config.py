@@ -343,14 +343,17 @@ class TableTrajectory(Frozen):
 
     @field_validator("points")
     @classmethod
-    def _distinct_consecutive(
+    def _distinct_points(
         cls, points: tuple[tuple[float, float], ...]
     ) -> tuple[tuple[float, float], ...]:
-        for i in range(1, len(points)):
-            if points[i] == points[i - 1]:
-                raise ValueError(f"point {i} repeats point {i - 1}: {list(points[i])}")
-        if len(set(points)) < 2:
-            raise ValueError("a table needs at least two distinct points")
+        # A closed path may end where it began; any other repeat is a typing error and would
+        # give a zero-length segment with no heading.
+        body = points[:-1] if len(points) > 2 and points[0] == points[-1] else points
+        seen: dict[tuple[float, float], int] = {}
+        for i, p in enumerate(body):
+            if p in seen:
+                raise ValueError(f"point {i} repeats point {seen[p]}: {list(p)}")
+            seen[p] = i
         return points
 
 
