@@ -1,0 +1,112 @@
+# The Chalmers 2023 self-driving e-scooter (Xiaomi Mi Electric Scooter Pro 2) on its real
+# hardware, with the myRIO replaced by a Linux computer. Vehicle, motors and control as in
+# configs/escooter.yaml; only `name` and `drivers` differ.
+# S1 = "The Development of a Self-Driving E-scooter" (Chalmers bachelor thesis 2023,
+# Project Autobike). Angles in degrees where the source gives degrees; everything else SI.
+# Bring-up: `scooterdeck devices check --config configs/escooter-hardware.yaml` (never
+# moves a motor). Device paths are the usual ones for this wiring; adjust to the machine.
+format_version: 1
+name: "E-scooter (Xiaomi Mi Pro 2, Chalmers 2023), hardware"
+vehicle:
+  kind: escooter
+  inertia_front_kg_m2: 0.039   # S1 appendix C simulation parameters
+  r_wheel_m: 0.1079            # S1 table 2 / appendix C
+  h_m: 0.23                    # S1 appendix C (eq. (13) gives 0.2352 from the parts)
+  lr_m: 0.4401                 # S1 eq. (13): a = 0.4401
+  lf_m: 0.4399                 # S1 appendix C: 0.88 - 0.4401 (wheelbase b = 0.88, table 2)
+  c_m: 0.03                    # S1 appendix C: trail
+  m_kg: 18.2                   # S1 appendix C
+  lambda_deg: 78.7             # S1 table 2: fork axis angle
+  imu_height_m: 0.23           # S1 appendix C: IMU_height
+  imu_offset_x_m: 0.0          # S1 appendix C: IMU offsets 0
+  imu_offset_y_m: 0.0
+  gps_offset_x_m: 0.0          # S1 appendix C: GPS offsets 0
+  gps_offset_y_m: 0.0
+  com_parts:                   # S1 tables 1-2, eq. (13): x forward, z up
+    - {name: steering bar, mass_kg: 0.9, x_m: 0.7516, z_m: 0.7632}
+    - {name: steering handle, mass_kg: 0.7, x_m: 0.6832, z_m: 1.1065}
+    - {name: control box, mass_kg: 3.7, x_m: 0.42, z_m: 0.23}
+    - {name: base with wheels, mass_kg: 12.5, x_m: 0.41, z_m: 0.15}
+motors:
+  drive:                       # VESC 6 in the front hub (S1 appendix B)
+    gear_ratio: 2.769          # the team's VESC config file (REFERENCE.md 2; S1 measured 16:1 on the rpm readout)
+    motor_poles: 14            # the team's VESC config file
+    max_wheel_speed_rad_s: 56.0  # S1: about 56 rad/s, about 22 km/h
+    max_current_a: 60.0        # VESC 6: operating current 60 A (S1 appendix B)
+    max_brake_current_a: 30.0  # our choice: half the drive limit
+  steering:                    # Transmotec SD3039 + ESCON 50/5 in speed mode (S1 appendix B)
+    gearbox_ratio: 100.0       # S1 appendix B: 100:1 gearbox
+    encoder_counts_per_rev: 14 # S1 appendix B: 14 counts per revolution
+    pulley_ratio: 1.0          # not given in S1; set to the built belt pulley
+    max_steer_angle_deg: 30.0  # balancing controller's steering limit (S1 fig. 68); our value
+    max_steer_rate_rad_s: 3.0  # our value: about 30 rpm at the 100:1 output
+    time_constant_s: 0.02      # our estimate of the ESCON speed loop lag
+control:
+  active: pd
+  balance: {kp: 1.0, kd: 3.0}          # S1 hardware tests: Kp = 1, Kd = 3
+  roll_tracking: {outer_kp: 1.3, inner_kp: 3.0, inner_kd: 1.5, max_roll_ref_deg: 15.0}  # S1 4.1: outer P 1.3, inner P 3; D from C.2 (> 1.4)
+  speed_pi: {kp: 8.0, ki: 2.0, integral_limit_a: 15.0}  # our tuning for the drive motor
+  path_lqr: {q_lateral: 1.0, q_heading: 1.0, r: 1.0}    # Autobike's LQR form; our weights
+tasks:
+  imu_period_s: 0.01           # S1 / Autobike: Ts = 0.01 s
+  gnss_period_s: 0.1           # ZED-F9P at 10 Hz
+  control_period_s: 0.01       # Autobike Kalman Ts = 0.01 s
+  telemetry_period_s: 0.05
+  recorder_flush_period_s: 1.0
+trajectory:
+  shape: {kind: circle, radius_m: 5.0}  # Autobike's abort trajectory: a 5 m radius circle
+  reference_speed_m_s: 2.5
+calibration:
+  gyro: {method: none}
+  accel: {method: none}
+  steering_encoder: {zero_counts: 0, method: none}
+safety:
+  max_roll_deg: 30.0
+  steer_stop_limit_deg: 35.0
+  start_max_roll_deg: 20.0     # older Autobike Python stack: |roll| <= 20 deg before start
+  start_max_steer_deg: 20.0    # same: |steer| <= 20 deg
+  heartbeat_timeout_s: 0.5     # ROS 2 cmd_vel_timeout / twist_mux 0.5 s (REFERENCE.md 6)
+  max_loop_overruns: 10        # older Autobike Python stack: abort after 10 overruns
+  max_speed_m_s: 6.0
+  estop_requires_token: false
+drivers:
+  imu:                         # Pmod NAV (LSM9DS1), used over SPI in S1 (appendix B)
+    kind: lsm9ds1
+    bus: spi
+    device: /dev/spidev1.0     # SPI bus 1, chip select 0 = the Pmod NAV's accel/gyro CS
+    spi_speed_hz: 1000000      # our choice; the LSM9DS1 allows up to 10 MHz
+    gyro_odr_hz: 952           # S1 appendix B: max sample rate 952 Hz
+    gyro_full_scale_dps: 500   # our choice: covers the roll and steer rates seen in the logs
+    accel_odr_hz: 952          # runs at the gyro's rate while the gyro is on (datasheet)
+    accel_full_scale_g: 4      # our choice
+  gnss:                        # u-blox ZED-F9P (S1 2.3.3), at 10 Hz (S1 / REFERENCE.md 4)
+    kind: zed-f9p
+    port: /dev/ttyACM1         # its USB port; UART1 would be e.g. /dev/ttyS1
+    baudrate: 38400            # u-blox UART1 default (ignored over USB)
+    rate_hz: 10.0              # CFG-VALSET CFG_RATE_MEAS = 100 ms
+  steering:                    # Maxon ESCON 50/5 in speed mode + SD3039 encoder (S1 appendix B)
+    kind: escon
+    pwm_chip: /sys/class/pwm/pwmchip0   # the board's PWM output wired to the ESCON's set value input
+    pwm_channel: 0
+    pwm_period_ns: 1000000     # 1 kHz; the ESCON's PWM set value input takes 10 Hz .. 5 kHz
+    pwm_min_duty: 0.1          # ESCON Studio set value: 10 % = full speed one way
+    pwm_max_duty: 0.9          # ESCON Studio set value: 90 % = full speed the other way
+    max_motor_speed_rpm: 5600.0  # must equal the ESCON Studio speed at 10 % / 90 %; SD3039: 56 rpm x 100:1
+    enable_gpio_chip: /dev/gpiochip0
+    enable_gpio_line: 17       # sysfs (global) GPIO number of the line to the ESCON's enable input
+    gpio_sysfs_root: /sys/class/gpio
+    counter_path: /sys/bus/counter/devices/counter0/count0  # quadrature counter (e.g. ti-eqep) on encoder A/B
+  drive:                       # VESC 6 75 V in the front hub (S1 appendix B)
+    kind: vesc
+    port: /dev/ttyACM0         # the VESC's USB port
+    baudrate: 115200           # VESC UART default (ignored over USB)
+    timeout_s: 0.005           # a USB VESC answers GET_VALUES in 1-2 ms; a miss costs at most this
+  estop:                       # the e-stop button on the control box (S1 7.1), normally closed to GND
+    kind: gpio
+    gpio_sysfs_root: /sys/class/gpio
+    line: 27                   # sysfs (global) GPIO number of the button's input
+    active_low: true           # pressed pulls the line low
+    debounce_s: 0.01           # release must hold 10 ms; a press counts at once
+simulation:
+  physics_rate_hz: 1000.0
+  seed: 0
