@@ -11,6 +11,11 @@ from collections.abc import Sequence
 # parsed namespace and return the exit code.
 COMMAND_MODULES: tuple[str, ...] = (
     "core.config_cli",
+    "core.analysis_cli",
+    "core.sim_cli",
+    "core.devices_cli",
+    "core.run_cli",
+    "server.cli",
 )
 
 

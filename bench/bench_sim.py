@@ -1,0 +1,188 @@
+"""Simulator figures: one closed-loop-ready step, real-time factor at 1 kHz, batch vs python-control.
+
+Every figure is the best of a few repeats, in wall-clock time and in this process's CPU
+time (the latter less disturbed by other work on a shared machine); ratios compare runs
+made in this same process.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import statistics
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from core.config import load_config
+from core.messages import DriveCommand, SteeringCommand
+from core.models.leansteer import IPHI, IPHI_DOT, LeanSteerParams, leansteer_derivative
+from core.sim import Scenario, SimWorld, build_sim_drivers
+from core.sim.batch import leansteer_initial_states, simulate_batch
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+KP, KD = 1.0, 3.0  # the e-scooter's balancing PD (S1 hardware values)
+BATCH_N, BATCH_DURATION_S = 100, 20.0
+BASELINE_SUBSET = 3  # python-control scenarios actually run per baseline; the rest is scaled
+
+
+def _best(fn: Callable[[], object], repeat: int = 5) -> tuple[float, float]:
+    """(wall s, CPU s): the smallest of ``repeat`` runs of fn."""
+    walls, cpus = [], []
+    for _ in range(repeat):
+        w0, c0 = time.perf_counter(), time.process_time()
+        fn()
+        walls.append(time.perf_counter() - w0)
+        cpus.append(time.process_time() - c0)
+    return min(walls), min(cpus)
+
+
+def bench_single_step() -> None:
+    config = load_config(CONFIGS / "escooter.yaml")
+    # Held upright (the support is applied after the full RK4 step), so the plant never falls here.
+    world = SimWorld(config, scenario=Scenario(initial_roll_deg=1.0, initial_speed_m_s=3.0, held=True))
+    plant = world.plant
+    plant.set_steering(0.1, True)  # type: ignore[union-attr]
+    plant.set_drive("current", 2.0)  # type: ignore[union-attr]
+    n = 5000
+    wall, cpu = _best(lambda: [plant.step(0.0, world.dt_s) for _ in range(n)])
+    physics_us, physics_cpu_us = wall / n * 1e6, cpu / n * 1e6
+
+    drivers = build_sim_drivers(config, seed=1, scenario=Scenario(initial_roll_deg=1.0, initial_speed_m_s=3.0))
+    for d in drivers.all():
+        d.open()
+        d.activate()
+    assert drivers.gnss and drivers.steering and drivers.drive and drivers.estop and drivers.truth
+    period = config.tasks.control_period_s
+    steps_per_cycle = round(period * config.simulation.physics_rate_hz)
+    state = {"k": 0, "roll": 0.0}
+
+    def cycle() -> None:
+        state["k"] += 1
+        t = state["k"] * period
+        imu = drivers.imu.read(t)
+        drivers.gnss.read(t)
+        drivers.steering.read(t)
+        drivers.drive.read(t)
+        drivers.estop.read(t)
+        drivers.truth.truth(t)
+        if imu is not None:
+            state["roll"] += period * imu.gyro_rad_s[0]
+            rate = -(KP * state["roll"] + KD * imu.gyro_rad_s[0])
+            drivers.steering.write(SteeringCommand(t_s=t, steer_rate_rad_s=rate, enabled=True))
+        drivers.drive.write(DriveCommand(t_s=t, mode="current", value=2.0))
+
+    cycles = 300
+    wall, cpu = _best(lambda: [cycle() for _ in range(cycles)])
+    cycle_us, cycle_cpu_us = wall / cycles * 1e6, cpu / cycles * 1e6
+    print(f"physics step (e-scooter, RK4 at {config.simulation.physics_rate_hz:.0f} Hz): "
+          f"{physics_us:7.1f} µs wall, {physics_cpu_us:7.1f} µs CPU")
+    print(f"closed-loop-ready step = one {period * 1e3:.0f} ms control cycle: {steps_per_cycle} physics steps + imu,"
+          f" gnss, steering, drive, estop reads, truth, 2 writes: {cycle_us:7.1f} µs wall, {cycle_cpu_us:7.1f} µs CPU"
+          f" (devices {cycle_cpu_us - steps_per_cycle * physics_cpu_us:.1f} µs CPU)")
+
+
+def bench_real_time_factor() -> None:
+    config = load_config(CONFIGS / "escooter.yaml")
+    period = config.tasks.control_period_s
+    sim_s = 10.0
+
+    def run() -> None:
+        drivers = build_sim_drivers(config, seed=2, scenario=Scenario(initial_roll_deg=1.0, initial_speed_m_s=3.0))
+        for d in drivers.all():
+            d.open()
+            d.activate()
+        assert drivers.gnss and drivers.steering and drivers.drive and drivers.estop
+        roll = 0.0
+        for k in range(1, round(sim_s / period) + 1):
+            t = k * period
+            imu = drivers.imu.read(t)
+            drivers.gnss.read(t)
+            drivers.steering.read(t)
+            drivers.drive.read(t)
+            drivers.estop.read(t)
+            if imu is not None:
+                roll += period * imu.gyro_rad_s[0]
+                rate = -(KP * roll + KD * imu.gyro_rad_s[0])
+                drivers.steering.write(SteeringCommand(t_s=t, steer_rate_rad_s=rate, enabled=True))
+            drivers.drive.write(DriveCommand(t_s=t, mode="current", value=2.0))
+
+    wall, cpu = _best(run, repeat=3)
+    print(f"e-scooter at 1 kHz physics, every device read at {1 / period:.0f} Hz, a PD on the IMU: "
+          f"{sim_s / wall:5.0f}x real time by the wall clock, {sim_s / cpu:5.0f}x by CPU time (goal >= 100x)")
+
+
+def bench_batch() -> None:
+    import control as ct
+
+    config = load_config(CONFIGS / "escooter.yaml")
+    p = LeanSteerParams.from_config(config)
+    speeds = np.linspace(2.5, 10.0, BATCH_N)  # all balanced by the PD: the same physics in both
+    x0 = leansteer_initial_states(speeds, roll_rad=math.radians(2.0))
+
+    def pd(t: float, x: np.ndarray) -> np.ndarray:
+        return -(KP * x[:, IPHI:IPHI + 1] + KD * x[:, IPHI_DOT:IPHI_DOT + 1])
+
+    result: list[object] = []
+
+    def batch() -> None:
+        result[:] = [simulate_batch("leansteer", p, x0, pd, duration_s=BATCH_DURATION_S, dt_s=1e-3,
+                                    record_period_s=1e-3)]
+
+    batch_wall, batch_cpu = _best(batch, repeat=2)
+    res = result[0]
+
+    # python-control on the same model: the plant's update function is leansteer_derivative.
+    def plant_update(t: float, x: np.ndarray, u: np.ndarray, params: object) -> np.ndarray:
+        return leansteer_derivative(x, [u[0], 0.0], p)
+
+    plant = ct.nlsys(plant_update, None, inputs=["steer_rate"], outputs=[f"x{i}" for i in range(7)], states=7,
+                     name="plant")
+    controller = ct.nlsys(None, lambda t, x, u, params: np.array([-(KP * u[0] + KD * u[1])]),
+                          inputs=["roll", "roll_rate"], outputs=["steer_rate"], name="pd")
+    loop = ct.interconnect(
+        [plant, controller],
+        connections=[["plant.steer_rate", "pd.steer_rate"], ["pd.roll", "plant.x3"], ["pd.roll_rate", "plant.x4"]],
+        inplist=[], outlist=[f"plant.x{i}" for i in range(7)], check_unused=False,
+    )
+
+    def closed_update(t: float, x: np.ndarray, u: np.ndarray, params: object) -> np.ndarray:
+        return leansteer_derivative(x, [-(KP * x[IPHI] + KD * x[IPHI_DOT]), 0.0], p)
+
+    single = ct.nlsys(closed_update, None, inputs=0, outputs=7, states=7, name="closed")
+    T = np.linspace(0.0, BATCH_DURATION_S, round(BATCH_DURATION_S / 1e-3) + 1)  # 1 kHz, the batch's record grid
+    picks = np.linspace(0, BATCH_N - 1, BASELINE_SUBSET).astype(int)
+
+    def baseline(system: object) -> tuple[float, float, float]:
+        walls, cpus, errors = [], [], []
+        for i in picks:
+            w0, c0 = time.perf_counter(), time.process_time()
+            out = ct.input_output_response(system, T, 0.0, x0[i])
+            walls.append(time.perf_counter() - w0)
+            cpus.append(time.process_time() - c0)
+            errors.append(float(np.max(np.abs(out.outputs[IPHI] - res.x[:, i, IPHI]))))  # type: ignore[attr-defined]
+        return statistics.mean(walls) * BATCH_N, statistics.mean(cpus) * BATCH_N, max(errors)
+
+    print(f"batch: {BATCH_N} scenarios x {BATCH_DURATION_S:.0f} s, RK4 at 1 kHz, PD every step, states recorded"
+          f" at 1 kHz: {batch_wall:6.2f} s wall, {batch_cpu:6.2f} s CPU")
+    print(f"python-control input_output_response (RK45, outputs on the same 1 kHz grid), one scenario at a time"
+          f" ({BASELINE_SUBSET} of the {BATCH_N} run, their mean scaled to {BATCH_N}):")
+    for name, system in (("plant + PD as two systems, ct.interconnect", loop),
+                         ("PD written into one nlsys update function", single)):
+        wall, cpu, err = baseline(system)
+        print(f"  {name}: {wall:6.1f} s wall, {cpu:6.1f} s CPU -> batch {wall / batch_wall:5.1f}x faster"
+              f" ({cpu / batch_cpu:5.1f}x in CPU time; roll agrees to {err:.1e} rad)")
+    print("  goal >= 20x")
+
+
+def main() -> None:
+    print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} when started")
+    bench_single_step()
+    bench_real_time_factor()
+    bench_batch()
+
+
+if __name__ == "__main__":
+    main()

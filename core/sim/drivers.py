@@ -1,0 +1,615 @@
+"""Simulated drivers: each emits what its real device would, from one shared ``SimWorld``.
+
+``build_sim_drivers(config, seed=..., scenario=...)`` returns a ``DriverSet`` with a
+simulated driver for every role the vehicle has (lean-steer: imu, gnss, steering, drive,
+estop; segway: imu, wheels, estop) and ``truth`` (``/sim/truth``). The world is in
+``DriverSet.extra["world"]``; ``drivers_for_world(world)`` builds the drivers for a world
+made separately. ``read(t_s)`` advances the world to t_s and returns the newest reading
+the device produced since the previous read, or None; ``write(command)`` sets the
+actuator's set-point from the world's present time on.
+
+What each device emits (sensor noise multiplied by ``simulation.noise_scale``, which also
+scales the IMU's bias and offsets; 0 gives ideal sensors apart from quantization):
+
+- IMU, an LSM9DS1 as the real driver sets it up (gyro ±500 dps, 17.5 mdps/LSB; accel ±4 g,
+  0.122 mg/LSB; both at 952 Hz): per-seed gyro bias (σ 0.01 rad/s per axis) with a slow
+  random walk, white noise (σ 0.01 rad/s, 0.04 m/s²), accelerometer offsets (σ 0.05 m/s²),
+  int16 quantization and clipping; then ``config.calibration`` is applied as the real
+  driver does (configured gyro bias and accel offsets subtracted). Body axes x forward,
+  y left, z up; the accelerometer reads specific force (+g on z when upright at rest).
+  Lean-steer: mounted at ``imu_height_m`` and the configured offsets; segway: on the
+  platform at the axle.
+- GNSS (ZED-F9P, RTK fixed, 10 Hz): lat/lon of the antenna (``gps_offset_*`` from the CoM)
+  around ``simulation.origin_*`` (pymap3d ENU to geodetic, height 0), σ 0.02 m; ground
+  speed (σ 0.02 m/s) and heading of motion as NAV-PVT's headMot: degrees clockwise
+  from north.
+- steering encoder: raw counts = round(δ / rad_per_count) + the scenario's mounting
+  offset, rad_per_count = 2π / (counts_per_rev x gearbox x pulley); angle =
+  (counts − zero) x rad_per_count with zero from ``calibration.steering_encoder`` or
+  ``zero_encoder()``. Polled: a new reading at every read with a later t.
+- drive (VESC GET_VALUES): erpm as an integer, erpm = wheel rad/s x gear x poles/2 x 60/2π,
+  wheel speed back from it, motor current, battery voltage with sag. Polled.
+- segway wheels: Hall counts (``hall_counts_per_rev``) of each wheel relative to the body
+  (the stator is on the body: wheel angle − pitch), speed from the VESC's integer erpm.
+  Polled.
+- e-stop: not pressed unless the scenario presses it (or ``world.estop_override``). Polled.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from core.config import LeanSteerVehicle, ScooterdeckConfig
+from core.drivers.base import BaseDriver, DeviceCheck, DriverSet
+from core.messages import (
+    DriveCommand,
+    DriveReading,
+    EstopReading,
+    GnssFix,
+    ImuSample,
+    SimTruth,
+    SteeringCommand,
+    SteeringReading,
+    WheelsCommand,
+    WheelsReading,
+)
+from core.sim.scenarios import Scenario, SensorFault
+from core.sim.world import SEGWAY_IMU_HEIGHT_ABOVE_AXLE_M, LeanSteerPlant, SegwayPlant, SimWorld, Vec3
+
+STANDARD_GRAVITY = 9.80665
+GYRO_LSB_RAD_S = 17.5e-3 * math.pi / 180.0
+"""LSM9DS1 gyro sensitivity at ±500 dps: 17.5 mdps per LSB."""
+ACCEL_LSB_M_S2 = 0.122e-3 * STANDARD_GRAVITY
+"""LSM9DS1 accelerometer sensitivity at ±4 g: 0.122 mg per LSB."""
+IMU_ODR_HZ = 952.0
+GNSS_RATE_HZ = 10.0
+DRIVE_BATTERY_V = 40.0
+"""Simulated battery voltage at rest (a charged 36 V pack)."""
+
+
+@dataclass(frozen=True, slots=True)
+class SensorNoise:
+    """Standard deviations of the simulated sensors, before ``noise_scale``."""
+
+    gyro_bias_rad_s: float = 0.01
+    gyro_bias_walk_rad_s_sqrt_s: float = 1e-4
+    gyro_noise_rad_s: float = 0.01
+    accel_offset_m_s2: float = 0.05
+    accel_noise_m_s2: float = 0.04
+    gnss_position_m: float = 0.02
+    gnss_speed_m_s: float = 0.02
+    gnss_h_acc_m: float = 0.014
+    battery_voltage_v: float = 0.05
+
+
+WGS84_A_M = 6378137.0
+WGS84_E2 = 6.69437999014e-3
+
+
+class LocalTangentPlane:
+    """East-north (m) on the ground plane at an origin to WGS84 latitude/longitude (deg), exactly.
+
+    ENU to ECEF is a rotation about the origin's ECEF point (height 0); ECEF to geodetic
+    iterates the latitude (converged to 1e-15 rad in a handful of steps near the ground).
+    The same numbers as pymap3d's ``enu2geodetic`` at a fraction of its cost.
+    """
+
+    def __init__(self, lat0_deg: float, lon0_deg: float) -> None:
+        lat0, lon0 = math.radians(lat0_deg), math.radians(lon0_deg)
+        self._sl, self._cl = math.sin(lat0), math.cos(lat0)
+        self._so, self._co = math.sin(lon0), math.cos(lon0)
+        n0 = WGS84_A_M / math.sqrt(1.0 - WGS84_E2 * self._sl**2)
+        self._x0 = n0 * self._cl * self._co
+        self._y0 = n0 * self._cl * self._so
+        self._z0 = n0 * (1.0 - WGS84_E2) * self._sl
+        self._lat0 = lat0
+
+    def to_geodetic(self, east_m: float, north_m: float, up_m: float = 0.0) -> tuple[float, float]:
+        sl, cl, so, co = self._sl, self._cl, self._so, self._co
+        x = self._x0 - so * east_m - sl * co * north_m + cl * co * up_m
+        y = self._y0 + co * east_m - sl * so * north_m + cl * so * up_m
+        z = self._z0 + cl * north_m + sl * up_m
+        p = math.hypot(x, y)
+        lat = self._lat0
+        for _ in range(6):
+            s = math.sin(lat)
+            n = WGS84_A_M / math.sqrt(1.0 - WGS84_E2 * s * s)
+            h = p / math.cos(lat) - n
+            lat = math.atan2(z, p * (1.0 - WGS84_E2 * n / (n + h)))
+        return math.degrees(lat), math.degrees(math.atan2(y, x))
+
+
+def _rng(seed: int, stream: int) -> np.random.Generator:
+    return np.random.Generator(np.random.PCG64(np.random.SeedSequence([seed, stream])))
+
+
+def _quantize(value: float, lsb: float) -> float:
+    """The int16 reading of a value (LSB counts, clipped to the register's range) back in SI units."""
+    counts = round(value / lsb)
+    if counts > 32767:
+        counts = 32767
+    elif counts < -32768:
+        counts = -32768
+    return counts * lsb
+
+
+class _SimSensor(BaseDriver):
+    """Fault handling shared by the simulated sensors."""
+
+    def __init__(self, role: str, world: SimWorld) -> None:
+        super().__init__(role, "sim")  # type: ignore[arg-type]
+        self.world = world
+        self._faults: tuple[SensorFault, ...] = world.scenario.sensor_faults(role)
+        self._spiked: set[int] = set()
+        self._last_good: object | None = None
+
+    def check(self) -> DeviceCheck:
+        return DeviceCheck(role=self.role, kind=self.kind, ok=True, detail=self._describe())
+
+    def _describe(self) -> str:
+        return "simulated"
+
+    def _fault(self, t_s: float) -> SensorFault | None:
+        """The first fault active at t_s (a one-shot spike already spent no longer counts)."""
+        for f in self._faults:
+            if f.active(t_s) and not (f.kind == "spike" and f.end_s is None and id(f) in self._spiked):
+                return f
+        return None
+
+    def _begin_read(self, t_s: float) -> SensorFault | None:
+        self._require_readable()
+        self.world.advance_to(t_s)
+        fault = self._fault(t_s)
+        if fault is not None and fault.kind == "error":
+            self._fail(f"simulated device stopped answering at t = {fault.start_s} s")
+        return fault
+
+    def _spike_now(self, fault: SensorFault) -> bool:
+        """A spike fault applies once, or on every reading when it has an end."""
+        if fault.end_s is not None:
+            return True
+        key = id(fault)
+        if key in self._spiked:
+            return False
+        self._spiked.add(key)
+        return True
+
+
+class SimImu(_SimSensor):
+    """LSM9DS1 as the real driver configures it, on the simulated vehicle."""
+
+    def __init__(self, world: SimWorld, noise: SensorNoise = SensorNoise()) -> None:
+        super().__init__("imu", world)
+        config = world.config
+        scale = world.noise_scale
+        self._rng = _rng(world.seed, 1)
+        self._noise = noise
+        self._scale = scale
+        self._bias = [float(b) for b in self._rng.standard_normal(3) * noise.gyro_bias_rad_s * scale]
+        self._accel_offset = [
+            float(b) for b in self._rng.standard_normal(3) * noise.accel_offset_m_s2 * scale
+        ]
+        cal = config.calibration
+        self._cal_bias = (cal.gyro.bias_x_rad_s, cal.gyro.bias_y_rad_s, cal.gyro.bias_z_rad_s)
+        self._cal_offset = (cal.accel.offset_x_m_s2, cal.accel.offset_y_m_s2, cal.accel.offset_z_m_s2)
+        self._sampler = world.add_sampler(IMU_ODR_HZ)
+        self._last_tick = -1
+        self._last_t = 0.0
+        self._stuck: ImuSample | None = None
+        self._gyro_sigma = noise.gyro_noise_rad_s * scale
+        self._accel_sigma = noise.accel_noise_m_s2 * scale
+        self._walk = noise.gyro_bias_walk_rad_s_sqrt_s * scale
+        self._block: list[list[float]] = []
+        vehicle = config.vehicle
+        if isinstance(vehicle, LeanSteerVehicle):
+            self._offset: Vec3 = (vehicle.imu_offset_x_m, vehicle.imu_offset_y_m, vehicle.imu_height_m)
+        else:
+            self._offset = (0.0, 0.0, SEGWAY_IMU_HEIGHT_ABOVE_AXLE_M)
+
+    @property
+    def true_gyro_bias_rad_s(self) -> tuple[float, float, float]:
+        """The simulated gyro's present bias (rad/s), before calibration: for tests."""
+        return self._bias[0], self._bias[1], self._bias[2]
+
+    @property
+    def true_accel_offset_m_s2(self) -> tuple[float, float, float]:
+        return self._accel_offset[0], self._accel_offset[1], self._accel_offset[2]
+
+    def _describe(self) -> str:
+        return "simulated LSM9DS1: gyro ±500 dps, accel ±4 g, both at 952 Hz"
+
+    def _normals(self) -> list[float]:
+        """Nine standard normals per sample, drawn 256 samples at a time (the same stream either way)."""
+        if not self._block:
+            self._block = self._rng.standard_normal((256, 9)).tolist()[::-1]
+        return self._block.pop()
+
+    def read(self, t_s: float) -> ImuSample | None:
+        fault = self._begin_read(t_s)
+        snap = self.world.snapshot(self._sampler)
+        if snap.tick <= self._last_tick:
+            return None
+        self._last_tick = snap.tick
+        dt = max(snap.t_s - self._last_t, 0.0)
+        self._last_t = snap.t_s
+        if fault is not None and fault.kind == "dropout":
+            return None
+        plant = self.world.plant
+        if isinstance(plant, LeanSteerPlant):
+            gyro_true, accel_true = plant.imu_truth(snap, self._offset)
+        else:
+            gyro_true, accel_true = plant.imu_truth(snap, self._offset[2])
+        z = self._normals()
+        bias, off, cal_b, cal_o = self._bias, self._accel_offset, self._cal_bias, self._cal_offset
+        walk = self._walk * math.sqrt(dt)
+        bias[0] += walk * z[6]
+        bias[1] += walk * z[7]
+        bias[2] += walk * z[8]
+        sg, sa = self._gyro_sigma, self._accel_sigma
+        gyro = (
+            _quantize(gyro_true[0] + bias[0] + sg * z[0], GYRO_LSB_RAD_S) - cal_b[0],
+            _quantize(gyro_true[1] + bias[1] + sg * z[1], GYRO_LSB_RAD_S) - cal_b[1],
+            _quantize(gyro_true[2] + bias[2] + sg * z[2], GYRO_LSB_RAD_S) - cal_b[2],
+        )
+        accel = (
+            _quantize(accel_true[0] + off[0] + sa * z[3], ACCEL_LSB_M_S2) - cal_o[0],
+            _quantize(accel_true[1] + off[1] + sa * z[4], ACCEL_LSB_M_S2) - cal_o[1],
+            _quantize(accel_true[2] + off[2] + sa * z[5], ACCEL_LSB_M_S2) - cal_o[2],
+        )
+        sample = ImuSample(t_s=snap.t_s, gyro_rad_s=gyro, accel_m_s2=accel)
+        if fault is None:
+            self._stuck = sample
+            return sample
+        if fault.kind == "stuck":
+            held = self._stuck or sample
+            self._stuck = held
+            return ImuSample(t_s=snap.t_s, gyro_rad_s=held.gyro_rad_s, accel_m_s2=held.accel_m_s2)
+        if fault.kind == "nan":
+            nan3 = (math.nan, math.nan, math.nan)
+            return ImuSample(t_s=snap.t_s, gyro_rad_s=nan3, accel_m_s2=nan3)
+        if fault.kind == "spike" and self._spike_now(fault):
+            m = fault.magnitude
+            return ImuSample(
+                t_s=snap.t_s,
+                gyro_rad_s=(gyro[0] + m, gyro[1] + m, gyro[2] + m),
+                accel_m_s2=(accel[0] + m, accel[1] + m, accel[2] + m),
+            )
+        self._stuck = sample
+        return sample
+
+
+class SimGnss(_SimSensor):
+    """ZED-F9P with an RTK fixed solution at 10 Hz."""
+
+    def __init__(self, world: SimWorld, noise: SensorNoise = SensorNoise()) -> None:
+        super().__init__("gnss", world)
+        self._rng = _rng(world.seed, 2)
+        self._noise = noise
+        self._sampler = world.add_sampler(GNSS_RATE_HZ)
+        self._last_tick = -1
+        sim = world.config.simulation
+        self._geo = LocalTangentPlane(sim.origin_lat_deg, sim.origin_lon_deg)
+        vehicle = world.config.vehicle
+        if isinstance(vehicle, LeanSteerVehicle):
+            self._antenna = (vehicle.gps_offset_x_m, vehicle.gps_offset_y_m)
+        else:
+            self._antenna = (0.0, 0.0)
+        self._stuck: GnssFix | None = None
+
+    def _describe(self) -> str:
+        return "simulated ZED-F9P: RTK fixed at 10 Hz"
+
+    def read(self, t_s: float) -> GnssFix | None:
+        fault = self._begin_read(t_s)
+        snap = self.world.snapshot(self._sampler)
+        if snap.tick <= self._last_tick:
+            return None
+        self._last_tick = snap.tick
+        if fault is not None and fault.kind == "dropout":
+            return None
+        plant = self.world.plant
+        x = snap.state
+        if isinstance(plant, LeanSteerPlant):
+            east, north, yaw = x[0], x[1], x[2]
+            speed = x[6]
+        else:
+            east, north, yaw = x[6], x[7], x[4]
+            speed = x[3]
+        course = plant.course_rad(x)
+        if speed < 0:
+            course += math.pi
+        ax, ay = self._antenna
+        east += ax * math.cos(yaw) - ay * math.sin(yaw)
+        north += ax * math.sin(yaw) + ay * math.cos(yaw)
+        scale = self.world.noise_scale
+        z = self._rng.standard_normal(3)
+        sigma = self._noise.gnss_position_m * scale
+        east += sigma * float(z[0])
+        north += sigma * float(z[1])
+        if fault is not None and fault.kind == "spike" and self._spike_now(fault):
+            north += fault.magnitude
+        lat, lon = self._to_geodetic(east, north)
+        heading = (90.0 - math.degrees(course)) % 360.0
+        fix = GnssFix(
+            t_s=snap.t_s, fix_type=3, carr_soln=2, num_sv=18, lat_deg=lat, lon_deg=lon,
+            h_acc_m=self._noise.gnss_h_acc_m * max(scale, 0.1),
+            speed_m_s=abs(speed) + self._noise.gnss_speed_m_s * scale * float(z[2]),
+            heading_deg=heading,
+        )
+        if fault is None or fault.kind == "spike":
+            self._stuck = fix
+            return fix
+        if fault.kind == "stuck":
+            held = self._stuck or fix
+            self._stuck = held
+            return held.model_copy(update={"t_s": snap.t_s})
+        if fault.kind == "nan":
+            return fix.model_copy(
+                update={"lat_deg": math.nan, "lon_deg": math.nan, "speed_m_s": math.nan, "heading_deg": math.nan}
+            )
+        # no_fix: the receiver keeps reporting, without a solution.
+        last = self._stuck or fix
+        return GnssFix(
+            t_s=snap.t_s, fix_type=0, carr_soln=0, num_sv=3, lat_deg=last.lat_deg, lon_deg=last.lon_deg,
+            h_acc_m=50.0, speed_m_s=0.0, heading_deg=0.0,
+        )
+
+    def _to_geodetic(self, east_m: float, north_m: float) -> tuple[float, float]:
+        return self._geo.to_geodetic(east_m, north_m)
+
+
+class _Polled(_SimSensor):
+    """A device the driver polls: a new reading whenever read with a later time."""
+
+    def __init__(self, role: str, world: SimWorld) -> None:
+        super().__init__(role, world)
+        self._last_read_t = -math.inf
+
+    def _poll(self, t_s: float) -> tuple[bool, SensorFault | None]:
+        fault = self._begin_read(t_s)
+        if t_s <= self._last_read_t:
+            return False, fault
+        self._last_read_t = t_s
+        if fault is not None and fault.kind == "dropout":
+            return False, fault
+        return True, fault
+
+
+class SimSteering(_Polled):
+    """ESCON in speed mode driving the steering, and its motor encoder."""
+
+    def __init__(self, world: SimWorld) -> None:
+        super().__init__("steering", world)
+        plant = world.plant
+        assert isinstance(plant, LeanSteerPlant)
+        self.plant = plant
+        self.rad_per_count = plant.steering_cfg.rad_per_count
+        self._zero = world.config.calibration.steering_encoder.zero_counts
+        self._mount = world.scenario.steering_encoder_offset_counts
+        self._stuck: SteeringReading | None = None
+
+    def _describe(self) -> str:
+        return f"simulated ESCON speed mode, encoder {self.rad_per_count:.3e} rad/count"
+
+    def raw_counts(self) -> int:
+        return round(self.plant.x[5] / self.rad_per_count) + self._mount
+
+    def read(self, t_s: float) -> SteeringReading | None:
+        new, fault = self._poll(t_s)
+        if not new:
+            return None
+        counts = self.raw_counts()
+        t = t_s
+        if fault is not None and fault.kind == "spike" and self._spike_now(fault):
+            counts += round(fault.magnitude / self.rad_per_count)
+        reading = SteeringReading(
+            t_s=t, counts=counts, angle_rad=(counts - self._zero) * self.rad_per_count
+        )
+        if fault is None or fault.kind == "spike":
+            self._stuck = reading
+            return reading
+        if fault.kind == "stuck":
+            held = self._stuck or reading
+            self._stuck = held
+            return held.model_copy(update={"t_s": t})
+        return reading.model_copy(update={"angle_rad": math.nan})
+
+    def write(self, command: SteeringCommand) -> None:
+        self._require_active()
+        if any(f.kind == "error" and f.active(self.world.t_s) for f in self.world.scenario.actuator_faults("steering")):
+            self._fail("simulated ESCON stopped answering")
+        self.plant.set_steering(command.steer_rate_rad_s, command.enabled)
+
+    def zero_encoder(self) -> int:
+        self._require_readable()
+        self._zero = self.raw_counts()
+        return self._zero
+
+    def _deactivate(self) -> None:
+        self.plant.set_steering(0.0, False)
+
+
+class SimDrive(_Polled):
+    """VESC 6 driving the hub motor, with its GET_VALUES telemetry."""
+
+    def __init__(self, world: SimWorld, noise: SensorNoise = SensorNoise()) -> None:
+        super().__init__("drive", world)
+        plant = world.plant
+        assert isinstance(plant, LeanSteerPlant)
+        self.plant = plant
+        self._rng = _rng(world.seed, 3)
+        self._noise = noise
+        self._stuck: DriveReading | None = None
+
+    def _describe(self) -> str:
+        return "simulated VESC 6 in current / rpm / brake mode"
+
+    def read(self, t_s: float) -> DriveReading | None:
+        new, fault = self._poll(t_s)
+        if not new:
+            return None
+        plant = self.plant
+        t = t_s
+        wheel = plant.wheel_speed_rad_s(plant.x)
+        if fault is not None and fault.kind == "spike" and self._spike_now(fault):
+            wheel += fault.magnitude
+        per = plant.erpm_per_wheel_rad_s
+        erpm = float(round(wheel * per))
+        current = plant.current_a
+        volts = (
+            DRIVE_BATTERY_V
+            - 0.02 * current
+            + self._noise.battery_voltage_v * self.world.noise_scale * float(self._rng.standard_normal())
+        )
+        reading = DriveReading(
+            t_s=t, erpm=erpm, wheel_speed_rad_s=erpm / per, motor_current_a=round(current, 2),
+            input_voltage_v=round(volts, 1), fault_code=0,
+        )
+        if fault is None or fault.kind == "spike":
+            self._stuck = reading
+            return reading
+        if fault.kind == "stuck":
+            held = self._stuck or reading
+            self._stuck = held
+            return held.model_copy(update={"t_s": t})
+        return reading.model_copy(
+            update={"erpm": math.nan, "wheel_speed_rad_s": math.nan, "motor_current_a": math.nan}
+        )
+
+    def write(self, command: DriveCommand) -> None:
+        self._require_active()
+        if any(f.kind == "error" and f.active(self.world.t_s) for f in self.world.scenario.actuator_faults("drive")):
+            self._fail("simulated VESC stopped answering")
+        self.plant.set_drive(command.mode, command.value)
+
+    def _deactivate(self) -> None:
+        self.plant.set_drive("release", 0.0)
+
+
+class SimWheels(_Polled):
+    """The segway's two hub motors behind VESCs, speeds and angles from their Hall sensors."""
+
+    def __init__(self, world: SimWorld) -> None:
+        super().__init__("wheels", world)
+        plant = world.plant
+        assert isinstance(plant, SegwayPlant)
+        self.plant = plant
+        cfg = plant.wheels_cfg
+        self.rad_per_count = 2.0 * math.pi / (cfg.hall_counts_per_rev * cfg.gear_ratio)
+        self.erpm_per_rad_s = cfg.gear_ratio * cfg.motor_poles / 2.0 * 60.0 / (2.0 * math.pi)
+        self._stuck: WheelsReading | None = None
+
+    def _describe(self) -> str:
+        return "simulated VESC pair with Hall sensors"
+
+    def read(self, t_s: float) -> WheelsReading | None:
+        new, fault = self._poll(t_s)
+        if not new:
+            return None
+        plant = self.plant
+        t = t_s
+        left_a, right_a = plant.wheel_relative_angles(plant.x)
+        left_w, right_w = plant.wheel_relative_speeds(plant.x)
+        if fault is not None and fault.kind == "spike" and self._spike_now(fault):
+            left_w += fault.magnitude
+            right_w += fault.magnitude
+        q = self.rad_per_count
+        per = self.erpm_per_rad_s
+        reading = WheelsReading(
+            t_s=t,
+            left_speed_rad_s=round(left_w * per) / per,
+            right_speed_rad_s=round(right_w * per) / per,
+            left_angle_rad=math.floor(left_a / q) * q,
+            right_angle_rad=math.floor(right_a / q) * q,
+        )
+        if fault is None or fault.kind == "spike":
+            self._stuck = reading
+            return reading
+        if fault.kind == "stuck":
+            held = self._stuck or reading
+            self._stuck = held
+            return held.model_copy(update={"t_s": t})
+        nan = math.nan
+        return WheelsReading(
+            t_s=t, left_speed_rad_s=nan, right_speed_rad_s=nan, left_angle_rad=nan, right_angle_rad=nan
+        )
+
+    def write(self, command: WheelsCommand) -> None:
+        self._require_active()
+        if any(f.kind == "error" and f.active(self.world.t_s) for f in self.world.scenario.actuator_faults("wheels")):
+            self._fail("simulated VESC pair stopped answering")
+        self.plant.set_wheels(command.left_torque_nm, command.right_torque_nm, command.released)
+
+    def _deactivate(self) -> None:
+        self.plant.set_wheels(0.0, 0.0, True)
+
+
+class SimEstop(_Polled):
+    """The hardware e-stop button: pressed only when the scenario (or the override) says so."""
+
+    def __init__(self, world: SimWorld) -> None:
+        super().__init__("estop", world)
+
+    def _describe(self) -> str:
+        return "simulated e-stop button"
+
+    def read(self, t_s: float) -> EstopReading | None:
+        new, _ = self._poll(t_s)
+        if not new:
+            return None
+        t = t_s
+        return EstopReading(t_s=t, pressed=self.world.estop_pressed(t_s))
+
+
+class SimTruthSource:
+    """Ground truth for ``/sim/truth`` (never for the estimator)."""
+
+    def __init__(self, world: SimWorld) -> None:
+        self.world = world
+
+    def truth(self, t_s: float) -> SimTruth:
+        return self.world.truth(t_s)
+
+
+def drivers_for_world(world: SimWorld) -> DriverSet:
+    """The simulated drivers of a world built separately (all sharing it)."""
+    if isinstance(world.plant, LeanSteerPlant):
+        return DriverSet(
+            imu=SimImu(world),
+            gnss=SimGnss(world),
+            steering=SimSteering(world),
+            drive=SimDrive(world),
+            estop=SimEstop(world),
+            truth=SimTruthSource(world),
+            extra={"world": world},
+        )
+    return DriverSet(
+        imu=SimImu(world),
+        wheels=SimWheels(world),
+        estop=SimEstop(world),
+        truth=SimTruthSource(world),
+        extra={"world": world},
+    )
+
+
+def world_of(drivers: DriverSet) -> SimWorld:
+    """The ``SimWorld`` behind a simulated ``DriverSet`` (TypeError for real drivers)."""
+    world = drivers.extra.get("world")
+    if not isinstance(world, SimWorld):
+        raise TypeError("these drivers are not simulated: no SimWorld in DriverSet.extra['world']")
+    return world
+
+
+def build_sim_drivers(
+    config: ScooterdeckConfig, *, seed: int | None = None, scenario: Scenario | None = None
+) -> DriverSet:
+    """Simulated drivers for every role of the config's vehicle, sharing one new ``SimWorld``.
+
+    ``seed`` None takes ``config.simulation.seed``; ``scenario`` None takes
+    ``Scenario.for_runtime(config)`` (held upright until driven). ValueError for the
+    benchmark bicycle, which has no devices.
+    """
+    return drivers_for_world(SimWorld(config, seed=seed, scenario=scenario))

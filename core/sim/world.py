@@ -1,0 +1,615 @@
+"""The simulator's physical world: one vehicle, fixed-step RK4 at physics_rate_hz, deterministic per seed.
+
+``SimWorld`` owns the plant (a lean-steer vehicle or the segway), the actuators' physical
+state (steering motor speed loop, drive motor current, wheel torques), the scenario's
+disturbances and the support of a person holding the vehicle. Time is an integer count of
+physics steps, so a world advanced to the same times always computes the same numbers.
+``advance_to(t_s)`` steps until the world's time reaches t_s (a no-op for t_s at or
+before the present): the simulated drivers call it from ``read(t_s)``, whether t_s comes
+from the wall clock or from a virtual clock that advances as fast as the CPU allows.
+
+Sensors sample the world at their own rates: for a sampler registered with ``add_sampler``,
+``snapshot`` gives the state at the first physics step at or after its newest tick (the
+world keeps the states of the last steps, as far back as one tick of its slowest sensor);
+the driver turns that snapshot into a reading with its noise and quantization.
+
+Actuator models (parameters from the config; the ones the config lacks are ours, marked):
+
+- steering (ESCON in speed mode): the commanded steer rate, clipped to
+  ``max_steer_rate_rad_s``, reaches the steering axis through a first-order lag of
+  ``time_constant_s``; disabled, the set-point is zero (the 100:1 gearbox holds the bar);
+  a mechanical end stop at 1.5 x ``max_steer_angle_deg`` (ours) stops the bar.
+- drive (VESC current control, front hub): wheel torque = k_t I with k_t =
+  ``DRIVE_VOLTAGE_V`` / ``max_wheel_speed_rad_s`` (ours: the motor's back-EMF reaches the
+  battery voltage at the top speed), fading to zero at that speed; ``rpm`` mode closes a
+  speed loop in the VESC with a 0.2 s time constant (ours); ``brake`` opposes the motion;
+  rolling resistance and air drag (ours) slow the vehicle.
+- segway wheels: the commanded torques, clipped to ``torque_constant * max_current *
+  gear``, act at once.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal, NamedTuple
+
+from core.config import LeanSteerVehicle, ScooterdeckConfig, SegwayVehicle
+from core.messages import DriveMode, SimTruth
+from core.models.leansteer import (
+    LeanSteerParams,
+    imu_kinematics,
+    leansteer_planar_rates,
+    leansteer_rates,
+    leansteer_roll_acceleration,
+    leansteer_steer_terms,
+    rear_contact_acceleration,
+)
+from core.models.segway import SegwayParams, body_imu_kinematics, segway_terms, yaw_acceleration
+from core.sim.scenarios import ActuatorFault, Scenario
+
+Vec3 = tuple[float, float, float]
+
+DRIVE_VOLTAGE_V = 36.0
+"""Nominal battery voltage of the simulated drive (ours; the Xiaomi Pro 2 pack is 36 V)."""
+ROLLING_RESISTANCE = 0.01
+"""Rolling-resistance coefficient (ours)."""
+DRAG_AREA_M2 = 0.3
+"""Drag area C_d A of the vehicle (ours)."""
+AIR_DENSITY_KG_M3 = 1.2
+VESC_SPEED_LOOP_S = 0.2
+"""Time constant of the VESC's rpm mode on the simulated vehicle (ours)."""
+FALLEN_ROLL_RAD = math.radians(70.0)
+"""A lean-steer vehicle leaning this far lies on the ground."""
+FALLEN_PITCH_RAD = math.radians(50.0)
+"""The segway's platform touches the ground at this pitch (ours)."""
+FALLEN_DECEL_M_S2 = 5.0
+"""A fallen vehicle slides to a stop at this deceleration."""
+SEGWAY_IMU_HEIGHT_ABOVE_AXLE_M = 0.0
+"""The segway's IMU sits on the platform at the axle (on the pitch axis)."""
+
+
+class Snapshot(NamedTuple):
+    """The world at a sensor tick: tick number and time (s), state and the inputs acting."""
+
+    tick: int
+    t_s: float
+    state: tuple[float, ...]
+    inputs: tuple[float, ...]
+
+
+class _Sampler:
+    __slots__ = ("period_s", "steps_per_tick")
+
+    def __init__(self, rate_hz: float, dt_s: float) -> None:
+        self.period_s = 1.0 / rate_hz
+        self.steps_per_tick = self.period_s / dt_s
+
+
+def _fault_at(faults: tuple[ActuatorFault, ...], t_s: float) -> ActuatorFault | None:
+    for f in faults:
+        if f.active(t_s):
+            return f
+    return None
+
+
+class LeanSteerPlant:
+    """E-scooter or bicycle: ``core.models.leansteer`` plus the steering motor's rate state.
+
+    State [X, Y, ψ, φ, φ̇, δ, v, ω] (the model's seven, then the steering axis rate ω,
+    rad/s, that lags the set-point).
+    """
+
+    kind: Literal["leansteer"] = "leansteer"
+
+    def __init__(self, config: ScooterdeckConfig, scenario: Scenario) -> None:
+        vehicle = config.vehicle
+        assert isinstance(vehicle, LeanSteerVehicle)
+        steering, drive = config.motors.steering, config.motors.drive
+        assert steering is not None and drive is not None
+        self.params = LeanSteerParams.from_vehicle(vehicle)
+        self.vehicle = vehicle
+        self.steering_cfg = steering
+        self.drive_cfg = drive
+        self.scenario = scenario
+        self.max_rate = steering.max_steer_rate_rad_s
+        self.inv_tau = 1.0 / steering.time_constant_s
+        self.end_stop_rad = math.radians(1.5 * steering.max_steer_angle_deg)
+        self.k_t = DRIVE_VOLTAGE_V / drive.max_wheel_speed_rad_s  # N m per A at the wheel
+        self.r = vehicle.r_wheel_m
+        self.m = vehicle.m_kg
+        self.rolling_n = ROLLING_RESISTANCE * self.m * self.params.g_m_s2
+        self.drag = 0.5 * AIR_DENSITY_KG_M3 * DRAG_AREA_M2
+        pole_pairs = drive.motor_poles / 2.0
+        self.erpm_per_wheel_rad_s = drive.gear_ratio * pole_pairs * 60.0 / (2.0 * math.pi)
+        # P gain (A per erpm) giving the VESC speed loop its time constant on this vehicle.
+        self.rpm_gain = self.m * self.r / (VESC_SPEED_LOOP_S * self.k_t * self.erpm_per_wheel_rad_s / self.r)
+        s = scenario
+        self.x: list[float] = [
+            0.0, 0.0, math.radians(s.initial_yaw_deg), math.radians(s.initial_roll_deg),
+            math.radians(s.initial_roll_rate_deg_s), math.radians(s.initial_steer_deg),
+            s.initial_speed_m_s, 0.0,
+        ]
+        self.held = s.held
+        self.hold_roll = math.radians(s.initial_roll_deg)
+        if self.held:
+            self.x[4] = 0.0
+        self.released_once = not s.held
+        self.fallen = False
+        # Commands as received and as applied.
+        self.steer_cmd = 0.0
+        self.steer_enabled = False
+        self.drive_mode: DriveMode = "release"
+        self.drive_value = 0.0
+        self.current_a = 0.0
+        self._steer_faults = s.actuator_faults("steering")
+        self._drive_faults = s.actuator_faults("drive")
+        # Inputs of the step in progress: (ω set-point, jammed 0/1, drive force N, side force N).
+        self.inputs: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)
+
+    # -- commands -----------------------------------------------------------------
+    def set_steering(self, rate_rad_s: float, enabled: bool) -> None:
+        self.steer_cmd = rate_rad_s if math.isfinite(rate_rad_s) else 0.0
+        self.steer_enabled = enabled
+        if enabled and self.scenario.release_on_command:
+            self._release()
+
+    def set_drive(self, mode: DriveMode, value: float) -> None:
+        self.drive_mode = mode
+        self.drive_value = value if math.isfinite(value) else 0.0
+
+    # -- physics ------------------------------------------------------------------
+    def wheel_speed_rad_s(self, x: tuple[float, ...] | list[float]) -> float:
+        """Front wheel spin (rad/s): the front contact moves at vr / cos δf."""
+        p = self.params
+        t = p._sin_lambda * math.tan(x[5])
+        c_beta = 1.0 / math.sqrt(1.0 + p._k * p._k * t * t)
+        return x[6] * c_beta * math.sqrt(1.0 + t * t) / self.r
+
+    def _drive_current(self, t_s: float) -> float:
+        cfg = self.drive_cfg
+        fault = _fault_at(self._drive_faults, t_s)
+        if fault is not None and fault.kind == "stuck":
+            return self.current_a
+        if fault is not None and fault.kind == "saturated":
+            return math.copysign(cfg.max_current_a, 1.0 if fault.value is None else fault.value)
+        mode, value = self.drive_mode, self.drive_value
+        if mode == "current":
+            return max(-cfg.max_current_a, min(cfg.max_current_a, value))
+        if mode == "rpm":
+            erpm = self.wheel_speed_rad_s(self.x) * self.erpm_per_wheel_rad_s
+            i = self.rpm_gain * (value - erpm)
+            return max(-cfg.max_current_a, min(cfg.max_current_a, i))
+        if mode == "brake":
+            v = self.x[6]
+            i = min(abs(value), cfg.max_brake_current_a)
+            # Braking current opposes the motion and vanishes at standstill.
+            return -math.copysign(i, v) * min(1.0, abs(v) / 0.05)
+        return 0.0
+
+    def _drive_force(self, current_a: float, v: float) -> float:
+        """Force at the ground (N) of the motor current, fading with speed when motoring."""
+        force = self.k_t * current_a / self.r
+        if force * v > 0.0:
+            force *= max(0.0, 1.0 - abs(v) / (self.drive_cfg.max_wheel_speed_rad_s * self.r))
+        return force
+
+    def side_force(self, t_s: float) -> float:
+        s = self.scenario
+        f = s.side_force_n if t_s >= s.side_force_start_s else 0.0
+        for push in s.pushes:
+            if push.t_s <= t_s < push.t_s + push.duration_s:
+                f += push.impulse_n_s / push.duration_s
+        return f
+
+    def _accel(self, f_drive: float, v: float) -> float:
+        """Longitudinal acceleration (m/s²): drive force less rolling resistance and drag."""
+        return (f_drive - self.rolling_n * math.tanh(v / 0.05) - self.drag * v * abs(v)) / self.m
+
+    def step(self, t_s: float, h: float) -> None:
+        """Advance one physics step of h seconds from time t_s (RK4).
+
+        The steering set-point, the drive force and the longitudinal acceleration are held
+        over the step (zero-order hold at the physics rate); the steering axis rate ω is a
+        state, so the lagging steering enters the roll dynamics inside the RK4 stages.
+        """
+        s = self.scenario
+        if self.held and s.release_s is not None and t_s >= s.release_s:
+            self._release()
+        fault = _fault_at(self._steer_faults, t_s) if self._steer_faults else None
+        jam = fault is not None and fault.kind == "stuck"
+        if fault is not None and fault.kind == "saturated":
+            w_set = math.copysign(self.max_rate, 1.0 if fault.value is None else fault.value)
+        elif self.steer_enabled:
+            w_set = max(-self.max_rate, min(self.max_rate, self.steer_cmd))
+        else:
+            w_set = 0.0
+        self.current_a = self._drive_current(t_s)
+        x = self.x
+        f_drive = self._drive_force(self.current_a, x[6])
+        f_side = self.side_force(t_s) if (s.pushes or s.side_force_n) else 0.0
+        self.inputs = (w_set, 1.0 if jam else 0.0, f_drive, f_side)
+        if self.fallen:
+            self._step_fallen(h, w_set, jam)
+            return
+        x0, x1, x2, x3, x4, x5, x6, x7 = x
+        accel = self._accel(f_drive, x6)
+        p = self.params
+        steer, roll, planar = leansteer_steer_terms, leansteer_roll_acceleration, leansteer_planar_rates
+        inv_tau = 0.0 if jam else self.inv_tau
+        on = 0.0 if jam else 1.0
+        hh = 0.5 * h
+        # Stages: ψ̇ from the steer terms, φ̈ from the roll, (Ẋ, Ẏ) from the heading; φ̇ and
+        # ω = δ̇ are states; ω̇ = (ω_set − ω)/τ.
+        w1 = on * x7
+        s1 = steer(x5, x6, w1, accel, p)
+        a1 = roll(x3, s1, f_side, p)
+        q1 = planar(x2, s1)
+        d1 = (w_set - x7) * inv_tau
+        p2 = x4 + hh * a1
+        w2 = on * (x7 + hh * d1)
+        s2 = steer(x5 + hh * w1, x6 + hh * accel, w2, accel, p)
+        a2 = roll(x3 + hh * x4, s2, f_side, p)
+        q2 = planar(x2 + hh * s1[2], s2)
+        d2 = (w_set - w2) * inv_tau
+        p3 = x4 + hh * a2
+        w3 = on * (x7 + hh * d2)
+        s3 = steer(x5 + hh * w2, x6 + hh * accel, w3, accel, p)
+        a3 = roll(x3 + hh * p2, s3, f_side, p)
+        q3 = planar(x2 + hh * s2[2], s3)
+        d3 = (w_set - w3) * inv_tau
+        p4 = x4 + h * a3
+        w4 = on * (x7 + h * d3)
+        s4 = steer(x5 + h * w3, x6 + h * accel, w4, accel, p)
+        a4 = roll(x3 + h * p3, s4, f_side, p)
+        q4 = planar(x2 + h * s3[2], s4)
+        d4 = (w_set - w4) * inv_tau
+        h6 = h / 6.0
+        x[0] = x0 + h6 * (q1[0] + 2.0 * (q2[0] + q3[0]) + q4[0])
+        x[1] = x1 + h6 * (q1[1] + 2.0 * (q2[1] + q3[1]) + q4[1])
+        x[2] = x2 + h6 * (s1[2] + 2.0 * (s2[2] + s3[2]) + s4[2])
+        x[3] = x3 + h6 * (x4 + 2.0 * (p2 + p3) + p4)
+        x[4] = x4 + h6 * (a1 + 2.0 * (a2 + a3) + a4)
+        x[5] = x5 + h6 * (w1 + 2.0 * (w2 + w3) + w4)
+        x[6] = x6 + h * accel
+        x[7] = x7 + h6 * (d1 + 2.0 * (d2 + d3) + d4) if not jam else 0.0
+        self._constraints()
+
+    def _step_fallen(self, h: float, w_set: float, jam: bool) -> None:
+        x = self.x
+        v = x[6]
+        dv = min(abs(v), FALLEN_DECEL_M_S2 * h)
+        x[6] = v - math.copysign(dv, v)
+        x[4] = 0.0
+        if not jam:
+            x[7] += (w_set - x[7]) * min(1.0, h * self.inv_tau)
+            x[5] += h * x[7]
+        self._end_stop()
+
+    def _end_stop(self) -> None:
+        x = self.x
+        if abs(x[5]) > self.end_stop_rad:
+            x[5] = math.copysign(self.end_stop_rad, x[5])
+            if x[7] * x[5] > 0.0:
+                x[7] = 0.0
+
+    def _release(self) -> None:
+        if self.held:
+            self.held = False
+            self.released_once = True
+
+    def _constraints(self) -> None:
+        x = self.x
+        self._end_stop()
+        s = self.scenario
+        if self.held:
+            x[3] = self.hold_roll
+            x[4] = 0.0
+            if s.release_speed_m_s is not None and abs(x[6]) >= s.release_speed_m_s:
+                self._release()
+        elif (
+            self.released_once
+            and s.catch_below_speed_m_s is not None
+            and abs(x[6]) < s.catch_below_speed_m_s
+            and abs(x[3]) < math.radians(45.0)
+        ):
+            self.held = True
+            self.hold_roll = 0.0
+            x[3] = 0.0
+            x[4] = 0.0
+        if abs(x[3]) >= FALLEN_ROLL_RAD:
+            self.fallen = True
+            self.held = False
+            x[3] = math.copysign(FALLEN_ROLL_RAD, x[3])
+            x[4] = 0.0
+
+    # -- what the sensors see -------------------------------------------------------
+    def imu_truth(self, snap: Snapshot, offset_m: Vec3) -> tuple[Vec3, Vec3]:
+        """True gyro (rad/s) and specific force (m/s²) in body axes at the snapshot."""
+        x = snap.state
+        _, jam, f_drive, f_side = snap.inputs
+        v = x[6]
+        accel = self._accel(f_drive, v)
+        rate = 0.0 if jam else x[7]
+        _, _, psi_dot, phi_ddot, psi_ddot, v_r = leansteer_rates(
+            x[2], x[3], x[5], v, rate, accel, f_side, self.params
+        )
+        if self.fallen or self.held:
+            phi_ddot = 0.0
+        return imu_kinematics(
+            x[3], x[4], phi_ddot, psi_dot, psi_ddot, v_r,
+            rear_contact_acceleration(x[5], v, rate, accel, self.params),
+            self.params.lr_m + offset_m[0], offset_m[1], offset_m[2], self.params.g_m_s2,
+        )
+
+    def course_rad(self, x: tuple[float, ...] | list[float]) -> float:
+        """Direction of the CoM's velocity (rad, counter-clockwise from east)."""
+        p = self.params
+        return x[2] + math.atan(p._k * p._sin_lambda * math.tan(x[5]))
+
+    def truth(self, t_s: float) -> SimTruth:
+        x = self.x
+        return SimTruth(
+            t_s=t_s, x_m=x[0], y_m=x[1], yaw_rad=x[2], roll_rad=x[3], roll_rate_rad_s=x[4],
+            steer_rad=x[5], speed_m_s=x[6], fallen=self.fallen,
+        )
+
+    def position(self) -> tuple[float, float, float]:
+        """(X, Y, ψ) of the CoM ground point (m, m, rad)."""
+        return self.x[0], self.x[1], self.x[2]
+
+
+class SegwayPlant:
+    """The segway: ``core.models.segway`` full state [θ, θ̇, x, ẋ, ψ, ψ̇, X, Y]."""
+
+    kind: Literal["segway"] = "segway"
+
+    def __init__(self, config: ScooterdeckConfig, scenario: Scenario) -> None:
+        vehicle = config.vehicle
+        assert isinstance(vehicle, SegwayVehicle)
+        wheels = config.motors.wheels
+        assert wheels is not None
+        self.params = SegwayParams.from_vehicle(vehicle)
+        self.wheels_cfg = wheels
+        self.scenario = scenario
+        self.max_torque = wheels.torque_constant_nm_a * wheels.max_current_a * wheels.gear_ratio
+        p = self.params
+        self.m_x = 2.0 * p.M_W + p.M_B + 2.0 * p.I_W / p.R**2  # mass felt along x with the pitch held
+        s = scenario
+        self.x: list[float] = [
+            math.radians(s.initial_pitch_deg), math.radians(s.initial_pitch_rate_deg_s),
+            0.0, s.initial_speed_m_s, math.radians(s.initial_yaw_deg), 0.0, 0.0, 0.0,
+        ]
+        self.held = s.held
+        self.hold_pitch = math.radians(s.initial_pitch_deg)
+        if self.held:
+            self.x[1] = 0.0
+        self.fallen = False
+        self.cmd_left = 0.0
+        self.cmd_right = 0.0
+        self.released = True
+        self.torques = (0.0, 0.0)
+        self._faults = s.actuator_faults("wheels")
+        # Inputs of the step in progress: (C_L, C_R, push force).
+        self.inputs: tuple[float, ...] = (0.0, 0.0, 0.0)
+
+    def set_wheels(self, left_nm: float, right_nm: float, released: bool) -> None:
+        self.cmd_left = left_nm if math.isfinite(left_nm) else 0.0
+        self.cmd_right = right_nm if math.isfinite(right_nm) else 0.0
+        self.released = released
+        if not released and self.held and self.scenario.release_on_command:
+            self.held = False
+
+    def side_force(self, t_s: float) -> float:
+        s = self.scenario
+        f = s.side_force_n if t_s >= s.side_force_start_s else 0.0
+        for push in s.pushes:
+            if push.t_s <= t_s < push.t_s + push.duration_s:
+                f += push.impulse_n_s / push.duration_s
+        return f
+
+    def _torques(self, t_s: float) -> tuple[float, float]:
+        fault = _fault_at(self._faults, t_s)
+        if fault is not None and fault.kind == "stuck":
+            return self.torques
+        lim = self.max_torque
+        if fault is not None and fault.kind == "saturated":
+            tq = math.copysign(lim, 1.0 if fault.value is None else fault.value)
+            return tq, tq
+        if self.released:
+            return 0.0, 0.0
+        return max(-lim, min(lim, self.cmd_left)), max(-lim, min(lim, self.cmd_right))
+
+    def _accelerations(self, theta: float, theta_dot: float, c: float, f: float) -> tuple[float, float]:
+        """(θ̈, ẍ); held, the hand takes the body's reaction: θ̈ = 0, ẍ = (C/R + F) / m_x."""
+        if self.held:
+            return 0.0, (c / self.params.R + f) / self.m_x
+        return segway_terms(theta, theta_dot, c, f, self.params)
+
+    def _rhs(self, x: tuple[float, ...] | list[float], c: float, yaw_acc: float, f: float) -> tuple[float, ...]:
+        theta_ddot, x_ddot = self._accelerations(x[0], x[1], c, f)
+        vel, psi = x[3], x[4]
+        return x[1], theta_ddot, vel, x_ddot, x[5], yaw_acc, vel * math.cos(psi), vel * math.sin(psi)
+
+    def step(self, t_s: float, h: float) -> None:
+        """Advance one physics step of h seconds from time t_s (RK4, torques held over the step)."""
+        s = self.scenario
+        if self.held and s.release_s is not None and t_s >= s.release_s:
+            self.held = False
+        self.torques = self._torques(t_s)
+        left, right = self.torques
+        f = self.side_force(t_s)
+        self.inputs = (left, right, f)
+        x = self.x
+        if self.fallen:
+            v = x[3]
+            dv = min(abs(v), FALLEN_DECEL_M_S2 * h)
+            x[3] = v - math.copysign(dv, v)
+            x[2] += h * x[3]
+            x[6] += h * x[3] * math.cos(x[4])
+            x[7] += h * x[3] * math.sin(x[4])
+            x[5] = 0.0
+            return
+        c = left + right
+        yaw_acc = float(yaw_acceleration(left, right, self.params))
+        rhs = self._rhs
+        x0, x1, x2, x3, x4, x5, x6, x7 = x
+        hh = 0.5 * h
+        k1 = rhs(x, c, yaw_acc, f)
+        k2 = rhs(
+            (x0 + hh * k1[0], x1 + hh * k1[1], x2 + hh * k1[2], x3 + hh * k1[3],
+             x4 + hh * k1[4], x5 + hh * k1[5], x6 + hh * k1[6], x7 + hh * k1[7]),
+            c, yaw_acc, f,
+        )
+        k3 = rhs(
+            (x0 + hh * k2[0], x1 + hh * k2[1], x2 + hh * k2[2], x3 + hh * k2[3],
+             x4 + hh * k2[4], x5 + hh * k2[5], x6 + hh * k2[6], x7 + hh * k2[7]),
+            c, yaw_acc, f,
+        )
+        k4 = rhs(
+            (x0 + h * k3[0], x1 + h * k3[1], x2 + h * k3[2], x3 + h * k3[3],
+             x4 + h * k3[4], x5 + h * k3[5], x6 + h * k3[6], x7 + h * k3[7]),
+            c, yaw_acc, f,
+        )
+        h6 = h / 6.0
+        for i in range(8):
+            x[i] += h6 * (k1[i] + 2.0 * (k2[i] + k3[i]) + k4[i])
+        if self.held:
+            x[0] = self.hold_pitch
+            x[1] = 0.0
+        if abs(x[0]) >= FALLEN_PITCH_RAD:
+            self.fallen = True
+            self.held = False
+            x[0] = math.copysign(FALLEN_PITCH_RAD, x[0])
+            x[1] = 0.0
+
+    def imu_truth(self, snap: Snapshot, height_above_axle_m: float) -> tuple[Vec3, Vec3]:
+        """True gyro (rad/s) and specific force (m/s²) in body axes at the snapshot."""
+        x = snap.state
+        left, right, f = snap.inputs
+        theta_ddot, x_ddot = self._accelerations(x[0], x[1], left + right, f)
+        if self.fallen:
+            theta_ddot = 0.0
+        psi_ddot = float(yaw_acceleration(left, right, self.params))
+        return body_imu_kinematics(
+            x[0], x[1], theta_ddot, x_ddot, x[3], x[5], psi_ddot, height_above_axle_m, self.params.g
+        )
+
+    def wheel_relative_angles(self, x: tuple[float, ...] | list[float]) -> tuple[float, float]:
+        """Wheel angles relative to the body (rad): x_i / R − θ, what a Hall sensor on the stator sees."""
+        p = self.params
+        half = 0.5 * p.D * x[4]
+        return (x[2] - half) / p.R - x[0], (x[2] + half) / p.R - x[0]
+
+    def wheel_relative_speeds(self, x: tuple[float, ...] | list[float]) -> tuple[float, float]:
+        """Wheel spin relative to the body (rad/s): ẋ_i / R − θ̇."""
+        p = self.params
+        half = 0.5 * p.D * x[5]
+        return (x[3] - half) / p.R - x[1], (x[3] + half) / p.R - x[1]
+
+    def course_rad(self, x: tuple[float, ...] | list[float]) -> float:
+        return x[4]
+
+    def truth(self, t_s: float) -> SimTruth:
+        x = self.x
+        return SimTruth(
+            t_s=t_s, x_m=x[6], y_m=x[7], yaw_rad=x[4], pitch_rad=x[0], pitch_rate_rad_s=x[1],
+            speed_m_s=x[3], fallen=self.fallen,
+        )
+
+    def position(self) -> tuple[float, float, float]:
+        return self.x[6], self.x[7], self.x[4]
+
+
+Plant = LeanSteerPlant | SegwayPlant
+
+
+class SimWorld:
+    """One simulated vehicle and its time; see the module docstring.
+
+    ``seed`` None takes ``config.simulation.seed``; ``scenario`` None takes
+    ``Scenario.for_runtime(config)`` (the vehicle held until driven). The benchmark
+    bicycle (a linear analysis model without devices) has no world: ValueError.
+    """
+
+    def __init__(
+        self, config: ScooterdeckConfig, *, seed: int | None = None, scenario: Scenario | None = None
+    ) -> None:
+        self.config = config
+        self.seed = config.simulation.seed if seed is None else int(seed)
+        self.scenario = Scenario.for_runtime(config) if scenario is None else scenario
+        self.rate_hz = config.simulation.physics_rate_hz
+        self.dt_s = 1.0 / self.rate_hz
+        self.noise_scale = config.simulation.noise_scale
+        self.plant: Plant
+        if isinstance(config.vehicle, LeanSteerVehicle):
+            self.plant = LeanSteerPlant(config, self.scenario)
+        elif isinstance(config.vehicle, SegwayVehicle):
+            self.plant = SegwayPlant(config, self.scenario)
+        else:
+            raise ValueError(
+                f"{config.name!r}: a {config.vehicle.kind} has no simulator (it is an analysis model)"
+            )
+        self._n = 0
+        self._samplers: list[_Sampler] = []
+        # The state after each of the last few steps (and the inputs held over that step),
+        # from which the sensors take the sample of their newest tick when read.
+        self._ring: list[tuple[tuple[float, ...], tuple[float, ...]]] = [(tuple(self.plant.x), self.plant.inputs)] * 2
+        self.estop_override: bool | None = None
+
+    @property
+    def t_s(self) -> float:
+        """The world's present time (s): steps taken times the physics step."""
+        return self._n * self.dt_s
+
+    @property
+    def steps(self) -> int:
+        return self._n
+
+    def add_sampler(self, rate_hz: float) -> int:
+        """Register a sensor sampling at rate_hz; returns its id for ``snapshot``. First tick at t = 0."""
+        sampler = _Sampler(rate_hz, self.dt_s)
+        self._samplers.append(sampler)
+        needed = math.ceil(sampler.steps_per_tick) + 2
+        if needed > len(self._ring):
+            # The ring must reach back one tick of the slowest sensor.
+            latest = self._ring[self._n % len(self._ring)]
+            self._ring = [latest] * needed
+        return len(self._samplers) - 1
+
+    def snapshot(self, sampler_id: int) -> Snapshot:
+        """That sensor's newest sample point: its newest tick at or before the world's time, and the
+        state at the first physics step at or after that tick (with the inputs that led to it)."""
+        sampler = self._samplers[sampler_id]
+        k = math.floor(self._n / sampler.steps_per_tick + 1e-9)
+        n_k = max(0, math.ceil(k * sampler.steps_per_tick - 1e-9))
+        state, inputs = self._ring[n_k % len(self._ring)]
+        return Snapshot(k, k * sampler.period_s, state, inputs)
+
+    def advance_to(self, t_s: float) -> None:
+        """Step the physics until the world's time reaches t_s (s); earlier or equal t_s: no-op."""
+        n_target = math.floor(t_s * self.rate_hz + 1e-6)
+        n = self._n
+        if n_target <= n:
+            return
+        plant, h = self.plant, self.dt_s
+        ring = self._ring
+        size = len(ring)
+        x = plant.x
+        step = plant.step
+        while n < n_target:
+            step(n * h, h)
+            n += 1
+            ring[n % size] = (tuple(x), plant.inputs)
+        self._n = n
+
+    def truth(self, t_s: float | None = None) -> SimTruth:
+        """Ground truth at t_s (advancing the world first), or at the present time."""
+        if t_s is not None:
+            self.advance_to(t_s)
+        return self.plant.truth(self.t_s)
+
+    def estop_pressed(self, t_s: float) -> bool:
+        """The e-stop input: the scenario's presses, or ``estop_override`` when set."""
+        if self.estop_override is not None:
+            return self.estop_override
+        return any(p.active(t_s) for p in self.scenario.estop_presses)
