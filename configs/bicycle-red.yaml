@@ -28,7 +28,7 @@ motors:
 control:
   active: cascade
   balance: {kp: 3.0, kd: 1.5}          # S1 4.1 inner P 3
-  roll_tracking: {outer_kp: 1.3, inner_kp: 3.0, inner_kd: 1.5}  # S1 4.1: outer P 1.3, inner P 3
+  roll_tracking: {outer_kp: 1.3, inner_kp: 3.0, inner_kd: 0.0}  # S1 4.1: outer P 1.3, inner P 3, no extra damping
   speed_pi: {kp: 10.0, ki: 2.0, integral_limit_a: 20.0}  # our tuning
   path_lqr: {q_lateral: 1.0, q_heading: 1.0, r: 1.0}     # our weights
 trajectory:

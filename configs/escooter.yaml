@@ -40,7 +40,7 @@ motors:
 control:
   active: pd
   balance: {kp: 1.0, kd: 3.0}          # S1 hardware tests: Kp = 1, Kd = 3
-  roll_tracking: {outer_kp: 1.3, inner_kp: 3.0, inner_kd: 1.5, max_roll_ref_deg: 15.0}  # S1 4.1: outer P 1.3, inner P 3; D from C.2 (> 1.4)
+  roll_tracking: {outer_kp: 1.3, inner_kp: 3.0, inner_kd: 0.0, max_roll_ref_deg: 15.0}  # S1 4.1: outer P 1.3, inner P 3, no extra damping
   speed_pi: {kp: 8.0, ki: 2.0, integral_limit_a: 15.0}  # our tuning for the drive motor
   path_lqr: {q_lateral: 1.0, q_heading: 1.0, r: 1.0}    # Autobike's LQR form; our weights
 tasks:

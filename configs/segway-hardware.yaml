@@ -26,7 +26,7 @@ control:
   active: backstepping
   pole_placement:
     poles: [[-0.7, 1.0], [-0.7, -1.0], [-8.2, 3.0], [-8.2, -3.0]]   # S0: -0.7 +- 1i, -8.2 +- 3i
-  backstepping: {k1: 20.0, k2: 5.0, c1: 0.2}                          # S0: k1 = 20, k2 = 5, c1 = 0.2
+  backstepping: {k1: 20.0, k2: 5.0, c1: 0.2, position_kp: 0.03, velocity_kp: 0.1}                          # S0: k1 = 20, k2 = 5, c1 = 0.2; outer position/speed loop ours (docs/control.md)
 tasks:
   imu_period_s: 0.005
   gnss_period_s: 0.1

@@ -224,11 +224,15 @@ class BalancePD(Frozen):
 
 
 class RollTracking(Frozen):
-    """Cascade: outer loop to a roll reference, inner balancing loop (S1 sec. 4.1: outer P 1.3, inner P 3)."""
+    """Cascade roll tracking (S1 sec. 4.1: outer P 1.3, inner P 3).
 
-    outer_kp: float = num(unit="1", ge=0, le=100, live=True)
-    inner_kp: float = num(unit="1/s", ge=0, le=100, live=True)
-    inner_kd: float = num(unit="1", ge=0, le=100, live=True)
+    Outer: roll-rate reference = outer_kp (phi_ref - phi); inner: steer rate =
+    inner_kp (roll-rate reference - phi_dot) - inner_kd phi_dot (see docs/control.md).
+    """
+
+    outer_kp: float = num(unit="1/s", ge=0, le=100, live=True, description="rad/s of roll rate per rad of roll error")
+    inner_kp: float = num(unit="1", ge=0, le=100, live=True, description="rad/s of steer rate per rad/s of roll rate")
+    inner_kd: float = num(unit="1", ge=0, le=100, live=True, description="extra roll-rate damping")
     max_roll_ref_deg: float = num(15.0, unit="deg", gt=0, le=45, live=True)
 
 
@@ -245,7 +249,7 @@ class PathLQR(Frozen):
 
     q_lateral: float = num(unit="1/m^2", gt=0, le=1e6, live=True)
     q_heading: float = num(unit="1/rad^2", gt=0, le=1e6, live=True)
-    r: float = num(unit="1/(rad/s)^2", gt=0, le=1e6, live=True)
+    r: float = num(unit="1/rad^2", gt=0, le=1e6, live=True, description="weight on the roll reference")
 
 
 class PolePlacement(Frozen):

@@ -1,0 +1,206 @@
+"""Reference paths of the lean-steer vehicles and the errors the path tracker works on.
+
+The configured ``trajectory.shape`` (S1 / Autobike's trajectory generator: "circle",
+"ascending_sine", a line, or a table of X, Y points as in LabVIEW's trajectory matrix)
+becomes a path in the local frame of the GNSS origin (X east, Y north, metres). Every path
+starts at the origin, where the simulated vehicle starts:
+
+- ``line``: from the origin at ``heading_deg`` (counter-clockwise from east), extended
+  beyond both ends;
+- ``circle``: radius R, counter-clockwise, centre (0, R): through the origin heading east
+  (Autobike's abort trajectory is a 5 m circle);
+- ``ascending_sine``: along +X, Y = A (s / length) sin(2 pi s / wavelength): a sine whose
+  amplitude grows from 0 to A over the length (our reading of the name: the path starts
+  tangent to the X axis), sampled every ``spacing_m``; the last segment extends beyond the end;
+- ``table``: the given points as a polyline, first and last segments extended.
+
+``path_errors`` gives, for positions and headings (floats or arrays of N vehicles), the
+closest point's arc length, the signed lateral error (positive when the vehicle is LEFT of
+the path, as the heading convention makes natural), the heading error psi - psi_path
+wrapped to [-pi, pi], and the path's curvature there (1/m, positive turning left).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from core.config import (
+    AscendingSineTrajectory,
+    CircleTrajectory,
+    LineTrajectory,
+    TableTrajectory,
+    TrajectoryShape,
+)
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+
+
+def wrap_angle(a: FloatArray | float) -> FloatArray:
+    """Angles wrapped to [-pi, pi)."""
+    return np.asarray((np.asarray(a, dtype=np.float64) + np.pi) % (2.0 * np.pi) - np.pi, dtype=np.float64)
+
+
+@dataclass(frozen=True, slots=True)
+class PathErrors:
+    """Errors of N vehicles against a path (arrays of shape (N,) or 0-d)."""
+
+    lateral_m: FloatArray
+    heading_rad: FloatArray
+    curvature_1_m: FloatArray
+    path_heading_rad: FloatArray
+    index: IntArray  # closest segment (polylines), 0 for analytic paths
+
+
+@dataclass(frozen=True, slots=True)
+class Trajectory:
+    """A reference path; ``points`` (M, 2) samples it for display and polyline tracking."""
+
+    kind: str
+    points: FloatArray
+    start_heading_rad: float
+    radius_m: float = 0.0  # circle
+    heading_rad: float = 0.0  # line
+    curvature: FloatArray | None = None  # per polyline segment (1/m)
+
+    @property
+    def start(self) -> tuple[float, float, float]:
+        """(X, Y, heading) at the start of the path."""
+        return float(self.points[0, 0]), float(self.points[0, 1]), self.start_heading_rad
+
+
+def make_trajectory(shape: TrajectoryShape, spacing_m: float = 0.1) -> Trajectory:
+    """The path of a configured trajectory shape (see the module docstring)."""
+    if isinstance(shape, CircleTrajectory):
+        r = shape.radius_m
+        th = np.linspace(-np.pi / 2, 3 * np.pi / 2, max(64, int(2 * np.pi * r / spacing_m)) + 1)
+        pts = np.column_stack([r * np.cos(th), r + r * np.sin(th)])
+        return Trajectory(kind="circle", points=pts, start_heading_rad=0.0, radius_m=r)
+    if isinstance(shape, LineTrajectory):
+        h = math.radians(shape.heading_deg)
+        s = np.array([0.0, shape.length_m])
+        pts = np.column_stack([s * math.cos(h), s * math.sin(h)])
+        return Trajectory(kind="line", points=pts, start_heading_rad=float(wrap_angle(h)), heading_rad=h)
+    if isinstance(shape, AscendingSineTrajectory):
+        n = max(2, int(shape.length_m / spacing_m) + 1)
+        s = np.linspace(0.0, shape.length_m, n)
+        y = shape.amplitude_m * (s / shape.length_m) * np.sin(2 * np.pi * s / shape.wavelength_m)
+        return _polyline("ascending_sine", np.column_stack([s, y]))
+    if isinstance(shape, TableTrajectory):
+        return _polyline("table", np.asarray(shape.points, dtype=np.float64))
+    raise TypeError(f"unknown trajectory shape {shape!r}")
+
+
+def _polyline(kind: str, pts: FloatArray) -> Trajectory:
+    keep = np.concatenate([[True], np.any(np.diff(pts, axis=0) != 0.0, axis=1)])
+    pts = pts[keep]
+    d = np.diff(pts, axis=0)
+    heading = np.arctan2(d[:, 1], d[:, 0])
+    length = np.hypot(d[:, 0], d[:, 1])
+    # curvature at the interior vertices, then averaged onto the segments
+    vertex_k = np.zeros(len(pts))
+    if len(pts) > 2:
+        dh = wrap_angle(np.diff(heading))
+        vertex_k[1:-1] = dh / (0.5 * (length[:-1] + length[1:]))
+    seg_k = 0.5 * (vertex_k[:-1] + vertex_k[1:])
+    return Trajectory(kind=kind, points=pts, start_heading_rad=float(heading[0]), curvature=seg_k)
+
+
+def path_errors(
+    traj: Trajectory,
+    x_m: FloatArray | float,
+    y_m: FloatArray | float,
+    yaw_rad: FloatArray | float,
+    hint_index: IntArray | int | None = None,
+    window: int = 200,
+) -> PathErrors:
+    """Closest point, lateral and heading error and curvature for vehicles at (x, y, yaw).
+
+    ``hint_index`` (polylines): search only segments within ``window`` of it (the previous
+    closest segment), so a path that crosses itself is followed in order and a long table
+    stays cheap; None searches every segment.
+    """
+    x = np.asarray(x_m, dtype=np.float64)
+    y = np.asarray(y_m, dtype=np.float64)
+    yaw = np.asarray(yaw_rad, dtype=np.float64)
+    if traj.kind == "circle":
+        r = traj.radius_m
+        dx, dy = x, y - r
+        dist = np.hypot(dx, dy)
+        path_heading = np.arctan2(dy, dx) + np.pi / 2
+        zero = np.zeros(np.shape(x), dtype=np.int64)
+        return PathErrors(
+            lateral_m=np.asarray(r - dist, dtype=np.float64),
+            heading_rad=wrap_angle(yaw - path_heading),
+            curvature_1_m=np.full(np.shape(x), 1.0 / r),
+            path_heading_rad=wrap_angle(path_heading),
+            index=zero,
+        )
+    if traj.kind == "line":
+        h = traj.heading_rad
+        lateral = -math.sin(h) * x + math.cos(h) * y
+        return PathErrors(
+            lateral_m=np.asarray(lateral, dtype=np.float64),
+            heading_rad=wrap_angle(yaw - h),
+            curvature_1_m=np.zeros(np.shape(x)),
+            path_heading_rad=np.full(np.shape(x), float(wrap_angle(h))),
+            index=np.zeros(np.shape(x), dtype=np.int64),
+        )
+    return _polyline_errors(traj, x, y, yaw, hint_index, window)
+
+
+def _polyline_errors(
+    traj: Trajectory,
+    x: FloatArray,
+    y: FloatArray,
+    yaw: FloatArray,
+    hint_index: IntArray | int | None,
+    window: int,
+) -> PathErrors:
+    pts = traj.points
+    a = pts[:-1]
+    d = pts[1:] - a
+    nseg = len(d)
+    seg_len2 = np.maximum(np.einsum("ij,ij->i", d, d), 1e-18)
+    shape = np.shape(x)
+    px = np.atleast_1d(x).ravel()
+    py = np.atleast_1d(y).ravel()
+    n = len(px)
+    if hint_index is None:
+        cand = np.broadcast_to(np.arange(nseg), (n, nseg))
+    else:
+        hint = np.broadcast_to(np.atleast_1d(np.asarray(hint_index, dtype=np.int64)).ravel(), (n,))
+        lo = np.clip(hint - window, 0, max(nseg - 2 * window - 1, 0))
+        cand = np.clip(lo[:, None] + np.arange(min(2 * window + 1, nseg))[None, :], 0, nseg - 1)
+    ax = a[cand, 0]
+    ay = a[cand, 1]
+    dx = d[cand, 0]
+    dy = d[cand, 1]
+    t = ((px[:, None] - ax) * dx + (py[:, None] - ay) * dy) / seg_len2[cand]
+    # the first and last segments extend beyond the path's ends
+    lo_t = np.where(cand == 0, -np.inf, 0.0)
+    hi_t = np.where(cand == nseg - 1, np.inf, 1.0)
+    t = np.clip(t, lo_t, hi_t)
+    qx = ax + t * dx - px[:, None]
+    qy = ay + t * dy - py[:, None]
+    dist2 = qx * qx + qy * qy
+    best = np.argmin(dist2, axis=1)
+    rows = np.arange(n)
+    seg = cand[rows, best]
+    sdx, sdy = d[seg, 0], d[seg, 1]
+    norm = np.sqrt(seg_len2[seg])
+    cross = (sdx * (py - a[seg, 1]) - sdy * (px - a[seg, 0])) / norm
+    path_heading = np.arctan2(sdy, sdx)
+    curv = traj.curvature[seg] if traj.curvature is not None else np.zeros(n)
+    yaw_flat = np.broadcast_to(np.atleast_1d(yaw).ravel(), (n,))
+    return PathErrors(
+        lateral_m=np.asarray(cross.reshape(shape), dtype=np.float64),
+        heading_rad=wrap_angle(yaw_flat - path_heading).reshape(shape),
+        curvature_1_m=np.asarray(curv.reshape(shape), dtype=np.float64),
+        path_heading_rad=np.asarray(path_heading.reshape(shape), dtype=np.float64),
+        index=np.asarray(seg.reshape(shape), dtype=np.int64),
+    )

@@ -1,0 +1,249 @@
+"""Pitch filter of the two-wheeled balancing scooter (S0, ASAC 2011) and its wheel odometry.
+
+S0 (section II.B, fig. 3) fuses an accelerometer (ADXL202A) and a gyroscope (LISY300AL)
+in a discrete Kalman filter (Welch and Bishop, "An Introduction to the Kalman Filter")
+before the controller. Here the filter has three states
+
+    x = [theta, theta_dot, b]      pitch (rad, positive leaning forward), pitch rate
+                                   (rad/s), gyro bias about body +y (rad/s)
+
+with a constant-rate model driven by white pitch acceleration of spectral density
+``q_rate`` and a random-walk bias of density ``q_bias``:
+
+    x_k+1 = F x_k + w,   F = [[1, dt, 0], [0, 1, 0], [0, 0, 1]]
+    Q = q_rate [[dt^3/3, dt^2/2, 0], [dt^2/2, dt, 0], [0, 0, 0]] + diag(0, 0, q_bias dt)
+
+and two measurements (body frame x forward, y left, z up; accelerometer reads specific
+force, so standing still it reads +g along body z):
+
+    accelerometer tilt  theta_acc = atan2(-a_x, a_z)      H = [1, 0, 0]
+    gyro about +y       omega_y = theta_dot + b          H = [0, 1, 1]
+
+An IMU on the axle reads (cos theta a - sin theta g, 0, sin theta a + cos theta g) while the
+axle accelerates forward at a, so the plain tilt is off by atan(a / g): 18 degrees for the
+3 m/s^2 of a segway released at 10 degrees. Given the axle's acceleration (from the wheel
+odometry) the tilt is taken with it removed, theta_acc = atan2(-a_x + cos(theta-) a,
+a_z - sin(theta-) a) at the predicted pitch theta-. What is left of the error grows the
+tilt's variance with how far the compensated |a| is from g:
+R_tilt = r_tilt^2 + (tilt_accel_gain (|a_comp| - g))^2. The prediction and the updates are
+filterpy's ``predict`` and ``update`` (Joseph form), then P is symmetrized.
+
+Wheel odometry integrates the Hall-sensor wheel speeds (speed and angle of each wheel
+relative to the body, as a hub motor measures them) into position along the heading,
+speed, yaw (from the wheel difference over the track width D, S0 fig. 5) and the planar
+position x east / y north.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from filterpy.kalman import predict, update
+
+from core.config import ScooterdeckConfig, SegwayVehicle
+from core.estimation import FloatArray, checked_dt, checked_scalar, checked_vector, symmetrized
+
+PITCH = 0
+PITCH_RATE = 1
+GYRO_BIAS = 2
+_R_GYRO_RAD_S = 0.005
+
+
+@dataclass(frozen=True, slots=True)
+class PitchFilterParams:
+    """Noise model of the pitch filter (SI units)."""
+
+    q_rate: float = 50.0  # (rad/s^2)^2 s: white pitch acceleration density
+    q_bias: float = 1e-6  # (rad/s)^2 / s: bias random walk density
+    r_tilt_rad: float = 0.02  # accelerometer tilt noise at rest (rad, 1 sigma)
+    r_gyro_rad_s: float = 0.005  # gyro noise (rad/s, 1 sigma): _R_GYRO_RAD_S
+    tilt_accel_gain: float = 0.5  # rad of tilt doubt per m/s^2 of |a| - g
+    g: float = 9.81  # m/s^2
+    initial_pitch_std_rad: float = 0.2
+    initial_rate_std_rad_s: float = 0.5
+    initial_bias_std_rad_s: float = 0.02
+
+    @classmethod
+    def from_config(cls, config: ScooterdeckConfig) -> PitchFilterParams:
+        """Gravity from the vehicle, gyro noise from the calibration when it was measured."""
+        g = config.vehicle.g if isinstance(config.vehicle, SegwayVehicle) else 9.81
+        noise = config.calibration.gyro.noise_y_rad_s
+        scale = config.simulation.noise_scale if config.drivers.imu.kind == "sim" else 1.0
+        r_gyro = noise if noise is not None and noise > 0 else _R_GYRO_RAD_S * max(scale, 0.2)
+        return cls(g=g, r_gyro_rad_s=r_gyro)
+
+
+@dataclass(frozen=True, slots=True)
+class PitchFilterState:
+    """Estimate x = [theta, theta_dot, b] and its covariance P (3 x 3)."""
+
+    x: FloatArray
+    P: FloatArray
+
+    @property
+    def pitch_rad(self) -> float:
+        return float(self.x[PITCH])
+
+    @property
+    def pitch_rate_rad_s(self) -> float:
+        return float(self.x[PITCH_RATE])
+
+    @property
+    def gyro_bias_rad_s(self) -> float:
+        return float(self.x[GYRO_BIAS])
+
+
+def accel_tilt_rad(accel_m_s2: FloatArray, axle_accel_m_s2: float = 0.0, pitch_rad: float = 0.0) -> float:
+    """Pitch from the gravity direction (positive leaning forward), the axle's acceleration removed."""
+    a = axle_accel_m_s2
+    return math.atan2(-float(accel_m_s2[0]) + math.cos(pitch_rad) * a, float(accel_m_s2[2]) - math.sin(pitch_rad) * a)
+
+
+def _compensated(accel_m_s2: FloatArray, axle_accel_m_s2: float, pitch_rad: float) -> FloatArray:
+    s, c = math.sin(pitch_rad), math.cos(pitch_rad)
+    a = axle_accel_m_s2
+    return np.array([accel_m_s2[0] - c * a, accel_m_s2[1], accel_m_s2[2] - s * a])
+
+
+def pitch_filter_init(
+    params: PitchFilterParams, accel_m_s2: object | None = None, axle_accel_m_s2: float = 0.0
+) -> PitchFilterState:
+    """Initial estimate: pitch from one accelerometer sample if given (with the axle's
+    acceleration removed, m/s^2), else upright."""
+    x = np.zeros(3)
+    if accel_m_s2 is not None:
+        accel = checked_vector("accel_m_s2", accel_m_s2, 3)
+        x[PITCH] = accel_tilt_rad(accel, axle_accel_m_s2, accel_tilt_rad(accel))
+    P = np.diag([params.initial_pitch_std_rad**2, params.initial_rate_std_rad_s**2, params.initial_bias_std_rad_s**2])
+    return PitchFilterState(x=x, P=P)
+
+
+def _process(dt: float, params: PitchFilterParams) -> tuple[FloatArray, FloatArray]:
+    F = np.array([[1.0, dt, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    q = params.q_rate
+    Q = np.array(
+        [
+            [q * dt**3 / 3.0, q * dt**2 / 2.0, 0.0],
+            [q * dt**2 / 2.0, q * dt, 0.0],
+            [0.0, 0.0, params.q_bias * dt],
+        ]
+    )
+    return F, Q
+
+
+_H_TILT = np.array([[1.0, 0.0, 0.0]])
+_H_GYRO = np.array([[0.0, 1.0, 1.0]])
+
+
+def pitch_filter_step(
+    state: PitchFilterState,
+    accel_m_s2: object | None,
+    gyro_rad_s: object | None,
+    dt_s: float,
+    params: PitchFilterParams,
+    axle_accel_m_s2: float = 0.0,
+) -> PitchFilterState:
+    """One predict (dt_s, s) and the updates for the IMU vectors that arrived (3-vectors, SI).
+
+    ``axle_accel_m_s2``: the axle's forward acceleration, removed from the tilt (0 if unknown).
+    Raises MeasurementError (ValueError) for a non-finite or wrongly shaped vector before
+    anything changes; ``state`` itself is never modified.
+    """
+    dt = checked_dt(dt_s)
+    a_axle = checked_scalar("axle_accel_m_s2", axle_accel_m_s2)
+    accel = None if accel_m_s2 is None else checked_vector("accel_m_s2", accel_m_s2, 3)
+    gyro = None if gyro_rad_s is None else checked_vector("gyro_rad_s", gyro_rad_s, 3)
+    F, Q = _process(dt, params)
+    x, P = predict(state.x, state.P, F=F, Q=Q)
+    if accel is not None:
+        pitch_pred = float(np.asarray(x).reshape(3)[PITCH])
+        excess = float(np.linalg.norm(_compensated(accel, a_axle, pitch_pred))) - params.g
+        r = params.r_tilt_rad**2 + (params.tilt_accel_gain * excess) ** 2
+        tilt = accel_tilt_rad(accel, a_axle, pitch_pred)
+        x, P = update(x, P, np.array([tilt]), np.array([[r]]), _H_TILT)
+    if gyro is not None:
+        x, P = update(x, P, np.array([gyro[1]]), np.array([[params.r_gyro_rad_s**2]]), _H_GYRO)
+    return PitchFilterState(x=np.asarray(x, dtype=np.float64).reshape(3), P=symmetrized(np.asarray(P)))
+
+
+# --------------------------------------------------------------------------- odometry
+
+
+@dataclass(frozen=True, slots=True)
+class OdometryParams:
+    wheel_radius_m: float
+    track_width_m: float
+
+    @classmethod
+    def from_config(cls, config: ScooterdeckConfig) -> OdometryParams:
+        v = config.vehicle
+        if not isinstance(v, SegwayVehicle):
+            raise TypeError("wheel odometry is for the segway")
+        return cls(wheel_radius_m=v.R, track_width_m=v.D)
+
+
+@dataclass(frozen=True, slots=True)
+class OdometryState:
+    """Dead-reckoned pose; ``last_*`` hold the previous wheel angles (None before the first)."""
+
+    position_m: float = 0.0
+    speed_m_s: float = 0.0
+    yaw_rad: float = 0.0
+    yaw_rate_rad_s: float = 0.0
+    x_m: float = 0.0
+    y_m: float = 0.0
+    last_angles_rad: tuple[float, float] | None = field(default=None)
+    last_pitch_rad: float = 0.0
+
+
+def odometry_step(
+    state: OdometryState,
+    wheel_speeds_rad_s: object | None,
+    wheel_angles_rad: object | None,
+    pitch_rad: float,
+    pitch_rate_rad_s: float,
+    params: OdometryParams,
+) -> OdometryState:
+    """Integrate one wheels reading (left, right) into the pose.
+
+    The Hall sensors measure each wheel relative to the body, so the ground travel of a
+    wheel is R (alpha_rel + theta) and its ground speed R (omega_rel + theta_dot). Yaw
+    rate is R (omega_R - omega_L) / D (positive counter-clockwise: the right wheel,
+    on -y, running faster turns left). ``None`` means no new reading: nothing changes.
+    """
+    if wheel_speeds_rad_s is None or wheel_angles_rad is None:
+        return state
+    w = checked_vector("wheel_speeds_rad_s", wheel_speeds_rad_s, 2)
+    a = checked_vector("wheel_angles_rad", wheel_angles_rad, 2)
+    R, D = params.wheel_radius_m, params.track_width_m
+    speed = R * (0.5 * (w[0] + w[1]) + pitch_rate_rad_s)
+    yaw_rate = R * (w[1] - w[0]) / D
+    if state.last_angles_rad is None:
+        return OdometryState(
+            position_m=state.position_m,
+            speed_m_s=speed,
+            yaw_rad=state.yaw_rad,
+            yaw_rate_rad_s=yaw_rate,
+            x_m=state.x_m,
+            y_m=state.y_m,
+            last_angles_rad=(float(a[0]), float(a[1])),
+            last_pitch_rad=pitch_rad,
+        )
+    dl = a[0] - state.last_angles_rad[0]
+    dr = a[1] - state.last_angles_rad[1]
+    dpitch = pitch_rad - state.last_pitch_rad
+    ds = R * (0.5 * (dl + dr) + dpitch)
+    dyaw = R * (dr - dl) / D
+    mid = state.yaw_rad + 0.5 * dyaw
+    return OdometryState(
+        position_m=state.position_m + ds,
+        speed_m_s=speed,
+        yaw_rad=math.remainder(state.yaw_rad + dyaw, 2 * math.pi),
+        yaw_rate_rad_s=yaw_rate,
+        x_m=state.x_m + ds * math.cos(mid),
+        y_m=state.y_m + ds * math.sin(mid),
+        last_angles_rad=(float(a[0]), float(a[1])),
+        last_pitch_rad=pitch_rad,
+    )

@@ -1,0 +1,256 @@
+"""``scooterdeck sim`` and ``scooterdeck sweep speed|gains``: closed-loop runs and the thesis' sweeps.
+
+``sim`` runs one closed loop (``core.closedloop.run_closed_loop``: simulated drivers and
+the configured pipeline on a virtual clock) and prints its metrics; ``sweep speed`` and
+``sweep gains`` batch-simulate many scenarios at once (``core.closedloop.sweep`` on
+``core.sim.batch``) as S1 section 4.1 and appendix C did. A progress bar goes to stderr
+when stderr is a terminal and ``--json`` is not given.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from core.config import LEAN_STEER_CONTROLLERS, LEAN_STEER_KINDS, SEGWAY_CONTROLLERS, ConfigError, load_config
+
+
+def register(sub: Any) -> None:
+    sim = sub.add_parser("sim", help="run one closed loop in simulation and print its metrics")
+    sim.add_argument("--config", required=True, metavar="FILE")
+    sim.add_argument(
+        "--controller", choices=(*LEAN_STEER_CONTROLLERS, *SEGWAY_CONTROLLERS), help="default: control.active"
+    )
+    sim.add_argument("--speed", type=float, metavar="V", help="m/s (default: trajectory.reference_speed_m_s; segway 0)")
+    sim.add_argument("--trajectory", choices=("line", "circle", "ascending_sine"), help="default: the configured one")
+    start = sim.add_mutually_exclusive_group()
+    start.add_argument("--initial-roll-deg", type=float, metavar="A", help="lean-steer: initial roll (deg)")
+    start.add_argument("--initial-pitch-deg", type=float, metavar="A", help="segway: initial pitch (deg)")
+    sim.add_argument("--duration", type=float, default=20.0, metavar="S", help="simulated seconds (default 20)")
+    sim.add_argument("--seed", type=int, metavar="N", help="default: simulation.seed")
+    sim.add_argument("--out", type=Path, metavar="RUN.mcap", help="record the run to MCAP")
+    sim.add_argument("--json", action="store_true", help="machine-readable output")
+    sim.set_defaults(handler=_sim)
+
+    sweep = sub.add_parser("sweep", help="batch sweeps over speed or controller gains (S1 4.1, app. C)")
+    ssub = sweep.add_subparsers(dest="sweep_command", required=True, metavar="SUBCOMMAND")
+    speed = ssub.add_parser("speed", help="which speeds balance; the minimum stable speed")
+    speed.add_argument("--config", required=True, metavar="FILE")
+    speed.add_argument("--from", dest="start", type=float, required=True, metavar="A", help="m/s")
+    speed.add_argument("--to", dest="stop", type=float, required=True, metavar="B", help="m/s (included on a step)")
+    speed.add_argument("--step", type=float, required=True, metavar="S", help="m/s")
+    speed.add_argument("--duration", type=float, default=20.0, metavar="S", help="simulated seconds (default 20)")
+    speed.add_argument("--json", action="store_true", help="machine-readable output")
+    speed.set_defaults(handler=_sweep_speed)
+    gains = ssub.add_parser(
+        "gains", help="a grid of balancing gains at one speed (pd: kp, kd; cascade/path: outer P, inner P)"
+    )
+    gains.add_argument("--config", required=True, metavar="FILE")
+    gains.add_argument("--kp", required=True, metavar="LIST", help="comma-separated, e.g. 1,1.3,2")
+    gains.add_argument("--kd", required=True, metavar="LIST", help="comma-separated")
+    gains.add_argument("--speed", type=float, required=True, metavar="V", help="m/s")
+    gains.add_argument("--duration", type=float, default=20.0, metavar="S", help="simulated seconds (default 20)")
+    gains.add_argument("--json", action="store_true", help="machine-readable output")
+    gains.set_defaults(handler=_sweep_gains)
+
+
+def _progress_wanted(args: argparse.Namespace) -> bool:
+    return not args.json and sys.stderr.isatty()
+
+
+class _Progress:
+    """A tqdm bar on stderr over simulated seconds, or nothing."""
+
+    def __init__(self, enabled: bool, total_s: float, desc: str) -> None:
+        self.bar: Any = None
+        self.done = 0.0
+        if enabled:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=round(total_s, 3), desc=desc, unit="sim s", file=sys.stderr, leave=False)
+
+    def to(self, t_s: float) -> None:
+        if self.bar is not None and t_s - self.done >= 0.1:
+            self.bar.update(round(t_s - self.done, 3))
+            self.done = t_s
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _load(path: str) -> Any:
+    try:
+        return load_config(path)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return None
+
+
+def _sim(args: argparse.Namespace) -> int:
+    from core.closedloop import recording_available, run_closed_loop, with_overrides
+
+    config = _load(args.config)
+    if config is None:
+        return 2
+    lean = config.vehicle.kind in LEAN_STEER_KINDS
+    if config.vehicle.kind not in (*LEAN_STEER_KINDS, "segway"):
+        print(f"error: a {config.vehicle.kind} has no simulator (it is an analysis model)", file=sys.stderr)
+        return 2
+    if lean and args.initial_pitch_deg is not None:
+        print("error: --initial-pitch-deg is for the segway; use --initial-roll-deg", file=sys.stderr)
+        return 2
+    if not lean and (args.initial_roll_deg is not None or args.trajectory is not None):
+        print("error: --initial-roll-deg and --trajectory are for lean-steer vehicles", file=sys.stderr)
+        return 2
+    if args.out is not None and not recording_available():
+        print("error: recording is not available: core.runtime.recorder is missing", file=sys.stderr)
+        return 2
+    if args.duration <= 0 or not math.isfinite(args.duration):
+        print("error: --duration must be positive", file=sys.stderr)
+        return 2
+    try:
+        config = with_overrides(config, controller=args.controller, trajectory=args.trajectory, speed_m_s=args.speed)
+    except (ConfigError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    progress = _Progress(_progress_wanted(args), args.duration, "sim")
+    try:
+        result = run_closed_loop(
+            config,
+            duration_s=args.duration,
+            speed_m_s=args.speed,
+            initial_roll_deg=args.initial_roll_deg or 0.0,
+            initial_pitch_deg=args.initial_pitch_deg or 0.0,
+            seed=args.seed,
+            record=args.out,
+            progress=progress.to,
+        )
+    except (RuntimeError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        progress.close()
+    data = result.metrics.as_json()
+    if args.json:
+        print(json.dumps(data))
+    else:
+        m = result.metrics
+        print(f"{config.name}: {m.controller}, {m.duration_s:g} s simulated in {result.wall_time_s:.2f} s")
+        for key, value in data.items():
+            print(f"  {key:22s} {value}")
+        if result.recorded_to is not None:
+            print(f"  recorded to            {result.recorded_to}")
+    return 0
+
+
+def _floats(text: str, name: str) -> list[float]:
+    try:
+        values = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise ValueError(f"{name}: not a comma-separated list of numbers: {text!r}") from None
+    if not values or not all(math.isfinite(v) for v in values):
+        raise ValueError(f"{name}: give at least one finite number")
+    return values
+
+
+def speed_range(start: float, stop: float, step: float) -> list[float]:
+    """start, start + step, ... up to stop (included when it falls on a step, to 1e-9)."""
+    if step <= 0 or not all(math.isfinite(v) for v in (start, stop, step)) or stop < start:
+        raise ValueError("need --from <= --to and a positive --step")
+    n = math.floor((stop - start) / step + 1e-9)
+    return [round(start + i * step, 9) for i in range(n + 1)]
+
+
+def _config_for_sweep(path: str, lean_only: bool) -> Any:
+    config = _load(path)
+    if config is None:
+        return None
+    if config.vehicle.kind not in (*LEAN_STEER_KINDS, "segway"):
+        print(f"error: a {config.vehicle.kind} has no simulator (it is an analysis model)", file=sys.stderr)
+        return None
+    if lean_only and config.vehicle.kind not in LEAN_STEER_KINDS:
+        print("error: gain sweeps are for the lean-steer balancing controllers", file=sys.stderr)
+        return None
+    return config
+
+
+def _run_sweep(
+    args: argparse.Namespace, config: Any, speeds: list[float], kp: list[float] | None, kd: list[float] | None
+) -> list[Any]:
+    from core.closedloop import sweep
+
+    progress = _Progress(_progress_wanted(args), args.duration, f"sweep ({len(speeds)} speeds)")
+    hook: Callable[[float], None] = progress.to
+    try:
+        return sweep(config, speeds, kp=kp, kd=kd, duration_s=args.duration, progress=hook)
+    finally:
+        progress.close()
+
+
+def _sweep_speed(args: argparse.Namespace) -> int:
+    from core.closedloop import min_stable_speed
+
+    try:
+        speeds = speed_range(args.start, args.stop, args.step)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    config = _config_for_sweep(args.config, lean_only=False)
+    if config is None:
+        return 2
+    outcomes = _run_sweep(args, config, speeds, None, None)
+    vmin = min_stable_speed(outcomes)
+    if args.json:
+        print(
+            json.dumps(
+                {
+                    "speeds": [{k: v for k, v in o.as_json().items() if k not in ("kp", "kd")} for o in outcomes],
+                    "min_stable_speed_m_s": vmin,
+                }
+            )
+        )
+    else:
+        print(f"{config.name}: {config.control.active}, {args.duration:g} s per speed")
+        for o in outcomes:
+            verdict = "stable" if o.stable else ("fell" if o.fell else "unstable")
+            print(f"  {o.speed_m_s:7.3f} m/s  {verdict:9s} max |angle| {o.max_abs_angle_deg:6.2f} deg")
+        print(f"minimum stable speed: {'none in range' if vmin is None else f'{vmin:g} m/s'}")
+    return 0
+
+
+def _sweep_gains(args: argparse.Namespace) -> int:
+    try:
+        kp, kd = _floats(args.kp, "--kp"), _floats(args.kd, "--kd")
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if not math.isfinite(args.speed) or args.speed <= 0:
+        print("error: --speed must be positive", file=sys.stderr)
+        return 2
+    config = _config_for_sweep(args.config, lean_only=True)
+    if config is None:
+        return 2
+    outcomes = _run_sweep(args, config, [args.speed], kp, kd)
+    if args.json:
+        print(
+            json.dumps(
+                {
+                    "speed_m_s": args.speed,
+                    "controller": config.control.active,
+                    "grid": [{k: v for k, v in o.as_json().items() if k != "speed_m_s"} for o in outcomes],
+                }
+            )
+        )
+    else:
+        print(f"{config.name}: {config.control.active} at {args.speed:g} m/s (rows kp, columns kd; S stable)")
+        print("  kp \\ kd " + "".join(f"{d:>8g}" for d in kd))
+        for a in kp:
+            row = [o for o in outcomes if o.kp == a]
+            print(f"  {a:8g} " + "".join(f"{('S' if o.stable else ('F' if o.fell else 'u')):>8s}" for o in row))
+    return 0

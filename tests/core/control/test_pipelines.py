@@ -1,0 +1,145 @@
+"""make_pipeline: the Pipeline protocol, modes, the steering limit, refusals, live gains."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from core.closedloop import run_closed_loop, with_overrides
+from core.config import load_config
+from core.control.pipeline import Pipeline, SensorFrame
+from core.control.pipelines import LeanSteerPipeline, SegwayPipeline, make_pipeline
+from core.messages import (
+    DriveReading,
+    ImuSample,
+    LeanSteerEstimate,
+    OperatorCommand,
+    SegwayEstimate,
+    SteeringReading,
+    WheelsReading,
+)
+
+CONFIGS = Path(__file__).parents[3] / "configs"
+SCOOTER = load_config(CONFIGS / "escooter.yaml")
+SEGWAY = load_config(CONFIGS / "segway.yaml")
+
+
+def lean_frame(t: float, roll_rate: float = 0.0, steer: float = 0.0, wheel: float = 23.0) -> SensorFrame:
+    return SensorFrame(
+        t_s=t,
+        imu=ImuSample(t_s=t, gyro_rad_s=(roll_rate, 0.0, 0.0), accel_m_s2=(0.0, 0.0, 9.81)),
+        steering=SteeringReading(t_s=t, counts=0, angle_rad=steer),
+        drive=DriveReading(t_s=t, erpm=0.0, wheel_speed_rad_s=wheel, motor_current_a=0.0, input_voltage_v=40.0),
+    )
+
+
+def test_make_pipeline_per_vehicle() -> None:
+    assert isinstance(make_pipeline(SCOOTER), LeanSteerPipeline)
+    assert isinstance(make_pipeline(SEGWAY), SegwayPipeline)
+    pipe: Pipeline = make_pipeline(SCOOTER)  # the protocol, statically (mypy)
+    assert callable(pipe.step) and callable(pipe.reset)
+    with pytest.raises(ValueError):
+        make_pipeline(load_config(CONFIGS / "benchmark-bicycle.yaml"))
+
+
+def test_hold_releases_everything() -> None:
+    p = make_pipeline(SCOOTER)
+    out = p.step(lean_frame(0.0), OperatorCommand(t_s=0.0, speed_m_s=2.5), "hold", 0.01)
+    assert out.steering is not None and not out.steering.enabled and out.steering.steer_rate_rad_s == 0.0
+    assert out.drive is not None and out.drive.mode == "release"
+    assert isinstance(out.estimate, LeanSteerEstimate)
+    s = make_pipeline(SEGWAY)
+    out = s.step(SensorFrame(t_s=0.0), OperatorCommand(t_s=0.0), "hold", 0.005)
+    assert out.wheels is not None and out.wheels.released
+    assert isinstance(out.estimate, SegwayEstimate)
+
+
+def test_steering_limit_stops_and_is_reported() -> None:
+    p = make_pipeline(SCOOTER)
+    limit = math.radians(SCOOTER.motors.steering.max_steer_angle_deg)  # type: ignore[union-attr]
+    # steered fully left, rolling toward the left: the law asks for more left steer
+    out = None
+    for k in range(20):
+        out = p.step(
+            lean_frame(k * 0.01, roll_rate=-0.5, steer=limit), OperatorCommand(t_s=k * 0.01, speed_m_s=2.5), "run", 0.01
+        )
+    assert out is not None and out.steering is not None
+    assert out.internals.steer_limit_hit
+    assert out.steering.steer_rate_rad_s == 0.0
+    # rolling the other way it steers back in, and the flag clears
+    for k in range(20, 60):
+        out = p.step(
+            lean_frame(k * 0.01, roll_rate=0.8, steer=limit), OperatorCommand(t_s=k * 0.01, speed_m_s=2.5), "run", 0.01
+        )
+    assert out.steering is not None and out.steering.steer_rate_rad_s < 0.0
+    assert not out.internals.steer_limit_hit
+
+
+def test_a_nan_measurement_is_left_out() -> None:
+    p = make_pipeline(SCOOTER)
+    p.step(lean_frame(0.0), OperatorCommand(t_s=0.0, speed_m_s=2.5), "run", 0.01)
+    bad = SensorFrame(
+        t_s=0.01,
+        imu=ImuSample(t_s=0.01, gyro_rad_s=(math.nan, 0.0, 0.0), accel_m_s2=(0.0, 0.0, 9.81)),
+        steering=SteeringReading(t_s=0.01, counts=0, angle_rad=math.nan),
+    )
+    out = p.step(bad, OperatorCommand(t_s=0.01, speed_m_s=2.5), "run", 0.01)
+    assert p.rejected == {"imu": 1, "steering": 1}  # type: ignore[attr-defined]
+    assert all(math.isfinite(v) for v in out.estimate.covariance_diag)
+    assert math.isfinite(out.estimate.roll_rad)  # type: ignore[union-attr]
+    s = make_pipeline(SEGWAY)
+    out = s.step(
+        SensorFrame(
+            t_s=0.0,
+            wheels=WheelsReading(
+                t_s=0.0, left_speed_rad_s=math.nan, right_speed_rad_s=0.0, left_angle_rad=0.0, right_angle_rad=0.0
+            ),
+        ),
+        OperatorCommand(t_s=0.0),
+        "run",
+        0.005,
+    )
+    assert s.rejected == {"wheels": 1}  # type: ignore[attr-defined]
+
+
+def test_apply_config_takes_new_gains_and_keeps_the_estimate() -> None:
+    p = make_pipeline(SCOOTER)
+    assert isinstance(p, LeanSteerPipeline)
+    for k in range(10):
+        p.step(lean_frame(k * 0.01, roll_rate=0.1), OperatorCommand(t_s=k * 0.01, speed_m_s=2.5), "run", 0.01)
+    x = p.state.kf.x.copy()
+    p.apply_config(with_overrides(SCOOTER, updates={"control.balance.kp": 2.0}))
+    assert p.pd is not None and p.pd.kp_1_s == 2.0
+    np.testing.assert_array_equal(p.state.kf.x, x)
+
+
+def test_stop_brakes_to_standstill_while_balancing_segway() -> None:
+    cfg = with_overrides(SEGWAY, controller="pole-placement")
+    res = run_closed_loop(cfg, duration_s=12.0, speed_m_s=1.5, seed=2, mode_at=lambda t: "run" if t < 4.0 else "stop")
+    tr = res.trace
+    t = np.asarray(tr.t_s)
+    v = tr.array("speed_m_s")
+    assert not res.metrics.fell
+    assert v[np.argmin(np.abs(t - 4.0))] > 1.0  # it was driving at the commanded speed
+    assert abs(v[-1]) < 0.1  # and stopped, balanced
+    # the braking never exceeds the stop's deceleration by much (0.8 m/s^2 + the loop's lag)
+    decel = -np.diff(v[t >= 4.0]) / np.diff(t[t >= 4.0])
+    assert np.percentile(decel, 95) < 2.0 * SEGWAY.safety.stop_decel_m_s2
+
+
+def test_estop_ramps_the_scooter_speed_reference_and_reports_standstill() -> None:
+    p = make_pipeline(SCOOTER)
+    outs = []
+    v = 2.5
+    for k in range(400):
+        t = k * 0.01
+        outs.append(p.step(lean_frame(t, wheel=v / 0.1079), OperatorCommand(t_s=t, speed_m_s=2.5), "estop", 0.01))
+        v = max(0.0, v - SCOOTER.safety.estop_decel_m_s2 * 0.01)
+    refs = [o.internals.speed_ref_m_s for o in outs]
+    assert refs[1] - refs[2] == pytest.approx(SCOOTER.safety.estop_decel_m_s2 * 0.01, rel=1e-6)
+    assert outs[50].drive is not None and outs[50].drive.mode == "current"
+    assert not outs[50].standstill and outs[-1].standstill
+    assert all(o.steering is not None and o.steering.enabled for o in outs)  # balancing throughout

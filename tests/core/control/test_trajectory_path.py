@@ -1,0 +1,116 @@
+"""Trajectories (closest point, lateral/heading error, curvature) and the path tracker's LQR."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from core.config import (
+    AscendingSineTrajectory,
+    CircleTrajectory,
+    LineTrajectory,
+    PathLQR,
+    TableTrajectory,
+    load_config,
+)
+from core.control.balance import PdGains
+from core.control.path import PathTracker, path_lqr_gain, path_tracking, tracking_model
+from core.control.trajectory import make_trajectory, path_errors
+from core.models.leansteer import LeanSteerParams
+
+CONFIGS = Path(__file__).parents[3] / "configs"
+
+
+@pytest.fixture(scope="module")
+def params() -> LeanSteerParams:
+    return LeanSteerParams.from_config(load_config(CONFIGS / "escooter.yaml"))
+
+
+def test_circle_errors() -> None:
+    traj = make_trajectory(CircleTrajectory(kind="circle", radius_m=5.0))
+    assert traj.start == (pytest.approx(0.0), pytest.approx(0.0), 0.0)
+    # inside the circle is left of a counter-clockwise path
+    e = path_errors(traj, 0.0, 1.0, 0.0)
+    assert float(e.lateral_m) == pytest.approx(1.0)
+    assert float(e.curvature_1_m) == pytest.approx(0.2)
+    e = path_errors(traj, 5.0, 5.0, math.pi / 2 + 0.1)  # east-most point, path heading north
+    assert float(e.lateral_m) == pytest.approx(0.0, abs=1e-12)
+    assert float(e.heading_rad) == pytest.approx(0.1)
+    assert float(e.path_heading_rad) == pytest.approx(math.pi / 2)
+
+
+def test_line_errors_and_extension() -> None:
+    traj = make_trajectory(LineTrajectory(kind="line", heading_deg=90.0, length_m=10.0))
+    e = path_errors(traj, np.array([-1.0, 2.0]), np.array([50.0, -3.0]), np.array([math.pi / 2, 0.0]))
+    np.testing.assert_allclose(e.lateral_m, [1.0, -2.0])  # west of a north-going line is left
+    np.testing.assert_allclose(e.heading_rad, [0.0, -math.pi / 2])
+
+
+def test_ascending_sine_closest_point_and_curvature() -> None:
+    shape = AscendingSineTrajectory(kind="ascending_sine", amplitude_m=2.0, wavelength_m=30.0, length_m=100.0)
+    traj = make_trajectory(shape)
+    s = 60.0
+    y = 2.0 * (s / 100.0) * math.sin(2 * math.pi * s / 30.0)
+    slope = 2.0 * (s / 100.0) * (2 * math.pi / 30.0) * math.cos(2 * math.pi * s / 30.0) + 0.02 * math.sin(
+        2 * math.pi * s / 30.0
+    )
+    e = path_errors(traj, s, y + 0.5, 0.0)
+    # 0.5 m straight up is 0.5 cos(atan(slope)) from the path
+    assert float(e.lateral_m) == pytest.approx(0.5 / math.sqrt(1 + slope * slope), abs=0.002)
+    assert float(e.path_heading_rad) == pytest.approx(math.atan(slope), abs=0.01)
+    # curvature of y = A(s) sin(ks) near a crest, against the analytic second derivative
+    s = 97.5
+    k = 2 * math.pi / 30.0
+    ypp = -2.0 * (s / 100.0) * k * k * math.sin(k * s) + 2 * (2.0 / 100.0) * k * math.cos(k * s)
+    yp = 2.0 * (s / 100.0) * k * math.cos(k * s) + (2.0 / 100.0) * math.sin(k * s)
+    kappa = ypp / (1 + yp * yp) ** 1.5
+    y = 2.0 * (s / 100.0) * math.sin(k * s)
+    assert float(path_errors(traj, s, y, 0.0).curvature_1_m) == pytest.approx(kappa, rel=0.02)
+
+
+def test_table_with_window_follows_order() -> None:
+    # a figure-eight-like table that passes the origin twice
+    pts = tuple((10 * math.sin(t), 5 * math.sin(2 * t)) for t in np.linspace(0, 2 * math.pi, 400)[:-1])
+    traj = make_trajectory(TableTrajectory(kind="table", points=pts))
+    full = path_errors(traj, 0.01, 0.0, 0.0)
+    late = path_errors(traj, 0.01, 0.0, 0.0, hint_index=int(0.5 * len(pts)), window=20)
+    assert abs(int(late.index) - len(pts) // 2) <= 20
+    assert abs(float(full.lateral_m)) < 0.05 and abs(float(late.lateral_m)) < 0.05
+
+
+def test_lqr_stabilizes_the_tracking_model_at_every_speed(params: LeanSteerParams) -> None:
+    w = PathLQR(q_lateral=1.0, q_heading=1.0, r=1.0)
+    for inner in (PdGains(1.0, 3.0), PdGains(3.9, 3.0)):
+        for v in (0.5, 1.0, 2.5, 5.0, 10.0):
+            A, B = tracking_model(v, params, inner)
+            K = path_lqr_gain(v, params, w, inner).reshape(1, -1)
+            assert np.max(np.linalg.eigvals(A - B @ K).real) < 0
+    with pytest.raises(ValueError):
+        path_lqr_gain(0.0, params, w, PdGains(1.0, 3.0))
+
+
+def test_gains_are_recomputed_for_the_speed(params: LeanSteerParams) -> None:
+    w = PathLQR(q_lateral=1.0, q_heading=1.0, r=1.0)
+    tracker = PathTracker.build(params, w, PdGains(1.0, 3.0))
+    np.testing.assert_allclose(tracker.gain_at(2.5), path_lqr_gain(2.5, params, w, PdGains(1.0, 3.0)), rtol=1e-9)
+    assert not np.allclose(tracker.gain_at(2.0), tracker.gain_at(4.0))
+
+
+def test_feedforward_is_the_steady_turn(params: LeanSteerParams) -> None:
+    """On the path, heading along it, leaning and steering as the steady turn needs: phi_ref = phi."""
+    w = PathLQR(q_lateral=1.0, q_heading=1.0, r=1.0)
+    tracker = PathTracker.build(params, w, PdGains(1.0, 3.0))
+    traj = make_trajectory(CircleTrajectory(kind="circle", radius_m=5.0))
+    e = path_errors(traj, 0.0, 0.0, 0.0)
+    delta_ff, phi_ff = tracker.feedforward(e.curvature_1_m, 2.5)
+    assert float(phi_ff) < 0 < float(delta_ff)  # a left turn steers left and leans left
+    # a steady left turn of radius R at v needs about atan(v^2 / (g R)) of lean
+    assert float(phi_ff) == pytest.approx(-math.atan(2.5**2 / (9.81 * 5.0)), rel=0.15)
+    ref = path_tracking(e, phi_ff, 0.0, delta_ff, 2.5, tracker)
+    assert float(ref) == pytest.approx(float(phi_ff), abs=1e-12)
+    # left of the path: lean right, toward it
+    e_left = path_errors(traj, 0.0, 0.5, 0.0)
+    assert float(path_tracking(e_left, phi_ff, 0.0, delta_ff, 2.5, tracker)) > float(phi_ff)

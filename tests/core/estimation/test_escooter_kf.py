@@ -1,0 +1,190 @@
+"""The lean-steer EKF (Autobike states): on the simulator, GNSS origin, refusals, covariance law."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pymap3d
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from core.closedloop import run_closed_loop, with_overrides
+from core.config import ScooterdeckConfig, load_config
+from core.estimation import MeasurementError
+from core.estimation.escooter_kf import (
+    IPHI,
+    IX,
+    IY,
+    EscooterKfParams,
+    EscooterMeasurements,
+    escooter_kf_init,
+    escooter_kf_step,
+)
+
+
+@pytest.fixture(scope="module")
+def scooter(configs_dir: Path) -> ScooterdeckConfig:
+    return load_config(configs_dir / "escooter.yaml")
+
+
+@pytest.fixture(scope="module")
+def params(scooter: ScooterdeckConfig) -> EscooterKfParams:
+    return EscooterKfParams.from_config(scooter)
+
+
+def test_geometry_comes_from_the_config(scooter: ScooterdeckConfig) -> None:
+    changed = with_overrides(
+        scooter,
+        updates={"vehicle.imu_height_m": 0.5, "vehicle.imu_offset_x_m": 0.1, "vehicle.gps_offset_y_m": -0.2},
+    )
+    p = EscooterKfParams.from_config(changed)
+    assert p.imu_offset_m == (0.1, 0.0, 0.5)
+    assert p.gps_offset_m == (0.0, -0.2)
+    assert p.r_wheel_m == scooter.vehicle.r_wheel_m  # type: ignore[union-attr]
+    assert p.model.h_m == scooter.vehicle.h_m  # type: ignore[union-attr]
+
+
+def test_estimates_the_simulated_scooter_on_the_circle(scooter: ScooterdeckConfig) -> None:
+    """Closed loop on the simulator with its noise, gyro bias and GNSS at 10 Hz (12 s).
+
+    Tolerances: roll 0.6 deg RMS (the roll the balancing loop acts on; a gyro bias of
+    0.01 rad/s uncorrected would drift 7 deg in 12 s), position 0.1 m (GNSS RTK sigma 2 cm),
+    speed 0.1 m/s (the wheel speed's erpm quantization and the unknown drive force).
+    """
+    cfg = with_overrides(scooter, controller="cascade")
+    res = run_closed_loop(cfg, duration_s=12.0, initial_roll_deg=2.0, seed=3)
+    tr = res.trace
+    assert not res.metrics.fell
+    t = np.asarray(tr.t_s)
+    late = t > 2.0
+    roll_err = (tr.array("roll_rad") - np.asarray(tr.estimate_angle_rad))[late]
+    assert math.degrees(float(np.sqrt(np.mean(roll_err**2)))) < 0.6
+
+
+def test_position_speed_and_yaw_on_the_simulator(scooter: ScooterdeckConfig) -> None:
+    from core.control.pipeline import SensorFrame
+    from core.control.pipelines import make_pipeline
+    from core.messages import OperatorCommand
+    from core.sim import Scenario, build_sim_drivers
+
+    d = build_sim_drivers(scooter, seed=5, scenario=Scenario(initial_speed_m_s=3.0, initial_roll_deg=1.0))
+    pipe = make_pipeline(scooter)
+    for drv in d.all():
+        drv.open()
+        drv.activate()
+    assert d.truth is not None and d.gnss is not None and d.steering is not None and d.drive is not None
+    errs = []
+    for k in range(801):
+        t = k * 0.01
+        frame = SensorFrame(
+            t_s=t, imu=d.imu.read(t), gnss=d.gnss.read(t), steering=d.steering.read(t), drive=d.drive.read(t)
+        )
+        out = pipe.step(frame, OperatorCommand(t_s=t, speed_m_s=3.0, follow_trajectory=True), "run", 0.01)
+        truth = d.truth.truth(t)
+        e = out.estimate
+        if t > 2.0:
+            errs.append(
+                (
+                    e.x_m - truth.x_m,
+                    e.y_m - truth.y_m,
+                    math.remainder(e.yaw_rad - truth.yaw_rad, 2 * math.pi),
+                    e.speed_m_s - truth.speed_m_s,
+                    e.steer_rad - truth.steer_rad,
+                )
+            )
+        assert out.steering is not None and out.drive is not None
+        d.steering.write(out.steering)
+        d.drive.write(out.drive)
+    rms = np.sqrt(np.mean(np.square(errs), axis=0))
+    assert rms[0] < 0.1 and rms[1] < 0.1  # m
+    assert rms[2] < math.radians(2.0)  # yaw, initialised from the receiver's course
+    assert rms[3] < 0.1  # m/s
+    assert rms[4] < math.radians(0.5)  # encoder: 14 x 100 counts per turn, 0.26 deg steps
+
+
+def test_gnss_origin_is_the_first_fix(params: EscooterKfParams) -> None:
+    lat0, lon0 = 57.6896, 11.9745
+    st_ = escooter_kf_init(params)
+    st_ = escooter_kf_step(
+        st_, EscooterMeasurements(gnss_lat_lon_deg=(lat0, lon0), gnss_h_acc_m=0.02), 0.0, 0.01, params
+    )
+    assert st_.origin_deg == (lat0, lon0)
+    assert abs(st_.x[IX]) < 0.05 and abs(st_.x[IY]) < 0.05
+    # a fix 10 m north and 5 m east of the origin, held: the estimate moves there
+    lat1, lon1, _ = pymap3d.enu2geodetic(5.0, 10.0, 0.0, lat0, lon0, 0.0)
+    for _ in range(50):
+        st_ = escooter_kf_step(
+            st_, EscooterMeasurements(gnss_lat_lon_deg=(lat1, lon1), gnss_h_acc_m=0.02), 0.0, 0.01, params
+        )
+    assert st_.origin_deg == (lat0, lon0)
+    assert st_.x[IX] == pytest.approx(5.0, abs=0.05)
+    assert st_.x[IY] == pytest.approx(10.0, abs=0.05)
+
+
+BAD = [
+    EscooterMeasurements(gnss_lat_lon_deg=(math.nan, 11.0)),
+    EscooterMeasurements(gnss_lat_lon_deg=(95.0, 11.0)),
+    EscooterMeasurements(gnss_lat_lon_deg=(57.0,)),  # type: ignore[arg-type]
+    EscooterMeasurements(accel_m_s2=(0.0, math.inf, 9.8), gyro_rad_s=(0.0, 0.0, 0.0)),
+    EscooterMeasurements(accel_m_s2=(0.0, 9.8), gyro_rad_s=(0.0, 0.0, 0.0)),
+    EscooterMeasurements(accel_m_s2=(0.0, 0.0, 9.8)),  # a gyro missing from the same sample
+    EscooterMeasurements(steer_rad=math.nan),
+    EscooterMeasurements(steer_rad=[0.1, 0.2]),  # type: ignore[arg-type]
+    EscooterMeasurements(wheel_speed_rad_s=math.inf),
+    EscooterMeasurements(wheel_speed_rad_s="fast"),  # type: ignore[arg-type]
+]
+
+
+@pytest.mark.parametrize("meas", BAD)
+def test_refuses_bad_measurements_and_keeps_the_state(params: EscooterKfParams, meas: EscooterMeasurements) -> None:
+    st_ = escooter_kf_init(params)
+    st_ = escooter_kf_step(st_, EscooterMeasurements(steer_rad=0.01, wheel_speed_rad_s=20.0), 0.0, 0.01, params)
+    x, P = st_.x.copy(), st_.P.copy()
+    with pytest.raises(MeasurementError):
+        escooter_kf_step(st_, meas, 0.0, 0.01, params)
+    np.testing.assert_array_equal(st_.x, x)
+    np.testing.assert_array_equal(st_.P, P)
+    with pytest.raises(ValueError):
+        escooter_kf_step(st_, EscooterMeasurements(), math.nan, 0.01, params)
+
+
+small = st.floats(-0.3, 0.3)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    steps=st.lists(
+        st.tuples(
+            st.booleans(),
+            st.booleans(),
+            st.booleans(),
+            st.booleans(),
+            st.tuples(st.floats(-3, 3), st.floats(-3, 3), st.floats(8, 11)),
+            st.tuples(small, small, small),
+            small,
+            st.floats(0, 40),
+            st.floats(-2, 2),
+            st.floats(0.001, 0.05),
+        ),
+        min_size=1,
+        max_size=25,
+    )
+)
+def test_covariance_stays_symmetric_positive_semidefinite(params: EscooterKfParams, steps: list[tuple]) -> None:
+    st_ = escooter_kf_init(params)
+    for has_g, has_imu, has_s, has_w, accel, gyro, steer, wheel, rate, dt in steps:
+        meas = EscooterMeasurements(
+            gnss_lat_lon_deg=(57.6896, 11.9745) if has_g else None,
+            accel_m_s2=accel if has_imu else None,
+            gyro_rad_s=gyro if has_imu else None,
+            steer_rad=steer if has_s else None,
+            wheel_speed_rad_s=wheel if has_w else None,
+        )
+        st_ = escooter_kf_step(st_, meas, rate, dt, params)
+        np.testing.assert_allclose(st_.P, st_.P.T, rtol=0, atol=1e-9)
+        assert np.min(np.linalg.eigvalsh(st_.P)) >= -1e-9 * max(1.0, float(np.max(np.abs(st_.P))))
+        assert np.all(np.isfinite(st_.x))
+        assert abs(st_.x[IPHI]) < 10.0

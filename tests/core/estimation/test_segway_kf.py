@@ -1,0 +1,155 @@
+"""The segway pitch filter (S0 sec. II.B) and wheel odometry: convergence, refusals, covariance law."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from core.estimation import MeasurementError
+from core.estimation.segway_kf import (
+    OdometryParams,
+    OdometryState,
+    PitchFilterParams,
+    accel_tilt_rad,
+    odometry_step,
+    pitch_filter_init,
+    pitch_filter_step,
+)
+
+G = 9.81
+PARAMS = PitchFilterParams(g=G)
+
+
+def imu_at(theta: float, theta_dot: float, bias: float, axle_accel: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """What an axle-mounted IMU reads (body x forward, z up, specific force)."""
+    s, c = math.sin(theta), math.cos(theta)
+    accel = np.array([c * axle_accel - s * G, 0.0, s * axle_accel + c * G])
+    gyro = np.array([0.0, theta_dot + bias, 0.0])
+    return accel, gyro
+
+
+def test_tilt_sign_leaning_forward_is_positive() -> None:
+    accel, _ = imu_at(0.2, 0.0, 0.0)
+    assert accel_tilt_rad(accel) == pytest.approx(0.2, abs=1e-12)
+
+
+def test_tilt_with_axle_acceleration_removed() -> None:
+    accel, _ = imu_at(0.15, 0.0, 0.0, axle_accel=3.0)
+    # the plain tilt is off by atan(a / g) ...
+    assert abs(accel_tilt_rad(accel) - 0.15) > math.radians(10)
+    # ... and exact once the acceleration is removed at the right pitch
+    assert accel_tilt_rad(accel, 3.0, 0.15) == pytest.approx(0.15, abs=1e-12)
+
+
+def test_converges_to_pitch_and_gyro_bias() -> None:
+    rng = np.random.default_rng(1)
+    theta, bias, dt = 0.1, 0.02, 0.005
+    st_ = pitch_filter_init(PARAMS)
+    for _ in range(4000):  # 20 s
+        accel, gyro = imu_at(theta, 0.0, bias)
+        st_ = pitch_filter_step(st_, accel + rng.normal(0, 0.05, 3), gyro + rng.normal(0, 0.005, 3), dt, PARAMS)
+    # tolerances: a few standard deviations of the filter's own covariance
+    assert st_.pitch_rad == pytest.approx(theta, abs=0.01)
+    assert st_.gyro_bias_rad_s == pytest.approx(bias, abs=0.005)
+    assert st_.pitch_rate_rad_s == pytest.approx(0.0, abs=0.01)
+    assert np.sqrt(st_.P[2, 2]) < 0.01
+
+
+def test_tracks_a_swinging_pitch_with_the_gyro() -> None:
+    dt, bias = 0.005, -0.01
+    st_ = pitch_filter_init(PARAMS, imu_at(0.0, 0.0, bias)[0])
+    errs = []
+    for k in range(2000):
+        t = k * dt
+        theta = 0.2 * math.sin(2 * math.pi * 0.5 * t)
+        rate = 0.2 * 2 * math.pi * 0.5 * math.cos(2 * math.pi * 0.5 * t)
+        accel, gyro = imu_at(theta, rate, bias)
+        st_ = pitch_filter_step(st_, accel, gyro, dt, PARAMS)
+        if t > 5:
+            errs.append(st_.pitch_rad - theta)
+    assert math.degrees(float(np.sqrt(np.mean(np.square(errs))))) < 0.5
+
+
+@pytest.mark.parametrize(
+    ("accel", "gyro"),
+    [
+        ([0.0, math.nan, 9.8], [0.0, 0.0, 0.0]),
+        ([0.0, 0.0, 9.8], [0.0, math.inf, 0.0]),
+        ([0.0, 9.8], [0.0, 0.0, 0.0]),
+        ([0.0, 0.0, 9.8], [[0.0, 0.0, 0.0]]),
+        ("abc", [0.0, 0.0, 0.0]),
+    ],
+)
+def test_refuses_bad_measurements_and_keeps_the_state(accel: object, gyro: object) -> None:
+    st_ = pitch_filter_init(PARAMS)
+    x_before, p_before = st_.x.copy(), st_.P.copy()
+    with pytest.raises(MeasurementError):
+        pitch_filter_step(st_, accel, gyro, 0.005, PARAMS)
+    assert isinstance(MeasurementError("x"), ValueError)
+    np.testing.assert_array_equal(st_.x, x_before)
+    np.testing.assert_array_equal(st_.P, p_before)
+
+
+def test_refuses_a_bad_time_step() -> None:
+    with pytest.raises(ValueError):
+        pitch_filter_step(pitch_filter_init(PARAMS), None, None, 0.0, PARAMS)
+
+
+finite = st.floats(min_value=-30.0, max_value=30.0, allow_nan=False)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    steps=st.lists(
+        st.tuples(
+            st.booleans(),
+            st.booleans(),
+            st.lists(finite, min_size=3, max_size=3),
+            st.lists(st.floats(-5, 5), min_size=3, max_size=3),
+            st.floats(1e-4, 0.1),
+        ),
+        min_size=1,
+        max_size=40,
+    )
+)
+def test_covariance_stays_symmetric_positive_semidefinite(steps: list[tuple]) -> None:
+    st_ = pitch_filter_init(PARAMS)
+    for has_a, has_g, accel, gyro, dt in steps:
+        st_ = pitch_filter_step(st_, accel if has_a else None, gyro if has_g else None, dt, PARAMS)
+        np.testing.assert_allclose(st_.P, st_.P.T, rtol=0, atol=1e-12)
+        assert np.min(np.linalg.eigvalsh(st_.P)) >= -1e-12
+        assert np.all(np.isfinite(st_.x))
+
+
+def test_odometry_straight_and_turning() -> None:
+    p = OdometryParams(wheel_radius_m=0.2, track_width_m=0.6)
+    st_ = OdometryState()
+    dt, v, yaw_rate = 0.01, 1.0, 0.5
+    for k in range(101):
+        t = k * dt
+        # wheels relative to the body (pitch 0): ground speed of each wheel v -+ yaw_rate D / 2
+        wl, wr = (v - yaw_rate * 0.3) / 0.2, (v + yaw_rate * 0.3) / 0.2
+        st_ = odometry_step(st_, (wl, wr), (wl * t, wr * t), 0.0, 0.0, p)
+    assert st_.speed_m_s == pytest.approx(v)
+    assert st_.yaw_rate_rad_s == pytest.approx(yaw_rate)
+    assert st_.position_m == pytest.approx(1.0, rel=1e-9)
+    assert st_.yaw_rad == pytest.approx(0.5, rel=1e-9)
+    # an arc of radius 2 m through 0.5 rad
+    assert st_.x_m == pytest.approx(2 * math.sin(0.5), abs=1e-4)
+    assert st_.y_m == pytest.approx(2 * (1 - math.cos(0.5)), abs=1e-4)
+
+
+def test_odometry_adds_the_pitch_to_hall_angles() -> None:
+    p = OdometryParams(wheel_radius_m=0.2, track_width_m=0.6)
+    st_ = odometry_step(OdometryState(), (0.0, 0.0), (0.0, 0.0), 0.0, 0.0, p)
+    # the body pitched forward by 0.1 rad over a wheel that did not turn on the ground:
+    # the Hall sensors see -0.1 rad, the ground travel is 0
+    st_ = odometry_step(st_, (-1.0, -1.0), (-0.1, -0.1), 0.1, 1.0, p)
+    assert st_.position_m == pytest.approx(0.0, abs=1e-12)
+    assert st_.speed_m_s == pytest.approx(0.0, abs=1e-12)
+    with pytest.raises(MeasurementError):
+        odometry_step(st_, (math.nan, 0.0), (0.0, 0.0), 0.0, 0.0, p)

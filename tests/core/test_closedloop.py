@@ -1,0 +1,92 @@
+"""core.closedloop: the offline run's metrics, determinism, overrides, sweeps' bookkeeping."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from core.closedloop import (
+    SweepOutcome,
+    min_stable_speed,
+    run_closed_loop,
+    settling_and_overshoot,
+    sweep,
+    with_overrides,
+)
+from core.config import ConfigError, load_config
+
+CONFIGS = Path(__file__).parents[2] / "configs"
+
+
+def test_settling_and_overshoot_of_known_signals() -> None:
+    t = np.linspace(0.0, 10.0, 1001)
+    e = np.radians(10.0) * np.exp(-t) * np.cos(2 * t)
+    settle, over = settling_and_overshoot(t, e)
+    # the 5 % band of 10 deg is 0.5 deg; the envelope 10 e^-t gets there at t = ln 20
+    assert 1.5 < settle <= math.log(20.0)
+    # the first undershoot of e^-t cos 2t is at t = pi/2 (minus a little): about -10 e^-1.46 deg
+    assert over == pytest.approx(10.0 * np.max(-np.exp(-t) * np.cos(2 * t)), rel=1e-9)
+    assert settling_and_overshoot(t, np.zeros_like(t)) == (0.0, 0.0)
+
+
+def test_run_is_deterministic_and_reports_the_lean_steer_fields() -> None:
+    cfg = load_config(CONFIGS / "escooter.yaml")
+    a = run_closed_loop(cfg, duration_s=2.0, initial_roll_deg=3.0, seed=7)
+    b = run_closed_loop(cfg, duration_s=2.0, initial_roll_deg=3.0, seed=7)
+    assert a.metrics == b.metrics
+    data = a.metrics.as_json()
+    assert set(data) == {
+        "fell",
+        "max_abs_roll_deg",
+        "rms_lateral_error_m",
+        "settling_time_s",
+        "overshoot_deg",
+        "duration_s",
+    }
+    assert data["max_abs_roll_deg"] >= 3.0 - 1e-6
+    assert data["duration_s"] == pytest.approx(2.0)
+    c = run_closed_loop(cfg, duration_s=2.0, initial_roll_deg=3.0, seed=8)
+    assert c.metrics != a.metrics  # the seed reaches the sensors
+
+
+def test_segway_fields_and_a_fall() -> None:
+    cfg = load_config(CONFIGS / "segway.yaml")
+    r = run_closed_loop(cfg, duration_s=1.0, initial_pitch_deg=5.0)
+    assert set(r.metrics.as_json()) == {"fell", "max_abs_pitch_deg", "settling_time_s", "overshoot_deg", "duration_s"}
+    # too slow for the scooter to balance: it falls and the run ends there
+    slow = run_closed_loop(load_config(CONFIGS / "escooter.yaml"), duration_s=10.0, speed_m_s=0.5, initial_roll_deg=5.0)
+    assert slow.metrics.fell and slow.metrics.duration_s < 10.0
+    assert slow.metrics.max_abs_roll_deg >= 30.0 - 1e-6
+
+
+def test_with_overrides_validates() -> None:
+    cfg = load_config(CONFIGS / "escooter.yaml")
+    c = with_overrides(
+        cfg, controller="cascade", trajectory="ascending_sine", speed_m_s=3.0, updates={"control.balance.kd": 2.0}
+    )
+    assert c.control.active == "cascade" and c.trajectory.shape.kind == "ascending_sine"
+    assert c.trajectory.reference_speed_m_s == 3.0 and c.control.balance is not None and c.control.balance.kd == 2.0
+    with pytest.raises(ConfigError):
+        with_overrides(cfg, controller="backstepping")  # not a lean-steer controller
+    with pytest.raises(ValueError):
+        with_overrides(cfg, trajectory="spiral")
+
+
+def test_min_stable_speed_is_where_everything_faster_balances() -> None:
+    def o(v: float, ok: bool) -> SweepOutcome:
+        return SweepOutcome(v, 1.0, 1.0, ok, not ok, None, 0.0, 0.0)
+
+    assert min_stable_speed([o(1.0, False), o(1.5, True), o(2.0, False), o(2.5, True), o(3.0, True)]) == 2.5
+    assert min_stable_speed([o(1.0, True), o(2.0, True)]) == 1.0
+    assert min_stable_speed([o(1.0, True), o(2.0, False)]) is None
+
+
+def test_segway_speed_sweep() -> None:
+    cfg = load_config(CONFIGS / "segway.yaml")
+    # The configured outer speed loop (velocity_kp 0.1 rad s/m) reaches 2 m/s in about 8 s.
+    out = sweep(cfg, [0.0, 1.0, 2.0], duration_s=10.0)
+    assert [o.speed_m_s for o in out] == [0.0, 1.0, 2.0]
+    assert all(o.stable and not o.fell for o in out)

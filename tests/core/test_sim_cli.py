@@ -1,0 +1,229 @@
+"""``scooterdeck sim`` and ``scooterdeck sweep``: arguments, JSON fields, recording, errors."""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+
+import pytest
+
+from core.cli import main
+from core.closedloop import recording_available
+from core.sim_cli import speed_range
+
+CONFIGS = Path(__file__).parents[2] / "configs"
+LEAN_FIELDS = {"fell", "max_abs_roll_deg", "rms_lateral_error_m", "settling_time_s", "overshoot_deg", "duration_s"}
+SEGWAY_FIELDS = {"fell", "max_abs_pitch_deg", "settling_time_s", "overshoot_deg", "duration_s"}
+
+
+def run_json(capsys: pytest.CaptureFixture[str], *args: str) -> dict:
+    assert main(list(args)) == 0
+    out = capsys.readouterr()
+    assert out.err == ""  # no progress bar with --json (nor off a terminal)
+    return json.loads(out.out)
+
+
+def test_sim_lean_steer_json(capsys: pytest.CaptureFixture[str]) -> None:
+    data = run_json(
+        capsys,
+        "sim",
+        "--config",
+        str(CONFIGS / "escooter.yaml"),
+        "--controller",
+        "cascade",
+        "--speed",
+        "3",
+        "--trajectory",
+        "line",
+        "--initial-roll-deg",
+        "4",
+        "--duration",
+        "3",
+        "--seed",
+        "2",
+        "--json",
+    )
+    assert set(data) == LEAN_FIELDS
+    assert data["fell"] is False and data["duration_s"] == pytest.approx(3.0)
+    assert data["max_abs_roll_deg"] >= 4.0 - 1e-6
+
+
+def test_sim_segway_json_and_text(capsys: pytest.CaptureFixture[str]) -> None:
+    data = run_json(
+        capsys,
+        "sim",
+        "--config",
+        str(CONFIGS / "segway.yaml"),
+        "--controller",
+        "pole-placement",
+        "--initial-pitch-deg",
+        "8",
+        "--duration",
+        "2",
+        "--json",
+    )
+    assert set(data) == SEGWAY_FIELDS and data["max_abs_pitch_deg"] >= 8.0 - 1e-6
+    assert main(["sim", "--config", str(CONFIGS / "segway.yaml"), "--duration", "1"]) == 0
+    text = capsys.readouterr().out
+    assert "max_abs_pitch_deg" in text and "backstepping" in text
+
+
+def test_sim_refuses_bad_arguments(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["sim", "--config", str(CONFIGS / "segway.yaml"), "--initial-roll-deg", "3"]) == 2
+    assert main(["sim", "--config", str(CONFIGS / "escooter.yaml"), "--initial-pitch-deg", "3"]) == 2
+    assert main(["sim", "--config", str(CONFIGS / "escooter.yaml"), "--controller", "backstepping"]) == 2
+    assert main(["sim", "--config", str(CONFIGS / "benchmark-bicycle.yaml")]) == 2
+    assert main(["sim", "--config", "/nonexistent.yaml"]) == 2
+    err = capsys.readouterr().err
+    assert "error:" in err
+    with pytest.raises(SystemExit):
+        main(["sim", "--config", str(CONFIGS / "escooter.yaml"), "--initial-roll-deg", "1", "--initial-pitch-deg", "1"])
+
+
+def test_sim_out_records_mcap_or_says_it_cannot(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "run.mcap"
+    code = main(["sim", "--config", str(CONFIGS / "segway.yaml"), "--duration", "1", "--out", str(out), "--json"])
+    if not recording_available():
+        assert code == 2 and "recording is not available" in capsys.readouterr().err
+        return
+    assert code == 0, capsys.readouterr().err
+    from mcap.reader import make_reader
+
+    with out.open("rb") as f:
+        reader = make_reader(f)
+        topics = {ch.topic for ch in reader.get_summary().channels.values()}  # type: ignore[union-attr]
+        count = sum(1 for _ in reader.iter_messages(topics=["/sim/truth"]))
+    assert {"/imu", "/wheels", "/estimate", "/controller", "/cmd/wheels", "/sim/truth"} <= topics
+    assert count == 201  # 1 s at 200 Hz, both ends
+
+
+def test_speed_range() -> None:
+    assert speed_range(0.5, 1.0, 0.25) == [0.5, 0.75, 1.0]
+    assert speed_range(0.5, 0.9, 0.25) == [0.5, 0.75]
+    with pytest.raises(ValueError):
+        speed_range(1.0, 0.5, 0.1)
+
+
+def test_sweep_speed_json(capsys: pytest.CaptureFixture[str]) -> None:
+    data = run_json(
+        capsys,
+        "sweep",
+        "speed",
+        "--config",
+        str(CONFIGS / "escooter.yaml"),
+        "--from",
+        "1.0",
+        "--to",
+        "3.0",
+        "--step",
+        "1.0",
+        "--duration",
+        "8",
+        "--json",
+    )
+    assert [s["speed_m_s"] for s in data["speeds"]] == [1.0, 2.0, 3.0]
+    assert set(data["speeds"][0]) >= {"speed_m_s", "stable"}
+    assert [s["stable"] for s in data["speeds"]] == [False, True, True]
+    assert data["min_stable_speed_m_s"] == 2.0
+
+
+def test_sweep_gains_json_and_table(capsys: pytest.CaptureFixture[str]) -> None:
+    data = run_json(
+        capsys,
+        "sweep",
+        "gains",
+        "--config",
+        str(CONFIGS / "escooter.yaml"),
+        "--kp",
+        "1.3",
+        "--kd",
+        "1.2,3",
+        "--speed",
+        "2.5",
+        "--duration",
+        "8",
+        "--json",
+    )
+    assert data["speed_m_s"] == 2.5 and data["controller"] == "pd"
+    assert [(g["kp"], g["kd"], g["stable"]) for g in data["grid"]] == [(1.3, 1.2, False), (1.3, 3.0, True)]
+    assert (
+        main(
+            [
+                "sweep",
+                "gains",
+                "--config",
+                str(CONFIGS / "escooter.yaml"),
+                "--kp",
+                "1,2",
+                "--kd",
+                "3",
+                "--speed",
+                "2.5",
+                "--duration",
+                "4",
+            ]
+        )
+        == 0
+    )
+    assert "kp \\ kd" in capsys.readouterr().out
+    assert (
+        main(["sweep", "gains", "--config", str(CONFIGS / "segway.yaml"), "--kp", "1", "--kd", "1", "--speed", "1"])
+        == 2
+    )
+    assert (
+        main(["sweep", "gains", "--config", str(CONFIGS / "escooter.yaml"), "--kp", "x", "--kd", "1", "--speed", "1"])
+        == 2
+    )
+
+
+def test_progress_bar_only_on_a_terminal(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    class Tty(io.StringIO):
+        def isatty(self) -> bool:
+            return True
+
+    fake = Tty()
+    monkeypatch.setattr("sys.stderr", fake)
+    assert (
+        main(
+            [
+                "sweep",
+                "speed",
+                "--config",
+                str(CONFIGS / "escooter.yaml"),
+                "--from",
+                "2",
+                "--to",
+                "2",
+                "--step",
+                "1",
+                "--duration",
+                "2",
+            ]
+        )
+        == 0
+    )
+    assert "sim s" in fake.getvalue()  # tqdm drew its bar on the terminal
+    fake2 = Tty()
+    monkeypatch.setattr("sys.stderr", fake2)
+    assert (
+        main(
+            [
+                "sweep",
+                "speed",
+                "--config",
+                str(CONFIGS / "escooter.yaml"),
+                "--from",
+                "2",
+                "--to",
+                "2",
+                "--step",
+                "1",
+                "--duration",
+                "2",
+                "--json",
+            ]
+        )
+        == 0
+    )
+    assert fake2.getvalue() == ""
