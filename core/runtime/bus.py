@@ -1,0 +1,348 @@
+"""The topic bus: the loop publishes, every consumer subscribes, nobody slows the loop.
+
+``publish`` takes no lock and never waits: it stores the message in each subscription's
+slot for that topic (the newest replaces an undelivered older one) or appends it to the
+subscription's bounded queue for event topics (``keep="all"``; the oldest goes when it is
+full). Both operations are single atomic steps of a CPython dict or ``deque``. A
+subscriber that falls behind therefore loses old messages and its ``dropped`` count grows;
+the publisher's cost is the same whatever the subscribers do.
+
+Consumers read in one of three ways: ``poll()`` (returns what arrived, never blocks),
+``wait(timeout)`` (a thread blocks until something arrived) or ``await next(timeout)``
+(an asyncio task waits; the publisher wakes it through ``call_soon_threadsafe`` at most
+once per wake-up, so a fast topic costs an idle event loop one callback per batch).
+A *tap* (``bus.tap()``) is for the recorder: every message of the chosen topics in
+order, in a bounded queue that counts what it had to drop.
+
+Messages travel as ``Envelope`` objects that hold the model, its JSON bytes or both;
+the missing form is made on first use (the process-isolated loop ships JSON, the server
+streams JSON, the Python consumers read models).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import itertools
+import threading
+from collections import deque
+from collections.abc import Iterable
+from typing import Any
+
+from pydantic import BaseModel
+
+from core.runtime.topics import TOPIC_BY_NAME, Topic, decode, encode
+
+
+class Envelope:
+    """One published message: topic, loop time ``t_s``, bus sequence number, model and/or JSON."""
+
+    __slots__ = ("_json", "_message", "model_name", "seq", "t_s", "topic")
+
+    def __init__(
+        self,
+        topic: str,
+        t_s: float,
+        seq: int,
+        *,
+        message: BaseModel | None = None,
+        json: bytes | None = None,
+        model_name: str | None = None,
+    ) -> None:
+        if message is None and (json is None or model_name is None):
+            raise ValueError("an envelope needs a message, or JSON and its model name")
+        self.topic = topic
+        self.t_s = t_s
+        self.seq = seq
+        self._message = message
+        self._json = json
+        self.model_name = model_name if model_name is not None else type(message).__name__
+
+    @property
+    def message(self) -> BaseModel:
+        """The message model (decoded from JSON on first use)."""
+        if self._message is None:
+            assert self._json is not None
+            self._message = decode(self.model_name, self._json)
+        return self._message
+
+    @property
+    def json(self) -> bytes:
+        """The message as JSON bytes (encoded on first use)."""
+        if self._json is None:
+            assert self._message is not None
+            self._json = encode(self._message)
+        return self._json
+
+    def __repr__(self) -> str:
+        return f"Envelope({self.topic!r}, t_s={self.t_s:.6f}, seq={self.seq}, {self.model_name})"
+
+
+class Subscription:
+    """What one consumer receives: the newest message per topic and queued events."""
+
+    def __init__(
+        self,
+        bus: TopicBus,
+        topics: frozenset[str] | None,
+        *,
+        rate_hz: float | None,
+        thin: bool,
+        event_depth: int,
+    ) -> None:
+        self._bus = bus
+        self.topics = topics
+        self._latest: dict[str, Envelope] = {}
+        self._events: deque[Envelope] = deque(maxlen=event_depth)
+        self._event_depth = event_depth
+        self._interval: dict[str, float] = {}
+        for spec in TOPIC_BY_NAME.values():
+            hz = [h for h in (rate_hz, spec.thinning_hz if thin else None) if h]
+            if hz and spec.keep == "latest":
+                self._interval[spec.name] = 1.0 / min(hz)
+        self._last_t: dict[str, float] = {}
+        self.dropped = 0
+        self.delivered = 0
+        self.closed = False
+        self._thread_event = threading.Event()
+        self._thread_waiters = 0
+        self._aloop: asyncio.AbstractEventLoop | None = None
+        self._afuture: asyncio.Future[None] | None = None
+        self._wake_scheduled = False
+
+    # -- publisher side (any thread, never blocks) -------------------------------
+    def _deliver(self, env: Envelope, spec: Topic | None) -> None:
+        if self.topics is not None and env.topic not in self.topics:
+            return
+        if spec is not None and spec.keep == "all":
+            if len(self._events) >= self._event_depth:
+                self.dropped += 1
+            self._events.append(env)
+        else:
+            if env.topic in self._latest:
+                self.dropped += 1
+            self._latest[env.topic] = env
+        if self._thread_waiters:
+            self._thread_event.set()
+        aloop = self._aloop
+        if aloop is not None and self._afuture is not None and not self._wake_scheduled:
+            self._wake_scheduled = True
+            try:
+                aloop.call_soon_threadsafe(self._wake_async)
+            except RuntimeError:  # that event loop is closed
+                self._aloop = None
+
+    def _wake_async(self) -> None:
+        self._wake_scheduled = False
+        fut = self._afuture
+        if fut is not None and not fut.done():
+            fut.set_result(None)
+
+    # -- consumer side ---------------------------------------------------------------
+    def poll(self) -> list[Envelope]:
+        """Everything deliverable now, oldest first; never blocks."""
+        out: list[Envelope] = []
+        while self._events:
+            try:
+                out.append(self._events.popleft())
+            except IndexError:
+                break
+        for name in list(self._latest):
+            env = self._latest.get(name)
+            if env is None:
+                continue
+            interval = self._interval.get(name)
+            if interval is not None:
+                last = self._last_t.get(name)
+                if last is not None and env.t_s - last < interval - 1e-9:
+                    continue  # thinned: keep it pending, a newer one may replace it
+            env = self._latest.pop(name, env)  # the newest at this moment
+            self._last_t[name] = env.t_s
+            out.append(env)
+        out.sort(key=lambda e: e.seq)
+        self.delivered += len(out)
+        return out
+
+    def pending(self) -> bool:
+        return bool(self._events) or bool(self._latest)
+
+    def wait(self, timeout: float | None = None) -> list[Envelope]:
+        """Block this thread until something is deliverable (or the timeout, in s); then poll."""
+        got = self.poll()
+        if got or self.closed:
+            return got
+        self._thread_waiters += 1
+        try:
+            self._thread_event.clear()
+            if not self.pending():
+                self._thread_event.wait(timeout)
+        finally:
+            self._thread_waiters -= 1
+        return self.poll()
+
+    async def next(self, timeout: float | None = None) -> list[Envelope]:
+        """Await something deliverable (or the timeout, in s) on the running event loop."""
+        got = self.poll()
+        if got or self.closed:
+            return got
+        loop = asyncio.get_running_loop()
+        deadline = None if timeout is None else loop.time() + timeout
+        while True:
+            fut: asyncio.Future[None] = loop.create_future()
+            self._aloop = loop
+            self._afuture = fut
+            try:
+                if not self.pending():
+                    remaining = None if deadline is None else max(0.0, deadline - loop.time())
+                    try:
+                        await asyncio.wait_for(fut, remaining)
+                    except TimeoutError:
+                        return self.poll()
+            finally:
+                self._afuture = None
+            got = self.poll()
+            if got or self.closed:
+                return got
+            if deadline is not None and loop.time() >= deadline:
+                return got
+            # everything pending is thinned: wait for the next publish
+
+    def close(self) -> None:
+        self.closed = True
+        self._bus.unsubscribe(self)
+        self._thread_event.set()
+        aloop, fut = self._aloop, self._afuture
+        if aloop is not None and fut is not None:
+            with contextlib.suppress(RuntimeError):
+                aloop.call_soon_threadsafe(self._wake_async)
+
+    def __enter__(self) -> Subscription:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class Tap:
+    """Every message of the chosen topics, in order, in a bounded queue (for the recorder)."""
+
+    def __init__(self, bus: TopicBus, topics: frozenset[str] | None, maxlen: int) -> None:
+        self._bus = bus
+        self.topics = topics
+        self.maxlen = maxlen
+        self._queue: deque[Envelope] = deque(maxlen=maxlen)
+        self.dropped = 0
+
+    def _deliver(self, env: Envelope, spec: Topic | None) -> None:
+        if self.topics is not None and env.topic not in self.topics:
+            return
+        if len(self._queue) >= self.maxlen:
+            self.dropped += 1
+        self._queue.append(env)
+
+    def drain(self, limit: int | None = None) -> list[Envelope]:
+        out: list[Envelope] = []
+        q = self._queue
+        n = len(q) if limit is None else min(limit, len(q))
+        for _ in range(n):
+            try:
+                out.append(q.popleft())
+            except IndexError:
+                break
+        return out
+
+    def __len__(self) -> int:
+        return len(self._queue)
+
+    def close(self) -> None:
+        self._bus.unsubscribe(self)
+
+
+class TopicBus:
+    """In-process publish/subscribe over the topic registry; thread-safe, publish never blocks."""
+
+    def __init__(self, *, strict: bool = True) -> None:
+        self._subscribers: tuple[Subscription | Tap, ...] = ()
+        self._latest: dict[str, Envelope] = {}
+        self._counts: dict[str, int] = {}
+        self._seq = itertools.count(1)
+        self._strict = strict
+        self._sub_lock = threading.Lock()  # only subscribe/unsubscribe take it, never publish
+
+    # -- publishing -----------------------------------------------------------------
+    def publish(self, topic: str, message: BaseModel, t_s: float | None = None) -> Envelope:
+        """Publish a model; ``t_s`` defaults to the message's own ``t_s``."""
+        if t_s is None:
+            t_s = float(getattr(message, "t_s", 0.0))
+        env = Envelope(topic, t_s, next(self._seq), message=message)
+        self._fan_out(env)
+        return env
+
+    def publish_json(self, topic: str, model_name: str, data: bytes, t_s: float) -> Envelope:
+        """Publish a message already encoded as JSON (from the process-isolated loop)."""
+        env = Envelope(topic, t_s, next(self._seq), json=data, model_name=model_name)
+        self._fan_out(env)
+        return env
+
+    def _fan_out(self, env: Envelope) -> None:
+        spec = TOPIC_BY_NAME.get(env.topic)
+        if spec is None and self._strict:
+            raise KeyError(f"unknown topic {env.topic!r}")
+        self._latest[env.topic] = env
+        self._counts[env.topic] = self._counts.get(env.topic, 0) + 1
+        for sub in self._subscribers:
+            sub._deliver(env, spec)
+
+    # -- reading -----------------------------------------------------------------------
+    def latest(self, topic: str) -> Envelope | None:
+        """The newest message published on a topic, if any."""
+        return self._latest.get(topic)
+
+    def latest_message(self, topic: str) -> Any:
+        env = self._latest.get(topic)
+        return None if env is None else env.message
+
+    def counts(self) -> dict[str, int]:
+        """Messages published per topic since the bus was made."""
+        return dict(self._counts)
+
+    def subscribe(
+        self,
+        topics: Iterable[str] | None = None,
+        *,
+        rate_hz: float | None = None,
+        thin: bool = False,
+        event_depth: int = 1024,
+    ) -> Subscription:
+        """A new subscription to ``topics`` (all when None).
+
+        ``rate_hz`` caps how often each ``latest`` topic is delivered; ``thin=True`` also
+        applies each topic's browser thinning from the registry. Event topics are never
+        thinned; at most ``event_depth`` undelivered events are kept.
+        """
+        names = None if topics is None else frozenset(topics)
+        if names is not None and self._strict:
+            unknown = sorted(n for n in names if n not in TOPIC_BY_NAME)
+            if unknown:
+                raise KeyError(f"unknown topics: {', '.join(unknown)}")
+        sub = Subscription(self, names, rate_hz=rate_hz, thin=thin, event_depth=event_depth)
+        self._add(sub)
+        return sub
+
+    def tap(self, topics: Iterable[str] | None = None, *, maxlen: int = 200_000) -> Tap:
+        """Every message of ``topics`` in publish order, at most ``maxlen`` undrained."""
+        tap = Tap(self, None if topics is None else frozenset(topics), maxlen)
+        self._add(tap)
+        return tap
+
+    def _add(self, sub: Subscription | Tap) -> None:
+        with self._sub_lock:
+            self._subscribers = (*self._subscribers, sub)
+
+    def unsubscribe(self, sub: Subscription | Tap) -> None:
+        with self._sub_lock:
+            self._subscribers = tuple(s for s in self._subscribers if s is not sub)
+
+    @property
+    def subscriber_count(self) -> int:
+        return len(self._subscribers)

@@ -1,0 +1,276 @@
+"""How the loop talks to the rest of the runtime: in the same process, or from its own process.
+
+Thread isolation (``LocalLink`` + ``BusOutbox``): requests go through a ``queue``, the
+e-stop latch is a ``LocalEstopLatch``, and the loop publishes straight onto the bus.
+
+Process isolation (``ChildLink`` + ``PipeOutbox`` in the loop's process, ``HostChannels``
+in the host): the loop process has one thread, so nothing shares its interpreter lock.
+
+- e-stop: the host writes the reason as one short line to a non-blocking pipe (a write
+  of at most ``PIPE_BUF`` bytes is atomic and never blocks) and then sets a flag in
+  shared memory; the loop reads the flag at the start of every control cycle and, when
+  it is set, clears it and reads the reasons. No lock anywhere.
+- heartbeat: the host writes the loop-clock time of the newest heartbeat into shared
+  memory; the loop reads it every cycle.
+- requests: pickled over a duplex pipe; the loop polls it without blocking once per
+  cycle and answers with the supervisor status or the reason of a refusal.
+- messages: the loop encodes each message once as JSON, batches a cycle's messages into
+  one length-prefixed pickle frame, and writes it to a non-blocking pipe. If the host is
+  not reading, frames queue up to ``MAX_PENDING_BYTES`` and then new ones are dropped and
+  counted: a slow host never slows the loop.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import json
+import math
+import mmap
+import os
+import pickle
+import queue
+import struct
+import time
+from collections.abc import Sequence
+from multiprocessing.connection import Connection
+from typing import Any
+
+from pydantic import BaseModel
+
+from core.runtime.bus import TopicBus
+from core.runtime.loop import Request
+from core.runtime.supervisor import LocalEstopLatch
+from core.runtime.topics import DERIVED_FROM, derive, encode
+
+FRAME_HEADER = struct.Struct("<I")
+MAX_PENDING_BYTES = 8 * 1024 * 1024
+PIPE_BUF = 4096
+SHM_ESTOP = 0
+SHM_HEARTBEAT = 1
+SHM_SIZE = 4
+F_SETPIPE_SZ = 1031  # fcntl constant on Linux
+
+
+def grow_pipe(fd: int, size: int = 1 << 20) -> None:
+    """Ask Linux for a larger pipe buffer (best effort)."""
+    with contextlib.suppress(OSError, ImportError):
+        import fcntl
+
+        fcntl.fcntl(fd, F_SETPIPE_SZ, size)
+
+
+def shared_doubles(n: int) -> tuple[int, Any]:
+    """``n`` doubles in an anonymous shared memory file: (its fd, a ctypes array over it)."""
+    fd = os.memfd_create("scooterdeck-runtime", 0)
+    os.ftruncate(fd, 8 * n)
+    return fd, attach_doubles(fd, n)
+
+
+def attach_doubles(fd: int, n: int) -> Any:
+    """The ctypes array of ``shared_doubles`` in another process (from the inherited fd)."""
+    buf = mmap.mmap(fd, 8 * n)
+    return (ctypes.c_double * n).from_buffer(buf)
+
+
+# --------------------------------------------------------------------------- in one process
+
+
+class BusOutbox:
+    """Publishes the loop's messages straight onto the bus, with their Foxglove views."""
+
+    def __init__(self, bus: TopicBus, epoch_ns: int) -> None:
+        self.bus = bus
+        self.epoch_ns = epoch_ns
+
+    def emit(self, topic: str, message: BaseModel) -> None:
+        env = self.bus.publish(topic, message)
+        if topic in DERIVED_FROM:
+            for name, view in derive(topic, message, self.epoch_ns):
+                self.bus.publish(name, view, t_s=env.t_s)
+
+    def end_cycle(self) -> None:
+        pass
+
+
+class LocalLink:
+    """Requests through a queue, the lock-free latch, and a heartbeat slot, all in-process."""
+
+    def __init__(self) -> None:
+        self._latch = LocalEstopLatch()
+        self._queue: queue.SimpleQueue[Request] = queue.SimpleQueue()
+        self.heartbeat: float | None = None
+
+    @property
+    def latch(self) -> LocalEstopLatch:
+        return self._latch
+
+    def put(self, request: Request) -> None:
+        self._queue.put(request)
+
+    def requests(self) -> Sequence[Request]:
+        out: list[Request] = []
+        while True:
+            try:
+                out.append(self._queue.get_nowait())
+            except queue.Empty:
+                return out
+
+    def heartbeat_t_s(self) -> float | None:
+        return self.heartbeat
+
+    def host_alive(self) -> bool:
+        return True
+
+
+# --------------------------------------------------------------------------- across processes
+
+
+class SharedEstopLatch:
+    """The e-stop latch across processes: a line on a non-blocking pipe, then a shared flag."""
+
+    def __init__(self, shm: Any, fd: int, *, reader: bool) -> None:
+        self._shm = shm
+        self._fd = fd
+        self._reader = reader
+        os.set_blocking(fd, False)
+        self.last_request_mono = 0.0
+
+    def request(self, reason: str, source: str) -> None:
+        self.last_request_mono = time.perf_counter()
+        line = json.dumps([reason[:1000], source[:200]]).encode()[: PIPE_BUF - 1] + b"\n"
+        with contextlib.suppress(OSError):  # full or closed: the flag still latches
+            os.write(self._fd, line)
+        self._shm[SHM_ESTOP] = 1.0
+
+    def pending(self) -> bool:
+        return bool(self._shm[SHM_ESTOP])
+
+    def drain(self) -> list[tuple[str, str]]:
+        self._shm[SHM_ESTOP] = 0.0
+        data = b""
+        while True:
+            try:
+                chunk = os.read(self._fd, 65536)
+            except BlockingIOError:
+                break
+            except OSError:
+                break
+            if not chunk:
+                break
+            data += chunk
+        out: list[tuple[str, str]] = []
+        for line in data.splitlines():
+            try:
+                reason, source = json.loads(line)
+                out.append((str(reason), str(source)))
+            except (ValueError, TypeError):
+                out.append(("e-stop", "estop"))
+        return out or [("e-stop (reason not received)", "estop")]
+
+
+class ChildLink:
+    """The loop process's side: requests from the command pipe, latch and heartbeat from shm."""
+
+    def __init__(self, cmd: Connection, shm: Any, estop_fd: int) -> None:
+        self._cmd = cmd
+        self._shm = shm
+        self._latch = SharedEstopLatch(shm, estop_fd, reader=True)
+        self._ppid = os.getppid()
+        self.host_gone = False
+
+    @property
+    def latch(self) -> SharedEstopLatch:
+        return self._latch
+
+    def send(self, message: Any) -> None:
+        try:
+            self._cmd.send(message)
+        except (OSError, EOFError, BrokenPipeError):
+            self.host_gone = True
+
+    def requests(self) -> Sequence[Request]:
+        out: list[Request] = []
+        try:
+            while self._cmd.poll(0):
+                req_id, kind, args = self._cmd.recv()
+                reply = None
+                if req_id:
+                    def reply(ok: bool, value: Any, _id: int = req_id) -> None:
+                        self.send(("reply", _id, ok, value))
+                out.append(Request(kind, args, reply))
+        except (EOFError, OSError):
+            self.host_gone = True
+        return out
+
+    def heartbeat_t_s(self) -> float | None:
+        value = float(self._shm[SHM_HEARTBEAT])
+        return None if math.isnan(value) else value
+
+    def host_alive(self) -> bool:
+        return not self.host_gone and os.getppid() == self._ppid
+
+
+class PipeOutbox:
+    """Batches a cycle's messages as JSON and writes them to the host without ever blocking."""
+
+    def __init__(self, fd: int, link: ChildLink | None = None) -> None:
+        self._fd = fd
+        os.set_blocking(fd, False)
+        grow_pipe(fd)
+        self._batch: list[tuple[str, str, float, bytes]] = []
+        self._pending = bytearray()
+        self._link = link
+        self.frames = 0
+        self.dropped_frames = 0
+
+    def emit(self, topic: str, message: BaseModel) -> None:
+        self._batch.append((topic, type(message).__name__, float(getattr(message, "t_s", 0.0)), encode(message)))
+
+    def end_cycle(self) -> None:
+        if self._batch:
+            payload = pickle.dumps(self._batch, protocol=pickle.HIGHEST_PROTOCOL)
+            self._batch = []
+            if len(self._pending) + len(payload) > MAX_PENDING_BYTES:
+                self.dropped_frames += 1
+            else:
+                self._pending += FRAME_HEADER.pack(len(payload)) + payload
+                self.frames += 1
+        self._write_pending()
+
+    def _write_pending(self) -> None:
+        while self._pending:
+            try:
+                n = os.write(self._fd, self._pending)
+            except BlockingIOError:
+                return
+            except OSError:  # the host closed its end
+                self._pending.clear()
+                if self._link is not None:
+                    self._link.host_gone = True
+                return
+            del self._pending[:n]
+
+
+class FrameReader:
+    """The host's side of ``PipeOutbox``: reassembles frames from a blocking pipe."""
+
+    def __init__(self, fd: int) -> None:
+        self._fd = fd
+        self._buf = bytearray()
+
+    def read(self) -> list[list[tuple[str, str, float, bytes]]] | None:
+        """The next complete frames (blocks for data); None at end of file."""
+        chunk = os.read(self._fd, 1 << 20)
+        if not chunk:
+            return None
+        self._buf += chunk
+        frames = []
+        while len(self._buf) >= FRAME_HEADER.size:
+            (n,) = FRAME_HEADER.unpack_from(self._buf)
+            if len(self._buf) < FRAME_HEADER.size + n:
+                break
+            payload = bytes(self._buf[FRAME_HEADER.size : FRAME_HEADER.size + n])
+            del self._buf[: FRAME_HEADER.size + n]
+            frames.append(pickle.loads(payload))
+        return frames

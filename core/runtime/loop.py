@@ -1,0 +1,861 @@
+"""The control loop: paced by absolute deadlines, it reads the drivers, runs the pipeline, writes.
+
+One thread runs every task of Main.VI at its own period from ``config.tasks``: the IMU,
+the GNSS, the control cycle (other sensors, supervisor, estimator + controller,
+actuators), and telemetry (loop statistics, supervisor state, driver states). Each task
+has an absolute deadline ``t0 + k * period``; the loop sleeps until the earliest one and
+runs every task that is due, in that order. Sleeping to an absolute deadline (never a
+fixed relative ``sleep(period)``) keeps the rate exact however long a cycle computed;
+a cycle that comes so late that a whole period passed skips the missed deadlines instead
+of bursting to catch up, and counts them.
+
+Each control cycle records its *lateness* (wake-up time minus deadline) and *compute
+time* (from wake-up to the last actuator write and publish), published per cycle on
+``/loop/cycle`` and as percentiles over each telemetry period on ``/loop``. A cycle whose
+end passes the next deadline is an *overrun*; ``safety.max_loop_overruns`` consecutive
+overruns stop the vehicle.
+
+The recorder's flush (``tasks.recorder_flush_period_s``) does not run here: it runs on
+the recorder's own thread at that period, so a chunk's compression never lands inside a
+control cycle. Only this loop calls driver ``read()``/``write()``. Every request from
+other threads (start, stop, reset, drive, config, calibration) reaches it through a
+``Link`` and is handled at the start of a control cycle; an e-stop reaches it through the
+lock-free latch, checked first in every control cycle, before commands are computed.
+
+Time: the loop's clock (``Clock``) gives seconds since the runtime started. The real
+clock is ``time.monotonic``; tests use ``SteppedClock`` (virtual time, runs as fast as
+the CPU allows) or ``ScaledClock`` (virtual time at a multiple of real time).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import statistics
+import time
+import traceback
+from array import array
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+from pydantic import BaseModel
+
+from core.config import ScooterdeckConfig, non_live_changes
+from core.control.pipeline import Pipeline, PipelineOutput, SensorFrame
+from core.drivers.base import DriverError, DriverSet, Lifecycle
+from core.messages import (
+    DriveCommand,
+    ImuSample,
+    LoopStats,
+    OperatorCommand,
+    SteeringCommand,
+    SupervisorEvent,
+    SupervisorState,
+    WheelsCommand,
+)
+from core.runtime.api import CalibrationResult, Refused
+from core.runtime.supervisor import EstopLatch, Supervisor, Trip
+from core.runtime.topics import CalibrationStatus, DriverStates, LoopCycle
+
+S = SupervisorState
+DUE_EPS_S = 50e-6  # tasks due within this of the wake-up run in the same wake-up
+
+# --------------------------------------------------------------------------- clocks
+
+
+class Clock(Protocol):
+    """Seconds on the loop's clock, and a sleep until an absolute time on it."""
+
+    def now(self) -> float: ...
+    def sleep_until(self, t_s: float) -> None: ...
+
+
+class MonotonicClock:
+    """Real time: ``time.monotonic()`` minus the start (shared by processes on one host)."""
+
+    def __init__(self, t0_mono: float | None = None) -> None:
+        self.t0_mono = time.monotonic() if t0_mono is None else t0_mono
+
+    def now(self) -> float:
+        return time.monotonic() - self.t0_mono
+
+    def sleep_until(self, t_s: float) -> None:
+        while True:
+            remaining = t_s - (time.monotonic() - self.t0_mono)
+            if remaining <= 0:
+                return
+            time.sleep(remaining)
+
+
+class ScaledClock:
+    """Virtual time running ``rate`` times faster than real time (for quick paced tests)."""
+
+    def __init__(self, rate: float, t0_mono: float | None = None) -> None:
+        if not rate > 0:
+            raise ValueError("rate must be positive")
+        self.rate = rate
+        self.t0_mono = time.monotonic() if t0_mono is None else t0_mono
+
+    def now(self) -> float:
+        return (time.monotonic() - self.t0_mono) * self.rate
+
+    def sleep_until(self, t_s: float) -> None:
+        while True:
+            remaining = (t_s - self.now()) / self.rate
+            if remaining <= 0:
+                return
+            time.sleep(remaining)
+
+
+class SteppedClock:
+    """Virtual time that jumps to each deadline: the loop runs as fast as it can compute.
+
+    Compute time is not measured on this clock (it does not advance while computing);
+    lateness is always 0. Other threads read the same virtual time (for heartbeats).
+    """
+
+    def __init__(self, t_s: float = 0.0) -> None:
+        self._t = t_s
+
+    def now(self) -> float:
+        return self._t
+
+    def sleep_until(self, t_s: float) -> None:
+        if t_s > self._t:
+            self._t = t_s
+
+
+# --------------------------------------------------------------------------- links
+
+
+@dataclass
+class Request:
+    """One request from another thread or process, answered through ``reply``."""
+
+    kind: str
+    args: dict[str, Any] = field(default_factory=dict)
+    reply: Callable[[bool, Any], None] | None = None
+
+    def ok(self, value: Any = None) -> None:
+        if self.reply is not None:
+            self.reply(True, value)
+
+    def refuse(self, reason: str) -> None:
+        if self.reply is not None:
+            self.reply(False, reason)
+
+
+class Link(Protocol):
+    """How the loop hears from the rest of the runtime."""
+
+    @property
+    def latch(self) -> EstopLatch: ...
+    def requests(self) -> Sequence[Request]: ...
+    def heartbeat_t_s(self) -> float | None: ...
+    def host_alive(self) -> bool: ...
+
+
+class Outbox(Protocol):
+    """Where the loop's messages go: the bus directly, or a pipe to the host process."""
+
+    def emit(self, topic: str, message: BaseModel) -> None: ...
+    def end_cycle(self) -> None: ...
+
+
+# --------------------------------------------------------------------------- calibration
+
+
+@dataclass(frozen=True)
+class StillnessLimits:
+    """How still 'still' is for the gyro calibration (defaults well above sensor noise)."""
+
+    gyro_std_rad_s: float = 0.05
+    gyro_excursion_rad_s: float = 0.2
+    accel_std_m_s2: float = 0.5
+    steer_change_rad: float = math.radians(1.0)
+    wheel_speed_rad_s: float = 0.3
+
+
+class GyroCalibration:
+    """Collects gyro samples while the vehicle stands still; rejects if it moved.
+
+    The IMU driver already subtracts the configured bias, so the new bias is the
+    configured bias plus the mean of the samples; the noise is their standard deviation.
+    """
+
+    def __init__(self, config: ScooterdeckConfig, duration_s: float, t_s: float,
+                 limits: StillnessLimits | None = None) -> None:
+        self.duration_s = duration_s
+        self.t_start = t_s
+        self.limits = limits or StillnessLimits()
+        g = config.calibration.gyro
+        self.configured_bias = (g.bias_x_rad_s, g.bias_y_rad_s, g.bias_z_rad_s)
+        self.gyro: tuple[list[float], list[float], list[float]] = ([], [], [])
+        self.accel: tuple[list[float], list[float], list[float]] = ([], [], [])
+        self.steer0: float | None = None
+        self.problem: str | None = None
+
+    def add_imu(self, sample: ImuSample) -> None:
+        for i in range(3):
+            self.gyro[i].append(sample.gyro_rad_s[i])
+            self.accel[i].append(sample.accel_m_s2[i])
+
+    def add_motion(self, steer_rad: float | None, wheel_speed_rad_s: float | None) -> None:
+        if self.problem is not None:
+            return
+        if steer_rad is not None:
+            if self.steer0 is None:
+                self.steer0 = steer_rad
+            elif abs(steer_rad - self.steer0) > self.limits.steer_change_rad:
+                self.problem = "the steering moved"
+        if wheel_speed_rad_s is not None and abs(wheel_speed_rad_s) > self.limits.wheel_speed_rad_s:
+            self.problem = "the wheels turned"
+
+    def progress(self, t_s: float) -> float:
+        return min(1.0, max(0.0, (t_s - self.t_start) / self.duration_s))
+
+    def done(self, t_s: float) -> bool:
+        return t_s - self.t_start >= self.duration_s
+
+    def finish(self) -> CalibrationResult | str:
+        """The result, or the reason it was rejected."""
+        if self.problem is not None:
+            return f"vehicle moved: {self.problem}"
+        n = len(self.gyro[0])
+        if n < 10:
+            return f"too few IMU samples ({n})"
+        lim = self.limits
+        means = [statistics.fmean(axis) for axis in self.gyro]
+        stds = [statistics.pstdev(axis) for axis in self.gyro]
+        if not all(math.isfinite(v) for v in (*means, *stds)):
+            return "IMU samples not finite"
+        for name, axis, mean, std in zip("xyz", self.gyro, means, stds, strict=True):
+            if std > lim.gyro_std_rad_s or max(abs(v - mean) for v in axis) > lim.gyro_excursion_rad_s:
+                return f"vehicle moved: gyro {name} varied by {std:.3f} rad/s (std)"
+        for name, axis in zip("xyz", self.accel, strict=True):
+            std = statistics.pstdev(axis)
+            if std > lim.accel_std_m_s2:
+                return f"vehicle moved: accelerometer {name} varied by {std:.2f} m/s^2 (std)"
+        bias = tuple(b + m for b, m in zip(self.configured_bias, means, strict=True))
+        if any(abs(b) > 1.0 for b in bias):
+            return "gyro bias beyond 1 rad/s: is the IMU working?"
+        return CalibrationResult(
+            bias_rad_s=(bias[0], bias[1], bias[2]),
+            noise_rad_s=(stds[0], stds[1], stds[2]),
+            samples=n,
+            duration_s=self.duration_s,
+        )
+
+
+# --------------------------------------------------------------------------- the loop
+
+
+@dataclass
+class LoopSummary:
+    """Timing of a whole run of the loop (seconds)."""
+
+    cycles: int
+    duration_s: float
+    period_s: float
+    lateness_p50_s: float
+    lateness_p99_s: float
+    lateness_max_s: float
+    compute_p50_s: float
+    compute_p99_s: float
+    compute_max_s: float
+    overruns: int
+    missed_deadlines: int
+    final_state: str
+    final_reason: str
+
+    def as_dict(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+def percentile(sorted_values: Sequence[float], q: float) -> float:
+    """Nearest-rank percentile (0 <= q <= 100) of already sorted values; 0 when empty."""
+    if not sorted_values:
+        return 0.0
+    k = max(0, min(len(sorted_values) - 1, math.ceil(q / 100 * len(sorted_values)) - 1))
+    return float(sorted_values[k])
+
+
+def _cut_commands(t_s: float) -> tuple[SteeringCommand, DriveCommand, WheelsCommand]:
+    return (
+        SteeringCommand(t_s=t_s, steer_rate_rad_s=0.0, enabled=False),
+        DriveCommand(t_s=t_s, mode="release", value=0.0),
+        WheelsCommand(t_s=t_s, left_torque_nm=0.0, right_torque_nm=0.0, released=True),
+    )
+
+
+_HARDWARE_SECTIONS = ("vehicle", "motors", "calibration", "drivers", "simulation")
+
+
+class ControlLoop:
+    """Runs the tasks, talks to the drivers, and keeps the supervisor informed.
+
+    ``driver_factory`` and ``pipeline_factory`` (optional) rebuild the drivers and the
+    pipeline when a new config changes them while the vehicle is not moving.
+    """
+
+    def __init__(
+        self,
+        config: ScooterdeckConfig,
+        drivers: DriverSet,
+        pipeline: Pipeline,
+        *,
+        link: Link,
+        outbox: Outbox,
+        clock: Clock | None = None,
+        require_operator: bool = False,
+        driver_factory: Callable[[ScooterdeckConfig], DriverSet] | None = None,
+        pipeline_factory: Callable[[ScooterdeckConfig], Pipeline] | None = None,
+        on_actuator_write: Callable[[str, BaseModel], None] | None = None,
+    ) -> None:
+        self.config = config
+        self.drivers = drivers
+        self.pipeline = pipeline
+        self.link = link
+        self.outbox = outbox
+        self.clock: Clock = clock or MonotonicClock()
+        self.driver_factory = driver_factory
+        self.pipeline_factory = pipeline_factory
+        self.on_actuator_write = on_actuator_write
+        self.supervisor = Supervisor(
+            config,
+            require_operator=require_operator,
+            latch=link.latch,
+            emit=self._on_event,
+            warn=self._warn,
+            roles=self._roles(drivers),
+        )
+        self.command = OperatorCommand(t_s=0.0)
+        self.calibration: GyroCalibration | None = None
+        self.calibration_status = CalibrationStatus(t_s=0.0, state="idle", progress=0.0)
+        self.cycle = 0
+        self.overruns = 0
+        self.consecutive_overruns = 0
+        self.missed = 0
+        self._missed_before = 0
+        self.lateness = array("d")
+        self.compute = array("d")
+        self._win_lateness: list[float] = []
+        self._win_compute: list[float] = []
+        self._win_overruns = 0
+        self._active = False
+        self._imu_new: ImuSample | None = None
+        self._gnss_new: Any = None
+        self._last_control_t: float | None = None
+        self._last_drivers: dict[str, str] = {}
+        self._last_drivers_t = -math.inf
+        self._stop_requested = False
+        self._exit_deadline = math.inf
+        self._heartbeat_seen: float | None = None
+        self._pending_events: list[SupervisorEvent] = []
+        self.warnings: list[str] = []
+
+    @staticmethod
+    def _roles(drivers: DriverSet) -> list[str]:
+        return [r for r in ("imu", "gnss", "steering", "drive", "wheels", "estop") if getattr(drivers, r) is not None]
+
+    # ---------------------------------------------------------------- publishing helpers
+    def _on_event(self, event: SupervisorEvent) -> None:
+        self.outbox.emit("/supervisor/events", event)
+        self.outbox.emit("/supervisor/state", self.supervisor.status(event.t_s))
+
+    def _warn(self, text: str) -> None:
+        self.warnings.append(text)
+        self.supervisor.note(self.clock.now(), text, "monitor")
+
+    # ---------------------------------------------------------------- driver helpers
+    def _driver_states(self) -> dict[str, str]:
+        out = {}
+        for role in self._roles(self.drivers):
+            d = getattr(self.drivers, role)
+            out[role] = f"{getattr(d, 'kind', '?')} ({getattr(d, 'lifecycle', '?')})"
+        return out
+
+    def _faulted(self) -> list[str]:
+        return [
+            r for r in self._roles(self.drivers)
+            if getattr(getattr(self.drivers, r), "lifecycle", None) == Lifecycle.FAULT
+        ]
+
+    def _actuators(self) -> list[tuple[str, Any]]:
+        roles = ("steering", "drive", "wheels")
+        return [(r, getattr(self.drivers, r)) for r in roles if getattr(self.drivers, r) is not None]
+
+    def open_drivers(self) -> None:
+        """Open every driver (inactive: reads allowed). Raises DriverError on failure."""
+        opened = []
+        try:
+            for d in self.drivers.all():
+                d.open()
+                opened.append(d)
+        except Exception:
+            for d in opened:
+                with contextlib.suppress(Exception):
+                    d.close()
+            raise
+
+    def close_drivers(self) -> None:
+        for d in self.drivers.all():
+            try:
+                d.close()
+            except Exception as exc:  # closing is best effort
+                self.warnings.append(f"{d.role} close failed: {exc}")
+
+    def _activate(self) -> None:
+        for role, d in self._actuators():
+            if d.lifecycle != Lifecycle.ACTIVE:
+                try:
+                    d.activate()
+                except DriverError:
+                    raise
+                except Exception as exc:
+                    raise DriverError(role, getattr(d, "kind", "?"), f"activate failed: {exc}") from exc
+        self._active = True
+
+    def _cut(self, t_s: float) -> None:
+        """Release every actuator now, then deactivate it (category 0, or the end of a stop)."""
+        steer, drive, wheels = _cut_commands(t_s)
+        for role, d, cmd in (
+            ("steering", self.drivers.steering, steer),
+            ("drive", self.drivers.drive, drive),
+            ("wheels", self.drivers.wheels, wheels),
+        ):
+            if d is None:
+                continue
+            try:
+                if d.lifecycle == Lifecycle.ACTIVE:
+                    d.write(cmd)  # type: ignore[arg-type]
+                    self._wrote(role, cmd)
+            except Exception as exc:
+                self.warnings.append(f"{role} release failed: {exc}")
+            try:
+                d.deactivate()
+            except Exception as exc:
+                self.warnings.append(f"{role} deactivate failed: {exc}")
+        self._active = False
+
+    def _wrote(self, role: str, cmd: BaseModel) -> None:
+        self.outbox.emit(f"/cmd/{role}", cmd)
+        if self.on_actuator_write is not None:
+            self.on_actuator_write(role, cmd)
+
+    def _read(self, role: str, t_s: float, errors: dict[str, str]) -> Any:
+        d = getattr(self.drivers, role)
+        if d is None or getattr(d, "lifecycle", None) == Lifecycle.FAULT:
+            return None
+        try:
+            return d.read(t_s)
+        except DriverError as exc:
+            errors[role] = f"{exc.kind}: {exc.message}"
+        except Exception as exc:  # a driver bug is a driver failure
+            errors[role] = f"{type(exc).__name__}: {exc}"
+        return None
+
+    # ---------------------------------------------------------------- requests
+    def _handle(self, t_s: float, req: Request) -> None:
+        sup = self.supervisor
+        try:
+            if req.kind == "start":
+                self._start(t_s, req.args.get("speed_m_s"), req.args.get("trajectory"))
+            elif req.kind == "stop":
+                sup.stop(t_s, req.args.get("reason", "operator stop"), req.args.get("source", "operator"))
+            elif req.kind == "reset":
+                self._recover_drivers()
+                sup.reset(t_s, req.args.get("source", "operator"), self._faulted())
+                self.command = OperatorCommand(t_s=t_s)
+            elif req.kind == "drive":
+                cmd = req.args["command"]
+                assert isinstance(cmd, OperatorCommand)
+                if sup.state == S.RUNNING:
+                    self.command = cmd.model_copy(update={"t_s": t_s})
+                    self.outbox.emit("/operator", self.command)
+            elif req.kind == "operator":
+                sup.set_operator(t_s, req.args.get("holder"))
+                self._heartbeat_seen = None
+            elif req.kind == "config":
+                self._apply_config(t_s, req.args["config"])
+            elif req.kind == "calibrate":
+                self._start_calibration(t_s, float(req.args["duration_s"]))
+            elif req.kind == "shutdown":
+                self.request_stop()
+            elif req.kind == "status":
+                pass
+            else:
+                raise Refused(f"unknown request {req.kind!r}")
+        except Refused as exc:
+            req.refuse(exc.reason)
+            return
+        req.ok(sup.status(t_s))
+
+    def _start(self, t_s: float, speed: float | None, trajectory: str | None) -> None:
+        cfg = self.config
+        if trajectory is not None and trajectory not in ("config", cfg.trajectory.shape.kind):
+            raise Refused(f"unknown trajectory {trajectory!r}: the config has {cfg.trajectory.shape.kind!r}")
+        v = cfg.trajectory.reference_speed_m_s if speed is None else float(speed)
+        problems = self.supervisor.start_problems(t_s, v, self._faulted())
+        if problems:
+            raise Refused("; ".join(problems))
+        try:
+            self._activate()
+        except DriverError as exc:
+            self._cut(t_s)
+            self.supervisor.trip(t_s, _fault(f"{exc.role} activate failed: {exc.message}", f"driver:{exc.role}"))
+            raise Refused(f"{exc.role} could not be activated: {exc.message}") from None
+        self.pipeline.reset()
+        self.command = OperatorCommand(t_s=t_s, speed_m_s=v, follow_trajectory=trajectory is not None)
+        self.outbox.emit("/operator", self.command)
+        self.supervisor.start(t_s, v)
+
+    def _recover_drivers(self) -> None:
+        for role in self._faulted():
+            d = getattr(self.drivers, role)
+            try:
+                d.close()
+                d.open()
+            except Exception as exc:
+                self.warnings.append(f"{role} reopen failed: {exc}")
+
+    def _moving(self) -> bool:
+        return self.supervisor.actuators_wanted or self._active
+
+    def _apply_config(self, t_s: float, config: ScooterdeckConfig) -> None:
+        if self._moving():
+            changed = non_live_changes(self.config, config)
+            if changed:
+                raise Refused("only live-tunable fields may change while moving: " + ", ".join(changed[:10]))
+            update = getattr(self.pipeline, "apply_config", None)
+            if update is None:
+                raise Refused("this pipeline cannot change its parameters while moving; stop first")
+            update(config)
+            self.config = config
+            self.supervisor.config = config
+            return
+        if self.supervisor.state == S.CALIBRATING:
+            raise Refused("calibration in progress")
+        old = self.config
+        hardware_changed = any(getattr(old, s) != getattr(config, s) for s in _HARDWARE_SECTIONS)
+        if hardware_changed and self.driver_factory is not None:
+            new_drivers = self.driver_factory(config)
+            self.close_drivers()
+            self.drivers = new_drivers
+            try:
+                self.open_drivers()
+            except Exception as exc:
+                self.supervisor.trip(t_s, _fault(f"drivers failed to open with the new config: {exc}", "config"))
+        if self.pipeline_factory is not None:
+            self.pipeline = self.pipeline_factory(config)
+        else:
+            update = getattr(self.pipeline, "apply_config", None)
+            if update is not None:
+                update(config)
+        self.config = config
+        self.supervisor.roles = tuple(self._roles(self.drivers))
+        self.supervisor.config_changed(t_s, config)
+
+    def _start_calibration(self, t_s: float, duration_s: float) -> None:
+        if not (0.5 <= duration_s <= 600.0):
+            raise Refused(f"duration_s {duration_s:g} outside 0.5..600 s")
+        if self.drivers.imu is None:
+            raise Refused("no IMU")
+        self.supervisor.begin_calibration(t_s)
+        self.calibration = GyroCalibration(self.config, duration_s, t_s)
+        self._set_calibration(CalibrationStatus(t_s=t_s, state="running", progress=0.0))
+
+    def _set_calibration(self, status: CalibrationStatus) -> None:
+        self.calibration_status = status
+        self.outbox.emit("/calibration", status)
+
+    def _calibration_cycle(self, t_s: float) -> None:
+        job = self.calibration
+        if job is None:
+            return
+        sup = self.supervisor
+        if sup.state != S.CALIBRATING:
+            self.calibration = None
+            self._set_calibration(CalibrationStatus(
+                t_s=t_s, state="rejected", progress=job.progress(t_s), reason=f"interrupted: {sup.reason}"))
+            return
+        steer = sup.readings.steering
+        drive = sup.readings.drive
+        wheels = sup.readings.wheels
+        speed = drive.wheel_speed_rad_s if drive is not None else None
+        if wheels is not None:
+            speed = max(abs(wheels.left_speed_rad_s), abs(wheels.right_speed_rad_s))
+        job.add_motion(steer.angle_rad if steer is not None else None, speed)
+        if job.done(t_s) or job.problem is not None:
+            result = job.finish()
+            self.calibration = None
+            if isinstance(result, str):
+                self._set_calibration(CalibrationStatus(t_s=t_s, state="rejected", progress=job.progress(t_s),
+                                                        reason=result))
+                sup.end_calibration(t_s, f"rejected: {result}")
+            else:
+                self._set_calibration(CalibrationStatus(t_s=t_s, state="done", progress=1.0, result=result))
+                sup.end_calibration(t_s, "done")
+        elif self.cycle % 10 == 0:
+            self._set_calibration(CalibrationStatus(t_s=t_s, state="running", progress=job.progress(t_s)))
+
+    # ---------------------------------------------------------------- tasks
+    def _imu_task(self, t_s: float) -> None:
+        errors: dict[str, str] = {}
+        sample = self._read("imu", t_s, errors)
+        valid = self.supervisor.check_readings(t_s, {"imu": sample}, errors)
+        good = valid.get("imu")
+        if sample is not None:
+            self.outbox.emit("/imu", sample)
+        if isinstance(good, ImuSample):
+            self._imu_new = good
+            if self.calibration is not None:
+                self.calibration.add_imu(good)
+
+    def _gnss_task(self, t_s: float) -> None:
+        if self.drivers.gnss is None:
+            return
+        errors: dict[str, str] = {}
+        fix = self._read("gnss", t_s, errors)
+        valid = self.supervisor.check_readings(t_s, {"gnss": fix}, errors)
+        if fix is not None:
+            self.outbox.emit("/gnss", fix)
+        if valid.get("gnss") is not None:
+            self._gnss_new = valid["gnss"]
+
+    def _control_task(self, t_s: float, due_s: float, period_s: float) -> None:
+        sup = self.supervisor
+        lateness = t_s - due_s
+        # 1. an e-stop from any thread wins before anything is computed
+        sup.service_estop(t_s)
+        # 2. the other sensors
+        errors: dict[str, str] = {}
+        raw = {role: self._read(role, t_s, errors) for role in ("steering", "drive", "wheels", "estop")}
+        for role, reading in raw.items():
+            if reading is not None:
+                self.outbox.emit("/estop_input" if role == "estop" else f"/{role}", reading)
+        valid = sup.check_readings(t_s, raw, errors)
+        # 3. requests (start checks see this cycle's readings) and the operator link
+        hb = self.link.heartbeat_t_s()
+        if hb is not None and hb != self._heartbeat_seen:
+            self._heartbeat_seen = hb
+            sup.heartbeat(hb)
+        for req in self.link.requests():
+            self._handle(t_s, req)
+        sup.check_cycle(t_s, self.consecutive_overruns)
+        # 4. estimator + controller
+        frame = SensorFrame(
+            t_s=t_s,
+            imu=self._imu_new,
+            gnss=self._gnss_new,
+            steering=valid.get("steering"),  # type: ignore[arg-type]
+            drive=valid.get("drive"),  # type: ignore[arg-type]
+            wheels=valid.get("wheels"),  # type: ignore[arg-type]
+        )
+        self._imu_new = None
+        self._gnss_new = None
+        dt = period_s if self._last_control_t is None else max(1e-6, t_s - self._last_control_t)
+        self._last_control_t = t_s
+        mode = sup.mode
+        command = self.command if mode == "run" else OperatorCommand(t_s=t_s)
+        output: PipelineOutput | None = None
+        try:
+            output = self.pipeline.step(frame, command, mode, dt)
+        except Exception as exc:
+            sup.check_output(t_s, None, f"{type(exc).__name__}: {exc}")
+        else:
+            sup.check_output(t_s, output)
+        # 5. actuators: commands only while the supervisor wants them, else cut once
+        if sup.actuators_wanted and output is not None:
+            if not self._active:
+                try:
+                    self._activate()
+                except DriverError as exc:
+                    sup.trip(t_s, _fault(f"{exc.role} activate failed: {exc.message}", f"driver:{exc.role}"))
+            if self._active and sup.actuators_wanted:
+                self._write(t_s, output)
+        if self._active and not sup.actuators_wanted:
+            self._cut(t_s)
+        # 6. publish what was computed
+        if output is not None:
+            self.outbox.emit("/estimate", output.estimate)
+            self.outbox.emit("/controller", output.internals)
+        truth = self.drivers.truth
+        if truth is not None:
+            try:
+                self.outbox.emit("/sim/truth", truth.truth(t_s))
+            except Exception as exc:
+                self.warnings.append(f"truth failed: {exc}")
+        self._calibration_cycle(t_s)
+        # 7. timing of this cycle
+        compute = self.clock.now() - t_s
+        overrun = lateness + compute > period_s
+        if overrun:
+            self.overruns += 1
+            self._win_overruns += 1
+            self.consecutive_overruns += 1
+        else:
+            self.consecutive_overruns = 0
+        self.cycle += 1
+        self.lateness.append(lateness)
+        self.compute.append(compute)
+        self._win_lateness.append(lateness)
+        self._win_compute.append(compute)
+        self.outbox.emit(
+            "/loop/cycle",
+            LoopCycle(t_s=t_s, cycle=self.cycle, lateness_s=lateness, compute_s=compute, overrun=overrun,
+                      missed=self._missed_before),
+        )
+        self._missed_before = 0
+        self.outbox.end_cycle()
+
+    def _write(self, t_s: float, output: PipelineOutput) -> None:
+        for role, cmd in (("steering", output.steering), ("drive", output.drive), ("wheels", output.wheels)):
+            d = getattr(self.drivers, role)
+            if d is None or cmd is None:
+                continue
+            try:
+                d.write(cmd)
+            except Exception as exc:
+                text = exc.message if isinstance(exc, DriverError) else f"{type(exc).__name__}: {exc}"
+                self.supervisor.trip(t_s, _fault(f"{role} driver error: {text}", f"driver:{role}"))
+                return
+            self._wrote(role, cmd)
+
+    def _telemetry_task(self, t_s: float) -> None:
+        lat = sorted(self._win_lateness)
+        comp = sorted(self._win_compute)
+        self.outbox.emit(
+            "/loop",
+            LoopStats(
+                t_s=t_s,
+                cycles=len(lat),
+                period_s=self.config.tasks.control_period_s,
+                lateness_p50_s=percentile(lat, 50),
+                lateness_p99_s=percentile(lat, 99),
+                lateness_max_s=lat[-1] if lat else 0.0,
+                compute_p99_s=percentile(comp, 99),
+                overruns=self._win_overruns,
+                consecutive_overruns=self.consecutive_overruns,
+            ),
+        )
+        self._win_lateness.clear()
+        self._win_compute.clear()
+        self._win_overruns = 0
+        self.outbox.emit("/supervisor/state", self.supervisor.status(t_s))
+        states = self._driver_states()
+        if states != self._last_drivers or t_s - self._last_drivers_t >= 1.0:
+            self._last_drivers = states
+            self._last_drivers_t = t_s
+            self.outbox.emit("/runtime/drivers", DriverStates(t_s=t_s, drivers=states))
+        if not self.link.host_alive() and not self._stop_requested:
+            self.supervisor.estop("runtime host process lost", "runtime")
+            self.request_stop()
+        self.outbox.end_cycle()
+
+    # ---------------------------------------------------------------- running
+    def request_stop(self) -> None:
+        """Leave the loop: after a category 1 stop to standstill if the vehicle is moving."""
+        if not self._stop_requested:
+            self._stop_requested = True
+            self._exit_deadline = self.clock.now() + self.supervisor._stop_timeout(
+                self.config.safety.estop_decel_m_s2
+            )
+
+    def boot(self) -> None:
+        """Announce the drivers and the initial state (drivers must be open)."""
+        t = self.clock.now()
+        self.supervisor.boot(t)
+        self.outbox.emit("/runtime/drivers", DriverStates(t_s=t, drivers=self._driver_states()))
+        self.outbox.end_cycle()
+
+    def run(self, should_stop: Callable[[], bool] | None = None, duration_s: float | None = None) -> LoopSummary:
+        """Run the tasks until ``request_stop()``, ``should_stop()`` or ``duration_s`` elapsed.
+
+        On the way out a moving vehicle is brought to standstill (category 1 stop) before the
+        actuators are released; the drivers stay open (``close_drivers()`` closes them).
+        """
+        tasks = self.config.tasks
+        clock = self.clock
+        self._stop_requested = False
+        self._exit_deadline = math.inf
+        start = clock.now()
+        end = math.inf if duration_s is None else start + duration_s
+        due = {"imu": start, "gnss": start, "control": start, "telemetry": start + tasks.telemetry_period_s}
+        while True:
+            period = {
+                "imu": self.config.tasks.imu_period_s,
+                "gnss": self.config.tasks.gnss_period_s,
+                "control": self.config.tasks.control_period_s,
+                "telemetry": self.config.tasks.telemetry_period_s,
+            }
+            if not self._stop_requested and ((should_stop is not None and should_stop()) or clock.now() >= end):
+                self.request_stop()
+            if self._stop_requested:
+                sup = self.supervisor
+                if sup.actuators_wanted and sup.state not in (S.ESTOP, S.FAULT):
+                    sup.estop("runtime shutting down", "runtime")
+                if not sup.actuators_wanted and not self._active:
+                    break
+                if clock.now() > self._exit_deadline:
+                    self._cut(clock.now())
+                    break
+            t_due = min(due.values())
+            clock.sleep_until(t_due)
+            now = clock.now()
+            for name in ("imu", "gnss", "control", "telemetry"):
+                if due[name] > now + DUE_EPS_S:
+                    continue
+                try:
+                    if name == "imu":
+                        self._imu_task(now)
+                    elif name == "gnss":
+                        self._gnss_task(now)
+                    elif name == "control":
+                        self._control_task(now, due[name], period[name])
+                    else:
+                        self._telemetry_task(now)
+                except Exception as exc:  # never let a bug leave the actuators as they were
+                    tb = traceback.format_exc(limit=3)
+                    self.supervisor.trip(now, _fault(f"runtime error in {name} task: {exc}", "runtime"))
+                    self.warnings.append(tb)
+                    if self._active:
+                        self._cut(now)
+                next_due = due[name] + period[name]
+                after = clock.now()
+                if next_due <= after:
+                    skipped = math.floor((after - next_due) / period[name]) + 1
+                    if name == "control":
+                        self.missed += skipped
+                        self._missed_before += skipped
+                    next_due += skipped * period[name]
+                due[name] = next_due
+        if self._active:
+            self._cut(clock.now())
+        self.outbox.emit("/supervisor/state", self.supervisor.status(clock.now()))
+        self.outbox.end_cycle()
+        return self.summary(clock.now() - start)
+
+    def summary(self, duration_s: float) -> LoopSummary:
+        lat = sorted(self.lateness)
+        comp = sorted(self.compute)
+        return LoopSummary(
+            cycles=self.cycle,
+            duration_s=duration_s,
+            period_s=self.config.tasks.control_period_s,
+            lateness_p50_s=percentile(lat, 50),
+            lateness_p99_s=percentile(lat, 99),
+            lateness_max_s=lat[-1] if lat else 0.0,
+            compute_p50_s=percentile(comp, 50),
+            compute_p99_s=percentile(comp, 99),
+            compute_max_s=comp[-1] if comp else 0.0,
+            overruns=self.overruns,
+            missed_deadlines=self.missed,
+            final_state=str(self.supervisor.state),
+            final_reason=self.supervisor.reason,
+        )
+
+
+def _fault(reason: str, source: str) -> Trip:
+    return Trip(S.FAULT, 0, reason, source)

@@ -1,0 +1,659 @@
+"""The safety supervisor: the one state machine that owns motion, its start checks and monitors.
+
+States (``core.messages.SupervisorState``)::
+
+    IDLE -> CALIBRATING -> IDLE/READY        gyro calibration (from IDLE or READY only)
+    IDLE -> READY                            a config with a gyro calibration is in use
+    READY -> RUNNING                         start_run, after every start check passed
+    RUNNING -> STOPPING -> READY             controlled stop (category 2) to standstill
+    any -> ESTOP (latched)                   e-stop (category 1) or a motion monitor
+    any -> FAULT (latched)                   a failure that leaves no trustworthy estimate
+                                             or actuator (category 0)
+    ESTOP/FAULT -> READY (or IDLE)           reset: never restarts motion
+
+Stop categories (IEC 60204-1), and what they mean for a balancing vehicle:
+
+- **2, controlled stop** (``stop_run``, operator released control, GNSS lost while
+  following a path): the pipeline runs in ``stop`` mode, balancing while it brakes at
+  ``safety.stop_decel_m_s2``; drives stay powered until standstill, then READY.
+- **1, e-stop** (``estop()``, hardware e-stop input, operator heartbeat lost, steering
+  stop limit, loop overruns): latched. The pipeline runs in ``estop`` mode, balancing
+  while it brakes at ``safety.estop_decel_m_s2``; at standstill every actuator is
+  released and the drivers deactivated (drive power cut).
+- **0, cut now** (stale or implausible IMU/steering/drive/wheel readings, NaN or inf in
+  the estimate or a command, a driver error of a sensor or actuator, the estimator or
+  controller raising, roll or pitch beyond its limit, a category 1 stop that does not
+  reach standstill in time): every actuator is released in the same cycle.
+
+"Controlled" for the e-scooter: it balances by steering, which only works above its
+minimum stable speed v_min = sqrt(b g / k2) (thesis eq. (12): about 1.7 m/s for the
+scooter at k2 = 3). A category 1 or 2 stop keeps the balancing controller steering while
+it brakes, so the scooter stays upright down to about v_min; below v_min no steering
+law can hold it up, and the stop is controlled only in the sense that steering stays
+commanded and the drive brakes at the configured rate until standstill, when every
+actuator is released. Below v_min the vehicle must be caught by its stand, support
+wheels or the operator: the software does not claim to keep it upright there. The
+segway balances at any speed, so for it "controlled" means balanced to standstill.
+
+Threads: ``estop()`` may be called from any thread at any time. It never takes a lock:
+it appends to a ``deque`` and sets a flag (``EstopLatch``), and the loop acts on it at the
+start of its next cycle, before it computes commands. Every other method runs in the
+loop's thread only, so the state machine needs no locks.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Protocol
+
+from core.config import ScooterdeckConfig
+from core.control.pipeline import PipelineMode, PipelineOutput
+from core.messages import (
+    DriveCommand,
+    DriveReading,
+    EstopReading,
+    GnssFix,
+    ImuSample,
+    LeanSteerEstimate,
+    SegwayEstimate,
+    SteeringCommand,
+    SteeringReading,
+    StopCategory,
+    SupervisorEvent,
+    SupervisorState,
+    SupervisorStatus,
+    WheelsCommand,
+    WheelsReading,
+)
+from core.runtime.api import Refused
+
+S = SupervisorState
+
+# Plausibility limits of the readings (beyond any device's full scale: a value outside is
+# a broken device or link, not motion). LSM9DS1 full scales: 2000 dps = 34.9 rad/s, 16 g.
+MAX_GYRO_RAD_S = 40.0
+MAX_ACCEL_M_S2 = 16 * 9.81 * 1.05
+MAX_STEER_READING_RAD = math.pi
+MAX_WHEEL_SPEED_FACTOR = 2.0  # times motors.drive.max_wheel_speed_rad_s
+MAX_SEGWAY_WHEEL_SPEED_RAD_S = 500.0
+MAX_INPUT_VOLTAGE_V = 150.0
+# Slack for a category 1/2 stop to reach standstill beyond v_max / deceleration (s).
+STOP_TIMEOUT_SLACK_S = 3.0
+
+SENSOR_ROLES = ("imu", "gnss", "steering", "drive", "wheels")
+ACTUATOR_ROLES = ("steering", "drive", "wheels")
+
+
+class EstopLatch(Protocol):
+    """Where ``estop()`` leaves its request: lock-free, any thread, any process."""
+
+    def request(self, reason: str, source: str) -> None: ...
+    def pending(self) -> bool: ...
+    def drain(self) -> list[tuple[str, str]]: ...
+
+
+class LocalEstopLatch:
+    """The in-process latch: a deque append and a flag write, each atomic in CPython."""
+
+    def __init__(self) -> None:
+        self._requests: deque[tuple[str, str]] = deque(maxlen=64)
+        self._flag = False
+        self.last_request_mono: float = 0.0
+
+    def request(self, reason: str, source: str) -> None:
+        self.last_request_mono = time.perf_counter()
+        self._requests.append((reason, source))
+        self._flag = True  # after the append: a drain that sees the flag finds the request
+
+    def pending(self) -> bool:
+        return self._flag
+
+    def drain(self) -> list[tuple[str, str]]:
+        self._flag = False  # before the pops: a request racing in sets it again
+        out: list[tuple[str, str]] = []
+        while self._requests:
+            try:
+                out.append(self._requests.popleft())
+            except IndexError:
+                break
+        return out
+
+
+@dataclass(frozen=True)
+class Trip:
+    """A monitor's verdict: go to ``state`` with ``category`` because of ``reason``."""
+
+    state: SupervisorState
+    category: StopCategory
+    reason: str
+    source: str
+
+
+@dataclass
+class Readings:
+    """The newest valid reading of each sensor role and when it came (loop time, s)."""
+
+    imu: ImuSample | None = None
+    gnss: GnssFix | None = None
+    steering: SteeringReading | None = None
+    drive: DriveReading | None = None
+    wheels: WheelsReading | None = None
+    estop: EstopReading | None = None
+    seen_t_s: dict[str, float] = field(default_factory=dict)
+
+
+def _finite(*values: float) -> bool:
+    return all(math.isfinite(v) for v in values)
+
+
+class Supervisor:
+    """Owns the state, decides the pipeline mode, runs start checks and monitors.
+
+    The loop calls, each control cycle and in this order: ``service_estop``, the request
+    handlers (``start``, ``stop``, ``reset``, calibration), ``check_readings`` with what
+    the drivers returned (also from the IMU and GNSS tasks), ``check_cycle`` (staleness,
+    steering stop limit, loop overruns, operator link), then ``check_output`` with what
+    the pipeline computed.
+    """
+
+    def __init__(
+        self,
+        config: ScooterdeckConfig,
+        *,
+        require_operator: bool = False,
+        latch: EstopLatch | None = None,
+        emit: Callable[[SupervisorEvent], None] | None = None,
+        warn: Callable[[str], None] | None = None,
+        roles: Sequence[str] | None = None,
+        t0_s: float = 0.0,
+    ) -> None:
+        self.config = config
+        self.require_operator = require_operator
+        self.latch: EstopLatch = latch if latch is not None else LocalEstopLatch()
+        self._emit = emit or (lambda e: None)
+        self._warn = warn or (lambda m: None)
+        self.roles = tuple(roles) if roles is not None else self._configured_roles(config)
+        self.state = S.IDLE
+        self.reason = "starting"
+        self.stop_category: StopCategory | None = None
+        self.since_t_s = t0_s
+        self.history: deque[SupervisorEvent] = deque(maxlen=1000)
+        self.readings = Readings()
+        self._t0 = t0_s
+        self._braking = False  # a category 1/2 stop still bringing the vehicle to standstill
+        self._stop_deadline_s = math.inf
+        self._operator: str | None = None
+        self._heartbeat_t_s: float | None = None
+        self._hw_estop_pressed = False
+        self._warned: set[str] = set()
+        self._calibration_return: SupervisorState | None = None
+        self.last_estimate: LeanSteerEstimate | SegwayEstimate | None = None
+
+    @staticmethod
+    def _configured_roles(config: ScooterdeckConfig) -> tuple[str, ...]:
+        d = config.drivers
+        return tuple(r for r in ("imu", "gnss", "steering", "drive", "wheels", "estop") if getattr(d, r) is not None)
+
+    # ------------------------------------------------------------------ any thread
+    def estop(self, reason: str, source: str) -> None:
+        """Latch an e-stop: lock-free; the loop acts on it before computing its next commands."""
+        self.latch.request(reason, source)
+
+    # ------------------------------------------------------------------ state queries
+    @property
+    def latched(self) -> bool:
+        return self.state in (S.ESTOP, S.FAULT)
+
+    @property
+    def mode(self) -> PipelineMode:
+        """What the pipeline does this cycle."""
+        if self.state == S.RUNNING:
+            return "run"
+        if self.state == S.STOPPING and self._braking:
+            return "stop"
+        if self.state == S.ESTOP and self._braking:
+            return "estop"
+        return "hold"
+
+    @property
+    def actuators_wanted(self) -> bool:
+        """Should the actuator drivers be active (commands written) this cycle?"""
+        return self.mode != "hold"
+
+    def status(self, t_s: float) -> SupervisorStatus:
+        return SupervisorStatus(t_s=t_s, state=self.state, reason=self.reason, stop_category=self.stop_category)
+
+    @property
+    def operator(self) -> str | None:
+        return self._operator
+
+    # ------------------------------------------------------------------ transitions
+    def _go(
+        self,
+        t_s: float,
+        state: SupervisorState,
+        reason: str,
+        source: str,
+        category: StopCategory | None = None,
+    ) -> None:
+        event = SupervisorEvent(
+            t_s=t_s, previous=self.state, state=state, reason=reason, source=source, stop_category=category
+        )
+        self.state = state
+        self.reason = reason
+        self.stop_category = category
+        self.since_t_s = t_s
+        self.history.append(event)
+        self._emit(event)
+
+    def note(self, t_s: float, reason: str, source: str) -> None:
+        """Record an event that is not a transition (e.g. the recorder stopped)."""
+        event = SupervisorEvent(
+            t_s=t_s, previous=self.state, state=self.state, reason=reason, source=source,
+            stop_category=self.stop_category,
+        )
+        self.history.append(event)
+        self._emit(event)
+
+    def _stop_timeout(self, decel: float) -> float:
+        speed = self.config.safety.max_speed_m_s
+        est = self.last_estimate
+        if est is not None and math.isfinite(est.speed_m_s):
+            speed = min(speed, abs(est.speed_m_s))
+        return speed / decel + STOP_TIMEOUT_SLACK_S
+
+    def trip(self, t_s: float, trip: Trip) -> bool:
+        """Apply a monitor's verdict if it is more severe than the present state; True if applied."""
+        if self.state == S.FAULT:
+            return False
+        moving = self.state in (S.RUNNING, S.STOPPING) or (self.state == S.ESTOP and self._braking)
+        if trip.state == S.FAULT or trip.category == 0:
+            state = S.FAULT if trip.state == S.FAULT else S.ESTOP
+            if self.state == S.ESTOP and self.stop_category == 0 and state == S.ESTOP:
+                return False
+            self._braking = False
+            self._go(t_s, state, trip.reason, trip.source, 0)
+            return True
+        if trip.state == S.ESTOP:
+            if self.state == S.ESTOP:
+                return False  # latched already; a stop in progress goes on
+            self._braking = moving
+            self._stop_deadline_s = t_s + self._stop_timeout(self.config.safety.estop_decel_m_s2)
+            self._go(t_s, S.ESTOP, trip.reason, trip.source, 1)
+            return True
+        # a controlled stop only stops a run
+        if self.state == S.RUNNING:
+            self._braking = True
+            self._stop_deadline_s = t_s + self._stop_timeout(self.config.safety.stop_decel_m_s2)
+            self._go(t_s, S.STOPPING, trip.reason, trip.source, 2)
+            return True
+        return False
+
+    def service_estop(self, t_s: float) -> bool:
+        """Act on e-stop requests from any thread; True if one latched now."""
+        if not self.latch.pending():
+            return False
+        requests = self.latch.drain()
+        if not requests:
+            return False
+        reason, source = requests[0]
+        return self.trip(t_s, Trip(S.ESTOP, 1, reason or "e-stop", source or "estop"))
+
+    # ------------------------------------------------------------------ requests (loop thread)
+    def config_changed(self, t_s: float, config: ScooterdeckConfig) -> None:
+        """A new config is in use; IDLE becomes READY once a gyro calibration is present."""
+        self.config = config
+        if self.state == S.IDLE and config.calibration.gyro_present:
+            self._go(t_s, S.READY, "gyro calibration present", "config")
+        elif self.state == S.READY and not config.calibration.gyro_present:
+            self._go(t_s, S.IDLE, "gyro calibration missing", "config")
+
+    def boot(self, t_s: float) -> None:
+        """Called once the drivers are open: IDLE, or READY with a calibration."""
+        self.since_t_s = t_s
+        self._t0 = t_s
+        self.reason = "drivers open"
+        if self.config.calibration.gyro_present:
+            self._go(t_s, S.READY, "drivers open, gyro calibration present", "runtime")
+        else:
+            self._go(t_s, S.IDLE, "drivers open, gyro calibration missing", "runtime")
+
+    def start_problems(self, t_s: float, speed_m_s: float, faulted: Sequence[str] = ()) -> list[str]:
+        """Every reason the vehicle may not start now (empty: it may)."""
+        cfg = self.config
+        problems: list[str] = []
+        if self.state != S.READY:
+            problems.append(
+                {
+                    S.IDLE: "not ready: no gyro calibration in the config",
+                    S.CALIBRATING: "calibration in progress",
+                    S.RUNNING: "already running",
+                    S.STOPPING: "a stop is in progress",
+                    S.ESTOP: "e-stop latched: reset it first",
+                    S.FAULT: f"fault latched ({self.reason}): reset it first",
+                }.get(self.state, f"state is {self.state}")
+            )
+        if not cfg.calibration.gyro_present:
+            problems.append("gyro calibration missing")
+        if self.latch.pending():
+            problems.append("an e-stop was requested")
+        if self._hw_estop_pressed:
+            problems.append("hardware e-stop pressed")
+        for role in faulted:
+            problems.append(f"{role} driver in fault")
+        problems.extend(self._stale(t_s, ignore_gnss=cfg.control.active != "path"))
+        if cfg.control.active == "path":
+            fix = self.readings.gnss
+            if fix is None or not fix.has_fix:
+                problems.append("no GNSS fix (the path controller needs one)")
+        est = self.last_estimate
+        if est is None:
+            problems.append("no state estimate yet")
+        elif isinstance(est, LeanSteerEstimate):
+            lim = cfg.safety.start_max_roll_deg
+            if not (abs(math.degrees(est.roll_rad)) <= lim):
+                problems.append(
+                    f"|roll| {abs(math.degrees(est.roll_rad)):.1f} deg exceeds the start limit {lim:g} deg"
+                )
+        else:
+            lim = cfg.safety.start_max_pitch_deg
+            if not (abs(math.degrees(est.pitch_rad)) <= lim):
+                problems.append(
+                    f"|pitch| {abs(math.degrees(est.pitch_rad)):.1f} deg exceeds the start limit {lim:g} deg"
+                )
+        if "steering" in self.roles:
+            steer = self.readings.steering
+            lim = cfg.safety.start_max_steer_deg
+            if steer is not None and not (abs(math.degrees(steer.angle_rad)) <= lim):
+                problems.append(
+                    f"|steer| {abs(math.degrees(steer.angle_rad)):.1f} deg exceeds the start limit {lim:g} deg"
+                )
+        if self.require_operator:
+            if self._operator is None:
+                problems.append("no operator holds control")
+            elif self._heartbeat_age(t_s) > cfg.safety.heartbeat_timeout_s:
+                problems.append("operator heartbeat missing")
+        if not (0.0 <= speed_m_s <= cfg.safety.max_speed_m_s):
+            problems.append(f"speed {speed_m_s:g} m/s outside 0..{cfg.safety.max_speed_m_s:g} m/s")
+        return problems
+
+    def start(self, t_s: float, speed_m_s: float, source: str = "operator", faulted: Sequence[str] = ()) -> None:
+        """READY -> RUNNING after the start checks; raises Refused with every failed check."""
+        problems = self.start_problems(t_s, speed_m_s, faulted)
+        if problems:
+            raise Refused("; ".join(problems))
+        self._braking = False
+        self._go(t_s, S.RUNNING, f"run started at {speed_m_s:g} m/s", source)
+
+    def stop(self, t_s: float, reason: str = "operator stop", source: str = "operator") -> None:
+        """A controlled stop (category 2); refused when nothing is running."""
+        if self.state == S.STOPPING:
+            return
+        if self.state != S.RUNNING:
+            raise Refused(f"nothing to stop: state is {self.state}")
+        self.trip(t_s, Trip(S.STOPPING, 2, reason, source))
+
+    def reset(self, t_s: float, source: str, faulted: Sequence[str] = ()) -> None:
+        """Clear a latched ESTOP or FAULT: READY (or IDLE without calibration), never RUNNING."""
+        if self.state not in (S.ESTOP, S.FAULT):
+            raise Refused(f"nothing to reset: state is {self.state}")
+        problems = []
+        if self.latch.pending():
+            problems.append("an e-stop was requested again")
+        if self._hw_estop_pressed:
+            problems.append("hardware e-stop is still pressed")
+        if self._braking:
+            problems.append("the stop is still in progress")
+        problems.extend(f"{role} driver still in fault" for role in faulted)
+        if problems:
+            raise Refused("; ".join(problems))
+        was = self.state
+        self._braking = False
+        target = S.READY if self.config.calibration.gyro_present else S.IDLE
+        self._go(t_s, target, f"{was} reset", source)
+
+    def begin_calibration(self, t_s: float, source: str = "operator") -> None:
+        if self.state not in (S.IDLE, S.READY):
+            raise Refused(f"calibration needs IDLE or READY, state is {self.state}")
+        self._calibration_return = self.state
+        self._go(t_s, S.CALIBRATING, "gyro calibration: keep the vehicle still", source)
+
+    def end_calibration(self, t_s: float, outcome: str) -> None:
+        if self.state != S.CALIBRATING:
+            return
+        back = self._calibration_return or S.IDLE
+        if back == S.READY and not self.config.calibration.gyro_present:
+            back = S.IDLE
+        self._go(t_s, back, f"gyro calibration {outcome}", "calibration")
+
+    def set_operator(self, t_s: float, holder: str | None) -> None:
+        previous = self._operator
+        self._operator = holder
+        self._heartbeat_t_s = t_s if holder is not None else None
+        if holder is None and previous is not None and self.state == S.RUNNING and self.require_operator:
+            self.trip(t_s, Trip(S.STOPPING, 2, f"operator {previous} released control", "operator"))
+
+    def heartbeat(self, t_s: float) -> None:
+        if self._operator is not None or not self.require_operator:
+            self._heartbeat_t_s = t_s
+
+    def _heartbeat_age(self, t_s: float) -> float:
+        return math.inf if self._heartbeat_t_s is None else t_s - self._heartbeat_t_s
+
+    # ------------------------------------------------------------------ monitors
+    def _stale(self, t_s: float, *, ignore_gnss: bool) -> list[str]:
+        out = []
+        st = self.config.safety.staleness
+        for role in SENSOR_ROLES:
+            if role not in self.roles or (role == "gnss" and ignore_gnss):
+                continue
+            limit: float = getattr(st, f"{role}_s")
+            seen = self.readings.seen_t_s.get(role, self._t0)
+            age = t_s - seen
+            if age > limit:
+                never = role not in self.readings.seen_t_s
+                what = "no reading yet" if never else f"no reading for {age:.3f} s"
+                out.append(f"{role} stale: {what} (limit {limit:g} s)")
+        return out
+
+    def _invalid(self, role: str, reading: object) -> str | None:
+        """Why a reading is not plausible (NaN, inf, beyond any full scale), or None."""
+        cfg = self.config
+        if isinstance(reading, ImuSample):
+            if not _finite(*reading.gyro_rad_s, *reading.accel_m_s2):
+                return "imu reading not finite"
+            if max(abs(v) for v in reading.gyro_rad_s) > MAX_GYRO_RAD_S:
+                return f"imu gyro beyond {MAX_GYRO_RAD_S:g} rad/s"
+            if max(abs(v) for v in reading.accel_m_s2) > MAX_ACCEL_M_S2:
+                return f"imu accelerometer beyond {MAX_ACCEL_M_S2:.0f} m/s^2"
+        elif isinstance(reading, SteeringReading):
+            if not _finite(reading.angle_rad):
+                return "steering angle not finite"
+            if abs(reading.angle_rad) > MAX_STEER_READING_RAD:
+                return f"steering angle {reading.angle_rad:.2f} rad out of range"
+        elif isinstance(reading, DriveReading):
+            if not _finite(reading.erpm, reading.wheel_speed_rad_s, reading.motor_current_a, reading.input_voltage_v):
+                return "drive reading not finite"
+            drive = cfg.motors.drive
+            vmax = (drive.max_wheel_speed_rad_s if drive else 100.0) * MAX_WHEEL_SPEED_FACTOR
+            if abs(reading.wheel_speed_rad_s) > vmax:
+                return f"drive wheel speed {reading.wheel_speed_rad_s:.1f} rad/s out of range"
+            if not (0.0 <= reading.input_voltage_v <= MAX_INPUT_VOLTAGE_V):
+                return f"drive input voltage {reading.input_voltage_v:.1f} V out of range"
+            if reading.fault_code != 0:
+                return f"drive controller fault code {reading.fault_code}"
+        elif isinstance(reading, WheelsReading):
+            if not _finite(
+                reading.left_speed_rad_s, reading.right_speed_rad_s, reading.left_angle_rad, reading.right_angle_rad
+            ):
+                return "wheel reading not finite"
+            if max(abs(reading.left_speed_rad_s), abs(reading.right_speed_rad_s)) > MAX_SEGWAY_WHEEL_SPEED_RAD_S:
+                return "wheel speed out of range"
+        elif isinstance(reading, GnssFix):
+            if not _finite(reading.lat_deg, reading.lon_deg, reading.h_acc_m, reading.speed_m_s, reading.heading_deg):
+                return "gnss fix not finite"
+            if abs(reading.lat_deg) > 90 or abs(reading.lon_deg) > 180 or reading.h_acc_m < 0:
+                return "gnss fix out of range"
+        return None
+
+    def _gnss_problem(self, t_s: float, problem: str) -> Trip | None:
+        """GNSS matters only to the path controller: there it stops a run, elsewhere it warns."""
+        if self.config.control.active == "path" and self.state == S.RUNNING:
+            return Trip(S.STOPPING, 2, problem, "monitor:gnss")
+        key = "gnss:" + problem.split(":", 1)[0]  # one warning per kind of problem, not per cycle
+        if key not in self._warned:
+            self._warned.add(key)
+            self._warn(f"{problem} (only the path controller needs GNSS: no stop)")
+        return None
+
+    def check_readings(
+        self,
+        t_s: float,
+        readings: Mapping[str, object | None],
+        errors: Mapping[str, str],
+    ) -> dict[str, object]:
+        """Check what the drivers returned this cycle; returns the valid readings.
+
+        ``readings`` maps role -> new reading or None, ``errors`` role -> driver error text.
+        Invalid readings are dropped (they never reach the estimator) and trip a stop.
+        """
+        valid: dict[str, object] = {}
+        trips: list[Trip] = []
+        for role, message in errors.items():
+            if role == "gnss":
+                trip = self._gnss_problem(t_s, f"gnss driver error: {message}")
+                if trip:
+                    trips.append(trip)
+            elif role == "estop":
+                trips.append(Trip(S.ESTOP, 1, f"e-stop input driver error: {message}", "driver:estop"))
+            else:
+                trips.append(Trip(S.FAULT, 0, f"{role} driver error: {message}", f"driver:{role}"))
+        for role, reading in readings.items():
+            if reading is None:
+                continue
+            why = self._invalid(role, reading)
+            if why is not None:
+                if role == "gnss":
+                    trip = self._gnss_problem(t_s, why)
+                    if trip:
+                        trips.append(trip)
+                else:
+                    trips.append(Trip(S.FAULT, 0, why, f"monitor:{role}"))
+                continue
+            valid[role] = reading
+            self.readings.seen_t_s[role] = t_s
+            if role == "gnss" and self._warned:
+                self._warned = {k for k in self._warned if not k.startswith("gnss:")}
+            setattr(self.readings, role, reading)
+        estop_reading = valid.get("estop")
+        if isinstance(estop_reading, EstopReading):
+            was = self._hw_estop_pressed
+            self._hw_estop_pressed = estop_reading.pressed
+            if estop_reading.pressed and not was:
+                trips.append(Trip(S.ESTOP, 1, "hardware e-stop pressed", "estop:hardware"))
+        for trip in sorted(trips, key=lambda tr: tr.category):
+            self.trip(t_s, trip)
+        return valid
+
+    def check_output(self, t_s: float, output: PipelineOutput | None, error: str | None = None) -> None:
+        """Check what the pipeline computed: a failure, NaN, roll/pitch limits, standstill."""
+        if error is not None:
+            if self.state in (S.RUNNING, S.STOPPING, S.ESTOP):
+                self.trip(t_s, Trip(S.FAULT, 0, f"pipeline failed: {error}", "monitor:pipeline"))
+            elif "pipeline" not in self._warned:
+                self._warned.add("pipeline")
+                self._warn(f"pipeline failed while holding: {error}")
+            return
+        if output is None:
+            return
+        est = output.estimate
+        values = [v for k, v in est.model_dump().items() if k != "covariance_diag" and isinstance(v, float)]
+        values.extend(est.covariance_diag)
+        if not _finite(*values):
+            self.trip(t_s, Trip(S.FAULT, 0, "state estimate not finite", "monitor:estimate"))
+            return
+        self.last_estimate = est
+        bad_cmd = _command_problem(output.steering, output.drive, output.wheels)
+        if bad_cmd and self.actuators_wanted:
+            self.trip(t_s, Trip(S.FAULT, 0, bad_cmd, "monitor:command"))
+            return
+        moving = self.state in (S.RUNNING, S.STOPPING) or (self.state == S.ESTOP and self._braking)
+        if moving:
+            if isinstance(est, LeanSteerEstimate):
+                lim = self.config.safety.max_roll_deg
+                if abs(math.degrees(est.roll_rad)) > lim:
+                    self.trip(t_s, Trip(S.ESTOP, 0,
+                                        f"roll {math.degrees(est.roll_rad):.1f} deg beyond the limit {lim:g} deg",
+                                        "monitor:roll"))
+                    return
+            else:
+                lim = self.config.safety.max_pitch_deg
+                if abs(math.degrees(est.pitch_rad)) > lim:
+                    self.trip(t_s, Trip(S.ESTOP, 0,
+                                        f"pitch {math.degrees(est.pitch_rad):.1f} deg beyond the limit {lim:g} deg",
+                                        "monitor:pitch"))
+                    return
+        if self._braking and self.mode in ("stop", "estop"):
+            if output.standstill:
+                self._braking = False
+                if self.state == S.STOPPING:
+                    self._go(t_s, S.READY, "controlled stop reached standstill", "supervisor")
+                else:
+                    self.reason = f"{self.reason}; standstill reached, drive power cut"
+            elif t_s > self._stop_deadline_s:
+                self.trip(t_s, Trip(S.ESTOP, 0, "stop did not reach standstill in time", "monitor:stop_timeout"))
+
+    def check_cycle(self, t_s: float, consecutive_overruns: int) -> None:
+        """Once per control cycle: staleness, the steering stop limit, loop timing, operator link."""
+        cfg = self.config
+        trips: list[Trip] = []
+        moving = self.state in (S.RUNNING, S.STOPPING) or (self.state == S.ESTOP and self._braking)
+        if moving:
+            for problem in self._stale(t_s, ignore_gnss=True):
+                trips.append(Trip(S.FAULT, 0, problem, "monitor:stale:" + problem.split(" ", 1)[0]))
+            if "gnss" in self.roles:
+                for problem in self._stale(t_s, ignore_gnss=False):
+                    if problem.startswith("gnss"):
+                        trip = self._gnss_problem(t_s, problem)
+                        if trip:
+                            trips.append(trip)
+            steer = self.readings.steering
+            if steer is not None and "steering" in self.roles:
+                lim = cfg.safety.steer_stop_limit_deg
+                if abs(math.degrees(steer.angle_rad)) >= lim:
+                    trips.append(Trip(
+                        S.ESTOP, 1,
+                        f"steering angle {math.degrees(steer.angle_rad):.1f} deg reached the stop limit {lim:g} deg",
+                        "monitor:steering_limit",
+                    ))
+            limit = cfg.safety.max_loop_overruns
+            if consecutive_overruns >= limit:
+                trips.append(Trip(
+                    S.ESTOP, 1, f"loop overran {consecutive_overruns} consecutive deadlines (limit {limit})",
+                    "monitor:loop",
+                ))
+        if self.require_operator and self.state in (S.RUNNING, S.STOPPING):
+            age = self._heartbeat_age(t_s)
+            timeout = cfg.safety.heartbeat_timeout_s
+            if age > timeout:
+                text = "no heartbeat yet" if math.isinf(age) else f"no heartbeat for {age:.2f} s"
+                trips.append(Trip(S.ESTOP, 1, f"operator link lost ({text}, timeout {timeout:g} s)",
+                                  "monitor:heartbeat"))
+        for trip in sorted(trips, key=lambda tr: tr.category):
+            self.trip(t_s, trip)
+
+
+def _command_problem(
+    steering: SteeringCommand | None, drive: DriveCommand | None, wheels: WheelsCommand | None
+) -> str | None:
+    if steering is not None and not _finite(steering.steer_rate_rad_s):
+        return "steering command not finite"
+    if drive is not None and not _finite(drive.value):
+        return "drive command not finite"
+    if wheels is not None and not _finite(wheels.left_torque_nm, wheels.right_torque_nm):
+        return "wheel command not finite"
+    return None

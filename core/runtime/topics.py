@@ -1,0 +1,260 @@
+"""The one registry of topics: name, message model, nominal rate, recorded or not, thinning.
+
+The loop publishes to these names; the recorder, the server's websocket streamer and the 3D
+view subscribe to the same names on the bus. A topic's ``rate`` names the task period in
+``config.tasks`` it is published at (``event`` topics appear when something happens);
+``thinning_hz`` is the most a browser subscriber receives (None: every message).
+``keep`` says what a subscriber that falls behind keeps: the newest message (``latest``) or
+a bounded queue (``all``, for events). Foxglove's well-known types carry Foxglove's schema
+names so Foxglove shows them natively; every other topic's JSON schema is generated from
+its model, with local ``$ref`` inlined (``scooterdeck.<Model>``).
+
+Also here: the few runtime-only message models (per-cycle timing, driver states,
+calibration progress) and ``derive()``, which makes the Foxglove views (``/tf``,
+``/gnss/fix``, ``/log``) from the loop's own messages on the publishing side.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+from collections.abc import Iterable
+from dataclasses import dataclass
+from functools import cache
+from typing import Any, Literal
+
+from pydantic import BaseModel
+
+from core.config import TasksConfig
+from core.messages import (
+    ControllerInternals,
+    DriveCommand,
+    DriveReading,
+    EstopReading,
+    GnssFix,
+    ImuSample,
+    LeanSteerEstimate,
+    LoopStats,
+    Message,
+    OperatorCommand,
+    SegwayEstimate,
+    SimTruth,
+    SteeringCommand,
+    SteeringReading,
+    SupervisorEvent,
+    SupervisorStatus,
+    WheelsCommand,
+    WheelsReading,
+)
+from core.runtime import foxglove
+from core.runtime.api import CalibrationResult
+
+# --------------------------------------------------------------------------- runtime-only models
+
+
+class LoopCycle(Message):
+    """Timing of one control cycle: how late it woke and how long it computed (s)."""
+
+    t_s: float
+    cycle: int
+    lateness_s: float
+    compute_s: float
+    overrun: bool
+    missed: int = 0  # deadlines skipped before this cycle
+
+
+class DriverStates(Message):
+    """Each configured role's driver kind and lifecycle state, e.g. ``{"imu": "sim (inactive)"}``."""
+
+    t_s: float
+    drivers: dict[str, str]
+
+
+class CalibrationStatus(Message):
+    """Progress of the gyro calibration job (topic /calibration)."""
+
+    t_s: float
+    state: Literal["idle", "running", "done", "rejected"]
+    progress: float
+    reason: str | None = None
+    result: CalibrationResult | None = None
+
+
+# --------------------------------------------------------------------------- registry
+
+RateSource = Literal["imu", "gnss", "control", "telemetry", "event", "slow"]
+_PERIOD_FIELD: dict[str, str] = {
+    "imu": "imu_period_s",
+    "gnss": "gnss_period_s",
+    "control": "control_period_s",
+    "telemetry": "telemetry_period_s",
+}
+SLOW_PERIOD_S = 1.0
+
+
+@dataclass(frozen=True)
+class Topic:
+    name: str
+    models: tuple[type[BaseModel], ...]
+    rate: RateSource
+    recorded: bool
+    thinning_hz: float | None
+    keep: Literal["latest", "all"]
+    description: str
+
+    def nominal_rate_hz(self, tasks: TasksConfig) -> float | None:
+        """Messages per second at the configured task periods (None for event topics)."""
+        if self.rate == "event":
+            return None
+        if self.rate == "slow":
+            return 1.0 / SLOW_PERIOD_S
+        return 1.0 / float(getattr(tasks, _PERIOD_FIELD[self.rate]))
+
+    def accepts(self, model: type[BaseModel]) -> bool:
+        return model in self.models
+
+
+def _t(
+    name: str,
+    models: type[BaseModel] | tuple[type[BaseModel], ...],
+    rate: RateSource,
+    description: str,
+    *,
+    recorded: bool = True,
+    thinning_hz: float | None = 30.0,
+    keep: Literal["latest", "all"] = "latest",
+) -> Topic:
+    ms = models if isinstance(models, tuple) else (models,)
+    return Topic(name, ms, rate, recorded, thinning_hz, keep, description)
+
+
+TOPICS: tuple[Topic, ...] = (
+    # raw sensors, as the drivers returned them
+    _t("/imu", ImuSample, "imu", "IMU gyro and accelerometer, calibration applied"),
+    _t("/gnss", GnssFix, "gnss", "GNSS navigation solution", thinning_hz=None),
+    _t("/steering", SteeringReading, "control", "Steering encoder"),
+    _t("/drive", DriveReading, "control", "Drive motor telemetry"),
+    _t("/wheels", WheelsReading, "control", "Segway wheel speeds and angles"),
+    _t("/estop_input", EstopReading, "control", "Hardware e-stop input", thinning_hz=10.0),
+    # actuator commands as written to the drivers
+    _t("/cmd/steering", SteeringCommand, "control", "Steering rate command"),
+    _t("/cmd/drive", DriveCommand, "control", "Drive motor command"),
+    _t("/cmd/wheels", WheelsCommand, "control", "Segway wheel torques"),
+    _t("/operator", OperatorCommand, "event", "Operator command the loop took", thinning_hz=None),
+    # estimator and controller
+    _t("/estimate", (LeanSteerEstimate, SegwayEstimate), "control", "State estimate"),
+    _t("/controller", ControllerInternals, "control", "Controller internals"),
+    # supervisor and loop
+    _t("/supervisor/state", SupervisorStatus, "telemetry", "Supervisor state (and on change)",
+       thinning_hz=None),
+    _t("/supervisor/events", SupervisorEvent, "event", "Every supervisor transition",
+       thinning_hz=None, keep="all"),
+    _t("/loop", LoopStats, "telemetry", "Loop timing over the last telemetry period",
+       thinning_hz=None),
+    _t("/loop/cycle", LoopCycle, "control", "Lateness and compute time of every cycle",
+       thinning_hz=10.0),
+    _t("/runtime/drivers", DriverStates, "slow", "Driver lifecycle per role", thinning_hz=None),
+    _t("/calibration", CalibrationStatus, "event", "Gyro calibration progress", thinning_hz=None),
+    # simulation ground truth (never reaches the estimator)
+    _t("/sim/truth", SimTruth, "control", "Simulator ground truth"),
+    # Foxglove's well-known views
+    _t("/tf", foxglove.FrameTransform, "control", "Vehicle pose world -> base_link (and truth)"),
+    _t("/gnss/fix", foxglove.LocationFix, "gnss", "GNSS fix for Foxglove's map", thinning_hz=None),
+    _t("/log", foxglove.Log, "event", "Supervisor and recorder events as log lines",
+       thinning_hz=None, keep="all"),
+)
+
+TOPIC_BY_NAME: dict[str, Topic] = {t.name: t for t in TOPICS}
+MODEL_BY_NAME: dict[str, type[BaseModel]] = {m.__name__: m for t in TOPICS for m in t.models}
+
+
+def topic(name: str) -> Topic:
+    try:
+        return TOPIC_BY_NAME[name]
+    except KeyError:
+        raise KeyError(f"unknown topic {name!r}") from None
+
+
+def recorded_topics() -> list[Topic]:
+    return [t for t in TOPICS if t.recorded]
+
+
+# --------------------------------------------------------------------------- schemas
+
+
+def inline_refs(schema: dict[str, Any]) -> dict[str, Any]:
+    """A copy of a pydantic JSON schema with every local ``#/$defs/...`` reference inlined.
+
+    Foxglove reads the schema for field names and types; a self-contained schema without
+    ``$ref`` reads the same in every consumer.
+    """
+    defs: dict[str, Any] = schema.get("$defs", {})
+
+    def resolve(node: Any, seen: tuple[str, ...]) -> Any:
+        if isinstance(node, dict):
+            ref = node.get("$ref")
+            if isinstance(ref, str) and ref.startswith("#/$defs/"):
+                key = ref.removeprefix("#/$defs/")
+                if key in seen:
+                    raise ValueError(f"recursive schema through {key}")
+                target = resolve(copy.deepcopy(defs[key]), (*seen, key))
+                rest = {k: resolve(v, seen) for k, v in node.items() if k != "$ref"}
+                return {**target, **rest}
+            return {k: resolve(v, seen) for k, v in node.items() if k != "$defs"}
+        if isinstance(node, list):
+            return [resolve(v, seen) for v in node]
+        return node
+
+    out = resolve(schema, ())
+    assert isinstance(out, dict)
+    return out
+
+
+@cache
+def schema_of(model: type[BaseModel]) -> tuple[str, bytes]:
+    """(schema name, JSON schema bytes) of a model: Foxglove's for its types, else generated."""
+    fox = foxglove.SCHEMA_NAME_OF.get(model)
+    if fox is not None:
+        return fox, json.dumps(foxglove.SCHEMAS[fox]).encode()
+    schema = inline_refs(model.model_json_schema(mode="serialization"))
+    return f"scooterdeck.{model.__name__}", json.dumps(schema).encode()
+
+
+def encode(message: BaseModel) -> bytes:
+    """The JSON bytes of a message as recorded and streamed (unset optional Foxglove fields left out)."""
+    if type(message) in foxglove.SCHEMA_NAME_OF:
+        return message.model_dump_json(exclude_none=True).encode()
+    return message.model_dump_json().encode()
+
+
+def decode(model_name: str, data: bytes) -> BaseModel:
+    return MODEL_BY_NAME[model_name].model_validate_json(data)
+
+
+# --------------------------------------------------------------------------- derived views
+
+
+def derive(topic_name: str, message: BaseModel, epoch_ns: int) -> Iterable[tuple[str, BaseModel]]:
+    """The Foxglove views of one message: /tf from an estimate or the truth, /gnss/fix, /log.
+
+    ``epoch_ns`` is the Unix time (ns) of loop time 0; Foxglove timestamps are epoch time.
+    """
+    t_s = float(getattr(message, "t_s", 0.0))
+    stamp = epoch_ns + round(t_s * 1e9)
+    if topic_name == "/estimate" and isinstance(message, LeanSteerEstimate | SegwayEstimate):
+        tf = foxglove.pose_transform(message, stamp)
+        if tf is not None:
+            yield "/tf", tf
+    elif topic_name == "/sim/truth" and isinstance(message, SimTruth):
+        tf = foxglove.pose_transform(message, stamp, child=foxglove.TRUTH_BODY_FRAME)
+        if tf is not None:
+            yield "/tf", tf
+    elif topic_name == "/gnss" and isinstance(message, GnssFix):
+        fix = foxglove.location_fix(message, stamp)
+        if fix is not None:
+            yield "/gnss/fix", fix
+    elif topic_name == "/supervisor/events" and isinstance(message, SupervisorEvent):
+        yield "/log", foxglove.event_log(message, stamp)
+
+
+DERIVED_FROM: frozenset[str] = frozenset({"/estimate", "/sim/truth", "/gnss", "/supervisor/events"})

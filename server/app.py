@@ -1,0 +1,333 @@
+"""The operator server: ``create_app`` wires the REST routes, websockets and guards around a runtime.
+
+The app talks to the vehicle only through ``RuntimeApi`` (plus the runtime's topic bus
+for telemetry). Around the routes sit three guards: security headers, a request body
+limit (413; the e-stop is exempt and reads only the head of its body) and the Jupyter-style
+login (``/?token=...`` -> cookie -> redirect). The heartbeat watchdog thread runs for as
+long as the app is being served (its lifespan).
+
+``serve`` is what ``scooterdeck serve`` runs: config store in the data directory (seeded
+from the YAML file on first start), runtime with the configured (by default simulated)
+drivers, tokens, the login URL on the terminal, and uvicorn on the chosen address.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import sys
+from collections.abc import AsyncIterator, Callable
+from contextlib import asynccontextmanager
+from pathlib import Path
+from typing import Any, TextIO
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from core.config_store import ConfigStore
+from server.api import SERVER_VERSION, ServedRuntime, ServerContext
+from server.api import router as api_router
+from server.auth import (
+    OPERATOR_ENV,
+    VIEWER_ENV,
+    LoginMiddleware,
+    TokenSet,
+    TokenSource,
+    install_log_redaction,
+    load_tokens,
+)
+from server.control import ControlManager
+from server.settings import ServerSettings, is_loopback
+from server.web import WebMount
+from server.web import mount as mount_web
+from server.ws import router as ws_router
+
+log = logging.getLogger(__name__)
+
+#: Paths whose body the size limit does not guard (they read only what they need).
+BODY_LIMIT_EXEMPT = frozenset({"/api/estop"})
+
+
+# --------------------------------------------------------------------------- guards
+
+
+class BodyLimit:
+    """Answer 413 to a request whose body is (or turns out to be) over ``max_bytes``."""
+
+    def __init__(self, app: ASGIApp, max_bytes: int, exempt: frozenset[str] = BODY_LIMIT_EXEMPT) -> None:
+        self.app = app
+        self.max_bytes = max_bytes
+        self.exempt = exempt
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope["path"] in self.exempt:
+            await self.app(scope, receive, send)
+            return
+        declared = None
+        for name, value in scope.get("headers", []):
+            if name == b"content-length":
+                try:
+                    declared = int(value)
+                except ValueError:
+                    await _json_reply(send, 400, "content-length is not a number")
+                    return
+        if declared is not None and declared > self.max_bytes:
+            await _json_reply(send, 413, f"request body over {self.max_bytes} bytes")
+            return
+        seen = 0
+        started = False
+        rejected = False
+
+        async def limited_receive() -> Message:
+            nonlocal seen, rejected
+            message = await receive()
+            if message["type"] == "http.request" and not rejected:
+                seen += len(message.get("body", b""))
+                if seen > self.max_bytes:
+                    # Answer now and tell the app the client went away: it stops reading, and
+                    # whatever it still tries to send is dropped below.
+                    rejected = True
+                    if not started:
+                        await _json_reply(send, 413, f"request body over {self.max_bytes} bytes")
+                    return {"type": "http.disconnect"}
+            return message
+
+        async def guarded_send(message: Message) -> None:
+            nonlocal started
+            if rejected:
+                return
+            if message["type"] == "http.response.start":
+                started = True
+            await send(message)
+
+        await self.app(scope, limited_receive, guarded_send)
+
+
+async def _json_reply(send: Send, status: int, detail: str) -> None:
+    body = json.dumps({"detail": detail}).encode()
+    await send(
+        {
+            "type": "http.response.start",
+            "status": status,
+            "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())],
+        }
+    )
+    await send({"type": "http.response.body", "body": body})
+
+
+class SecurityHeaders:
+    """nosniff and no-referrer everywhere; API answers are never cached."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        is_api = scope["path"].startswith("/api/")
+
+        async def with_headers(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                headers = list(message.get("headers", []))
+                headers.append((b"x-content-type-options", b"nosniff"))
+                headers.append((b"referrer-policy", b"no-referrer"))
+                if is_api and not any(k == b"cache-control" for k, _ in headers):
+                    headers.append((b"cache-control", b"no-store"))
+                message = {**message, "headers": headers}
+            await send(message)
+
+        await self.app(scope, receive, with_headers)
+
+
+# --------------------------------------------------------------------------- app
+
+
+async def validation_error(_: Request, exc: Exception) -> JSONResponse:
+    """422 naming each bad field; unlike FastAPI's default, never echoing the input back.
+
+    Echoing breaks on bytes that are not UTF-8 and on NaN (a 500 where a 422 belongs) and
+    would copy secrets such as a lease into logs and screens.
+    """
+    errors = exc.errors() if isinstance(exc, RequestValidationError) else []
+    detail = [
+        {"loc": [p if isinstance(p, int) else str(p) for p in e.get("loc", ())],
+         "msg": str(e.get("msg", "")), "type": str(e.get("type", ""))}
+        for e in errors
+    ]
+    return JSONResponse({"detail": detail}, status_code=422)
+
+
+
+def resolve_tokens(settings: ServerSettings) -> tuple[TokenSet, TokenSource, list[str]]:
+    """Tokens from the settings, else the environment, else the token file (generated if absent)."""
+    env = dict(os.environ)
+    if settings.operator_token:
+        env[OPERATOR_ENV] = settings.operator_token
+    if settings.viewer_token:
+        env[VIEWER_ENV] = settings.viewer_token
+    return load_tokens(settings.token_file, env)
+
+
+def create_app(runtime: ServedRuntime, store: ConfigStore, settings: ServerSettings) -> FastAPI:
+    """The FastAPI app serving ``runtime`` (which the caller starts and stops)."""
+    tokens, source, warnings = resolve_tokens(settings)
+    control = ControlManager(runtime, drive_max_age_s=settings.drive_max_age_s)
+    ctx = ServerContext(
+        runtime=runtime, bus=runtime.bus, store=store, settings=settings, tokens=tokens, control=control
+    )
+
+    web: WebMount | None = None
+
+    @asynccontextmanager
+    async def lifespan(_: FastAPI) -> AsyncIterator[None]:
+        control.start()
+        try:
+            yield
+        finally:
+            control.stop()
+            if web is not None:
+                web.close()
+
+    app = FastAPI(
+        title="scooterdeck operator server",
+        version=SERVER_VERSION,
+        description=(
+            "REST and websockets for the browser panel and scripts. Send "
+            "`Authorization: Bearer TOKEN` (or log in with the start-up URL for the cookie). "
+            "Errors are `{\"detail\": ...}`: 401 no or wrong token, 403 too small a role, "
+            "409 refused (the reason says why; nothing changed), 413 body too large, "
+            "422 a field is missing, unknown, of the wrong type or out of range."
+        ),
+        lifespan=lifespan,
+        separate_input_output_schemas=False,
+    )
+    app.add_exception_handler(RequestValidationError, validation_error)
+    app.state.ctx = ctx
+    app.state.tokens = tokens
+    app.state.token_source = source
+    app.state.token_warnings = warnings
+    app.include_router(api_router)
+    app.include_router(ws_router)
+    # The browser panel and the 3D view (issue 8) on the same port.
+    web = mount_web(app, runtime, start_scene=settings.start_scene)
+    app.state.web = web
+    app.add_middleware(LoginMiddleware, tokens_of=lambda: tokens)
+    app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
+    app.add_middleware(SecurityHeaders)
+    install_log_redaction()
+    return app
+
+
+# --------------------------------------------------------------------------- serve
+
+
+def login_url(host: str, port: int, token: str) -> str:
+    shown = "127.0.0.1" if host in ("0.0.0.0", "::", "") else host
+    if ":" in shown and not shown.startswith("["):
+        shown = f"[{shown}]"
+    return f"http://{shown}:{port}/?token={token}"
+
+
+def seed_store(store: ConfigStore, config_path: Path, out: TextIO) -> tuple[int, bool]:
+    """The store's newest version, seeding it from ``config_path`` when the store is empty."""
+    from core.config import load_config
+
+    latest = store.latest_version()
+    if latest is not None:
+        return latest, False
+    config = load_config(config_path)
+    info = store.save(config, author="scooterdeck serve", source=str(config_path))
+    print(f"config store seeded from {config_path} (version {info.version})", file=out)
+    return info.version, True
+
+
+def startup_messages(app: FastAPI, host: str, port: int) -> list[str]:
+    """What ``serve`` prints before listening: warnings, where the tokens came from, the login URL."""
+    ctx: ServerContext = app.state.ctx
+    lines = [f"WARNING: {w}" for w in app.state.token_warnings]
+    if not is_loopback(host):
+        needs = "needs a token" if ctx.runtime.config.safety.estop_requires_token else "needs no token"
+        lines.append(
+            f"WARNING: listening on {host}, NOT loopback: reachable from the network. Anyone with the "
+            f"viewer token can watch and anyone with the operator token can drive; the e-stop {needs}. "
+            "Use --host 127.0.0.1 unless the vehicle's network is trusted."
+        )
+    source: TokenSource = app.state.token_source
+    tokens: TokenSet = app.state.tokens
+    lines.append(f"operator token from {source.operator}; viewer token from {source.viewer}")
+    lines.append(f"open the panel as operator: {login_url(host, port, tokens.operator)}")
+    return lines
+
+
+RuntimeFactory = Callable[[ConfigStore, ServerSettings], ServedRuntime]
+
+
+def serve(
+    config_path: Path,
+    host: str = "127.0.0.1",
+    port: int = 8000,
+    data_dir: Path = Path("data"),
+    *,
+    runtime_factory: RuntimeFactory | None = None,
+    out: TextIO = sys.stdout,
+    uvicorn_options: dict[str, Any] | None = None,
+) -> int:
+    """Run the server until interrupted; returns the exit code."""
+    import uvicorn
+
+    data_dir = data_dir.resolve()
+    data_dir.mkdir(parents=True, exist_ok=True)
+    settings = ServerSettings(data_dir=data_dir, host=host, port=port)
+    store = ConfigStore(settings.config_dir)
+    version, seeded = seed_store(store, config_path, out)
+    if not seeded:
+        print(f"config: version {version} from {settings.config_dir} ({config_path} is only the seed)", file=out)
+    runtime = (runtime_factory or default_runtime)(store, settings)
+    try:
+        app = create_app(runtime, store, settings)
+        for line in startup_messages(app, host, port):
+            print(line, file=out, flush=True)
+        options: dict[str, Any] = {
+            "host": host,
+            "port": port,
+            "ws_max_size": settings.max_ws_message_bytes,
+            "lifespan": "on",
+            "log_level": "info",
+            "timeout_graceful_shutdown": 3,
+        }
+        options.update(uvicorn_options or {})
+        server = uvicorn.Server(uvicorn.Config(app, **options))
+        install_log_redaction()  # again: uvicorn has just configured its loggers
+        web: WebMount = app.state.web
+        if web.viser_port is not None:
+            print(f"3D view: relayed at /viser/ (viser itself on 127.0.0.1:{web.viser_port})", file=out)
+        server.run()
+        return 0
+    finally:
+        with contextlib.suppress(Exception):
+            stop = getattr(runtime, "stop", None)
+            if callable(stop):
+                stop()
+
+
+def default_runtime(store: ConfigStore, settings: ServerSettings) -> ServedRuntime:
+    """The real runtime with the configured drivers (simulated in the shipped configs), started.
+
+    The loop runs in its own process (the runtime's default), so however busy this server's
+    event loop and threads are, the loop keeps its timing; ``require_operator`` makes an
+    operator holding control with a live heartbeat a start condition and a monitor.
+    """
+    from core.runtime.runtime import Runtime
+
+    latest = store.latest()
+    if latest is None:
+        raise RuntimeError(f"the config store {store.directory} is empty")
+    version, config = latest
+    runtime = Runtime(config, data_dir=settings.runs_dir, config_version=version, require_operator=True)
+    runtime.start()
+    return runtime

@@ -1,0 +1,106 @@
+"""Property-based fuzz of the whole OpenAPI document (schemathesis): never a 5xx.
+
+Every operation gets schema-valid and schema-violating requests (bounded counts, fixed
+seed-free but bounded time), with the operator token, with the viewer token and with
+none. Besides "no 5xx", each answer must use a documented status code and content type
+and match its documented schema, so the OpenAPI document really describes every route.
+Once against the fake runtime (many examples, fast), once against the real runtime with
+simulated drivers (fewer examples: its config changes rebuild drivers and pipeline).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import pytest
+import schemathesis
+from hypothesis import HealthCheck, given, settings
+from hypothesis.errors import Unsatisfiable
+from schemathesis.checks import not_a_server_error
+from schemathesis.generation import GenerationMode
+from schemathesis.specs.openapi.checks import (
+    content_type_conformance,
+    response_schema_conformance,
+    status_code_conformance,
+)
+from server_testkit import OPERATOR, REPO, VIEWER, make_served
+
+from core.config import ScooterdeckConfig, load_config
+from core.config_store import ConfigStore
+from core.messages import SupervisorState
+from core.runtime.runtime import Runtime
+from server.app import create_app
+from server.settings import ServerSettings
+
+CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance, response_schema_conformance]
+AUTH = {
+    "operator": {"Authorization": f"Bearer {OPERATOR}"},
+    "viewer": {"Authorization": f"Bearer {VIEWER}"},
+    "none": {},
+}
+
+
+def fuzz(app: Any, examples: int, roles: tuple[str, ...], budget_s: float) -> tuple[int, list[str]]:
+    """Run every operation in both generation modes; returns (requests made, failures)."""
+    schema = schemathesis.openapi.from_asgi("/openapi.json", app)
+    failures: list[str] = []
+    calls = 0
+    t_end = time.monotonic() + budget_s
+
+    def runner(op: Any, mode: GenerationMode, headers: dict[str, str]) -> Callable[[], None]:
+        @settings(max_examples=examples, deadline=None, database=None, derandomize=False,
+                  suppress_health_check=list(HealthCheck))
+        @given(case=op.as_strategy(generation_mode=mode))
+        def run(case: Any) -> None:
+            nonlocal calls
+            calls += 1
+            try:
+                case.call_and_validate(headers=headers, checks=CHECKS)
+            except BaseException as exc:  # collect them all, report at the end
+                failures.append(f"{op.label} [{mode.value}]: {str(exc)[:400]}")
+
+        return run
+
+    operations = [r.ok() for r in schema.get_all_operations()]
+    assert len(operations) >= 28
+    for role in roles:
+        for op in operations:
+            for mode in (GenerationMode.POSITIVE, GenerationMode.NEGATIVE):
+                if time.monotonic() > t_end:
+                    return calls, [*failures, f"time budget of {budget_s} s used up"]
+                # Unsatisfiable: no schema-violating request exists (an operation without inputs)
+                with contextlib.suppress(Unsatisfiable):
+                    runner(op, mode, AUTH[role])()
+    return calls, failures
+
+
+@pytest.mark.slow
+def test_fuzz_the_api_on_the_fake_runtime(tmp_path: Path, escooter: ScooterdeckConfig) -> None:
+    client, _, _, _ = make_served(tmp_path, escooter)
+    with client:
+        calls, failures = fuzz(client.app, examples=12, roles=("operator", "viewer", "none"), budget_s=40)
+    assert failures == []
+    assert calls > 500
+
+
+@pytest.mark.slow
+def test_fuzz_the_api_on_the_real_runtime(tmp_path: Path) -> None:
+    settings_ = ServerSettings(data_dir=tmp_path / "data", operator_token=OPERATOR, viewer_token=VIEWER,
+                               start_scene=False)
+    store = ConfigStore(settings_.config_dir)
+    info = store.save(load_config(REPO / "configs" / "escooter.yaml"), author="test", source="fuzz")
+    runtime = Runtime(store.get(info.version), data_dir=settings_.runs_dir, config_version=info.version,
+                      isolation="thread", require_operator=True)
+    runtime.start()
+    try:
+        runtime.wait_for_state([SupervisorState.IDLE, SupervisorState.READY], timeout_s=30)
+        app = create_app(runtime, store, settings_)
+        calls, failures = fuzz(app, examples=4, roles=("operator",), budget_s=40)
+    finally:
+        runtime.stop()
+    assert failures == []
+    assert calls > 100

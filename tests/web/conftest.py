@@ -1,0 +1,256 @@
+"""Browser tests of the panel: Debian's chromium driven by Playwright, and the servers it talks to.
+
+Chromium is never downloaded here: the tests use /usr/bin/chromium (installed by
+``make browser`` / ``.ci/run``) and skip, with the reason printed, where it is absent.
+Two servers:
+
+- ``console``: the real ``scooterdeck serve`` process on a free loopback port, with a
+  temporary data directory and known tokens (the end-to-end tests);
+- ``static_console``: a minimal FastAPI app that mounts only ``server.web`` plus the
+  config schema and a recording ``/api/estop`` (the panel's own behaviour: the e-stop with
+  everything else failing, the schema-driven editor).
+
+Screenshots go to ``tests/web/artifacts/`` (ignored by git).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shlex
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+from fastapi import FastAPI, Request
+from fastapi.responses import JSONResponse
+
+REPO = Path(__file__).resolve().parents[2]
+ARTIFACTS = Path(__file__).resolve().parent / "artifacts"
+CHROMIUM = Path("/usr/bin/chromium")
+#: REFERENCE.md section 5, plus software WebGL for the 3D view.
+CHROMIUM_FLAGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--disable-quic",
+    "--no-first-run",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+]
+OPERATOR_TOKEN = "web-test-operator-token-0123456789"
+VIEWER_TOKEN = "web-test-viewer-token-0123456789"
+START_TIMEOUT_S = 30.0
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+@pytest.fixture(scope="session")
+def artifacts() -> Path:
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    return ARTIFACTS
+
+
+@pytest.fixture(scope="session")
+def browser() -> Iterator[Any]:
+    """Debian's chromium, headless, through Playwright (never a downloaded browser)."""
+    if not CHROMIUM.exists():
+        pytest.skip(f"{CHROMIUM} is absent: install Debian's chromium (make browser) to run the browser tests")
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError as exc:  # pragma: no cover - playwright is a test dependency
+        pytest.skip(f"playwright is not installed: {exc}")
+    with sync_playwright() as pw:
+        b = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_FLAGS)
+        try:
+            yield b
+        finally:
+            b.close()
+
+
+# --------------------------------------------------------------------------- the real server
+
+
+@dataclass
+class Console:
+    """A running ``scooterdeck serve``: its URL, tokens, data directory and output."""
+
+    base_url: str
+    data_dir: Path
+    process: subprocess.Popen[str]
+    output: list[str] = field(default_factory=list)
+    operator_token: str = OPERATOR_TOKEN
+    viewer_token: str = VIEWER_TOKEN
+
+    @property
+    def login_url(self) -> str:
+        return f"{self.base_url}/?token={self.operator_token}"
+
+    def api(self, token: str | None = None) -> httpx.Client:
+        bearer = token or self.operator_token
+        return httpx.Client(base_url=self.base_url, headers={"Authorization": f"Bearer {bearer}"}, timeout=10)
+
+    def printed(self) -> str:
+        return "".join(self.output)
+
+
+#: The browser, its software-rendered 3D view, the server and the simulated vehicle share two
+#: cores here; a 3D page stalls the server for longer than the shipped 0.5 s heartbeat
+#: timeout allows, which (rightly) latches "operator link lost". The watchdog itself is
+#: tested in tests/server; here the panel is, so its link gets a roomier timeout.
+TEST_HEARTBEAT_TIMEOUT_S = 2.0
+
+
+def _test_config(directory: Path) -> Path:
+    """The shipped e-scooter config with the roomier heartbeat timeout."""
+    import yaml
+
+    data = yaml.safe_load((REPO / "configs" / "escooter.yaml").read_text(encoding="utf-8"))
+    data.setdefault("safety", {})["heartbeat_timeout_s"] = TEST_HEARTBEAT_TIMEOUT_S
+    path = directory / "escooter-web-test.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False), encoding="utf-8")
+    return path
+
+
+def _serve_command(port: int, data_dir: Path, config: Path) -> list[str]:
+    # SCOOTERDECK_SERVE_CMD runs the tests against another entry point with the same options.
+    base = os.environ.get("SCOOTERDECK_SERVE_CMD")
+    cmd = shlex.split(base) if base else [sys.executable, "-m", "core.cli", "serve"]
+    return [
+        *cmd,
+        "--config", str(config),
+        "--host", "127.0.0.1",
+        "--port", str(port),
+        "--data-dir", str(data_dir),
+    ]
+
+
+@pytest.fixture(scope="session")
+def console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Console]:
+    """The real server process, simulated drivers, fresh data directory, known tokens."""
+    port = free_port()
+    data_dir = tmp_path_factory.mktemp("console-data")
+    config = _test_config(tmp_path_factory.mktemp("console-config"))
+    env = {
+        **os.environ,
+        "SCOOTERDECK_OPERATOR_TOKEN": OPERATOR_TOKEN,
+        "SCOOTERDECK_VIEWER_TOKEN": VIEWER_TOKEN,
+        "PYTHONUNBUFFERED": "1",
+    }
+    proc = subprocess.Popen(
+        _serve_command(port, data_dir, config),
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    con = Console(f"http://127.0.0.1:{port}", data_dir, proc)
+
+    def read() -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            con.output.append(line)
+
+    threading.Thread(target=read, daemon=True).start()
+    deadline = time.monotonic() + START_TIMEOUT_S
+    try:
+        while True:
+            if proc.poll() is not None:
+                time.sleep(0.2)
+                text = con.printed()
+                if "NotImplementedError" in text and "core.runtime" in text:
+                    pytest.skip("the runtime is not implemented yet (server.app.default_runtime):\n" + text[-600:])
+                pytest.fail(f"scooterdeck serve exited with {proc.returncode}:\n{text[-3000:]}")
+            with contextlib.suppress(httpx.HTTPError):
+                if httpx.get(f"{con.base_url}/api/health", timeout=1).status_code == 200:
+                    break
+            if time.monotonic() > deadline:
+                pytest.fail(f"scooterdeck serve did not answer within {START_TIMEOUT_S} s:\n{con.printed()[-3000:]}")
+            time.sleep(0.1)
+        assert OPERATOR_TOKEN not in "".join(
+            line for line in con.output if "open the panel" not in line
+        ), "the operator token appeared in the server's output beyond the login URL"
+        yield con
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=5)
+
+
+# --------------------------------------------------------------------------- the static panel
+
+
+@dataclass
+class StaticConsole:
+    """The panel on a minimal app: what it received on /api/estop and PUT /api/config."""
+
+    base_url: str
+    estops: list[tuple[float, bytes]] = field(default_factory=list)
+    config_puts: list[bytes] = field(default_factory=list)
+
+
+@pytest.fixture(scope="session")
+def static_console() -> Iterator[StaticConsole]:
+    """server.web mounted on a bare FastAPI app: no status, no websockets, no runtime."""
+    import uvicorn
+
+    from core.config import config_schema, config_to_data, load_config
+    from server.web import mount
+
+    port = free_port()
+    state = StaticConsole(f"http://127.0.0.1:{port}")
+    doc = config_to_data(load_config(REPO / "configs" / "escooter.yaml"))
+    app = FastAPI()
+
+    @app.get("/api/config/schema")
+    def schema() -> dict[str, Any]:
+        return config_schema()
+
+    @app.get("/api/config")
+    def config() -> dict[str, Any]:
+        return doc
+
+    @app.put("/api/config")
+    async def put_config(request: Request) -> JSONResponse:
+        state.config_puts.append(await request.body())
+        return JSONResponse({"detail": "this test app saves nothing"}, status_code=500)
+
+    @app.post("/api/estop")
+    async def estop(request: Request) -> dict[str, str]:
+        state.estops.append((time.monotonic(), await request.body()))
+        return {"state": "ESTOP", "reason": "test"}
+
+    mount(app, None, require_auth=False)
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", lifespan="off"))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 10
+    while not server.started:
+        if time.monotonic() > deadline:
+            pytest.fail("the static test app did not start")
+        time.sleep(0.05)
+    try:
+        yield state
+    finally:
+        server.should_exit = True
+        thread.join(timeout=5)

@@ -1,0 +1,830 @@
+// scooterdeck panel: wires the views to the server (REST for actions, websockets for
+// telemetry and control). The e-stop does not live here: index.html wires it inline so it
+// works when this module fails to load.
+
+import { api, ApiError, detailText, Socket, storedToken, takeTokenFromUrl, wsUrl } from "./lib/api.js";
+import { ConfigEditor, diffTable, el, livePaths } from "./lib/config_editor.js";
+
+const $ = (id) => document.getElementById(id);
+
+const STATES = ["IDLE", "CALIBRATING", "READY", "RUNNING", "STOPPING", "ESTOP", "FAULT"];
+const DRAW_PERIOD_MS = 1000 / 30;
+const DRIVE_PERIOD_MS = 50;
+const HEARTBEAT_PERIOD_MS = 100;
+
+const S = {
+  status: null,
+  state: "UNKNOWN",
+  lastStop: null,
+  role: null,
+  haveControl: false,
+  lease: null,
+  heartbeatIntervalMs: HEARTBEAT_PERIOD_MS,
+  controlAttached: false,
+  config: null,
+  schema: null,
+  isSegway: false,
+  samples: { estimate: null, internals: null, loop: null, truth: null },
+  dirty: false,
+  telemetryAt: null,
+  telemetryFrames: 0,
+  ackAt: null,
+  rtt: null,
+  held: { left: false, right: false, forward: false, backward: false },
+  gamepad: null,
+  events: [],
+  eventKeys: new Set(),
+  plots: null,
+  map: null,
+  telemetry: null,
+  worker: null,
+  sceneLoaded: false,
+};
+
+// Exposed for end-to-end tests and for a person at the console.
+window.__scooterdeck = S;
+
+// ------------------------------------------------------------------ helpers
+
+function showError(text) {
+  const box = $("load-error");
+  box.textContent = text;
+  box.hidden = !text;
+}
+
+function say(id, text, ok = false) {
+  const e = $(id);
+  e.textContent = text ?? "";
+  e.classList.toggle("ok", !!ok && !!text);
+  e.classList.toggle("bad", !ok && !!text);
+}
+
+function errText(err) {
+  if (err instanceof ApiError) {
+    const d = detailText(err.detail);
+    if (err.status === 401) return `not logged in (HTTP 401): open the start-up URL with ?token=…${d ? ` — ${d}` : ""}`;
+    if (err.status === 403) return `not allowed for your role (HTTP 403)${d ? `: ${d}` : ""}`;
+    return d || `HTTP ${err.status}`;
+  }
+  return String(err?.message ?? err);
+}
+
+async function act(button, fn, messageId = "refusal") {
+  say(messageId, "");
+  if (button) button.disabled = true;
+  try {
+    const out = await fn();
+    return out;
+  } catch (err) {
+    say(messageId, errText(err));
+    return undefined;
+  } finally {
+    if (button) button.disabled = false;
+  }
+}
+
+// ------------------------------------------------------------------ views
+
+function showView(name) {
+  const views = [...document.querySelectorAll("section.view")];
+  const known = views.some((v) => v.dataset.view === name);
+  const view = known ? name : "drive";
+  for (const v of views) v.hidden = v.dataset.view !== view;
+  for (const a of document.querySelectorAll("#tabs a")) {
+    if (a.dataset.view === view) a.setAttribute("aria-current", "page");
+    else a.removeAttribute("aria-current");
+  }
+  if (view === "scene") loadScene();
+  if (view === "logs") refreshLogs();
+  if (view === "config") refreshVersions();
+  // uPlot sizes itself from its container, which has no size while its view is hidden.
+  if (view === "drive") requestAnimationFrame(() => { S.plots?.plots.forEach((p) => p.resize()); S.map?.resize(); });
+}
+
+window.addEventListener("hashchange", () => showView(location.hash.slice(1)));
+
+// ------------------------------------------------------------------ status banner
+
+function setState(state, reason, source) {
+  if (!state) return;
+  const name = String(state).toUpperCase();
+  const previous = S.state;
+  S.state = name;
+  const banner = $("banner");
+  banner.dataset.state = STATES.includes(name) ? name : "UNKNOWN";
+  $("vehicle-state").textContent = name;
+  if ((name === "ESTOP" || name === "FAULT" || name === "STOPPING") && reason) {
+    S.lastStop = reason;
+  }
+  if (reason && previous !== name && ["ESTOP", "FAULT", "STOPPING"].includes(name)) S.lastStop = reason;
+  $("stop-reason").textContent = S.lastStop ?? "–";
+  if (previous !== "UNKNOWN" && previous !== name) {
+    addEvent({ t_s: S.samples.estimate?.t_s ?? null, previous, state: name, reason: reason ?? "", source: source ?? "status" }, true);
+  }
+  updateButtons();
+}
+
+function applyStatus(st) {
+  S.status = st;
+  const reason = st.reason ?? st.last_stop_reason ?? "";
+  if (st.last_stop_reason) S.lastStop = st.last_stop_reason;
+  setState(st.state, reason, "status");
+  if (["ESTOP", "FAULT"].includes(String(st.state)) && reason) S.lastStop = reason;
+  $("stop-reason").textContent = S.lastStop ?? "–";
+  $("vehicle-name").textContent = st.vehicle ?? "–";
+  const holder = controlHolder(st);
+  $("control-holder").textContent = holder ?? "nobody";
+  // The server is the judge of who holds control: a lease it no longer shows is gone.
+  if (S.haveControl && st.control && st.control.holder !== clientName()) {
+    dropControl(st.control.holder ? `control was taken by ${st.control.holder}` : "control was released");
+  }
+}
+
+function controlHolder(st) {
+  const c = st.control;
+  if (!c || !c.holder) return null;
+  const mine = S.haveControl && c.holder === clientName();
+  const age = c.heartbeat_age_s == null ? "" : `, heartbeat ${Math.round(c.heartbeat_age_s * 1000)} ms`;
+  return `${c.holder}${mine ? " (you)" : ""}${c.link ? ` via ${c.link}` : ""}${age}`;
+}
+
+/** This browser's name for control ownership, kept across reloads. */
+function clientName() {
+  let name = null;
+  try { name = localStorage.getItem("scooterdeck.client"); } catch { /* storage disabled */ }
+  if (!name) {
+    name = `browser-${Math.random().toString(36).slice(2, 7)}`;
+    try { localStorage.setItem("scooterdeck.client", name); } catch { /* storage disabled */ }
+  }
+  return name;
+}
+
+function setRole(role) {
+  S.role = role;
+  $("role-badge").textContent = role ? `role: ${role}` : "not logged in";
+  updateButtons();
+}
+
+function updateButtons() {
+  // Start, stop and reset stay pressable for every role: the server decides and its
+  // refusal is shown, so a viewer sees why instead of a dead button.
+  $("take-control").disabled = S.haveControl;
+  $("release-control").disabled = !S.haveControl;
+}
+
+function updateLink() {
+  const now = performance.now();
+  const node = $("link-quality");
+  let text;
+  let quality;
+  if (S.haveControl) {
+    const age = S.ackAt == null ? Infinity : now - S.ackAt;
+    const limitMs = (S.config?.safety?.heartbeat_timeout_s ?? 0.5) * 1000;
+    quality = age < limitMs / 3 ? "good" : age < limitMs ? "poor" : "lost";
+    text = Number.isFinite(age) ? `heartbeat ${Math.round(age)} ms ago${S.rtt != null ? `, rtt ${S.rtt.toFixed(0)} ms` : ""}` : "heartbeat: no answer";
+  } else {
+    const age = S.telemetryAt == null ? Infinity : now - S.telemetryAt;
+    quality = age < 500 ? "good" : age < 2000 ? "poor" : "lost";
+    text = Number.isFinite(age) ? `telemetry ${Math.round(age)} ms ago` : "no telemetry";
+  }
+  node.textContent = text;
+  node.dataset.quality = quality;
+  $("banner").classList.toggle("stale", quality === "lost");
+}
+
+async function pollStatus() {
+  try {
+    applyStatus(await api.status());
+    showError("");
+  } catch (err) {
+    if (err instanceof ApiError && err.status === 401) {
+      setRole(null);
+      showError("Not logged in: open the URL printed by `scooterdeck serve` (with ?token=…). The e-stop still works.");
+    } else {
+      showError(`Status unavailable: ${errText(err)}. The e-stop still works.`);
+    }
+  }
+}
+
+// ------------------------------------------------------------------ events
+
+function addEvent(ev, synthetic = false) {
+  const key = `${ev.t_s}|${ev.previous}|${ev.state}|${ev.reason}`;
+  if (S.eventKeys.has(key)) return;
+  // A status poll that merely saw a transition the event stream already reported.
+  if (synthetic && S.events.some((e) => !e.synthetic && e.state === ev.state && e.previous === ev.previous)) return;
+  S.eventKeys.add(key);
+  S.events.push({ ...ev, synthetic });
+  if (["ESTOP", "FAULT", "STOPPING"].includes(ev.state) && ev.reason) {
+    S.lastStop = ev.reason;
+    $("stop-reason").textContent = ev.reason;
+  }
+  const row = el("tr", { class: `event-${ev.state}` },
+    el("td", { class: "num", text: ev.t_s == null ? "–" : Number(ev.t_s).toFixed(2) }),
+    el("td", { text: ev.previous ?? "" }),
+    el("td", { text: ev.state ?? "" }),
+    el("td", { text: ev.reason ?? "" }),
+    el("td", { text: ev.source ?? "" }));
+  $("events-table").tBodies[0].prepend(row);
+  while (S.events.length > 500) S.events.shift();
+}
+
+// ------------------------------------------------------------------ telemetry
+
+function classify(topic, msg) {
+  if (!msg || typeof msg !== "object") return null;
+  const t = String(topic ?? "");
+  if (t.includes("truth") || "fallen" in msg) return "truth";
+  if ("covariance_diag" in msg) return "estimate";
+  if ("steer_rate_cmd_rad_s" in msg || ("controller" in msg && "lateral_error_m" in msg)) return "internals";
+  if ("lateness_p99_s" in msg) return "loop";
+  if ("previous" in msg && "state" in msg) return "event";
+  if ("state" in msg && "reason" in msg) return "status";
+  return null;
+}
+
+function onTelemetry(frame) {
+  if (Array.isArray(frame)) { frame.forEach(onTelemetry); return; }
+  if (!frame || typeof frame !== "object") return;
+  if (Array.isArray(frame.frames)) { frame.frames.forEach(onTelemetry); return; }
+  if (Array.isArray(frame.messages)) { frame.messages.forEach(onTelemetry); return; }
+  const topic = frame.topic ?? frame.channel ?? "";
+  const msg = frame.data ?? frame.msg ?? frame.message ?? frame.payload ?? frame;
+  const kind = classify(topic, msg);
+  if (!kind) return;
+  S.telemetryAt = performance.now();
+  S.telemetryFrames += 1;
+  switch (kind) {
+    case "estimate":
+      S.samples.estimate = msg;
+      S.plots?.push(msg.t_s, S.samples);
+      S.map?.push(msg.x_m, msg.y_m, S.samples.truth);
+      S.dirty = true;
+      break;
+    case "internals": S.samples.internals = msg; break;
+    case "loop": S.samples.loop = msg; break;
+    case "truth": S.samples.truth = msg; break;
+    case "event":
+      addEvent(msg);
+      setState(msg.state, msg.reason, msg.source);
+      break;
+    case "status": setState(msg.state, msg.reason, "telemetry"); break;
+    default: break;
+  }
+}
+
+function openTelemetry() {
+  S.telemetry = new Socket("/ws/telemetry?rate_hz=30", {
+    name: "telemetry",
+    onMessage: onTelemetry,
+  });
+}
+
+function drawLoop() {
+  let last = 0;
+  const frame = (now) => {
+    if (now - last >= DRAW_PERIOD_MS) {
+      last = now;
+      if (S.dirty) {
+        S.dirty = false;
+        S.plots?.draw();
+        S.map?.draw();
+        if (S.plots?.firstDrawAt != null && S.firstPlotAt == null) S.firstPlotAt = S.plots.firstDrawAt;
+      }
+      updateLink();
+    }
+    requestAnimationFrame(frame);
+  };
+  requestAnimationFrame(frame);
+}
+
+// ------------------------------------------------------------------ control ownership
+// The lease comes from REST; the link itself (control websocket, heartbeats, drive
+// commands) runs in lib/control_worker.js so that a busy main thread cannot starve it.
+
+function onWorker(m) {
+  switch (m.kind) {
+    case "link":
+      S.controlAttached = !!m.attached;
+      break;
+    case "heartbeat":
+      if (!m.ok) break;
+      S.ackAt = performance.now();
+      S.rtt = m.rttMs;
+      S.linkStats = m.stats;
+      if (m.state) setState(m.state, m.reason, "heartbeat");
+      break;
+    case "lost":
+      S.linkStats = m.stats;
+      dropControl(m.reason);
+      break;
+    case "refused":
+      // A drive command in flight when the run ended is refused: that is no news.
+      if (m.of !== "drive" || S.state === "RUNNING") say("refusal", `${m.of} refused: ${detailText(m.detail)}`);
+      break;
+    case "message":
+      if (m.msg?.type === "error") say("refusal", `Control channel: ${detailText(m.msg.detail)}`);
+      break;
+    default:
+      break;
+  }
+}
+
+function startLink() {
+  if (!S.worker) {
+    S.worker = new Worker("/lib/control_worker.js");
+    S.worker.onmessage = (e) => onWorker(e.data);
+  }
+  S.worker.postMessage({
+    cmd: "start", lease: S.lease, intervalMs: S.heartbeatIntervalMs, wsUrl: wsUrl("/ws/control"), token: storedToken(),
+  });
+}
+
+function stopLink() {
+  S.worker?.postMessage({ cmd: "stop" });
+  S.controlAttached = false;
+}
+
+function dropControl(reason) {
+  if (!S.haveControl) return;
+  neutral();
+  S.haveControl = false;
+  S.lease = null;
+  stopLink();
+  say("refusal", `Control lost: ${detailText(reason)}`);
+  updateButtons();
+}
+
+async function takeControl() {
+  const out = await act($("take-control"), () => api.acquire(clientName(), $("take-over").checked));
+  if (out === undefined) return;
+  S.lease = out.lease;
+  S.heartbeatIntervalMs = Math.max(50, Math.min(200, (out.heartbeat_interval_s ?? 0.125) * 1000 * 0.8));
+  S.haveControl = true;
+  S.ackAt = performance.now();
+  startLink();
+  updateButtons();
+  pollStatus();
+}
+
+async function releaseControl() {
+  neutral();
+  const lease = S.lease;
+  S.haveControl = false;
+  S.lease = null;
+  stopLink();
+  updateButtons();
+  if (lease) await act($("release-control"), () => api.release(lease));
+  pollStatus();
+}
+
+// ------------------------------------------------------------------ driving
+
+function neutral() {
+  for (const k of Object.keys(S.held)) S.held[k] = false;
+  document.querySelectorAll("button.hold.held").forEach((b) => b.classList.remove("held"));
+}
+
+function readGamepad() {
+  const pads = navigator.getGamepads ? [...navigator.getGamepads()].filter(Boolean) : [];
+  const pad = pads[0];
+  if (!pad) { S.gamepad = null; return null; }
+  const dz = (v) => (Math.abs(v) < 0.15 ? 0 : v);
+  const g = { turn: dz(pad.axes[0] ?? 0), forward: -dz(pad.axes[1] ?? 0), estop: !!pad.buttons[1]?.pressed };
+  if (g.estop && !S.gamepad?.estop) window.__pressEstop?.("gamepad");
+  S.gamepad = g;
+  return g;
+}
+
+function driveCommand() {
+  const setpoint = Number($("speed-setpoint").value) || 0;
+  const pad = readGamepad();
+  const keyTurn = (S.held.right ? 1 : 0) - (S.held.left ? 1 : 0);
+  const keyFwd = (S.held.forward ? 1 : 0) - (S.held.backward ? 1 : 0);
+  const turn = keyTurn !== 0 ? keyTurn : pad?.turn ?? 0;
+  let speed;
+  if (S.isSegway) {
+    const fwd = keyFwd !== 0 ? keyFwd : pad?.forward ?? 0;
+    speed = Math.abs(setpoint) * fwd;
+  } else {
+    speed = setpoint;
+  }
+  $("input-source").textContent = pad ? "gamepad + keyboard" : "keyboard (arrows / WASD)";
+  return { speed_m_s: speed, turn: Math.max(-1, Math.min(1, turn)), follow_trajectory: $("run-follow").checked };
+}
+
+function driveTick() {
+  const cmd = driveCommand();
+  $("cmd-speed").textContent = cmd.speed_m_s.toFixed(1);
+  $("cmd-turn").textContent = cmd.turn.toFixed(2);
+  // The page is alive: the worker keeps the heartbeat going only while it hears this.
+  S.worker?.postMessage({ cmd: "alive" });
+  if (!S.haveControl || !S.lease || S.state !== "RUNNING") return;
+  S.worker?.postMessage({ cmd: "drive", ...cmd });
+}
+
+const KEYS = {
+  ArrowLeft: "left", KeyA: "left", ArrowRight: "right", KeyD: "right",
+  ArrowUp: "forward", KeyW: "forward", ArrowDown: "backward", KeyS: "backward",
+};
+
+function typing(target) {
+  const t = target?.tagName;
+  return t === "INPUT" || t === "TEXTAREA" || t === "SELECT" || target?.isContentEditable;
+}
+
+function stepSetpoint(delta) {
+  const input = $("speed-setpoint");
+  const max = S.config?.safety?.max_speed_m_s ?? 15;
+  const v = Math.max(S.isSegway ? 0 : 0, Math.min(max, (Number(input.value) || 0) + delta));
+  input.value = v.toFixed(1);
+}
+
+function bindDriving() {
+  window.addEventListener("keydown", (e) => {
+    const k = KEYS[e.code];
+    if (!k || typing(e.target)) return;
+    e.preventDefault();
+    if (!S.isSegway && (k === "forward" || k === "backward")) {
+      if (!e.repeat) stepSetpoint(k === "forward" ? 0.5 : -0.5);
+      return;
+    }
+    S.held[k] = true;
+  });
+  window.addEventListener("keyup", (e) => {
+    const k = KEYS[e.code];
+    if (k) S.held[k] = false;
+  });
+  // A key released while the window was not focused never sends keyup: stop instead.
+  window.addEventListener("blur", neutral);
+  document.addEventListener("visibilitychange", () => { if (document.hidden) neutral(); });
+
+  for (const b of document.querySelectorAll("button.hold")) {
+    const k = b.dataset.hold;
+    const down = (e) => { e.preventDefault(); S.held[k] = true; b.classList.add("held"); b.setPointerCapture?.(e.pointerId); };
+    const up = () => { S.held[k] = false; b.classList.remove("held"); };
+    b.addEventListener("pointerdown", down);
+    b.addEventListener("pointerup", up);
+    b.addEventListener("pointercancel", up);
+    b.addEventListener("lostpointercapture", up);
+  }
+  for (const b of document.querySelectorAll("button[data-step]")) {
+    b.addEventListener("click", () => stepSetpoint(Number(b.dataset.step)));
+  }
+  $("seg-stand").addEventListener("click", () => startRun());
+  $("seg-balance").addEventListener("click", () => { neutral(); $("speed-setpoint").value = "0"; });
+}
+
+// ------------------------------------------------------------------ run
+
+async function startRun() {
+  const raw = $("run-speed").value.trim();
+  const speed = raw === "" ? null : Number(raw);
+  if (speed != null && !Number.isFinite(speed)) { say("refusal", "speed: not a number"); return; }
+  if (speed != null) $("speed-setpoint").value = String(speed);
+  S.map?.clearPath();
+  await act($("start-run"), () => {
+    if (!S.lease) throw new ApiError(409, "take control first: only the control holder may start");
+    return api.start(S.lease, speed);
+  });
+  pollStatus();
+}
+
+function bindRun() {
+  $("take-control").addEventListener("click", takeControl);
+  $("release-control").addEventListener("click", releaseControl);
+  $("start-run").addEventListener("click", startRun);
+  $("stop-run").addEventListener("click", async () => { neutral(); await act($("stop-run"), () => api.stop()); pollStatus(); });
+  $("reset-estop").addEventListener("click", async () => {
+    const out = await act($("reset-estop"), () => api.reset());
+    if (out !== undefined) say("refusal", "");
+    pollStatus();
+  });
+  // The e-stop's inline script posts to /api/estop; this adds the control channel and a
+  // fresh status, and drops every held drive input.
+  document.addEventListener("scooterdeck:estop", (e) => {
+    neutral();
+    S.worker?.postMessage({ cmd: "estop", reason: `browser e-stop (${e.detail?.source ?? "panel"})` });
+    setTimeout(pollStatus, 50);
+  });
+}
+
+// ------------------------------------------------------------------ config editor
+
+let editor = null;
+let live = new Set();
+let reviewed = null;
+
+async function loadConfig() {
+  const [schema, document_] = await Promise.all([api.schema(), api.config()]);
+  S.schema = schema;
+  S.config = document_;
+  S.isSegway = document_?.vehicle?.kind === "segway";
+  live = livePaths(schema);
+  editor.load(schema, document_);
+  const version = S.status?.config_version;
+  $("config-version").textContent = version != null ? `version ${version}` : "";
+  $("segway-ops").hidden = !S.isSegway;
+  $("lean-ops").hidden = S.isSegway;
+  if ($("run-speed").value === "" && document_?.trajectory) {
+    $("run-speed").value = String(document_.trajectory.reference_speed_m_s ?? "");
+    $("speed-setpoint").value = String(document_.trajectory.reference_speed_m_s ?? 0);
+  }
+  const accel = document_?.calibration?.accel ?? {};
+  for (const k of ["offset_x_m_s2", "offset_y_m_s2", "offset_z_m_s2"]) {
+    const input = $("accel-form").elements[k];
+    if (input && accel[k] != null) input.value = String(accel[k]);
+  }
+}
+
+function review() {
+  say("config-message", "");
+  const bad = editor.validate();
+  if (bad.length) {
+    say("config-message", `${bad.length} field(s) invalid: ${bad.slice(0, 4).join(", ")}${bad.length > 4 ? " …" : ""}. Nothing was sent.`);
+    $("config-save").disabled = true;
+    editor.fields.get(bad[0])?.input.focus();
+    return;
+  }
+  const changes = editor.changes();
+  $("config-diff").replaceChildren(diffTable(changes, live));
+  reviewed = changes.length ? editor.document() : null;
+  $("config-save").disabled = !reviewed;
+  if (S.state === "RUNNING") {
+    const fixed = changes.filter((c) => !live.has(c.path.replace(/\[\d+\]$/, "")));
+    if (fixed.length) say("config-message", `While RUNNING only live fields may change; not live: ${fixed.map((c) => c.path).join(", ")}`);
+  }
+}
+
+async function save() {
+  if (!reviewed) return;
+  if (editor.validate().length) { review(); return; }
+  say("config-message", "");
+  try {
+    const out = await api.putConfig(reviewed);
+    const v = out?.version?.version;
+    say("config-message", `Saved${v != null ? ` as version ${v}` : ""}.`, true);
+    reviewed = null;
+    $("config-save").disabled = true;
+    $("config-diff").replaceChildren(el("p", { class: "hint", text: "Saved." }));
+    await loadConfig();
+    await refreshVersions();
+  } catch (err) {
+    if (err instanceof ApiError && err.status === 422) {
+      const rest = editor.showServerErrors(err.detail);
+      say("config-message", `The server refused the config (422); nothing changed.${rest.length ? ` ${rest.join("; ")}` : " See the marked fields."}`);
+    } else {
+      say("config-message", `Not saved: ${errText(err)}`);
+    }
+  }
+}
+
+function versionRows(list) {
+  const items = Array.isArray(list) ? list : list?.versions ?? [];
+  return items.map((v) => (typeof v === "number" ? { version: v } : v));
+}
+
+async function refreshVersions() {
+  let list;
+  try { list = versionRows(await api.versions()); } catch (err) {
+    $("config-versions").replaceChildren(el("p", { class: "message bad", text: errText(err) }));
+    return;
+  }
+  // Every save and rollback becomes the newest version, and the newest is the one in use.
+  const current = Math.max(...list.map((v) => v.version ?? -Infinity));
+  const table = el("table", { class: "table" },
+    el("thead", {}, el("tr", {}, ...["version", "saved", "author", "source", ""].map((h) => el("th", { text: h })))));
+  const body = el("tbody");
+  for (const v of [...list].sort((a, b) => (b.version ?? 0) - (a.version ?? 0))) {
+    const diffBtn = el("button", { type: "button", text: "Diff vs current" });
+    diffBtn.addEventListener("click", async () => {
+      try {
+        const d = await api.diff(v.version, current);
+        const changes = d?.changes ?? [];
+        $("version-diff").replaceChildren(el("h3", { text: `version ${v.version} → ${current}` }), diffTable(changes, live));
+      } catch (err) { $("version-diff").replaceChildren(el("p", { class: "message bad", text: errText(err) })); }
+    });
+    const back = el("button", { type: "button", text: "Roll back to this" });
+    back.disabled = v.version === current;
+    back.addEventListener("click", async () => {
+      if (!window.confirm(`Roll back to version ${v.version}? This creates a new version.`)) return;
+      try {
+        await api.rollback(v.version);
+        say("config-message", `Rolled back to version ${v.version}.`, true);
+        await loadConfig();
+        await refreshVersions();
+      } catch (err) { say("config-message", `Rollback refused: ${errText(err)}`); }
+    });
+    body.append(el("tr", { "data-version": String(v.version) },
+      el("td", { class: "num", text: String(v.version) + (v.version === current ? " (current)" : "") }),
+      el("td", { text: v.saved_at ?? "" }),
+      el("td", { text: v.author ?? "" }),
+      el("td", { text: v.source ?? "" }),
+      el("td", {}, diffBtn, back)));
+  }
+  table.append(body);
+  $("config-versions").replaceChildren(table);
+}
+
+function bindConfig() {
+  editor = new ConfigEditor($("config-form"), {
+    onChange: () => { $("config-save").disabled = true; reviewed = null; },
+  });
+  $("config-review").addEventListener("click", review);
+  $("config-save").addEventListener("click", save);
+  $("config-revert").addEventListener("click", () => {
+    editor.revert();
+    $("config-diff").replaceChildren(el("p", { class: "hint", text: "Edits discarded." }));
+    $("config-save").disabled = true;
+    say("config-message", "");
+  });
+}
+
+// ------------------------------------------------------------------ calibration
+
+let calibTimer = null;
+let calibResult = null;
+
+function calibStep(n) {
+  [1, 2, 3].forEach((i) => $(`calib-step-${i}`).classList.toggle("current", i === n));
+}
+
+async function calibPoll() {
+  let p;
+  try { p = await api.gyro(); } catch (err) { say("calib-state", errText(err)); return; }
+  $("calib-progress").value = p.progress ?? 0;
+  if (p.state === "running") {
+    calibStep(2);
+    say("calib-state", `Measuring… ${Math.round((p.progress ?? 0) * 100)} %: keep the vehicle still`, true);
+    calibTimer = setTimeout(calibPoll, 250);
+    return;
+  }
+  $("calib-start").disabled = false;
+  $("calib-retry").disabled = false;
+  if (p.state === "done" && p.result) {
+    calibStep(3);
+    calibResult = p.result;
+    const tbody = $("calib-result").tBodies[0];
+    tbody.replaceChildren(...["x", "y", "z"].map((axis, i) => el("tr", {},
+      el("td", { text: axis }),
+      el("td", { class: "num", text: Number(p.result.bias_rad_s[i]).toExponential(3) }),
+      el("td", { class: "num", text: Number(p.result.noise_rad_s[i]).toExponential(3) }))));
+    $("calib-result").hidden = false;
+    $("calib-accept").disabled = false;
+    say("calib-state", `Done: ${p.result.samples} samples over ${Number(p.result.duration_s).toFixed(1)} s. Accept or retry.`, true);
+  } else if (p.state === "rejected") {
+    calibStep(1);
+    say("calib-state", `Rejected: ${p.reason ?? "unknown reason"}. Keep the vehicle still and retry.`);
+  } else {
+    say("calib-state", p.reason ?? "");
+  }
+}
+
+function bindCalibration() {
+  const start = async () => {
+    clearTimeout(calibTimer);
+    const d = Number($("calib-duration").value);
+    if (!Number.isFinite(d) || d <= 0) { say("calib-state", "duration: a positive number of seconds"); return; }
+    $("calib-result").hidden = true;
+    $("calib-accept").disabled = true;
+    calibResult = null;
+    const out = await act($("calib-start"), () => api.startGyro(d), "calib-state");
+    if (out === undefined) return;
+    $("calib-start").disabled = true;
+    calibStep(2);
+    calibPoll();
+  };
+  $("calib-start").addEventListener("click", start);
+  $("calib-retry").addEventListener("click", start);
+  $("calib-accept").addEventListener("click", async () => {
+    if (!calibResult) return;
+    try {
+      const out = await api.acceptGyro();
+      const v = out?.version?.version;
+      say("calib-state", `Accepted: stored as config version ${v ?? "?"}.`, true);
+    } catch (err) {
+      say("calib-state", `Not accepted: ${errText(err)}`);
+      return;
+    }
+    $("calib-accept").disabled = true;
+    await loadConfig();
+  });
+  $("accel-save").addEventListener("click", async () => {
+    const form = $("accel-form");
+    const body = {};
+    let bad = false;
+    for (const k of ["offset_x_m_s2", "offset_y_m_s2", "offset_z_m_s2"]) {
+      const input = form.elements[k];
+      const v = Number(input.value);
+      const err = input.value.trim() === "" || !Number.isFinite(v) ? "a number is required" : v < -5 || v > 5 ? "must be between −5 and 5" : null;
+      input.closest(".field").querySelector(".field-error").textContent = err ?? "";
+      if (err) { input.setAttribute("aria-invalid", "true"); bad = true; } else { input.removeAttribute("aria-invalid"); body[k] = v; }
+    }
+    if (bad) { say("accel-message", "Fix the marked offsets; nothing was sent."); return; }
+    try {
+      await api.putAccel(body);
+      say("accel-message", "Offsets saved as a new config version.", true);
+      await loadConfig();
+    } catch (err) { say("accel-message", `Not saved: ${errText(err)}`); }
+  });
+}
+
+// ------------------------------------------------------------------ logs
+
+function fmtBytes(n) {
+  if (n == null) return "";
+  if (n < 1024) return `${n} B`;
+  if (n < 1024 ** 2) return `${(n / 1024).toFixed(1)} kB`;
+  return `${(n / 1024 ** 2).toFixed(1)} MB`;
+}
+
+async function refreshLogs() {
+  let list;
+  try { list = await api.logs(); } catch (err) { say("logs-message", errText(err)); return; }
+  const runs = list?.logs ?? [];
+  const tbody = $("logs-table").tBodies[0];
+  tbody.replaceChildren();
+  for (const r of runs) {
+    const mcap = el("a", { href: api.logUrl(r.name), download: r.name, text: "MCAP", "data-testid": `download-mcap-${r.name}` });
+    const csv = el("a", { href: api.csvUrl(r.name), download: r.name.replace(/\.mcap$/, "") + ".csv", text: "CSV" });
+    const del = el("button", { type: "button", text: "Delete", class: "danger" });
+    del.disabled = !!r.active;
+    del.title = r.active ? "the active recording cannot be deleted" : "";
+    del.addEventListener("click", async () => {
+      if (!window.confirm(`Delete ${r.name}?`)) return;
+      try { await api.deleteLog(r.name); say("logs-message", `Deleted ${r.name}.`, true); refreshLogs(); } catch (err) { say("logs-message", errText(err)); }
+    });
+    tbody.append(el("tr", { "data-name": r.name },
+      el("td", { text: r.name + (r.active ? " (recording)" : "") + (r.recovered ? " (recovered)" : "") }),
+      el("td", { text: r.start_time ?? "" }),
+      el("td", { class: "num", text: r.duration_s == null ? "" : `${Number(r.duration_s).toFixed(1)} s` }),
+      el("td", { class: "num", text: fmtBytes(r.size_bytes) }),
+      el("td", { text: r.vehicle ?? "" }),
+      el("td", {}, mcap, " ", csv, " ", del)));
+  }
+  if (!runs.length) tbody.append(el("tr", {}, el("td", { colspan: "6", text: "No recordings yet." })));
+}
+
+// ------------------------------------------------------------------ 3D view
+
+function loadScene() {
+  if (S.sceneLoaded) return;
+  S.sceneLoaded = true;
+  const frame = $("scene-frame");
+  frame.src = `/viser/?websocket=${encodeURIComponent(wsUrl("/viser/ws"))}`;
+  const poll = async () => {
+    try {
+      const r = await fetch("/viser/status", { cache: "no-store", credentials: "same-origin" });
+      const st = await r.json();
+      $("scene-status").textContent = st.clients > 0 ? `connected (${st.clients} client${st.clients > 1 ? "s" : ""})` : "connecting…";
+      $("scene-status").dataset.clients = String(st.clients ?? 0);
+    } catch {
+      $("scene-status").textContent = "3D server unavailable";
+    }
+    setTimeout(poll, 1000);
+  };
+  poll();
+}
+
+// ------------------------------------------------------------------ start-up
+
+async function main() {
+  takeTokenFromUrl();
+  bindRun();
+  bindDriving();
+  bindConfig();
+  bindCalibration();
+  $("logs-refresh").addEventListener("click", refreshLogs);
+  showView(location.hash.slice(1) || "drive");
+
+  await pollStatus();
+  try {
+    const who = await api.session();
+    setRole(who?.role ?? null);
+  } catch { setRole(null); }
+  try { await loadConfig(); } catch (err) { showError(`Config unavailable: ${errText(err)}. The e-stop still works.`); }
+
+  try {
+    const { Plots, PathMap, referencePoints } = await import("./lib/plots.js");
+    S.plots = new Plots($("plots"), $("plot-select"), S.isSegway);
+    S.map = new PathMap($("map"));
+    S.map.setReference(referencePoints(S.config?.trajectory));
+    S.map.draw();
+  } catch (err) {
+    showError(`Plots unavailable (uPlot did not load: ${err.message}). The e-stop still works.`);
+  }
+
+  try {
+    const evs = await api.events(200);
+    (evs?.events ?? []).forEach((e) => addEvent(e));
+  } catch { /* the event stream fills the log */ }
+
+  openTelemetry();
+  drawLoop();
+  setInterval(driveTick, DRIVE_PERIOD_MS);
+  setInterval(pollStatus, 1000);
+  document.body.dataset.ready = "true";
+  if (!storedToken() && S.role == null) setRole(null);
+}
+
+main().catch((err) => showError(`Panel failed to start: ${err.message}. The e-stop still works.`));
