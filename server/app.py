@@ -295,7 +295,9 @@ def serve(
         options: dict[str, Any] = {
             "host": host,
             "port": port,
-            "ws_max_size": settings.max_ws_message_bytes,
+            # Frames up to 1 MiB reach the app, which answers those over max_ws_message_bytes with
+            # an error frame (the connection stays up); bigger ones close it (1009, too big).
+            "ws_max_size": 1024 * 1024,
             "lifespan": "on",
             "log_level": "info",
             "timeout_graceful_shutdown": 3,

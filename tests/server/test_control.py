@@ -174,8 +174,8 @@ def test_drive_over_rest_checks_holder_seq_and_speed(served: Served) -> None:
 # --------------------------------------------------------------------------- heartbeat watchdog
 
 
-def test_watchdog_trips_only_while_running(tmp_path: Path, escooter: ScooterdeckConfig) -> None:
-    control, runtime, clock = manager(tmp_path, escooter)
+def test_watchdog_trips_only_while_running(tmp_path: Path, escooter_watchdog: ScooterdeckConfig) -> None:
+    control, runtime, clock = manager(tmp_path, escooter_watchdog)
     lease = control.acquire("alice").lease_id
     clock.now += 10.0
     assert control.check_link() is None  # READY: a silent holder is no danger
@@ -191,7 +191,8 @@ def test_watchdog_trips_only_while_running(tmp_path: Path, escooter: Scooterdeck
     assert control.check_link() is None  # latched once, not again and again
 
 
-def test_watchdog_trips_while_the_event_loop_is_blocked(served: Served) -> None:
+def test_watchdog_trips_while_the_event_loop_is_blocked(served_watchdog: Served) -> None:
+    served = served_watchdog
     lease = served.acquire()
     served.client.post("/api/control/heartbeat", json={"lease": lease}, headers=served.op())
     assert served.client.post("/api/run/start", json={"lease": lease}, headers=served.op()).status_code == 200
@@ -205,7 +206,8 @@ def test_watchdog_trips_while_the_event_loop_is_blocked(served: Served) -> None:
     assert trips and trips[-1].mono - t0 < 1.0  # tripped during the block, near the 0.5 s timeout
 
 
-def test_start_needs_the_holder_with_a_fresh_heartbeat(served: Served) -> None:
+def test_start_needs_the_holder_with_a_fresh_heartbeat(served_watchdog: Served) -> None:
+    served = served_watchdog
     r = served.client.post("/api/run/start", json={"lease": "x" * 20}, headers=served.op())
     assert r.status_code == 409 and "nobody holds control" in r.json()["detail"]
     lease = served.acquire()
@@ -217,7 +219,8 @@ def test_start_needs_the_holder_with_a_fresh_heartbeat(served: Served) -> None:
     assert served.client.post("/api/run/start", json={"lease": lease}, headers=served.op()).status_code == 200
 
 
-def test_heartbeats_over_websocket_keep_a_run_alive(served: Served) -> None:
+def test_heartbeats_over_websocket_keep_a_run_alive(served_watchdog: Served) -> None:
+    served = served_watchdog
     with served.client.websocket_connect("/ws/control") as ws:
         ws.send_json({"type": "auth", "token": OPERATOR})
         ws.receive_json()
