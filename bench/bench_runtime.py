@@ -33,6 +33,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from mcap.reader import make_reader
+
 from core.config import ScooterdeckConfig, load_config
 from core.messages import SupervisorState
 from core.runtime.api import Refused
@@ -159,12 +161,15 @@ def runtime_case(cfg: ScooterdeckConfig, isolation: str, duration_s: float, spee
     t_to = rt.now()
     st = rt.status()
     state = f"{st.state} ({st.reason})" if st.state != S.RUNNING else str(st.state)
-    rt.stop()
+    summary = rt.stop()
     wall = time.monotonic() - t_wall0
     cycles = [e.message for e in tap.drain() if t_from <= e.t_s <= t_to]
     rec = rt.recorder
     assert rec is not None and rec.path is not None
     size = rec.path.stat().st_size
+    with rec.path.open("rb") as f:  # the span the recording covers (the loop's life, without start-up)
+        stats = make_reader(f).get_summary().statistics  # type: ignore[union-attr]
+    span = (stats.message_end_time - stats.message_start_time) / 1e9 if stats is not None else wall
     return {
         "lateness": [c.lateness_s for c in cycles],  # type: ignore[attr-defined]
         "compute": [c.compute_s for c in cycles],  # type: ignore[attr-defined]
@@ -177,7 +182,9 @@ def runtime_case(cfg: ScooterdeckConfig, isolation: str, duration_s: float, spee
         "recorder_failed": rec.failed,
         "file_bytes": size,
         "wall_s": wall,
+        "span_s": span,
         "host_cpu_s": time.process_time() - cpu0,
+        "dropped_frames": summary.dropped_frames if summary is not None else 0,
     }
 
 
@@ -241,13 +248,23 @@ def bench_timing(tmp: Path) -> dict[str, dict[str, Any]]:
 
 
 def bench_recorder(results: dict[str, dict[str, Any]], tmp: Path) -> None:
-    print("\n2. recorder at full rate (every recorded topic at its rate)", flush=True)
-    for key in ("runtime-process-1k", "runtime-process-100"):
-        r = results[key]
-        wall = r["wall_s"]
+    print("\n2. recorder at full rate (every recorded topic at its rate; the runs of section 1 had neighbours,"
+          " these have none)", flush=True)
+    d = DURATION_S
+    quiet = {
+        "1 kHz segway, process + FIFO": runtime_case(calibrated("segway", 0.001), "process", d, 0.0, tmp / "q1k",
+                                                     realtime=True),
+        "100 Hz e-scooter, process + FIFO": runtime_case(calibrated("escooter"), "process", d, 2.5, tmp / "q100",
+                                                         realtime=True),
+        "1 kHz segway (loaded, section 1)": results["runtime-process-rt-1k"],
+    }
+    for key, r in quiet.items():
+        wall = r["span_s"]
         mb_min = r["file_bytes"] / 1e6 / wall * 60
-        print(f"  {key:22s} {r['recorder_messages'] / wall:8.0f} msgs/s  {mb_min:6.2f} MB/min"
+        print(f"  {key:34s} {r['recorder_messages'] / wall:8.0f} msgs/s  {mb_min:6.2f} MB/min"
               f"  recorder thread CPU {100 * r['recorder_cpu_s'] / wall:5.1f} % of one core"
+              f"  host process CPU {100 * r['host_cpu_s'] / r['wall_s']:5.1f} %"
+              f"  frames the host could not take: {r['dropped_frames']}"
               + (f"  FAILED: {r['recorder_failed']}" if r["recorder_failed"] else ""), flush=True)
     # sustained: feed a tap as fast as possible and time the drain
     cfg = calibrated("escooter")
@@ -353,12 +370,12 @@ def _estop_trials(rt: Runtime, cfg: ScooterdeckConfig, trials: int, out: list[fl
         seen: list[Any] = []
         while time.monotonic() < deadline:
             seen += tap.drain()
-            ev = next((e for e in seen if e.topic == "/supervisor/events" and e.message.state == S.ESTOP
-                       and e.t_s >= t_call), None)
+            # (an e-stop called between a cycle's wake-up and its latch check latches in that very cycle)
+            ev = next((e for e in seen if e.topic == "/supervisor/events" and e.message.state == S.ESTOP), None)
             if ev is not None:
                 cyc = next((e for e in seen if e.topic == "/loop/cycle" and e.t_s == ev.t_s), None)
                 if cyc is not None:
-                    return float(ev.t_s + cyc.message.compute_s - t_call)
+                    return max(0.0, float(ev.t_s + cyc.message.compute_s - t_call))
             time.sleep(0.0005)
         return None
 

@@ -79,13 +79,19 @@ def attach_doubles(fd: int, n: int) -> Any:
 class BusOutbox:
     """Publishes the loop's messages straight onto the bus, with their Foxglove views."""
 
-    def __init__(self, bus: TopicBus, epoch_ns: int) -> None:
+    def __init__(self, bus: TopicBus, epoch_ns: int, view_min_interval_s: dict[str, float] | None = None) -> None:
         self.bus = bus
         self.epoch_ns = epoch_ns
+        self.view_min_interval_s = view_min_interval_s or {}
+        self._last_view: dict[str, float] = {}
 
     def emit(self, topic: str, message: BaseModel) -> None:
         env = self.bus.publish(topic, message)
         if topic in DERIVED_FROM:
+            min_interval = self.view_min_interval_s.get(topic, 0.0)
+            if env.t_s - self._last_view.get(topic, -math.inf) < min_interval:
+                return
+            self._last_view[topic] = env.t_s
             for name, view in derive(topic, message, self.epoch_ns):
                 self.bus.publish(name, view, t_s=env.t_s)
 

@@ -268,6 +268,7 @@ class LoopSummary:
     missed_deadlines: int
     final_state: str
     final_reason: str
+    dropped_frames: int = 0  # telemetry frames the host did not take in time (process isolation)
 
     def as_dict(self) -> dict[str, Any]:
         return dict(self.__dict__)
@@ -338,6 +339,8 @@ class ControlLoop:
         self.consecutive_overruns = 0
         self.missed = 0
         self._missed_before = 0
+        self._dropped_noted = 0
+        self._dropped_noted_t = -math.inf
         self.lateness = array("d")
         self.compute = array("d")
         self._win_lateness: list[float] = []
@@ -749,6 +752,13 @@ class ControlLoop:
             self._last_drivers = states
             self._last_drivers_t = t_s
             self.outbox.emit("/runtime/drivers", DriverStates(t_s=t_s, drivers=states))
+        dropped = int(getattr(self.outbox, "dropped_frames", 0))
+        if dropped > self._dropped_noted and t_s - self._dropped_noted_t >= 1.0:
+            self.supervisor.note(
+                t_s, f"the host fell behind: {dropped} telemetry frames dropped so far (the recording has gaps)",
+                "runtime",
+            )
+            self._dropped_noted, self._dropped_noted_t = dropped, t_s
         if not self.link.host_alive() and not self._stop_requested:
             self.supervisor.estop("runtime host process lost", "runtime")
             self.request_stop()
@@ -854,6 +864,7 @@ class ControlLoop:
             missed_deadlines=self.missed,
             final_state=str(self.supervisor.state),
             final_reason=self.supervisor.reason,
+            dropped_frames=int(getattr(self.outbox, "dropped_frames", 0)),
         )
 
 

@@ -98,6 +98,8 @@ from core.runtime.supervisor import Trip
 from core.runtime.topics import DERIVED_FROM, TOPIC_BY_NAME, DriverStates, derive
 
 Isolation = Literal["thread", "process"]
+# The host makes /tf from /estimate and /sim/truth at most this often (s): Foxglove needs no more
+VIEW_MIN_INTERVAL_S = {"/estimate": 0.0099, "/sim/truth": 0.0099}
 DriverFactory = Callable[[ScooterdeckConfig], DriverSet]
 PipelineFactory = Callable[[ScooterdeckConfig], Pipeline]
 S = SupervisorState
@@ -159,7 +161,11 @@ def child_main(argv: Sequence[str]) -> int:
     shm = attach_doubles(shm_fd, SHM_SIZE)
     link = ChildLink(cmd, shm, estop_fd)
     outbox = PipeOutbox(data_fd, link)
-    spec: _ChildSpec = cmd.recv()
+    try:
+        spec: _ChildSpec = cmd.recv()  # unpickling imports the factories' modules
+    except Exception as exc:
+        link.send(("failed", f"cannot load the loop's specification: {type(exc).__name__}: {exc}"))
+        return 1
     priority = _set_realtime_priority() if spec.realtime_priority else "normal"
     try:
         drivers = spec.driver_factory(spec.config)
@@ -353,8 +359,9 @@ class Runtime:
         drivers = self._drivers_arg(self._config) if callable(self._drivers_arg) else self._drivers_arg
         pipeline = self._pipeline_arg(self._config) if callable(self._pipeline_arg) else self._pipeline_arg
         assert isinstance(drivers, DriverSet) and self._local is not None
+        outbox = BusOutbox(self._bus, self.epoch_ns, VIEW_MIN_INTERVAL_S)
         self._loop = ControlLoop(
-            self._config, drivers, pipeline, link=self._local, outbox=BusOutbox(self._bus, self.epoch_ns),
+            self._config, drivers, pipeline, link=self._local, outbox=outbox,
             clock=self.clock, require_operator=self.require_operator,
             driver_factory=self._drivers_arg if callable(self._drivers_arg) else None,
             pipeline_factory=self._pipeline_arg if callable(self._pipeline_arg) else None,
@@ -453,6 +460,7 @@ class Runtime:
         assert self._data_r is not None
         reader = FrameReader(self._data_r)
         bus, epoch = self._bus, self.epoch_ns
+        last_view: dict[str, float] = {}
         while True:
             try:
                 frames = reader.read()
@@ -464,6 +472,9 @@ class Runtime:
                 for topic, model_name, t_s, data in frame:
                     env = bus.publish_json(topic, model_name, data, t_s)
                     if topic in DERIVED_FROM:
+                        if t_s - last_view.get(topic, -math.inf) < VIEW_MIN_INTERVAL_S.get(topic, 0.0):
+                            continue  # the Foxglove pose needs no more than 100 Hz
+                        last_view[topic] = t_s
                         try:
                             for name, view in derive(topic, env.message, epoch):
                                 bus.publish(name, view, t_s=t_s)
