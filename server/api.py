@@ -368,6 +368,16 @@ def estop_reset(ctx: Ctx, principal: Operator, request: Request) -> StateRespons
     return _state(ctx)
 
 
+@router.post("/sim/stand-up", response_model=StateResponse, responses=_errors(401, 403, 409), tags=["motion"])
+def sim_stand_up(ctx: Ctx, principal: Operator, request: Request) -> StateResponse:
+    """Simulation only: stand a fallen or tilted vehicle back up at rest (409 on hardware or in motion)."""
+    try:
+        ctx.runtime.stand_up(client_label(request, principal))
+    except Refused as exc:
+        raise _refused(exc) from None
+    return _state(ctx)
+
+
 def loop_command(ctx: ServerContext, speed_m_s: float, turn: float, follow: bool) -> OperatorCommand:
     """An operator command stamped on the runtime's clock."""
     return OperatorCommand(t_s=ctx.runtime.now(), speed_m_s=speed_m_s, turn=turn, follow_trajectory=follow)

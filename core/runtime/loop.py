@@ -484,6 +484,8 @@ class ControlLoop:
                 self._apply_config(t_s, req.args["config"])
             elif req.kind == "calibrate":
                 self._start_calibration(t_s, float(req.args["duration_s"]))
+            elif req.kind == "stand_up":
+                self._stand_up(t_s, req.args.get("source", "operator"))
             elif req.kind == "shutdown":
                 self.request_stop()
             elif req.kind == "status":
@@ -494,6 +496,18 @@ class ControlLoop:
             req.refuse(exc.reason)
             return
         req.ok(sup.status(t_s))
+
+    def _stand_up(self, t_s: float, source: str) -> None:
+        """Simulation only: put the vehicle back upright at rest, as a person would pick it up."""
+        world = self.drivers.extra.get("world")
+        stand_up = getattr(world, "stand_up", None)
+        if not callable(stand_up):
+            raise Refused("only a simulated vehicle can be stood up from the console")
+        state = self.supervisor.state
+        if state in (S.RUNNING, S.STOPPING, S.CALIBRATING):
+            raise Refused(f"the vehicle is {state.value}: stand it up only when it is not moving")
+        stand_up()
+        self.supervisor.note(t_s, "simulated vehicle stood up at rest", source)
 
     def _start(self, t_s: float, speed: float | None, trajectory: str | None) -> None:
         cfg = self.config

@@ -639,6 +639,10 @@ class Runtime:
     def reset_estop(self, source: str) -> None:
         self._request("reset", {"source": source})
 
+    def stand_up(self, source: str) -> None:
+        """Simulation only: put the vehicle back upright at rest (Refused on hardware or in motion)."""
+        self._request("stand_up", {"source": source})
+
     def drive(self, command: OperatorCommand) -> None:
         """Take an operator command (used while RUNNING); Refused if it is not plausible."""
         if not all(math.isfinite(v) for v in (command.speed_m_s, command.turn)):

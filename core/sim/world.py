@@ -285,6 +285,15 @@ class LeanSteerPlant:
             x[5] += h * x[7]
         self._end_stop()
 
+    def stand_up(self) -> None:
+        """Stand the scooter up where it is, at rest and held, as a person at the track would."""
+        x = self.x
+        x[3] = x[4] = x[5] = x[6] = x[7] = 0.0
+        self.held = True
+        self.hold_roll = 0.0
+        self.released_once = False
+        self.fallen = False
+
     def _end_stop(self) -> None:
         x = self.x
         if abs(x[5]) > self.end_stop_rad:
@@ -391,6 +400,14 @@ class SegwayPlant:
         self._faults = s.actuator_faults("wheels")
         # Inputs of the step in progress: (C_L, C_R, push force).
         self.inputs: tuple[float, ...] = (0.0, 0.0, 0.0)
+
+    def stand_up(self) -> None:
+        """Stand the segway up where it is, at rest and held until its wheels are commanded."""
+        x = self.x
+        x[0] = x[1] = x[3] = x[5] = 0.0
+        self.held = True
+        self.hold_pitch = 0.0
+        self.fallen = False
 
     def set_wheels(self, left_nm: float, right_nm: float, released: bool) -> None:
         self.cmd_left = left_nm if math.isfinite(left_nm) else 0.0
@@ -601,6 +618,11 @@ class SimWorld:
             n += 1
             ring[n % size] = (tuple(x), plant.inputs)
         self._n = n
+
+    def stand_up(self) -> None:
+        """Put a fallen or tilted vehicle back upright at rest (the simulator's "pick it up")."""
+        self.plant.stand_up()
+        self._ring = [(tuple(self.plant.x), self.plant.inputs)] * len(self._ring)
 
     def truth(self, t_s: float | None = None) -> SimTruth:
         """Ground truth at t_s (advancing the world first), or at the present time."""

@@ -42,6 +42,7 @@ class FakeRuntime:
         self.operator: str | None = None
         self.heartbeats = 0
         self.drives: list[OperatorCommand] = []
+        self.stood_up = 0
         self.estops: list[tuple[str, str]] = []
         self.applied: list[int | None] = []
         self.active_run: str | None = None
@@ -116,6 +117,11 @@ class FakeRuntime:
         if self.state != SupervisorState.ESTOP:
             raise Refused("no latched e-stop to reset")
         self._go(SupervisorState.READY, "e-stop reset", source)
+
+    def stand_up(self, source: str) -> None:
+        if self.state in (SupervisorState.RUNNING, SupervisorState.STOPPING, SupervisorState.CALIBRATING):
+            raise Refused(f"the vehicle is {self.state}: stand it up only when it is not moving")
+        self.stood_up += 1
 
     def drive(self, command: OperatorCommand) -> None:
         if self.state != SupervisorState.RUNNING:
