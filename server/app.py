@@ -205,6 +205,10 @@ def create_app(runtime: ServedRuntime, store: ConfigStore, settings: ServerSetti
         ),
         lifespan=lifespan,
         separate_input_output_schemas=False,
+        # FastAPI's /docs and /redoc pages load their scripts from the internet; the console
+        # serves nothing from outside, so only the OpenAPI document itself is offered.
+        docs_url=None,
+        redoc_url=None,
     )
     app.add_exception_handler(RequestValidationError, validation_error)
     app.state.ctx = ctx

@@ -476,7 +476,7 @@ class ViserScene:
         self._placed: set[int] = set()
         self.server.scene.set_up_direction("+z")
         with contextlib.suppress(Exception):
-            self.server.gui.configure_theme(control_layout="collapsible", dark_mode=False, show_logo=False)
+            self.server.gui.configure_theme(dark_mode=False, show_logo=False)
         self.follow = self.server.gui.add_checkbox("Follow vehicle", initial_value=True)
         self._build(config_of())
 

@@ -43,6 +43,15 @@ VISER_MAX_MESSAGE_BYTES = 50 * 1024 * 1024
 NO_CACHE = {"Cache-Control": "no-cache"}
 
 
+class _NoCacheFiles(StaticFiles):
+    """Static files that the browser revalidates each time (the panel changes with the server)."""
+
+    def file_response(self, *args: Any, **kwargs: Any) -> Response:
+        response = super().file_response(*args, **kwargs)
+        response.headers["Cache-Control"] = "no-cache"
+        return response
+
+
 @dataclass
 class WebMount:
     """What ``mount`` started: the 3D scene (if any) and the relay's counters."""
@@ -111,7 +120,7 @@ def mount(
     def style_css() -> FileResponse:
         return page(web_root / "style.css", "text/css")
 
-    app.mount("/lib", StaticFiles(directory=web_root / "lib"), name="panel-lib")
+    app.mount("/lib", _NoCacheFiles(directory=web_root / "lib"), name="panel-lib")
     if uplot.is_dir():
         app.mount("/vendor/uplot", StaticFiles(directory=uplot), name="uplot")
     else:

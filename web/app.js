@@ -118,9 +118,6 @@ function setState(state, reason, source) {
   }
   if (reason && previous !== name && ["ESTOP", "FAULT", "STOPPING"].includes(name)) S.lastStop = reason;
   $("stop-reason").textContent = S.lastStop ?? "–";
-  if (previous !== "UNKNOWN" && previous !== name) {
-    addEvent({ t_s: S.samples.estimate?.t_s ?? null, previous, state: name, reason: reason ?? "", source: source ?? "status" }, true);
-  }
   updateButtons();
 }
 
@@ -208,39 +205,48 @@ async function pollStatus() {
 
 // ------------------------------------------------------------------ events
 
-function addEvent(ev, synthetic = false) {
+/** One supervisor transition (from /supervisor/events or GET /api/events), once. */
+function addEvent(ev) {
   const key = `${ev.t_s}|${ev.previous}|${ev.state}|${ev.reason}`;
   if (S.eventKeys.has(key)) return;
-  // A status poll that merely saw a transition the event stream already reported.
-  if (synthetic && S.events.some((e) => !e.synthetic && e.state === ev.state && e.previous === ev.previous)) return;
   S.eventKeys.add(key);
-  S.events.push({ ...ev, synthetic });
-  if (["ESTOP", "FAULT", "STOPPING"].includes(ev.state) && ev.reason) {
+  S.events.push(ev);
+  S.events.sort((x, y) => (x.t_s ?? 0) - (y.t_s ?? 0));
+  while (S.events.length > 500) S.events.shift();
+  if (["ESTOP", "FAULT", "STOPPING"].includes(ev.state) && ev.reason && ev === S.events[S.events.length - 1]) {
     S.lastStop = ev.reason;
     $("stop-reason").textContent = ev.reason;
   }
-  const row = el("tr", { class: `event-${ev.state}` },
-    el("td", { class: "num", text: ev.t_s == null ? "–" : Number(ev.t_s).toFixed(2) }),
-    el("td", { text: ev.previous ?? "" }),
-    el("td", { text: ev.state ?? "" }),
-    el("td", { text: ev.reason ?? "" }),
-    el("td", { text: ev.source ?? "" }));
-  $("events-table").tBodies[0].prepend(row);
-  while (S.events.length > 500) S.events.shift();
+  // Newest first.
+  $("events-table").tBodies[0].replaceChildren(...[...S.events].reverse().map((e) => el("tr", { class: `event-${e.state}` },
+    el("td", { class: "num", text: e.t_s == null ? "–" : Number(e.t_s).toFixed(2) }),
+    el("td", { text: e.previous ?? "" }),
+    el("td", { text: e.state ?? "" }),
+    el("td", { text: e.reason ?? "" }),
+    el("td", { text: e.source ?? "" }))));
+}
+
+async function loadEvents() {
+  try {
+    const evs = await api.events(200);
+    (evs?.events ?? []).forEach((e) => addEvent(e));
+  } catch { /* the event stream fills the log */ }
 }
 
 // ------------------------------------------------------------------ telemetry
 
-function classify(topic, msg) {
-  if (!msg || typeof msg !== "object") return null;
-  const t = String(topic ?? "");
-  if (t.includes("truth") || "fallen" in msg) return "truth";
-  if ("covariance_diag" in msg) return "estimate";
-  if ("steer_rate_cmd_rad_s" in msg || ("controller" in msg && "lateral_error_m" in msg)) return "internals";
-  if ("lateness_p99_s" in msg) return "loop";
-  if ("previous" in msg && "state" in msg) return "event";
-  if ("state" in msg && "reason" in msg) return "status";
-  return null;
+/** The topics of core/runtime/topics.py that the panel shows, by what they carry. */
+const TOPIC_KINDS = {
+  "/estimate": "estimate",
+  "/controller": "internals",
+  "/loop": "loop",
+  "/sim/truth": "truth",
+  "/supervisor/events": "event",
+  "/supervisor/state": "status",
+};
+
+function classify(topic) {
+  return TOPIC_KINDS[topic] ?? null;
 }
 
 function onTelemetry(frame) {
@@ -250,8 +256,8 @@ function onTelemetry(frame) {
   if (Array.isArray(frame.messages)) { frame.messages.forEach(onTelemetry); return; }
   const topic = frame.topic ?? frame.channel ?? "";
   const msg = frame.data ?? frame.msg ?? frame.message ?? frame.payload ?? frame;
-  const kind = classify(topic, msg);
-  if (!kind) return;
+  const kind = classify(topic);
+  if (!kind || !msg || typeof msg !== "object") return;
   S.telemetryAt = performance.now();
   S.telemetryFrames += 1;
   switch (kind) {
@@ -277,6 +283,7 @@ function openTelemetry() {
   S.telemetry = new Socket("/ws/telemetry?rate_hz=30", {
     name: "telemetry",
     onMessage: onTelemetry,
+    onOpen: loadEvents, // transitions missed while the socket was down
   });
 }
 
@@ -472,7 +479,8 @@ function bindDriving() {
     b.addEventListener("click", () => stepSetpoint(Number(b.dataset.step)));
   }
   $("seg-stand").addEventListener("click", () => startRun());
-  $("seg-balance").addEventListener("click", () => { neutral(); $("speed-setpoint").value = "0"; });
+  // Balance: stand still on the spot (nothing held means zero speed and zero turn).
+  $("seg-balance").addEventListener("click", () => neutral());
 }
 
 // ------------------------------------------------------------------ run
@@ -527,8 +535,11 @@ async function loadConfig() {
   $("segway-ops").hidden = !S.isSegway;
   $("lean-ops").hidden = S.isSegway;
   if ($("run-speed").value === "" && document_?.trajectory) {
-    $("run-speed").value = String(document_.trajectory.reference_speed_m_s ?? "");
-    $("speed-setpoint").value = String(document_.trajectory.reference_speed_m_s ?? 0);
+    const ref = Number(document_.trajectory.reference_speed_m_s ?? 0);
+    $("run-speed").value = String(ref);
+    // The segway stands still unless a key or button is held: its set-point is the speed of
+    // "Forward" and "Backward" (S0 drives at walking pace).
+    $("speed-setpoint").value = String(S.isSegway && ref === 0 ? 0.5 : ref);
   }
   const accel = document_?.calibration?.accel ?? {};
   for (const k of ["offset_x_m_s2", "offset_y_m_s2", "offset_z_m_s2"]) {
@@ -559,7 +570,8 @@ function review() {
 async function save() {
   if (!reviewed) return;
   if (editor.validate().length) { review(); return; }
-  say("config-message", "");
+  say("config-message", "Saving…", true);
+  $("config-save").disabled = true;
   try {
     const out = await api.putConfig(reviewed);
     const v = out?.version?.version;
@@ -617,7 +629,7 @@ async function refreshVersions() {
     });
     body.append(el("tr", { "data-version": String(v.version) },
       el("td", { class: "num", text: String(v.version) + (v.version === current ? " (current)" : "") }),
-      el("td", { text: v.saved_at ?? "" }),
+      el("td", { text: (v.saved_at ?? "").replace("T", " ").replace(/\.\d+/, "").replace("+00:00", " UTC") }),
       el("td", { text: v.author ?? "" }),
       el("td", { text: v.source ?? "" }),
       el("td", {}, diffBtn, back)));
@@ -745,8 +757,12 @@ async function refreshLogs() {
   const tbody = $("logs-table").tBodies[0];
   tbody.replaceChildren();
   for (const r of runs) {
-    const mcap = el("a", { href: api.logUrl(r.name), download: r.name, text: "MCAP", "data-testid": `download-mcap-${r.name}` });
-    const csv = el("a", { href: api.csvUrl(r.name), download: r.name.replace(/\.mcap$/, "") + ".csv", text: "CSV" });
+    // The recording in progress downloads once it has ended (the server answers 409 before).
+    const base = r.name.replace(/\.mcap$/, "");
+    const mcap = r.active
+      ? el("span", { class: "hint", text: "downloads when the recording ends" })
+      : el("a", { href: api.logUrl(r.name), download: `${base}.mcap`, text: "MCAP" });
+    const csv = r.active ? null : el("a", { href: api.csvUrl(r.name), download: `${base}.csv`, text: "CSV" });
     const del = el("button", { type: "button", text: "Delete", class: "danger" });
     del.disabled = !!r.active;
     del.title = r.active ? "the active recording cannot be deleted" : "";
@@ -760,7 +776,7 @@ async function refreshLogs() {
       el("td", { class: "num", text: r.duration_s == null ? "" : `${Number(r.duration_s).toFixed(1)} s` }),
       el("td", { class: "num", text: fmtBytes(r.size_bytes) }),
       el("td", { text: r.vehicle ?? "" }),
-      el("td", {}, mcap, " ", csv, " ", del)));
+      el("td", {}, mcap, " ", csv, csv ? " " : null, del)));
   }
   if (!runs.length) tbody.append(el("tr", {}, el("td", { colspan: "6", text: "No recordings yet." })));
 }
@@ -771,6 +787,23 @@ function loadScene() {
   if (S.sceneLoaded) return;
   S.sceneLoaded = true;
   const frame = $("scene-frame");
+  // Keys pressed while the 3D view has focus go to its own document: Space must stop there
+  // too, from as soon as that document exists (its load event comes much later).
+  const bindSpace = () => {
+    try {
+      const win = frame.contentWindow;
+      if (!win || win.__spaceBound || !String(win.location.pathname).startsWith("/viser/")) return;
+      win.__spaceBound = true;
+      win.addEventListener("keydown", (e) => {
+        if (e.code !== "Space" && e.key !== " ") return;
+        e.preventDefault();
+        e.stopPropagation();
+        if (!e.repeat) window.__pressEstop?.("space");
+      }, true);
+    } catch { /* not same-origin: cannot happen with the relay */ }
+  };
+  frame.addEventListener("load", bindSpace);
+  const binder = setInterval(() => { bindSpace(); if (frame.contentWindow?.__spaceBound) clearInterval(binder); }, 50);
   frame.src = `/viser/?websocket=${encodeURIComponent(wsUrl("/viser/ws"))}`;
   const poll = async () => {
     try {
@@ -813,11 +846,6 @@ async function main() {
   } catch (err) {
     showError(`Plots unavailable (uPlot did not load: ${err.message}). The e-stop still works.`);
   }
-
-  try {
-    const evs = await api.events(200);
-    (evs?.events ?? []).forEach((e) => addEvent(e));
-  } catch { /* the event stream fills the log */ }
 
   openTelemetry();
   drawLoop();

@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import os
 import shlex
+import signal
 import socket
 import subprocess
 import sys
@@ -91,12 +92,17 @@ def browser() -> Iterator[Any]:
 class Console:
     """A running ``scooterdeck serve``: its URL, tokens, data directory and output."""
 
-    base_url: str
+    port: int
     data_dir: Path
-    process: subprocess.Popen[str]
+    config: Path
+    process: subprocess.Popen[str] | None = None
     output: list[str] = field(default_factory=list)
     operator_token: str = OPERATOR_TOKEN
     viewer_token: str = VIEWER_TOKEN
+
+    @property
+    def base_url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
 
     @property
     def login_url(self) -> str:
@@ -108,6 +114,62 @@ class Console:
 
     def printed(self) -> str:
         return "".join(self.output)
+
+    def start(self) -> None:
+        """Start the server and wait until it answers (fail, or skip without a runtime)."""
+        env = {
+            **os.environ,
+            "SCOOTERDECK_OPERATOR_TOKEN": self.operator_token,
+            "SCOOTERDECK_VIEWER_TOKEN": self.viewer_token,
+            "PYTHONUNBUFFERED": "1",
+        }
+        first_line = len(self.output)
+        proc = subprocess.Popen(
+            _serve_command(self.port, self.data_dir, self.config),
+            cwd=REPO,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        self.process = proc
+
+        def read() -> None:
+            assert proc.stdout is not None
+            for line in proc.stdout:
+                self.output.append(line)
+
+        threading.Thread(target=read, daemon=True).start()
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while True:
+            if proc.poll() is not None:
+                time.sleep(0.2)
+                text = "".join(self.output[first_line:])
+                if "NotImplementedError" in text and "core.runtime" in text:
+                    pytest.skip("the runtime is not implemented yet (server.app.default_runtime):\n" + text[-600:])
+                pytest.fail(f"scooterdeck serve exited with {proc.returncode}:\n{text[-3000:]}")
+            with contextlib.suppress(httpx.HTTPError):
+                if httpx.get(f"{self.base_url}/api/health", timeout=1).status_code == 200:
+                    return
+            if time.monotonic() > deadline:
+                pytest.fail(f"scooterdeck serve did not answer within {START_TIMEOUT_S} s:\n{self.printed()[-3000:]}")
+            time.sleep(0.1)
+
+    def stop(self) -> None:
+        """Stop the server as Ctrl-C would (the runtime closes its recording)."""
+        proc, self.process = self.process, None
+        if proc is None:
+            return
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=5)
+
+    def restart(self) -> None:
+        self.stop()
+        self.start()
 
 
 #: The browser, its software-rendered 3D view, the server and the simulated vehicle share two
@@ -141,60 +203,22 @@ def _serve_command(port: int, data_dir: Path, config: Path) -> list[str]:
     ]
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Console]:
     """The real server process, simulated drivers, fresh data directory, known tokens."""
-    port = free_port()
-    data_dir = tmp_path_factory.mktemp("console-data")
-    config = _test_config(tmp_path_factory.mktemp("console-config"))
-    env = {
-        **os.environ,
-        "SCOOTERDECK_OPERATOR_TOKEN": OPERATOR_TOKEN,
-        "SCOOTERDECK_VIEWER_TOKEN": VIEWER_TOKEN,
-        "PYTHONUNBUFFERED": "1",
-    }
-    proc = subprocess.Popen(
-        _serve_command(port, data_dir, config),
-        cwd=REPO,
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
+    con = Console(
+        port=free_port(),
+        data_dir=tmp_path_factory.mktemp("console-data"),
+        config=_test_config(tmp_path_factory.mktemp("console-config")),
     )
-    con = Console(f"http://127.0.0.1:{port}", data_dir, proc)
-
-    def read() -> None:
-        assert proc.stdout is not None
-        for line in proc.stdout:
-            con.output.append(line)
-
-    threading.Thread(target=read, daemon=True).start()
-    deadline = time.monotonic() + START_TIMEOUT_S
     try:
-        while True:
-            if proc.poll() is not None:
-                time.sleep(0.2)
-                text = con.printed()
-                if "NotImplementedError" in text and "core.runtime" in text:
-                    pytest.skip("the runtime is not implemented yet (server.app.default_runtime):\n" + text[-600:])
-                pytest.fail(f"scooterdeck serve exited with {proc.returncode}:\n{text[-3000:]}")
-            with contextlib.suppress(httpx.HTTPError):
-                if httpx.get(f"{con.base_url}/api/health", timeout=1).status_code == 200:
-                    break
-            if time.monotonic() > deadline:
-                pytest.fail(f"scooterdeck serve did not answer within {START_TIMEOUT_S} s:\n{con.printed()[-3000:]}")
-            time.sleep(0.1)
+        con.start()
         assert OPERATOR_TOKEN not in "".join(
             line for line in con.output if "open the panel" not in line
         ), "the operator token appeared in the server's output beyond the login URL"
         yield con
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=5)
+        con.stop()
 
 
 # --------------------------------------------------------------------------- the static panel
@@ -207,6 +231,8 @@ class StaticConsole:
     base_url: str
     estops: list[tuple[float, bytes]] = field(default_factory=list)
     config_puts: list[bytes] = field(default_factory=list)
+    #: The config file (in configs/) that GET /api/config serves.
+    config_file: str = "escooter.yaml"
 
 
 @pytest.fixture(scope="session")
@@ -219,7 +245,6 @@ def static_console() -> Iterator[StaticConsole]:
 
     port = free_port()
     state = StaticConsole(f"http://127.0.0.1:{port}")
-    doc = config_to_data(load_config(REPO / "configs" / "escooter.yaml"))
     app = FastAPI()
 
     @app.get("/api/config/schema")
@@ -228,7 +253,7 @@ def static_console() -> Iterator[StaticConsole]:
 
     @app.get("/api/config")
     def config() -> dict[str, Any]:
-        return doc
+        return config_to_data(load_config(REPO / "configs" / state.config_file))
 
     @app.put("/api/config")
     async def put_config(request: Request) -> JSONResponse:

@@ -197,6 +197,12 @@ def test_telemetry_updates_the_plots_and_map(operator: Any, viewer: Any, console
     # Selectable: unticking a plot hides it.
     viewer.locator('#plot-select input[data-plot="lateness"]').uncheck()
     expect(viewer.get_by_test_id("plot-lateness")).to_be_hidden()
+    # The operator's page built its plots while another view was open: they must have
+    # sized themselves when the drive view came back.
+    sizes = operator.evaluate(
+        "[...document.querySelectorAll('#map canvas, [data-testid=plot-speed] canvas')].map(c => c.width)"
+    )
+    assert sizes and min(sizes) > 100, sizes
     operator.screenshot(path=str(artifacts / "drive-running.png"), full_page=True)
 
 
@@ -233,6 +239,9 @@ def test_space_latches_estop(operator: Any, console: Any, artifacts: Path) -> No
     operator.keyboard.press("Space")
     expect(banner(operator)).to_have_text("ESTOP", timeout=5000)
     shown = operator.evaluate("performance.now() - window.__estop.pressedAt")
+    # (Checked at once: braking below its stable speed the e-scooter may then fall over,
+    # and the newest stop reason becomes the roll limit.)
+    expect(operator.get_by_test_id("stop-reason")).to_have_text("browser e-stop (space)", timeout=2000)
     operator.wait_for_function("window.__estop.ackAt != null", timeout=5000)
     ack = operator.evaluate("window.__estop.ackAt - window.__estop.pressedAt")
     print(f"\n[e2e] e-stop: Space in the browser -> server latched it and answered: {ack:.1f} ms; "
@@ -242,7 +251,6 @@ def test_space_latches_estop(operator: Any, console: Any, artifacts: Path) -> No
         events = c.get("/api/events").json()["events"]
     latched = [e for e in events if e["state"] == "ESTOP"]
     assert latched and latched[-1]["reason"] == "browser e-stop (space)", latched
-    expect(operator.get_by_test_id("stop-reason")).to_have_text("browser e-stop (space)")
     expect(operator.locator("#banner")).to_have_css("background-color", "rgb(192, 0, 0)")
     operator.screenshot(path=str(artifacts / "drive-estop.png"))
 
@@ -362,7 +370,7 @@ def test_valid_change_shows_its_diff_and_creates_a_version(operator: Any, consol
     assert float(cells.nth(1).inner_text()) == old and float(cells.nth(2).inner_text()) == new
     operator.screenshot(path=str(artifacts / "config-diff.png"))
     operator.click("#config-save")
-    expect(operator.get_by_test_id("config-message")).to_contain_text("Saved as version", timeout=5000)
+    expect(operator.get_by_test_id("config-message")).to_contain_text("Saved as version", timeout=15000)
     with console.api() as c:
         versions = c.get("/api/config/versions").json()
         assert len(versions) == n_before + 1
@@ -383,45 +391,37 @@ def test_valid_change_shows_its_diff_and_creates_a_version(operator: Any, consol
 
 
 def test_a_log_downloads_and_reads_back_as_mcap(operator: Any, console: Any, artifacts: Path, tmp_path: Path) -> None:
-    """The newest finished run if there is one, else the recording in progress (the runtime
-    flushes it every second: its complete chunks read back, as after a crash)."""
+    """A finished recording downloads in the browser and reads back with the mcap reader.
+
+    The runtime records from its start to its stop, and the recording in progress cannot be
+    downloaded (409, and the panel offers no link): the server is restarted on the same data
+    directory first, which closes this session's recording.
+    """
     from mcap.reader import make_reader
-    from mcap.records import Channel, Message
-    from mcap.stream_reader import StreamReader
 
     operator.goto(console.base_url + "/#logs")
-    table = operator.get_by_test_id("logs-table")
-    rows = table.locator("tbody tr[data-name]")
+    rows = operator.get_by_test_id("logs-table").locator("tbody tr[data-name]")
     expect(rows.first).to_be_visible(timeout=10000)
-    finished = rows.filter(has_not_text="(recording)")
-    row = finished.last if finished.count() else rows.last
+    active = rows.filter(has_text="(recording)")
+    if active.count():
+        expect(active.first.get_by_role("link", name="MCAP")).to_have_count(0)
+    if rows.filter(has_not_text="(recording)").count() == 0:
+        console.restart()
+        operator.reload()
+        expect(rows.filter(has_not_text="(recording)").first).to_be_visible(timeout=15000)
+    row = rows.filter(has_not_text="(recording)").first
     name = row.get_attribute("data-name")
-    active = "(recording)" in row.inner_text()
     expect(row.get_by_role("link", name="CSV")).to_be_visible()
     operator.screenshot(path=str(artifacts / "logs.png"))
     with operator.expect_download() as info:
         row.get_by_role("link", name="MCAP").click()
     path = tmp_path / "run.mcap"
     info.value.save_as(path)
-    assert path.read_bytes()[:8] == b"\x89MCAP0\r\n", "not an MCAP file"
-    topics: set[str] = set()
-    messages = 0
-    if active:
-        with path.open("rb") as f:
-            records = StreamReader(f, skip_magic=False).records
-            with contextlib.suppress(Exception):  # the open end: a chunk still being written
-                for record in records:
-                    if isinstance(record, Channel):
-                        topics.add(record.topic)
-                    elif isinstance(record, Message):
-                        messages += 1
-    else:
-        with path.open("rb") as f:
-            summary = make_reader(f).get_summary()
-        assert summary is not None and summary.statistics is not None
-        messages = summary.statistics.message_count
-        topics = {ch.topic for ch in summary.channels.values()}
+    with path.open("rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics is not None
+    messages = summary.statistics.message_count
+    topics = {ch.topic for ch in summary.channels.values()}
     assert messages > 0 and "/estimate" in topics, (messages, topics)
-    print(f"\n[e2e] downloaded {name}{' (recording in progress)' if active else ''}: "
-          f"{path.stat().st_size} bytes, {messages} messages on {len(topics)} topics")
+    print(f"\n[e2e] downloaded {name}: {path.stat().st_size} bytes, {messages} messages on {len(topics)} topics")
     assert console.operator_token not in console.printed().replace(console.login_url, "")

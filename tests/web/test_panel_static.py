@@ -27,6 +27,7 @@ def page(browser: Any, static_console: Any) -> Iterator[Any]:
     pg.errors = errors
     static_console.estops.clear()
     static_console.config_puts.clear()
+    static_console.config_file = "escooter.yaml"
     try:
         yield pg
     finally:
@@ -144,3 +145,59 @@ def test_config_editor_from_schema_flags_invalid_values_before_sending(
     kp.fill("2.5")
     assert kp.get_attribute("aria-invalid") is None
     assert static_console.config_puts == [], "an invalid document was sent"
+
+
+def test_gamepad_steers_and_its_b_button_stops(page: Any, static_console: Any) -> None:
+    """The Gamepad API, with a pad the test holds: stick left is a left turn, centred is
+    none, and button 1 (B / circle) is the e-stop."""
+    page.add_init_script(
+        "window.__pad = {axes: [0, 0], buttons: [{pressed: false}, {pressed: false}]};"
+        "navigator.getGamepads = () => [window.__pad];"
+    )
+    page.goto(static_console.base_url + "/")
+    page.wait_for_function("document.body.dataset.ready === 'true'", timeout=10000)
+    turn = page.get_by_test_id("cmd-turn")
+    page.evaluate("window.__pad.axes = [-0.8, 0]")
+    page.wait_for_function("document.querySelector('[data-testid=cmd-turn]').textContent === '-0.80'", timeout=3000)
+    assert "gamepad" in page.locator("#input-source").inner_text()
+    page.evaluate("window.__pad.axes = [0.05, 0]")  # inside the dead zone
+    page.wait_for_function("document.querySelector('[data-testid=cmd-turn]').textContent === '0.00'", timeout=3000)
+    assert turn.inner_text() == "0.00"
+    page.evaluate("window.__pad.buttons[1].pressed = true")
+    assert wait_for(lambda: len(static_console.estops) == 1)
+    assert json.loads(static_console.estops[0][1])["reason"] == "browser e-stop (gamepad)"
+
+
+def test_segway_gets_the_papers_operations(page: Any, static_console: Any, artifacts: Path) -> None:
+    static_console.config_file = "segway.yaml"
+    page.goto(static_console.base_url + "/")
+    ops = page.locator("#segway-ops")
+    ops.wait_for(state="visible", timeout=10000)
+    for name in ("Stand up", "Balance", "Forward", "Backward", "Turn left", "Turn right"):
+        assert page.get_by_role("button", name=name, exact=True).is_visible(), name
+    from playwright.sync_api import expect
+
+    expect(page.locator("#lean-ops")).to_be_hidden()
+    # The lean-steer plots give way to pitch; forward drives only while held.
+    assert page.get_by_test_id("plot-pitch").count() == 1 and page.get_by_test_id("plot-roll").count() == 0
+    speed = page.get_by_test_id("cmd-speed")
+    forward = page.get_by_role("button", name="Forward", exact=True)
+    box = forward.bounding_box()
+    assert box is not None
+    page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+    page.mouse.down()
+    page.wait_for_function("document.querySelector('[data-testid=cmd-speed]').textContent === '0.5'", timeout=3000)
+    page.screenshot(path=str(artifacts / "static-segway-drive.png"))
+    page.mouse.up()
+    page.wait_for_function("document.querySelector('[data-testid=cmd-speed]').textContent === '0.0'", timeout=3000)
+    assert speed.inner_text() == "0.0"
+    assert static_console.estops == []
+
+
+def test_space_stops_while_the_3d_view_has_focus(page: Any, static_console: Any) -> None:
+    page.goto(static_console.base_url + "/#scene")
+    frame = page.frame_locator("#scene-frame")
+    frame.locator("body").click(timeout=20000)  # focus inside the 3D view's own document
+    assert page.evaluate("document.activeElement.id") == "scene-frame"
+    page.keyboard.press("Space")
+    assert wait_for(lambda: len(static_console.estops) == 1), "Space inside the 3D view did not stop"

@@ -246,7 +246,8 @@ export class PathMap {
   }
 
   resize() {
-    this.plot.setSize(this.size());
+    const { w, h } = this.size();
+    this.plot.setSize({ width: w, height: h });
   }
 
   size() {
