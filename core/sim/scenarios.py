@@ -113,7 +113,8 @@ class Scenario(_Frozen):
     ``release_speed_m_s``, or at the first enabled actuator command when
     ``release_on_command``. After release, ``catch_below_speed_m_s`` (lean-steer) has the
     person catch the vehicle again, upright, when it slows below that speed without having
-    fallen.
+    fallen; with ``release_on_command`` (segway) the vehicle rests on its stand again when
+    its motors are cut near standstill and upright (``core.sim.world.STAND_MAX_*``).
     """
 
     name: str = "scenario"

@@ -367,6 +367,11 @@ class LeanSteerPlant:
         return self.x[0], self.x[1], self.x[2]
 
 
+# A runtime segway whose motors are cut near standstill and upright rests on its stand.
+STAND_MAX_PITCH_RAD = math.radians(15.0)
+STAND_MAX_SPEED_M_S = 0.3
+
+
 class SegwayPlant:
     """The segway: ``core.models.segway`` full state [θ, θ̇, x, ẋ, ψ, ψ̇, X, Y]."""
 
@@ -415,6 +420,18 @@ class SegwayPlant:
         self.released = released
         if not released and self.held and self.scenario.release_on_command:
             self.held = False
+        elif (
+            released
+            and not self.held
+            and not self.fallen
+            and self.scenario.release_on_command
+            and abs(self.x[0]) < STAND_MAX_PITCH_RAD
+            and abs(self.x[3]) < STAND_MAX_SPEED_M_S
+        ):
+            # Motors cut at standstill: like the real one, it rests on its stand where it is.
+            self.held = True
+            self.hold_pitch = self.x[0]
+            self.x[1] = 0.0
 
     def side_force(self, t_s: float) -> float:
         s = self.scenario

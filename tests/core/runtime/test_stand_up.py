@@ -35,12 +35,10 @@ def test_a_fallen_segway_is_stood_up_and_can_start_again(tmp_path: Path) -> None
     with Runtime(config, data_dir=tmp_path, drivers=drivers, isolation="thread", record=False) as rt:
         rt.wait_for_state([SupervisorState.READY], timeout_s=20.0)
         deadline = time.monotonic() + 10.0
-        reason = _refusal(rt)
-        while "pitch" not in reason and time.monotonic() < deadline:
+        while not world.truth().fallen and time.monotonic() < deadline:
             time.sleep(0.05)
-            reason = _refusal(rt)
         assert world.truth().fallen
-        assert "pitch" in reason
+        assert "pitch" in _refusal(rt)
         rt.stand_up("test")
         truth = world.truth()
         assert not truth.fallen and truth.pitch_rad == 0.0
