@@ -654,6 +654,7 @@ class ConfigProblem(BaseModel):
     model_config = ConfigDict(frozen=True)
 
     path: str
+    loc: tuple[str | int, ...] = ()  # the same place as a list of keys and indices
     message: str
     value: Any = None
     unit: str | None = None
@@ -670,7 +671,7 @@ class ConfigProblem(BaseModel):
         return ", ".join(parts)
 
 
-def _field_info(loc: Iterable[str | int]) -> tuple[FieldInfo | None, str]:
+def _field_info(loc: Iterable[str | int]) -> tuple[FieldInfo | None, str, tuple[str | int, ...]]:
     """Find the field a pydantic error location points at, and its path without union tags.
 
     pydantic puts the discriminator tag of a tagged union into the location
@@ -680,7 +681,9 @@ def _field_info(loc: Iterable[str | int]) -> tuple[FieldInfo | None, str]:
     candidates: list[type[BaseModel]] = [ScooterdeckConfig]
     info: FieldInfo | None = None
     path = ""
+    clean: list[str | int] = []
     for part in loc:
+        clean.append(part)
         if isinstance(part, int):
             path += f"[{part}]"
             continue
@@ -695,6 +698,7 @@ def _field_info(loc: Iterable[str | int]) -> tuple[FieldInfo | None, str]:
             tagged = [m for m in candidates if part in _tags_of(m)]
             if tagged:
                 candidates = tagged
+                clean.pop()
                 continue
             info = None
             candidates = []
@@ -702,7 +706,7 @@ def _field_info(loc: Iterable[str | int]) -> tuple[FieldInfo | None, str]:
             info = found
             candidates = next_models
         path = f"{path}.{part}" if path else str(part)
-    return info, path
+    return info, path, tuple(clean)
 
 
 def _tags_of(model: type[BaseModel]) -> tuple[str, ...]:
@@ -753,7 +757,7 @@ def problems_from(exc: ValidationError) -> list[ConfigProblem]:
     """Turn pydantic's errors into problems that name the field, value, unit and range."""
     out: list[ConfigProblem] = []
     for err in exc.errors(include_url=False):
-        info, path = _field_info(tuple(err["loc"]))
+        info, path, loc = _field_info(tuple(err["loc"]))
         extra = info.json_schema_extra if info is not None else None
         unit = extra.get("unit") if isinstance(extra, dict) else None
         value = err.get("input")
@@ -762,6 +766,7 @@ def problems_from(exc: ValidationError) -> list[ConfigProblem]:
         out.append(
             ConfigProblem(
                 path=path,
+                loc=loc,
                 message=err["msg"],
                 value=value,
                 unit=str(unit) if unit else None,

@@ -420,12 +420,7 @@ def config_problems(exc: ConfigError) -> list[dict[str, Any]]:
     """ConfigError as a FastAPI-style 422 detail, with the field's dotted path, unit and range."""
     out = []
     for p in exc.problems:
-        loc: list[str | int] = ["body"]
-        for part in re.split(r"\.|(?=\[)", p.path) if p.path else []:
-            if part.startswith("["):
-                loc.append(int(part.strip("[]")))
-            elif part:
-                loc.append(part)
+        loc: list[str | int] = ["body", *p.loc]
         out.append(
             {
                 "loc": loc,

@@ -123,6 +123,9 @@ function setState(state, reason, source) {
 
 function applyStatus(st) {
   S.status = st;
+  // "Stand up" exists only for a simulated vehicle (the server refuses it on hardware).
+  const drivers = Object.values(st.drivers ?? {});
+  $("stand-up").hidden = !(drivers.length && drivers.every((d) => String(d).startsWith("sim")));
   const reason = st.reason ?? st.last_stop_reason ?? "";
   if (st.last_stop_reason) S.lastStop = st.last_stop_reason;
   setState(st.state, reason, "status");
@@ -505,6 +508,11 @@ function bindRun() {
   $("stop-run").addEventListener("click", async () => { neutral(); await act($("stop-run"), () => api.stop()); pollStatus(); });
   $("reset-estop").addEventListener("click", async () => {
     const out = await act($("reset-estop"), () => api.reset());
+    if (out !== undefined) say("refusal", "");
+    pollStatus();
+  });
+  $("stand-up").addEventListener("click", async () => {
+    const out = await act($("stand-up"), () => api.standUp());
     if (out !== undefined) say("refusal", "");
     pollStatus();
   });

@@ -40,6 +40,7 @@ OPERATOR_ROUTES = {
     ("POST", "/api/run/start"),
     ("POST", "/api/run/stop"),
     ("POST", "/api/estop/reset"),
+    ("POST", "/api/sim/stand-up"),
     ("POST", "/api/drive"),
     ("PUT", "/api/config"),
     ("POST", "/api/config/rollback"),

@@ -62,6 +62,8 @@ def ensure_running(operator: Any, console: Any) -> None:
     if st["state"] in ("ESTOP", "FAULT"):
         reset_until_ready(operator)
     expect(banner(operator)).to_have_text("READY", timeout=15000)
+    operator.click("#stand-up")  # a simulated scooter that fell is stood up before the restart
+    time.sleep(0.3)
     operator.click("#start-run")
     try:
         expect(banner(operator)).to_have_text("RUNNING", timeout=10000)
@@ -271,6 +273,20 @@ def test_reset_needs_an_operator(operator: Any, viewer: Any, console: Any, artif
     text = operator.get_by_test_id("events-table").inner_text()
     assert "browser e-stop (space)" in text and "RUNNING" in text
     operator.screenshot(path=str(artifacts / "events.png"))
+
+
+def test_stand_up_puts_the_simulated_vehicle_back_and_is_logged(operator: Any, console: Any) -> None:
+    operator.goto(console.base_url + "/#drive")
+    expect(banner(operator)).to_have_text("READY", timeout=10000)
+    button = operator.locator("#stand-up")
+    expect(button).to_be_visible()  # every driver of this console is simulated
+    button.click()
+    time.sleep(0.5)
+    assert operator.get_by_test_id("refusal").inner_text() == ""
+    with console.api() as c:
+        reasons = [e["reason"] for e in c.get("/api/events", params={"limit": 50}).json()["events"]]
+    assert any("stood up" in r for r in reasons), reasons
+    assert server_state(console) == "READY"
 
 
 def test_3d_view_connects_and_shows_the_vehicle(operator: Any, viewer: Any, console: Any, artifacts: Path) -> None:

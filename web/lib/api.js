@@ -104,6 +104,7 @@ export const api = {
   },
   stop: (reason = "operator stop (panel)") => request("POST", "/api/run/stop", { reason }),
   reset: () => request("POST", "/api/estop/reset"),
+  standUp: () => request("POST", "/api/sim/stand-up"),
   drive: (cmd) => request("POST", "/api/drive", cmd, { timeoutMs: 1000 }),
 
   config: () => request("GET", "/api/config"),

@@ -92,8 +92,12 @@ def test_no_fix_is_reported_as_fix_type_0(ubx_emu: UbxEmulator, changes: dict[st
     gnss = make_gnss(ubx_emu.port)
     gnss.open()
     try:
-        fix = next_fix(gnss)
-        assert fix.fix_type == 0 and not fix.has_fix and fix.carr_soln == 0
+        # A solution the emulator had already queued before set_fix may still arrive first;
+        # the next ones must all be reported as no fix.
+        next_fix(gnss)
+        for _ in range(3):
+            fix = next_fix(gnss)
+            assert fix.fix_type == 0 and not fix.has_fix and fix.carr_soln == 0
     finally:
         gnss.close()
 
