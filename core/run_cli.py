@@ -92,7 +92,10 @@ def _run(args: argparse.Namespace) -> int:
         summary = rt.stop()
         signal.signal(signal.SIGINT, previous)
     events = [e.model_dump(mode="json") for e in rt.events(1000)]
-    recording = str(rt.recording_path) if rt.recording_path is not None else None
+    # The run's own file when there was a run (the recorder starts one per run), else the session's.
+    run_files = rt.run_recording_paths
+    recording_path = run_files[-1] if run_files else rt.recording_path
+    recording = str(recording_path) if recording_path is not None else None
     failed = rt.recorder.failed if rt.recorder is not None else None
     result: dict[str, Any] = {
         "config": str(args.config),
@@ -100,6 +103,7 @@ def _run(args: argparse.Namespace) -> int:
         "isolation": args.isolation,
         "duration_s": args.duration,
         "recording": recording,
+        "recordings": [str(p) for p in rt.recording_paths],
         "recording_error": failed,
         "loop": summary.as_dict() if summary is not None else None,
         "start_refused": refused,

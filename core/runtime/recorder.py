@@ -1,6 +1,10 @@
 """The MCAP recorder: one file per run, crash recovery, and a disk quota.
 
-A run is one ``<data_dir>/<UTC start>-<vehicle>.mcap``: zstd-compressed chunks, one
+A run is one ``<data_dir>/<UTC start>-<vehicle>.mcap``. The recorder rotates to a new
+file on the supervisor's transition into RUNNING (the run's file starts with it) and on
+the transition out of RUNNING/STOPPING (the run's file ends with it, finished and ready
+to download), so every run has a file of its own; the time around runs (start-up,
+calibration, standing) goes to files of its own too. Each file has zstd chunks, one
 channel per recorded topic with a JSON schema generated from its message model
 (Foxglove's own schemas and names for ``/tf``, ``/gnss/fix`` and ``/log``), JSON
 messages, log and publish times in Unix-epoch nanoseconds. The run's config document
@@ -48,6 +52,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from core.config import ScooterdeckConfig, config_to_data, dump_yaml
+from core.messages import SupervisorEvent, SupervisorState
 from core.runtime.api import RunInfo
 from core.runtime.bus import Envelope, Tap
 from core.runtime.topics import TOPIC_BY_NAME, schema_of
@@ -91,7 +96,8 @@ def _slug(text: str) -> str:
 
 
 def new_run_name(directory: Path, vehicle: str, now: dt.datetime | None = None) -> str:
-    stamp = (now or dt.datetime.now(dt.UTC)).strftime("%Y%m%d-%H%M%S")
+    # milliseconds keep the files a session rotates through in name order
+    stamp = (now or dt.datetime.now(dt.UTC)).strftime("%Y%m%d-%H%M%S-%f")[:-3]
     base = f"{stamp}-{_slug(vehicle)}"
     name, i = base, 1
     while (directory / f"{name}.mcap").exists():
@@ -406,6 +412,7 @@ class RecorderStats:
     flushes: int = 0
     dropped: int = 0
     busy_s: float = 0.0  # thread CPU time spent writing (s)
+    files: int = 0  # files opened: one per run, one per stretch between runs
 
 
 class Recorder:
@@ -438,6 +445,8 @@ class Recorder:
         self.stats = RecorderStats()
         self.path: Path | None = None
         self.run_name: str | None = None
+        self.paths: list[Path] = []  # every file of this session, oldest first
+        self.run_paths: list[Path] = []  # the files that hold a run (begin with RUNNING)
         self.failed: str | None = None
         self._file: IO[bytes] | None = None
         self._lock_fd: int | None = None
@@ -487,6 +496,8 @@ class Recorder:
         self._lock_fd = lock_fd
         self._file = path.open("xb")
         self.path, self.run_name = path, name
+        self.paths.append(path)
+        self.stats.files += 1
         writer = Writer(self._file, chunk_size=CHUNK_SIZE_BYTES, compression=CompressionType.ZSTD)
         writer.start(profile=PROFILE, library=LIBRARY)
         self._writer = writer
@@ -527,8 +538,9 @@ class Recorder:
         )
 
     def note_config(self, config: ScooterdeckConfig, version: int | None) -> None:
-        """A config taken into use during the run: recorded as another metadata record."""
+        """A config taken into use: another metadata record now, and the next file's config."""
         self._pending_configs.append((config, version))
+        self.config, self.config_version = config, version
 
     def stop(self, timeout_s: float = 10.0) -> None:
         """Write what is queued, then the footer; the file is complete afterwards."""
@@ -592,9 +604,31 @@ class Recorder:
             self._write_config(config, version, "scooterdeck.config")
         batch = tap.drain(5000)
         for env in batch:
-            self._add(writer, env)
+            edge = _run_edge(env)
+            if edge == "begin":
+                self._rotate()  # the run's own file starts with its transition to RUNNING
+                if self.path is not None:
+                    self.run_paths.append(self.path)
+            if self._writer is not None:
+                self._add(self._writer, env)
+            if edge == "end":
+                self._rotate()  # and ends with the transition out of the run
         self.stats.dropped = tap.dropped
         return len(batch)
+
+    def _rotate(self) -> None:
+        """Finish the current file (footer, fsync, lock released) and open the next one."""
+        if self._writer is None or self._file is None:
+            return
+        self._writer.finish()  # type: ignore[no-untyped-call]
+        self._file.flush()
+        if self.fsync:
+            os.fsync(self._file.fileno())
+        self._close_file()
+        self._channels.clear()
+        self._schemas.clear()
+        self._sequence.clear()
+        self._open()
 
     def _add(self, writer: Writer, env: Envelope) -> None:
         spec = TOPIC_BY_NAME.get(env.topic)
@@ -654,6 +688,23 @@ class Recorder:
         if self.failed is None:
             self.failed = reason
             self._event("error", reason)
+
+
+_IN_RUN = (SupervisorState.RUNNING, SupervisorState.STOPPING)
+
+
+def _run_edge(env: Envelope) -> str | None:
+    """'begin' for the transition into RUNNING, 'end' for the one out of a run, else None."""
+    if env.topic != "/supervisor/events":
+        return None
+    event = env.message
+    if not isinstance(event, SupervisorEvent):
+        return None
+    if event.state == SupervisorState.RUNNING and event.previous not in _IN_RUN:
+        return "begin"
+    if event.previous in _IN_RUN and event.state not in _IN_RUN:
+        return "end"
+    return None
 
 
 class _NoRoom(Exception):

@@ -319,6 +319,16 @@ class Runtime:
     def recording_path(self) -> Path | None:
         return None if self.recorder is None else self.recorder.path
 
+    @property
+    def recording_paths(self) -> list[Path]:
+        """Every file this runtime recorded to (one per run, one per stretch between runs)."""
+        return [] if self.recorder is None else list(self.recorder.paths)
+
+    @property
+    def run_recording_paths(self) -> list[Path]:
+        """The files that hold a run, oldest first."""
+        return [] if self.recorder is None else list(self.recorder.run_paths)
+
     def now(self) -> float:
         """The loop clock (s since the runtime was made)."""
         return self.clock.now()

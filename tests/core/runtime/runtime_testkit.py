@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -205,21 +206,26 @@ class FakePipeline:
         return PipelineOutput(steering, drive, None, estimate, internals, standstill=w.speed_m_s < 0.01)
 
 
-def read_messages(path: Path, topics: list[str] | None = None) -> list[tuple[str, dict[str, Any]]]:
-    """Every message of a finished MCAP in file order, as (topic, decoded JSON)."""
+def read_messages(
+    path: Path | Sequence[Path], topics: list[str] | None = None
+) -> list[tuple[str, dict[str, Any]]]:
+    """Every message of finished MCAP files (one, or a session's in order), as (topic, JSON)."""
     import json
 
     from mcap.reader import make_reader
 
-    with path.open("rb") as f:
-        reader = make_reader(f)
-        return [
-            (channel.topic, json.loads(message.data))
-            for _, channel, message in reader.iter_messages(topics=topics, log_time_order=False)
-        ]
+    out: list[tuple[str, dict[str, Any]]] = []
+    for p in [path] if isinstance(path, Path) else list(path):
+        with p.open("rb") as f:
+            reader = make_reader(f)
+            out.extend(
+                (channel.topic, json.loads(message.data))
+                for _, channel, message in reader.iter_messages(topics=topics, log_time_order=False)
+            )
+    return out
 
 
-def recorded_events(path: Path) -> list[dict[str, Any]]:
+def recorded_events(path: Path | Sequence[Path]) -> list[dict[str, Any]]:
     return [m for _, m in read_messages(path, ["/supervisor/events"])]
 
 

@@ -61,10 +61,11 @@ class Rig:
         t0 = self.rt.now()
         wait_until(lambda: self.rt.now() >= t0 + sim_s, what=f"{sim_s} s of loop time")
 
-    def finish(self) -> Path:
+    def finish(self) -> list[Path]:
+        """Stop, and return every file of the session (a run has its own), oldest first."""
         self.rt.stop()
-        assert self.rt.recording_path is not None
-        return self.rt.recording_path
+        assert self.rt.recording_paths
+        return self.rt.recording_paths
 
 
 @pytest.fixture

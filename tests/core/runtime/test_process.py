@@ -77,9 +77,9 @@ def test_process_isolated_run_estop_reset_and_recording(tmp_path: Path, shared_r
     finally:
         summary = rt.stop()
     assert summary is not None and summary.cycles > 100
-    path = rt.recording_path
-    assert path is not None and has_footer(path)
-    events = [m for _, m in read_messages(path, ["/supervisor/events"])]
+    paths = rt.recording_paths
+    assert paths and all(has_footer(p) for p in paths)
+    events = [m for _, m in read_messages(paths, ["/supervisor/events"])]
     estops = [e for e in events if e["state"] == "ESTOP"]
     assert [e["source"] for e in estops] == ["estop:early", "estop:test-client"]
     assert estops[1]["previous"] == "RUNNING" and estops[1]["stop_category"] == 1
@@ -89,7 +89,7 @@ def test_process_isolated_run_estop_reset_and_recording(tmp_path: Path, shared_r
     topic_schema = {"/tf": "FrameTransform", "/gnss/fix": "LocationFix", "/log": "Log"}
     seen = set()
     validators = {k: jsonschema.Draft202012Validator(v) for k, v in schemas.items()}
-    for topic, msg in read_messages(path, list(topic_schema)):
+    for topic, msg in read_messages(paths, list(topic_schema)):
         validators[topic_schema[topic]].validate(msg)
         seen.add(topic)
     assert seen == set(topic_schema)

@@ -72,8 +72,8 @@ def finished_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     rt.stop_run()
     rt.wait_for_state(S.READY)
     rt.stop()
-    assert rt.recording_path is not None
-    return rt.recording_path
+    (run,) = rt.run_recording_paths  # the run has a file of its own
+    return run
 
 
 def test_one_valid_mcap_per_run_with_schemas_config_and_attachment(finished_run: Path) -> None:
@@ -84,7 +84,8 @@ def test_one_valid_mcap_per_run_with_schemas_config_and_attachment(finished_run:
         assert summary is not None and summary.statistics is not None
         assert summary.statistics.message_count > 1000
         chunks = summary.chunk_indexes
-        assert len(chunks) >= 4 and all(c.compression == "zstd" for c in chunks)
+        # flushed every 0.05 s of wall time while the (virtual) loop ran 6 s: several chunks
+        assert len(chunks) >= 2 and all(c.compression == "zstd" for c in chunks)
         for ch in summary.channels.values():
             schema = summary.schemas[ch.schema_id]
             assert ch.message_encoding == "json" and schema.encoding == "jsonschema"

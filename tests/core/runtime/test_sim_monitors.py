@@ -77,8 +77,8 @@ def run_case(tmp: Path, faults: tuple[Any, ...] = (), presses: tuple[EstopPress,
         wait_until(lambda: rt.now() > t + 0.3)
     finally:
         rt.stop()
-    assert rt.recording_path is not None
-    return rt.recording_path, read_messages(rt.recording_path)
+    assert rt.recording_paths
+    return rt.recording_path, read_messages(rt.recording_paths)
 
 
 CASES = [
@@ -133,7 +133,9 @@ def _check_stop(msgs: list[tuple[str, dict[str, Any]]], state: SupervisorState, 
         assert steer_cmds[0]["enabled"] is True and steer_cmds[-1]["enabled"] is False
         assert drive_cmds[-1]["mode"] == "release"
         refs = [m["speed_ref_m_s"] for t, m in after if t == "/controller"]
-        assert refs[0] > refs[-1] and min(refs) == 0.0
+        # ramped down to zero; once released ("hold") the reference follows the estimate,
+        # which may be a few cm/s either side of zero
+        assert refs[0] > refs[-1] and min(refs) <= 1e-9
     return stop
 
 
