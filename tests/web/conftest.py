@@ -68,9 +68,14 @@ def artifacts() -> Path:
     return ARTIFACTS
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def browser() -> Iterator[Any]:
-    """Debian's chromium, headless, through Playwright (never a downloaded browser)."""
+    """Debian's chromium, headless, through Playwright (never a downloaded browser).
+
+    One per test module: a browser that has rendered the end-to-end tests' 3D views (in
+    software) can still be busy when the next module starts, which made the static
+    panel's timings flaky in the full suite.
+    """
     if not CHROMIUM.exists():
         pytest.skip(f"{CHROMIUM} is absent: install Debian's chromium (make browser) to run the browser tests")
     try:
