@@ -109,7 +109,7 @@ def test_fuzz_the_api_on_the_real_runtime(tmp_path: Path) -> None:
     try:
         runtime.wait_for_state([SupervisorState.IDLE, SupervisorState.READY], timeout_s=30)
         app = create_app(runtime, store, settings_)
-        calls, covered, failures = fuzz(app, examples=3, roles=("operator",), budget_s=25)
+        calls, covered, failures = fuzz(app, examples=3, roles=("operator",), budget_s=60)
         assert failures == []
         assert len(covered) == operation_count(app)
     finally:

@@ -130,7 +130,9 @@ def test_host_killed_the_loop_process_stops_and_the_recording_recovers(tmp_path:
         wait_until(lambda: _children(proc.pid), timeout_s=60, what="the loop process")
         (child,) = _children(proc.pid)
         def recorded_bytes() -> int:
-            return sum(p.stat().st_size for p in tmp_path.glob("*.mcap"))
+            # only the file being written (a finished file, e.g. the one before the run, has
+            # its footer and does not count)
+            return sum(p.stat().st_size for p in tmp_path.glob("*.mcap") if not has_footer(p))
 
         # the loop running and a few flushed seconds in the file (about 14 kB/s at 100 Hz)
         wait_until(lambda: recorded_bytes() > 40_000, timeout_s=90, what="a few seconds of recording")
@@ -138,8 +140,9 @@ def test_host_killed_the_loop_process_stops_and_the_recording_recovers(tmp_path:
         proc.send_signal(signal.SIGKILL)
         proc.wait()
     wait_until(lambda: not _alive(child), timeout_s=30, what="the orphaned loop process to stop")
-    (path,) = tmp_path.glob("*.mcap")
-    assert not has_footer(path)
+    # The run has a file of its own (the recorder rotates at its start): the one being
+    # written when the host died is the one without a footer.
+    (path,) = [p for p in tmp_path.glob("*.mcap") if not has_footer(p)]
     (report,) = recover_directory(tmp_path)
     assert not report.deleted and report.messages > 100
     assert has_footer(path)
