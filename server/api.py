@@ -9,6 +9,7 @@ loop and calls the runtime's lock-free ``estop`` directly.
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import json
 import re
@@ -354,7 +355,13 @@ async def estop(ctx: Ctx, request: Request) -> EstopResponse:
         if reason is None:
             note = 'body ignored (expected {"reason": string}); stopped anyway'
     ctx.runtime.estop(reason or "remote e-stop", f"estop:{client_label(request, principal)}")
+    # The loop latches it at its next cycle: answer with the latched state, not the one
+    # before it (a script reading "IDLE" back would think the stop was lost). Bounded wait.
+    deadline = time.monotonic() + min(0.25, max(0.05, 5 * ctx.runtime.config.tasks.control_period_s))
     st = ctx.runtime.status()
+    while st.state != SupervisorState.ESTOP and time.monotonic() < deadline:
+        await asyncio.sleep(0.002)
+        st = ctx.runtime.status()
     return EstopResponse(state=st.state, reason=st.reason, note=note)
 
 
