@@ -1,16 +1,32 @@
-"""Offline closed-loop runs: the simulated drivers and the configured pipeline on a virtual clock.
+"""Offline closed-loop runs: the simulated vehicle on the real control cycle, on a virtual clock.
 
 ``run_closed_loop`` builds the simulator (``core.sim.build_sim_drivers``) and the pipeline
-(``core.control.pipelines.make_pipeline``) for one config, then steps them control period
-by control period as fast as the CPU allows: read every driver at t, run the pipeline in
-``run`` mode on the operator command, write the commands. The ground truth is read only
-for the metrics; it never reaches the estimator.
+(``core.control.pipelines.make_pipeline``) for one config and hands them to
+``core.runtime.offline.run_offline``: the runtime's own ``ControlLoop`` (supervisor, start
+checks, monitors, actuator writes, publishing) stepped on a ``SteppedClock`` as fast as the
+CPU allows. Nothing of the cycle is written here. The run starts the way the console starts
+one: the loop boots READY (with the config's gyro calibration; see
+``assume_gyro_calibration`` when the config has none), the operator's ``start`` comes at the
+second control cycle (the first gave the start checks their estimate) and must pass every
+start check, or the run is refused with the supervisor's reasons. The ground truth
+(``/sim/truth``) is read only for the metrics; it never reaches the estimator.
 
-Metrics (``ClosedLoopMetrics``; angles in degrees):
+The start of a lean-steer vehicle: in the console the simulated e-scooter starts at rest and
+is held upright (by hand, as in the thesis' tests) until it reaches 2 m/s
+(``Scenario.for_runtime``); below its minimum stable speed nothing else can keep it up. A
+closed-loop run instead starts it *rolling* at the commanded speed, released, leaning
+``initial_roll_deg``, as the thesis' simulations start: the run measures the controller at
+that speed, not the hand (held until 2 m/s, a run at 1.7 m/s would never be let go). Pass
+``scenario=Scenario.for_runtime(config)`` to simulate the console's held start instead.
 
-- ``fell``: the true roll (lean-steer) or pitch (segway) passed the safety limit
-  (``safety.max_roll_deg`` / ``max_pitch_deg``, where the supervisor would stop) or the
-  simulated vehicle fell; the run ends there;
+Metrics (``ClosedLoopMetrics``; angles in degrees; every one from the ground truth):
+
+- ``fell``: the supervisor stopped for roll (lean-steer) or pitch (segway) beyond
+  ``safety.max_roll_deg`` / ``max_pitch_deg`` (its ``monitor:roll`` / ``monitor:pitch``
+  stop, on its estimate, as on the vehicle), or the simulated vehicle fell over; with
+  ``stop_when_fallen`` the run ends there;
+- ``stop_reason`` / ``stop_state``: the supervisor's first stop of the run (its reason and
+  the state it went to: STOPPING, ESTOP, FAULT), None when it ran to the end;
 - ``max_abs_roll_deg`` / ``max_abs_pitch_deg``: largest true |roll| / |pitch|;
 - ``rms_lateral_error_m`` (lean-steer): true distance to the trajectory, RMS over the run;
 - ``settling_time_s``: the last time the true angle error to the controller's reference
@@ -20,17 +36,18 @@ Metrics (``ClosedLoopMetrics``; angles in degrees):
   to its initial sign (0 without one);
 - ``duration_s``: simulated time covered.
 
-``record`` (a path) writes the run to MCAP through ``core.runtime.recorder`` when that
-module is present (``recording_available()``).
+``record`` (a path) writes the run to one MCAP file through the runtime's recorder tap,
+with the same topics as a console run, the derived Foxglove ``/tf``, ``/gnss/fix`` and
+``/log`` included.
+
+The sweeps below (``sweep``, the batch controllers) are still the vectorized true-state
+batch; moving them onto this cycle is another change.
 """
 
 from __future__ import annotations
 
-import importlib
 import importlib.util
 import math
-import shutil
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -45,10 +62,11 @@ from core.config import (
     config_to_data,
     parse_config,
 )
-from core.control.pipeline import PipelineMode, SensorFrame
+from core.control.pipeline import PipelineMode
 from core.control.pipelines import make_pipeline
 from core.control.trajectory import make_trajectory, path_errors
-from core.messages import OperatorCommand, SimTruth
+from core.messages import ControllerInternals, OperatorCommand, SimTruth, SupervisorEvent
+from core.runtime.offline import Scripted, Subscriber, run_offline
 from core.sim import Scenario, build_sim_drivers
 
 SETTLING_FRACTION = 0.05
@@ -68,6 +86,8 @@ class ClosedLoopMetrics:
     settling_time_s: float
     overshoot_deg: float
     duration_s: float
+    stop_reason: str | None = None
+    stop_state: str | None = None
 
     @property
     def lean_steer(self) -> bool:
@@ -108,6 +128,7 @@ class ClosedLoopResult:
     config: ScooterdeckConfig
     wall_time_s: float
     recorded_to: Path | None = None
+    events: tuple[SupervisorEvent, ...] = ()
 
 
 def with_overrides(
@@ -158,32 +179,102 @@ def recording_available() -> bool:
         return False
 
 
-class _Recording:
-    """The run on a topic bus, tapped by the runtime's MCAP recorder."""
+def assume_gyro_calibration(config: ScooterdeckConfig) -> tuple[ScooterdeckConfig, str | None]:
+    """The config with a gyro calibration present, and a note saying what was assumed (None: nothing).
 
-    def __init__(self, config: ScooterdeckConfig, out: Path) -> None:
-        bus_mod = importlib.import_module("core.runtime.bus")
-        rec_mod = importlib.import_module("core.runtime.recorder")
-        self.out = out
-        self.tmp = Path(tempfile.mkdtemp(prefix="scooterdeck-sim-"))
-        self.bus = bus_mod.TopicBus()
-        self.recorder = rec_mod.Recorder(self.tmp, config, config_version=None, epoch_ns=time.time_ns(), fsync=False)
-        if not self.recorder.start(self.bus.tap()):
-            raise RuntimeError(f"recording could not start: {self.recorder.failed}")
+    A real start needs one (the supervisor stays IDLE without it). The shipped simulated
+    configs carry none: a closed-loop run then takes the configured bias values as the
+    calibration (method ``default``) and says so; the simulated gyro keeps its own per-seed
+    bias, which the estimator has to live with, exactly as before the supervisor was in the
+    loop. The runtime's own calibration job needs the vehicle standing still, which a run
+    that starts rolling at speed never is.
+    """
+    if config.calibration.gyro_present:
+        return config, None
+    gyro = config.calibration.gyro.model_copy(
+        update={"obtained_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "method": "default"}
+    )
+    calibrated = config.model_copy(update={"calibration": config.calibration.model_copy(update={"gyro": gyro})})
+    g = config.calibration.gyro
+    note = (
+        "offline run: the config has no gyro calibration; the configured bias "
+        f"({g.bias_x_rad_s:g}, {g.bias_y_rad_s:g}, {g.bias_z_rad_s:g}) rad/s is taken as calibrated"
+    )
+    return calibrated, note
 
-    def publish(self, topic: str, message: Any) -> None:
-        self.bus.publish(topic, message)
 
-    def finish(self) -> Path:
-        self.recorder.stop()
-        if self.recorder.failed:
-            raise RuntimeError(f"recording failed: {self.recorder.failed}")
-        path = self.recorder.path
-        assert path is not None
-        self.out.parent.mkdir(parents=True, exist_ok=True)
-        shutil.move(str(path), self.out)
-        shutil.rmtree(self.tmp, ignore_errors=True)
-        return self.out
+def _requests_of(
+    mode_at: Callable[[float], PipelineMode], period: float, n_steps: int, t_start: float
+) -> list[Scripted]:
+    """``mode_at`` as operator requests: the first ``stop`` a controlled stop, the first ``estop`` an e-stop."""
+    out: list[Scripted] = []
+    previous: PipelineMode = "run"
+    for k in range(n_steps + 1):
+        t = k * period
+        if t < t_start:
+            continue
+        mode = mode_at(t)
+        if mode == previous:
+            continue
+        if previous != "run" and mode != "estop":
+            raise ValueError(f"mode_at: from {previous!r} the supervisor only goes on to 'estop', not {mode!r}")
+        if mode == "stop":
+            out.append(Scripted(t, "stop", {"reason": "mode_at: stop", "source": "operator"}))
+        elif mode == "estop":
+            out.append(Scripted(t, "estop", {"reason": "mode_at: e-stop", "source": "estop:script"}))
+        else:
+            raise ValueError(f"mode_at: {mode!r} is not a request (run, stop or estop)")
+        previous = mode
+    return out
+
+
+class _TraceTap:
+    """Builds the per-cycle trace from the published /estimate, /controller and /sim/truth."""
+
+    TOPICS = ("/estimate", "/controller", "/sim/truth", "/supervisor/events")
+
+    def __init__(self, lean: bool, pitch_ref_rad: float | None) -> None:
+        self.lean = lean
+        self.pitch_ref_rad = pitch_ref_rad
+        self.trace = ClosedLoopTrace()
+        self.estimate: Any = None
+        self.internals: ControllerInternals | None = None
+        self.fell = False
+
+    def on_message(self, env: Any) -> None:
+        msg = env.message
+        if env.topic == "/estimate":
+            self.estimate = msg
+        elif env.topic == "/controller":
+            self.internals = msg
+        elif env.topic == "/supervisor/events":
+            if isinstance(msg, SupervisorEvent) and msg.source in FELL_SOURCES:
+                self.fell = True
+        elif isinstance(msg, SimTruth):
+            self._row(msg)
+
+    def _row(self, truth: SimTruth) -> None:
+        # the loop publishes a cycle's /estimate and /controller before its /sim/truth; none
+        # since the last truth: the pipeline computed nothing this cycle
+        tr = self.trace
+        est, internals = self.estimate, self.internals
+        self.estimate = self.internals = None
+        tr.t_s.append(truth.t_s)
+        tr.truth.append(truth)
+        tr.steer_limit_hit.append(bool(internals.steer_limit_hit) if internals is not None else False)
+        if self.lean:
+            previous = tr.angle_ref_rad[-1] if tr.angle_ref_rad else 0.0
+            tr.angle_ref_rad.append(internals.roll_ref_rad if internals is not None else previous)
+            tr.estimate_angle_rad.append(float(getattr(est, "roll_rad", math.nan)))
+        else:
+            tr.angle_ref_rad.append(self.pitch_ref_rad if self.pitch_ref_rad is not None else 0.0)
+            tr.estimate_angle_rad.append(float(getattr(est, "pitch_rad", math.nan)))
+        if truth.fallen:
+            self.fell = True
+
+
+FELL_SOURCES = frozenset({"monitor:roll", "monitor:pitch"})
+"""The supervisor's stops that mean the vehicle fell: roll (lean-steer) or pitch (segway) past its limit."""
 
 
 def run_closed_loop(
@@ -203,16 +294,18 @@ def run_closed_loop(
     pitch_ref_deg: float | None = None,
     progress: Callable[[float], None] | None = None,
 ) -> ClosedLoopResult:
-    """Run the config's vehicle closed loop in simulation; see the module docstring.
+    """Run the config's vehicle closed loop in simulation on the real cycle; see the module docstring.
 
-    Lean-steer: the vehicle starts at the trajectory's start, heading along it, at
+    Lean-steer: the vehicle starts at the trajectory's start, heading along it, rolling at
     ``speed_m_s`` (default ``trajectory.reference_speed_m_s``), leaning ``initial_roll_deg``,
     and is commanded that speed and, with ``follow_trajectory``, to follow the trajectory.
     Segway: it starts leaning ``initial_pitch_deg`` and is commanded ``speed_m_s`` (default 0);
     ``pitch_ref_deg`` makes the backstepping controller track that pitch (S0 figs. 10-11).
     The segway's settling and overshoot are of the pitch against ``pitch_ref_deg`` (0 when
     not given: upright), the lean-steer vehicle's of the roll against the controller's roll
-    reference. ``mode_at(t)`` gives the pipeline mode (default ``run`` throughout).
+    reference. ``mode_at(t)``: the operator's requests over time (``stop``: a controlled
+    stop, ``estop``: an e-stop, the first time it returns them; default ``run`` throughout).
+    RuntimeError when the supervisor refuses the start (with its reasons).
     """
     if duration_s <= 0 or not math.isfinite(duration_s):
         raise ValueError("duration_s must be positive")
@@ -231,85 +324,66 @@ def run_closed_loop(
         speed = 0.0 if speed_m_s is None else speed_m_s
         traj = None
         if scenario is None:
-            scenario = Scenario(name="closed-loop", initial_pitch_deg=initial_pitch_deg)
+            # held at theta0 until its wheels get their first command (the start), then let go, as
+            # S0 lets go at theta0; on its stand again once its motors are cut at standstill after
+            # a stop: the runtime's segway start (Scenario.for_runtime), leaning theta0
+            scenario = Scenario(
+                name="closed-loop", initial_pitch_deg=initial_pitch_deg, held=True, release_on_command=True
+            )
+    if pitch_ref_deg is not None and (lean or config.control.active != "backstepping"):
+        raise ValueError("pitch_ref_deg is for the segway's backstepping controller")
+    config, note = assume_gyro_calibration(config)
     drivers = build_sim_drivers(config, seed=seed, scenario=scenario)
     pipeline = make_pipeline(config)
     if pitch_ref_deg is not None:
-        if lean or config.control.active != "backstepping":
-            raise ValueError("pitch_ref_deg is for the segway's backstepping controller")
+        # seam with helper "perf": becomes pipeline.set_overrides(PipelineOverrides(pitch_ref_rad=...))
         pipeline.pitch_ref_override_rad = math.radians(pitch_ref_deg)  # type: ignore[attr-defined]
-    for d in drivers.all():
-        d.open()
-        d.activate()
-    recording = _Recording(config, Path(record)) if record is not None else None
     period = config.tasks.control_period_s
     n_steps = max(1, round(duration_s / period))
-    limit = math.radians(config.safety.max_roll_deg if lean else config.safety.max_pitch_deg)
-    trace = ClosedLoopTrace()
-    command = OperatorCommand(t_s=0.0, speed_m_s=speed, turn=turn, follow_trajectory=follow_trajectory and lean)
-    fell = False
-    wall0 = time.perf_counter()
-    t = 0.0
-    assert drivers.truth is not None
-    for k in range(n_steps + 1):
-        t = k * period
-        frame = SensorFrame(
-            t_s=t,
-            imu=drivers.imu.read(t),
-            gnss=drivers.gnss.read(t) if drivers.gnss is not None else None,
-            steering=drivers.steering.read(t) if drivers.steering is not None else None,
-            drive=drivers.drive.read(t) if drivers.drive is not None else None,
-            wheels=drivers.wheels.read(t) if drivers.wheels is not None else None,
-        )
-        if progress is not None:
-            progress(t)
-        mode: PipelineMode = mode_at(t) if mode_at is not None else "run"
-        out = pipeline.step(frame, command.model_copy(update={"t_s": t}), mode, period)
-        truth = drivers.truth.truth(t)
-        trace.t_s.append(t)
-        trace.truth.append(truth)
-        trace.steer_limit_hit.append(out.internals.steer_limit_hit)
-        if lean:
-            trace.angle_ref_rad.append(out.internals.roll_ref_rad)
-            trace.estimate_angle_rad.append(getattr(out.estimate, "roll_rad", 0.0))
-        else:
-            trace.angle_ref_rad.append(math.radians(pitch_ref_deg) if pitch_ref_deg is not None else 0.0)
-            trace.estimate_angle_rad.append(getattr(out.estimate, "pitch_rad", 0.0))
-        if recording is not None:
-            for topic, msg in (
-                ("/imu", frame.imu),
-                ("/gnss", frame.gnss),
-                ("/steering", frame.steering),
-                ("/drive", frame.drive),
-                ("/wheels", frame.wheels),
-                ("/cmd/steering", out.steering),
-                ("/cmd/drive", out.drive),
-                ("/cmd/wheels", out.wheels),
-                ("/estimate", out.estimate),
-                ("/controller", out.internals),
-                ("/sim/truth", truth),
-            ):
-                if msg is not None:
-                    recording.publish(topic, msg)
-        angle = truth.roll_rad if lean else truth.pitch_rad
-        if truth.fallen or abs(angle) >= limit:
-            fell = True
-            if stop_when_fallen:
-                break
-        if k == n_steps:
-            break
-        if drivers.steering is not None and out.steering is not None:
-            drivers.steering.write(out.steering)
-        if drivers.drive is not None and out.drive is not None:
-            drivers.drive.write(out.drive)
-        if drivers.wheels is not None and out.wheels is not None:
-            drivers.wheels.write(out.wheels)
-    wall = time.perf_counter() - wall0
-    for d in drivers.all():
-        d.close()
-    recorded = recording.finish() if recording is not None else None
-    metrics = _metrics(config, trace, traj, fell, t)
-    return ClosedLoopResult(metrics=metrics, trace=trace, config=config, wall_time_s=wall, recorded_to=recorded)
+    script = start_script(config, speed_m_s=speed, follow_trajectory=follow_trajectory and lean, turn=turn)
+    t_start = script[0].t_s
+    if mode_at is not None:
+        script.extend(_requests_of(mode_at, period, n_steps, t_start))
+    tap = _TraceTap(lean, math.radians(pitch_ref_deg) if pitch_ref_deg is not None else None)
+    result = run_offline(
+        config,
+        drivers,
+        pipeline,
+        duration_s=n_steps * period,
+        script=script,
+        subscribers=[Subscriber(_TraceTap.TOPICS, tap.on_message)],
+        record_to=Path(record) if record is not None else None,
+        until=(lambda loop: tap.fell) if stop_when_fallen else None,
+        notes=[note] if note else (),
+        progress=progress,
+    )
+    refused = [r for r in result.refused if r.kind == "start"]
+    if refused:
+        raise RuntimeError(f"the supervisor refused the start at t = {refused[0].t_s:g} s: {refused[0].value}")
+    stop = result.first_stop
+    metrics = _metrics(
+        config, tap.trace, traj, tap.fell, result.t_end_s,
+        stop_reason=stop.reason if stop is not None else None,
+        stop_state=str(stop.state) if stop is not None else None,
+    )
+    return ClosedLoopResult(
+        metrics=metrics, trace=tap.trace, config=config, wall_time_s=result.wall_time_s,
+        recorded_to=result.recorded_to, events=result.events,
+    )
+
+
+def start_script(
+    config: ScooterdeckConfig, *, speed_m_s: float, follow_trajectory: bool, turn: float = 0.0
+) -> list[Scripted]:
+    """The operator's start of an offline run: at the second control cycle (the first gave the
+    start checks an estimate), ``start`` at ``speed_m_s`` (following the configured trajectory
+    or not), then the turn as a drive command when there is one."""
+    t = config.tasks.control_period_s
+    script = [Scripted(t, "start", {"speed_m_s": speed_m_s, "trajectory": "config" if follow_trajectory else None})]
+    if turn != 0.0:
+        command = OperatorCommand(t_s=t, speed_m_s=speed_m_s, turn=turn, follow_trajectory=follow_trajectory)
+        script.append(Scripted(t, "drive", {"command": command}))
+    return script
 
 
 def settling_and_overshoot(t_s: np.ndarray, error_rad: np.ndarray) -> tuple[float, float]:
@@ -326,7 +400,14 @@ def settling_and_overshoot(t_s: np.ndarray, error_rad: np.ndarray) -> tuple[floa
 
 
 def _metrics(
-    config: ScooterdeckConfig, trace: ClosedLoopTrace, traj: Any, fell: bool, t_end: float
+    config: ScooterdeckConfig,
+    trace: ClosedLoopTrace,
+    traj: Any,
+    fell: bool,
+    t_end: float,
+    *,
+    stop_reason: str | None = None,
+    stop_state: str | None = None,
 ) -> ClosedLoopMetrics:
     t = np.asarray(trace.t_s)
     lean = config.vehicle.kind in LEAN_STEER_KINDS
@@ -353,6 +434,8 @@ def _metrics(
         settling_time_s=settling,
         overshoot_deg=overshoot,
         duration_s=float(t_end),
+        stop_reason=stop_reason,
+        stop_state=stop_state,
     )
 
 

@@ -357,6 +357,8 @@ class ControlLoop:
         self._heartbeat_seen: float | None = None
         self._pending_events: list[SupervisorEvent] = []
         self.warnings: list[str] = []
+        self._due: dict[str, float] = {}
+        self.schedule(0.0)
 
     @staticmethod
     def _roles(drivers: DriverSet) -> list[str]:
@@ -779,6 +781,11 @@ class ControlLoop:
         self.outbox.end_cycle()
 
     # ---------------------------------------------------------------- running
+    @property
+    def stop_requested(self) -> bool:
+        """True once ``request_stop()`` (or a ``shutdown`` request) asked the loop to end."""
+        return self._stop_requested
+
     def request_stop(self) -> None:
         """Leave the loop: after a category 1 stop to standstill if the vehicle is moving."""
         if not self._stop_requested:
@@ -794,26 +801,85 @@ class ControlLoop:
         self.outbox.emit("/runtime/drivers", DriverStates(t_s=t, drivers=self._driver_states()))
         self.outbox.end_cycle()
 
-    def run(self, should_stop: Callable[[], bool] | None = None, duration_s: float | None = None) -> LoopSummary:
-        """Run the tasks until ``request_stop()``, ``should_stop()`` or ``duration_s`` elapsed.
-
-        On the way out a moving vehicle is brought to standstill (category 1 stop) before the
-        actuators are released; the drivers stay open (``close_drivers()`` closes them).
-        """
+    # ---------------------------------------------------------------- the step and its pacing
+    def schedule(self, t0_s: float) -> None:
+        """Set every task's first deadline: IMU, GNSS and control at ``t0_s``, telemetry a period later."""
         tasks = self.config.tasks
+        self._due = {"imu": t0_s, "gnss": t0_s, "control": t0_s, "telemetry": t0_s + tasks.telemetry_period_s}
+
+    def next_due_s(self) -> float:
+        """The earliest deadline of any task (loop-clock seconds)."""
+        return min(self._due.values())
+
+    def step(self, now: float) -> None:
+        """One wake-up of the loop at ``now``: the one implementation of the cycle.
+
+        Every task due at ``now`` runs, in this order: the IMU (read, check, publish), the
+        GNSS (read, check, publish), the control cycle (e-stop latch, other sensors and
+        their checks, requests, monitors, estimator + controller, output checks, actuator
+        writes, publish) and telemetry. A task that raises leaves the actuators released
+        and the supervisor in FAULT. Each task's deadline then advances by its period;
+        deadlines that passed while computing are skipped and counted (``missed``).
+        ``run()`` paces this in real time; ``core.runtime.offline`` calls it on a
+        ``SteppedClock`` as fast as the CPU allows. Call ``schedule()`` first.
+        """
+        config_tasks = self.config.tasks
+        period = {
+            "imu": config_tasks.imu_period_s,
+            "gnss": config_tasks.gnss_period_s,
+            "control": config_tasks.control_period_s,
+            "telemetry": config_tasks.telemetry_period_s,
+        }
+        due = self._due
+        for name in ("imu", "gnss", "control", "telemetry"):
+            if due[name] > now + DUE_EPS_S:
+                continue
+            try:
+                if name == "imu":
+                    self._imu_task(now)
+                elif name == "gnss":
+                    self._gnss_task(now)
+                elif name == "control":
+                    self._control_task(now, due[name], period[name])
+                else:
+                    self._telemetry_task(now)
+            except Exception as exc:  # never let a bug leave the actuators as they were
+                tb = traceback.format_exc(limit=3)
+                self.supervisor.trip(now, _fault(f"runtime error in {name} task: {exc}", "runtime"))
+                self.warnings.append(tb)
+                if self._active:
+                    self._cut(now)
+            next_due = due[name] + period[name]
+            after = self.clock.now()
+            if next_due <= after:
+                skipped = math.floor((after - next_due) / period[name]) + 1
+                if name == "control":
+                    self.missed += skipped
+                    self._missed_before += skipped
+                next_due += skipped * period[name]
+            due[name] = next_due
+
+    def finish(self, t_s: float) -> None:
+        """The end of a run of the loop: release any active actuator, publish the final state."""
+        if self._active:
+            self._cut(t_s)
+        self.outbox.emit("/supervisor/state", self.supervisor.status(t_s))
+        self.outbox.end_cycle()
+
+    def run(self, should_stop: Callable[[], bool] | None = None, duration_s: float | None = None) -> LoopSummary:
+        """Pace ``step()`` in real time until ``request_stop()``, ``should_stop()`` or ``duration_s``.
+
+        Sleeps to the earliest absolute deadline, then runs ``step()``. On the way out a
+        moving vehicle is brought to standstill (category 1 stop) before the actuators are
+        released; the drivers stay open (``close_drivers()`` closes them).
+        """
         clock = self.clock
         self._stop_requested = False
         self._exit_deadline = math.inf
         start = clock.now()
         end = math.inf if duration_s is None else start + duration_s
-        due = {"imu": start, "gnss": start, "control": start, "telemetry": start + tasks.telemetry_period_s}
+        self.schedule(start)
         while True:
-            period = {
-                "imu": self.config.tasks.imu_period_s,
-                "gnss": self.config.tasks.gnss_period_s,
-                "control": self.config.tasks.control_period_s,
-                "telemetry": self.config.tasks.telemetry_period_s,
-            }
             if not self._stop_requested and ((should_stop is not None and should_stop()) or clock.now() >= end):
                 self.request_stop()
             if self._stop_requested:
@@ -825,40 +891,9 @@ class ControlLoop:
                 if clock.now() > self._exit_deadline:
                     self._cut(clock.now())
                     break
-            t_due = min(due.values())
-            clock.sleep_until(t_due)
-            now = clock.now()
-            for name in ("imu", "gnss", "control", "telemetry"):
-                if due[name] > now + DUE_EPS_S:
-                    continue
-                try:
-                    if name == "imu":
-                        self._imu_task(now)
-                    elif name == "gnss":
-                        self._gnss_task(now)
-                    elif name == "control":
-                        self._control_task(now, due[name], period[name])
-                    else:
-                        self._telemetry_task(now)
-                except Exception as exc:  # never let a bug leave the actuators as they were
-                    tb = traceback.format_exc(limit=3)
-                    self.supervisor.trip(now, _fault(f"runtime error in {name} task: {exc}", "runtime"))
-                    self.warnings.append(tb)
-                    if self._active:
-                        self._cut(now)
-                next_due = due[name] + period[name]
-                after = clock.now()
-                if next_due <= after:
-                    skipped = math.floor((after - next_due) / period[name]) + 1
-                    if name == "control":
-                        self.missed += skipped
-                        self._missed_before += skipped
-                    next_due += skipped * period[name]
-                due[name] = next_due
-        if self._active:
-            self._cut(clock.now())
-        self.outbox.emit("/supervisor/state", self.supervisor.status(clock.now()))
-        self.outbox.end_cycle()
+            clock.sleep_until(self.next_due_s())
+            self.step(clock.now())
+        self.finish(clock.now())
         return self.summary(clock.now() - start)
 
     def summary(self, duration_s: float) -> LoopSummary:

@@ -431,8 +431,11 @@ class Recorder:
         fsync: bool = True,
         on_event: EventSink | None = None,
         extra_metadata: dict[str, str] | None = None,
+        per_run_files: bool = True,
     ) -> None:
         self.directory = Path(directory)
+        # False: one file for the whole session, runs included (an offline run's single file)
+        self.per_run_files = per_run_files
         self.config = config
         self.config_version = config_version
         self.epoch_ns = epoch_ns
@@ -606,12 +609,13 @@ class Recorder:
         for env in batch:
             edge = _run_edge(env)
             if edge == "begin":
-                self._rotate()  # the run's own file starts with its transition to RUNNING
-                if self.path is not None:
+                if self.per_run_files:
+                    self._rotate()  # the run's own file starts with its transition to RUNNING
+                if self.path is not None and self.path not in self.run_paths:
                     self.run_paths.append(self.path)
             if self._writer is not None:
                 self._add(self._writer, env)
-            if edge == "end":
+            if edge == "end" and self.per_run_files:
                 self._rotate()  # and ends with the transition out of the run
         self.stats.dropped = tap.dropped
         return len(batch)

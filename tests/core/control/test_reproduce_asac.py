@@ -36,10 +36,14 @@ from core.sim.batch import simulate_batch
 
 BASE = load_config(Path(__file__).parents[3] / "configs" / "segway.yaml")
 OUTER = {"control.backstepping.position_kp": 0.03, "control.backstepping.velocity_kp": 0.1}
+# The runs go through the supervisor's start checks, as on the vehicle. S0 lets its vehicle go
+# at theta0 = 20 deg, beyond the configured start limit (10 deg), which refuses that start; the
+# experiment needs the limit widened to S0's own limit of balance, 25 deg (max_pitch_deg).
+START_FROM_S0 = {"safety.start_max_pitch_deg": 25.0}
 
 
 def run(controller: str, theta0: float, duration: float = 12.0) -> ClosedLoopResult:
-    cfg = with_overrides(BASE, controller=controller, updates=OUTER)
+    cfg = with_overrides(BASE, controller=controller, updates={**OUTER, **START_FROM_S0})
     return run_closed_loop(cfg, duration_s=duration, initial_pitch_deg=theta0, seed=1)
 
 
