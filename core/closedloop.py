@@ -104,6 +104,8 @@ class ClosedLoopMetrics:
         out["settling_time_s"] = round(self.settling_time_s, 4)
         out["overshoot_deg"] = round(self.overshoot_deg, 4)
         out["duration_s"] = round(self.duration_s, 4)
+        out["stop_state"] = self.stop_state
+        out["stop_reason"] = self.stop_reason
         return out
 
 

@@ -1,7 +1,8 @@
 """``scooterdeck sim`` and ``scooterdeck sweep speed|gains``: closed-loop runs and the thesis' sweeps.
 
-``sim`` runs one closed loop (``core.closedloop.run_closed_loop``: simulated drivers and
-the configured pipeline on a virtual clock) and prints its metrics; ``sweep speed`` and
+``sim`` runs one closed loop (``core.closedloop.run_closed_loop``: the simulated drivers
+and the configured pipeline on the runtime's own control cycle, supervisor included, on a
+virtual clock) and prints its metrics and the supervisor's stop, if any; ``sweep speed`` and
 ``sweep gains`` batch-simulate many scenarios at once (``core.closedloop.sweep`` on
 ``core.sim.batch``) as S1 section 4.1 and appendix C did. A progress bar goes to stderr
 when stderr is a terminal and ``--json`` is not given.

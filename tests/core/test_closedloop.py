@@ -45,6 +45,8 @@ def test_run_is_deterministic_and_reports_the_lean_steer_fields() -> None:
         "settling_time_s",
         "overshoot_deg",
         "duration_s",
+        "stop_state",
+        "stop_reason",
     }
     assert data["max_abs_roll_deg"] >= 3.0 - 1e-6
     assert data["duration_s"] == pytest.approx(2.0)
@@ -55,7 +57,9 @@ def test_run_is_deterministic_and_reports_the_lean_steer_fields() -> None:
 def test_segway_fields_and_a_fall() -> None:
     cfg = load_config(CONFIGS / "segway.yaml")
     r = run_closed_loop(cfg, duration_s=1.0, initial_pitch_deg=5.0)
-    assert set(r.metrics.as_json()) == {"fell", "max_abs_pitch_deg", "settling_time_s", "overshoot_deg", "duration_s"}
+    assert set(r.metrics.as_json()) == {
+        "fell", "max_abs_pitch_deg", "settling_time_s", "overshoot_deg", "duration_s", "stop_state", "stop_reason"
+    }
     # too slow for the scooter to balance: it falls and the run ends there
     slow = run_closed_loop(load_config(CONFIGS / "escooter.yaml"), duration_s=10.0, speed_m_s=0.5, initial_roll_deg=5.0)
     assert slow.metrics.fell and slow.metrics.duration_s < 10.0

@@ -13,8 +13,10 @@ from core.closedloop import recording_available
 from core.sim_cli import speed_range
 
 CONFIGS = Path(__file__).parents[2] / "configs"
-LEAN_FIELDS = {"fell", "max_abs_roll_deg", "rms_lateral_error_m", "settling_time_s", "overshoot_deg", "duration_s"}
-SEGWAY_FIELDS = {"fell", "max_abs_pitch_deg", "settling_time_s", "overshoot_deg", "duration_s"}
+STOP_FIELDS = {"stop_state", "stop_reason"}  # the supervisor's first stop (it is in the loop)
+LEAN_FIELDS = {"fell", "max_abs_roll_deg", "rms_lateral_error_m", "settling_time_s", "overshoot_deg", "duration_s",
+               *STOP_FIELDS}
+SEGWAY_FIELDS = {"fell", "max_abs_pitch_deg", "settling_time_s", "overshoot_deg", "duration_s", *STOP_FIELDS}
 
 
 def run_json(capsys: pytest.CaptureFixture[str], *args: str) -> dict:
@@ -46,6 +48,7 @@ def test_sim_lean_steer_json(capsys: pytest.CaptureFixture[str]) -> None:
     )
     assert set(data) == LEAN_FIELDS
     assert data["fell"] is False and data["duration_s"] == pytest.approx(3.0)
+    assert data["stop_state"] is None and data["stop_reason"] is None  # the supervisor never stopped it
     assert data["max_abs_roll_deg"] >= 4.0 - 1e-6
 
 
@@ -77,6 +80,10 @@ def test_sim_refuses_bad_arguments(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["sim", "--config", "/nonexistent.yaml"]) == 2
     err = capsys.readouterr().err
     assert "error:" in err
+    # the supervisor's start checks apply to a simulated start: 15 deg is beyond the 10 deg start limit
+    assert main(["sim", "--config", str(CONFIGS / "segway.yaml"), "--initial-pitch-deg", "15", "--json"]) == 1
+    err = capsys.readouterr().err
+    assert "refused the start" in err and "exceeds the start limit 10 deg" in err
     with pytest.raises(SystemExit):
         main(["sim", "--config", str(CONFIGS / "escooter.yaml"), "--initial-roll-deg", "1", "--initial-pitch-deg", "1"])
 
@@ -227,3 +234,44 @@ def test_progress_bar_only_on_a_terminal(monkeypatch: pytest.MonkeyPatch, capsys
         == 0
     )
     assert fake2.getvalue() == ""
+
+
+@pytest.mark.reference
+def test_sim_out_has_the_foxglove_views_valid_against_foxglove_schemas(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], shared_reference: Path
+) -> None:
+    """The recording goes through the runtime's recorder tap: /tf, /gnss/fix and /log as Foxglove has them."""
+    import jsonschema
+    from mcap.reader import make_reader
+
+    out = tmp_path / "run.mcap"
+    code = main(["sim", "--config", str(CONFIGS / "escooter.yaml"), "--duration", "2", "--out", str(out), "--json"])
+    assert code == 0, capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == [out]  # one file: the whole run
+    schemas = {
+        name: jsonschema.Draft202012Validator(
+            json.loads((shared_reference / "foxglove-schemas" / f"{name}.json").read_text())
+        )
+        for name in ("FrameTransform", "LocationFix", "Log")
+    }
+    kind = {"/tf": "FrameTransform", "/gnss/fix": "LocationFix", "/log": "Log"}
+    seen: dict[str, list[dict]] = {t: [] for t in kind}
+    with out.open("rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None
+        names = {ch.topic: summary.schemas[ch.schema_id].name for ch in summary.channels.values()}
+        for _, channel, message in reader.iter_messages(topics=list(kind)):
+            data = json.loads(message.data)
+            schemas[kind[channel.topic]].validate(data)
+            seen[channel.topic].append(data)
+    assert names["/tf"] == "foxglove.FrameTransform" and names["/gnss/fix"] == "foxglove.LocationFix"
+    assert names["/log"] == "foxglove.Log"
+    # /tf: the estimate's and the truth's pose at the control rate; /gnss/fix at 10 Hz; /log the events
+    frames = {m["child_frame_id"] for m in seen["/tf"]}
+    assert len(frames) == 2 and all(m["parent_frame_id"] == "world" for m in seen["/tf"])
+    assert len(seen["/tf"]) >= 2 * 190
+    assert 18 <= len(seen["/gnss/fix"]) <= 21
+    lines = [m["message"] for m in seen["/log"]]
+    assert any("run started at 2.5 m/s" in line for line in lines)
+    assert any("no gyro calibration" in line for line in lines)  # what the offline run assumed, on record
