@@ -3,8 +3,11 @@
 One thread runs every task of Main.VI at its own period from ``config.tasks``: the IMU,
 the GNSS, the control cycle (other sensors, supervisor, estimator + controller,
 actuators), and telemetry (loop statistics, supervisor state, driver states). Each task
-has an absolute deadline ``t0 + k * period``; the loop sleeps until the earliest one and
-runs every task that is due, in that order. Sleeping to an absolute deadline (never a
+has an absolute deadline ``t0 + k * period``. ``ControlLoop.step(now)`` runs every task
+due at ``now``, in that order: it is the only implementation of the cycle. ``run()``
+sleeps until the earliest deadline and calls it (real time); ``core.runtime.offline``
+calls it on a ``SteppedClock`` as fast as the CPU allows (``sim``, reproductions,
+replays). Sleeping to an absolute deadline (never a
 fixed relative ``sleep(period)``) keeps the rate exact however long a cycle computed;
 a cycle that comes so late that a whole period passed skips the missed deadlines instead
 of bursting to catch up, and counts them.
