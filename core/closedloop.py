@@ -356,6 +356,7 @@ def run_closed_loop(
         subscribers=[Subscriber(_TraceTap.TOPICS, tap.on_message)],
         record_to=Path(record) if record is not None else None,
         until=(lambda loop: tap.fell) if stop_when_fallen else None,
+        stop_on_refusal={"start"},  # a stop refused after a fall is no reason to end the run
         notes=[note] if note else (),
         progress=progress,
     )

@@ -54,7 +54,8 @@ DEFAULT_HEARTBEAT_PERIOD_S = 0.1
 """How often the scripted operator's heartbeat is stamped (virtual s): well inside any timeout."""
 RECORDER_BACKLOG = 50_000
 """Messages the recorder may lag behind before the offline run waits for it (its tap holds 200k)."""
-_IN_RUN = (S.RUNNING, S.STOPPING)
+RECORDER_STALL_S = 30.0
+"""An offline run waiting for its recorder gives up when it took nothing for this long (wall s)."""
 
 
 @dataclass(frozen=True)
@@ -211,7 +212,7 @@ def run_offline(
     subscribers: Sequence[Subscriber] = (),
     record_to: Path | None = None,
     until: Callable[[ControlLoop], bool] | None = None,
-    stop_on_refusal: bool = True,
+    stop_on_refusal: bool | Iterable[str] = True,
     require_operator: bool = False,
     operator: str | None = None,
     heartbeat_period_s: float = DEFAULT_HEARTBEAT_PERIOD_S,
@@ -225,17 +226,22 @@ def run_offline(
 
     ``operator``: a client that takes control at t = 0 and heartbeats every
     ``heartbeat_period_s`` virtual seconds (needed when ``require_operator``, as the server
-    requires it). ``notes``: lines recorded as supervisor notes (source ``offline``) at
-    boot, e.g. what the caller assumed. ``record_to``: an MCAP file written by the
-    runtime's recorder (one file, runs included). ``epoch_ns``: Unix time of loop time 0
-    (default: now). ``progress(t)`` is called after every step with the loop time.
-    ValueError for a bad duration or script; RuntimeError when the recording fails.
+    requires it). ``stop_on_refusal``: end the run when a scripted request is refused
+    (True: any; a collection of kinds: those; False: never). ``notes``: lines recorded as
+    supervisor notes (source ``offline``) at boot, e.g. what the caller assumed.
+    ``record_to``: an MCAP file written by the runtime's recorder (one file, runs
+    included). ``epoch_ns``: Unix time of loop time 0 (default: now). ``progress(t)`` is
+    called after every step with the loop time. ValueError for a bad duration or script;
+    RuntimeError when the recording fails.
     """
     if not (duration_s > 0 and math.isfinite(duration_s)):
         raise ValueError("duration_s must be positive and finite")
     if require_operator and operator is None:
         raise ValueError("require_operator needs an operator (its heartbeat is scripted)")
     clock = SteppedClock()
+    stop_kinds: frozenset[str] | None = (
+        None if stop_on_refusal is True else frozenset() if stop_on_refusal is False else frozenset(stop_on_refusal)
+    )
     full_script = list(script)
     if operator is not None:
         full_script.insert(0, Scripted(0.0, "operator", {"holder": operator}))
@@ -271,9 +277,15 @@ def run_offline(
         _drain(events_tap, collect_event)
         for tap, callback in taps:
             _drain(tap, callback)
-        if rec_tap is not None and recorder is not None:
-            while len(rec_tap) > RECORDER_BACKLOG and recorder.failed is None:
-                time.sleep(0.001)  # let the recorder's thread catch up: nothing is dropped offline
+        if rec_tap is not None and recorder is not None and len(rec_tap) > RECORDER_BACKLOG:
+            # let the recorder's thread catch up: nothing is dropped offline
+            waited_since, backlog = time.monotonic(), len(rec_tap)
+            while len(rec_tap) > RECORDER_BACKLOG // 2 and recorder.failed is None:
+                time.sleep(0.001)
+                if len(rec_tap) < backlog:
+                    waited_since, backlog = time.monotonic(), len(rec_tap)
+                elif time.monotonic() - waited_since > RECORDER_STALL_S:
+                    raise RuntimeError(f"the recorder took no message for {RECORDER_STALL_S:g} s")
 
     wall0 = time.perf_counter()
     try:
@@ -294,7 +306,7 @@ def run_offline(
             dispatch()
             if progress is not None:
                 progress(clock.now())
-            if loop.stop_requested or (stop_on_refusal and link.refused):
+            if loop.stop_requested or any(stop_kinds is None or r.kind in stop_kinds for r in link.refused):
                 break
             if until is not None and until(loop):
                 break

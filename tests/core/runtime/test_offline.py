@@ -71,18 +71,14 @@ class TimedLink(LocalLink):
 
 
 def realtime_messages(
-    config: ScooterdeckConfig, scenario: Scenario, seed: int, script: Sequence[Scripted], duration_s: float,
-    pitch_ref_rad: float | None = None,
+    config: ScooterdeckConfig, scenario: Scenario, seed: int, script: Sequence[Scripted], duration_s: float
 ) -> list[tuple[str, bytes]]:
     """(topic, JSON) of everything ControlLoop.run() published, in order."""
     clock = SteppedClock()
     link = TimedLink(clock, script, config.tasks.control_period_s)
     bus = TopicBus()
     tap = bus.tap(maxlen=2_000_000)
-    pipeline = make_pipeline(config)
-    if pitch_ref_rad is not None:
-        pipeline.pitch_ref_override_rad = pitch_ref_rad  # type: ignore[attr-defined]
-    loop = ControlLoop(config, build_sim_drivers(config, seed=seed, scenario=scenario), pipeline,
+    loop = ControlLoop(config, build_sim_drivers(config, seed=seed, scenario=scenario), make_pipeline(config),
                        link=link, outbox=BusOutbox(bus, 0), clock=clock)
     loop.open_drivers()
     loop.boot()
