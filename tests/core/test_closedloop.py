@@ -94,3 +94,29 @@ def test_segway_speed_sweep() -> None:
     out = sweep(cfg, [0.0, 1.0, 2.0], duration_s=10.0)
     assert [o.speed_m_s for o in out] == [0.0, 1.0, 2.0]
     assert all(o.stable and not o.fell for o in out)
+
+
+def test_the_consoles_held_start_runs_through_the_same_cycle() -> None:
+    """Scenario.for_runtime: the e-scooter held upright from rest until 2 m/s, then balanced."""
+    from core.sim import Scenario
+
+    cfg = load_config(CONFIGS / "escooter.yaml")
+    r = run_closed_loop(cfg, duration_s=6.0, scenario=Scenario.for_runtime(cfg), seed=3)
+    v, roll = r.trace.array("speed_m_s"), r.trace.array("roll_rad")
+    assert v[0] == 0.0 and not r.metrics.fell and r.metrics.stop_state is None
+    released = int(np.argmax(v >= 2.0))
+    assert released > 0 and np.all(roll[:released] == 0.0)  # held by hand: no roll at all
+    assert np.max(np.abs(roll[released:])) > 0.0 and abs(v[-1] - 2.5) < 0.3  # let go, balancing at 2.5 m/s
+    assert [e.state for e in r.events][:3] == ["READY", "READY", "RUNNING"]  # boot, the note, the start
+
+
+def test_mode_at_is_a_request_not_a_forced_mode() -> None:
+    cfg = load_config(CONFIGS / "segway.yaml")
+    with pytest.raises(ValueError, match="not a request"):
+        run_closed_loop(cfg, duration_s=1.0, mode_at=lambda t: "run" if t < 0.5 else "hold")
+    with pytest.raises(ValueError, match="only goes on to 'estop'"):
+        run_closed_loop(cfg, duration_s=1.0, mode_at=lambda t: "stop" if 0.2 < t < 0.5 else "run")
+    r = run_closed_loop(cfg, duration_s=3.0, speed_m_s=0.5, mode_at=lambda t: "run" if t < 1.0 else "estop")
+    assert r.metrics.stop_state == "ESTOP" and r.metrics.stop_reason == "mode_at: e-stop"
+    (estop,) = [e for e in r.events if e.state == "ESTOP"]
+    assert estop.t_s == pytest.approx(1.0) and estop.source == "estop:script" and estop.stop_category == 1
