@@ -47,7 +47,7 @@ from core.runtime.loop import DUE_EPS_S, Clock, ControlLoop, LoopSummary, Reques
 from core.runtime.recorder import Recorder
 from core.runtime.runtime import VIEW_MIN_INTERVAL_S  # the runtime's thinning of the derived views
 from core.runtime.supervisor import LocalEstopLatch, Trip
-from core.runtime.topics import TOPIC_BY_NAME
+from core.runtime.topics import recorded_topics
 
 S = SupervisorState
 DEFAULT_HEARTBEAT_PERIOD_S = 0.1
@@ -259,7 +259,7 @@ def run_offline(
         tmp = Path(tempfile.mkdtemp(prefix="scooterdeck-offline-"))
         recorder = Recorder(tmp, config, config_version=None, epoch_ns=epoch, fsync=False, per_run_files=False,
                             extra_metadata={"isolation": "offline"})
-        rec_tap = bus.tap([t.name for t in TOPIC_BY_NAME.values() if t.recorded])
+        rec_tap = bus.tap([t.name for t in recorded_topics()])
         if not recorder.start(rec_tap):
             shutil.rmtree(tmp, ignore_errors=True)
             raise RuntimeError(f"recording could not start: {recorder.failed}")
