@@ -14,15 +14,18 @@ self-driving e-scooter thesis (Project Autobike); Meijaard et al. 2007 for the b
 from __future__ import annotations
 
 import math
+import unicodedata
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import yaml
 from pydantic import (
+    AfterValidator,
     BaseModel,
     ConfigDict,
     Field,
+    Strict,
     ValidationError,
     field_validator,
     model_validator,
@@ -57,9 +60,24 @@ def num(
         le=le,
         gt=gt,
         lt=lt,
+        strict=True,  # "2.5" is text, not a number: refused (an int stays a valid float)
         description=description,
         json_schema_extra=extra,
     )
+
+
+# Characters a name may not hold: control characters (category Cc) and invisible format
+# characters (Cf: bidi overrides such as U+202E, zero-width joiners), which make a name
+# display as something other than what it is.
+def _printable_name(value: str) -> str:
+    for i, ch in enumerate(value):
+        if unicodedata.category(ch) in ("Cc", "Cf"):
+            raise ValueError(f"character {i} is the control or format character U+{ord(ch):04X}")
+    return value
+
+
+Name = Annotated[str, AfterValidator(_printable_name)]
+StrictFloat = Annotated[float, Strict()]
 
 
 
@@ -69,7 +87,7 @@ def num(
 class ComPart(Frozen):
     """One part of the centre-of-mass table (S1 eq. (13), tables 1-2)."""
 
-    name: str = Field(min_length=1, max_length=64)
+    name: Name = Field(min_length=1, max_length=64)
     mass_kg: float = num(unit="kg", gt=0, le=1000)
     x_m: float = num(unit="m", ge=-5, le=5, description="Forward of the rear contact point")
     z_m: float = num(unit="m", ge=-5, le=5, description="Height above the ground")
@@ -80,16 +98,18 @@ class LeanSteerVehicle(Frozen):
 
     kind: Literal["escooter", "bicycle"]
     inertia_front_kg_m2: float = num(
-        unit="kg m^2", gt=0, le=10, description="Front (steered) assembly inertia about the steer axis"
+        unit="kg m^2", ge=1e-4, le=10, description="Front (steered) assembly inertia about the steer axis"
     )
     r_wheel_m: float = num(unit="m", gt=0.01, le=1.0, description="Wheel radius")
     h_m: float = num(unit="m", gt=0.01, le=3.0, description="Centre-of-mass height")
-    lr_m: float = num(unit="m", gt=0, le=3.0, description="Rear contact to centre of mass, along x")
-    lf_m: float = num(unit="m", gt=0, le=3.0, description="Centre of mass to front contact, along x")
+    lr_m: float = num(unit="m", ge=0.05, le=3.0, description="Rear contact to centre of mass, along x")
+    lf_m: float = num(unit="m", ge=0.05, le=3.0, description="Centre of mass to front contact, along x")
     c_m: float = num(unit="m", ge=-0.5, le=0.5, description="Trail")
-    m_kg: float = num(unit="kg", gt=0, le=500, description="Total mass")
+    m_kg: float = num(unit="kg", ge=1, le=500, description="Total mass")
+    # Below about 30 deg the steer axis lies nearly flat: steering no longer turns the
+    # wheel's contact line (sin lambda -> 0) and the balancing models become singular.
     lambda_deg: float = num(
-        unit="deg", gt=0, le=90, description="Fork (steer) axis angle from the horizontal"
+        unit="deg", ge=30, le=90, description="Fork (steer) axis angle from the horizontal"
     )
     imu_height_m: float = num(unit="m", ge=0, le=3.0, description="IMU height above the ground")
     imu_offset_x_m: float = num(0.0, unit="m", ge=-3, le=3, description="IMU forward of the CoM")
@@ -114,8 +134,8 @@ class SegwayVehicle(Frozen):
     """The two-wheeled balancing scooter of S0 (symbols as in the paper)."""
 
     kind: Literal["segway"]
-    M_W: float = num(unit="kg", gt=0, le=100, description="Mass of each wheel")
-    M_B: float = num(unit="kg", gt=0, le=500, description="Body mass (without rider)")
+    M_W: float = num(unit="kg", ge=0.1, le=100, description="Mass of each wheel")
+    M_B: float = num(unit="kg", ge=1, le=500, description="Body mass (without rider)")
     R: float = num(unit="m", gt=0.01, le=1.0, description="Wheel radius")
     L: float = num(unit="m", gt=0.01, le=3.0, description="Wheel axle to body centre of mass")
     D: float = num(unit="m", gt=0.05, le=3.0, description="Track width (distance between wheels)")
@@ -255,7 +275,7 @@ class PathLQR(Frozen):
 class PolePlacement(Frozen):
     """Closed-loop poles of the segway's linear model, as [re, im] pairs (S0: -0.7±1i, -8.2±3i)."""
 
-    poles: tuple[tuple[float, float], ...] = Field(
+    poles: tuple[tuple[StrictFloat, StrictFloat], ...] = Field(
         min_length=4, max_length=4, json_schema_extra={"unit": "1/s", "live_tunable": True}
     )
 
@@ -338,7 +358,7 @@ class AscendingSineTrajectory(Frozen):
 
 class TableTrajectory(Frozen):
     kind: Literal["table"]
-    points: tuple[tuple[float, float], ...] = Field(
+    points: tuple[tuple[StrictFloat, StrictFloat], ...] = Field(
         min_length=2,
         max_length=100000,
         description="X, Y points in metres (local east, north)",
@@ -437,11 +457,22 @@ class SafetyConfig(Frozen):
     staleness: StalenessConfig = StalenessConfig()
     max_loop_overruns: int = num(10, unit="cycles", ge=1, le=1000, description="Consecutive overruns that stop")
     max_speed_m_s: float = num(6.0, unit="m/s", gt=0, le=15)
+    # Lower bounds: an e-stop gentler than 0.5 m/s^2 (12 s from 6 m/s) or a controlled stop
+    # gentler than 0.2 m/s^2 is no stop; every stop also has a deadline (docs/runtime.md).
     estop_decel_m_s2: float = num(
-        1.5, unit="m/s^2", gt=0, le=10, description="Braking rate of the category 1 stop"
+        1.5, unit="m/s^2", ge=0.5, le=10, description="Braking rate of the category 1 stop"
     )
-    stop_decel_m_s2: float = num(0.8, unit="m/s^2", gt=0, le=10, description="Braking rate of a controlled stop")
-    estop_requires_token: bool = False
+    stop_decel_m_s2: float = num(0.8, unit="m/s^2", ge=0.2, le=10, description="Braking rate of a controlled stop")
+    estop_requires_token: bool = Field(False, strict=True)
+
+    @model_validator(mode="after")
+    def _estop_not_gentler(self) -> SafetyConfig:
+        if self.estop_decel_m_s2 < self.stop_decel_m_s2:
+            raise ValueError(
+                f"estop_decel_m_s2 ({self.estop_decel_m_s2:g}) must not be below stop_decel_m_s2 "
+                f"({self.stop_decel_m_s2:g}): an e-stop brakes at least as hard as a controlled stop"
+            )
+        return self
 
 
 # --------------------------------------------------------------------------- drivers
@@ -490,7 +521,7 @@ class Lsm9ds1Driver(Frozen):
     i2c_address: int = num(0x6B, unit="1", ge=0x03, le=0x77)
     spi_speed_hz: int = num(1_000_000, unit="Hz", ge=10_000, le=10_000_000)
     gyro_odr_hz: float = Field(
-        952.0, description="Gyro output data rate (CTRL_REG1_G ODR_G)", json_schema_extra={"unit": "Hz"}
+        952.0, strict=True, description="Gyro output data rate (CTRL_REG1_G ODR_G)", json_schema_extra={"unit": "Hz"}
     )
     gyro_full_scale_dps: Literal[245, 500, 2000] = 500
     accel_odr_hz: Literal[10, 50, 119, 238, 476, 952] = 952
@@ -536,7 +567,7 @@ class GpioEstopDriver(Frozen):
     kind: Literal["gpio"]
     gpio_sysfs_root: str = Field("/sys/class/gpio", min_length=1)
     line: int = num(unit="1", ge=0, le=1024)
-    active_low: bool = True
+    active_low: bool = Field(True, strict=True)
     debounce_s: float = num(0.01, unit="s", ge=0, le=1)
 
 
@@ -574,7 +605,7 @@ class ScooterdeckConfig(Frozen):
     """One vehicle's whole configuration document."""
 
     format_version: Literal[1] = 1
-    name: str = Field(min_length=1, max_length=120)
+    name: Name = Field(min_length=1, max_length=120)
     vehicle: VehicleConfig
     motors: MotorsConfig
     control: ControlConfig
@@ -631,9 +662,73 @@ class ScooterdeckConfig(Frozen):
             for role in ("steering", "drive"):
                 if getattr(self.drivers, role) is not None:
                     errors.append(f"drivers.{role}: the segway has no {role} motor")
+        errors.extend(timing_problems(self))
         if errors:
             raise ValueError("; ".join(errors))
         return self
+
+
+def fall_time_s(config: ScooterdeckConfig) -> float | None:
+    """The vehicle's falling time constant sqrt(h / g) (inverted pendulum), None for the benchmark."""
+    v = config.vehicle
+    if isinstance(v, LeanSteerVehicle):
+        return math.sqrt(v.h_m / 9.81)
+    if isinstance(v, SegwayVehicle):
+        return math.sqrt(v.L / v.g)
+    return None
+
+
+# A control period longer than this fraction of the fall time cannot balance the vehicle
+# (it falls between two corrections); a sensor reading older than the fall time is blind.
+MAX_PERIOD_PER_FALL_TIME = 0.2
+MIN_STALENESS_PERIODS = 2.0
+
+
+def timing_problems(config: ScooterdeckConfig) -> list[str]:
+    """Periods against each other, against the staleness limits and against the fall time."""
+    tasks, st = config.tasks, config.safety.staleness
+    problems: list[str] = []
+    pairs = [("imu", tasks.imu_period_s, "tasks.imu_period_s")]
+    for role in ("steering", "drive", "wheels"):
+        pairs.append((role, tasks.control_period_s, "tasks.control_period_s"))
+    pairs.append(("gnss", tasks.gnss_period_s, "tasks.gnss_period_s"))
+    for role, period, name in pairs:
+        if getattr(config.drivers, role) is None:
+            continue
+        limit: float = getattr(st, f"{role}_s")
+        if limit < MIN_STALENESS_PERIODS * period:
+            problems.append(
+                f"safety.staleness.{role}_s: {limit:g} s is less than {MIN_STALENESS_PERIODS:g} x {name} "
+                f"({period:g} s): every reading would look stale"
+            )
+    tau = fall_time_s(config)
+    if tau is not None:
+        max_period = MAX_PERIOD_PER_FALL_TIME * tau
+        if tasks.control_period_s > max_period:
+            problems.append(
+                f"tasks.control_period_s: {tasks.control_period_s:g} s is too slow to balance this vehicle "
+                f"(at most {max_period:.3g} s, {MAX_PERIOD_PER_FALL_TIME:g} x its fall time {tau:.3g} s)"
+            )
+        for role in ("imu", "steering", "wheels"):
+            if getattr(config.drivers, role) is None:
+                continue
+            limit = getattr(st, f"{role}_s")
+            if limit > tau:
+                problems.append(
+                    f"safety.staleness.{role}_s: {limit:g} s is longer than the vehicle's fall time "
+                    f"{tau:.3g} s: it would fall before the stale reading stops it"
+                )
+    return problems
+
+
+def console_problems(config: ScooterdeckConfig) -> list[str]:
+    """Why a valid config cannot run on a console (empty: it can). Analysis may still use it."""
+    if config.vehicle.kind == "benchmark-bicycle":
+        return [
+            "vehicle.kind: the benchmark bicycle is for analysis only (eigenvalues, weave and capsize); "
+            "it has no controller or drivers to run on a console"
+        ]
+    return []
 
 
 # --------------------------------------------------------------------------- loading

@@ -190,8 +190,9 @@ def test_diff_documents_names_changed_fields() -> None:
     assert [(c.path, c.a, c.b) for c in changes] == [("vehicle.h_m", 0.23, 0.3)]
 
 
+# (below h = 0.025 m the vehicle falls faster than the 10 ms control period can follow: refused)
 @settings(max_examples=40, deadline=None)
-@given(h=st.floats(min_value=0.02, max_value=3.0), kp=st.floats(min_value=0, max_value=100))
+@given(h=st.floats(min_value=0.03, max_value=3.0), kp=st.floats(min_value=0, max_value=100))
 def test_valid_documents_survive_dump_and_load(h: float, kp: float) -> None:
     doc = _set(_set(escooter_doc(), "vehicle.h_m", h), "control.balance.kp", kp)
     config = parse_config(doc)
