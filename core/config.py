@@ -456,6 +456,10 @@ class SafetyConfig(Frozen):
     heartbeat_timeout_s: float = num(0.5, unit="s", ge=0.05, le=5.0)
     staleness: StalenessConfig = StalenessConfig()
     max_loop_overruns: int = num(10, unit="cycles", ge=1, le=1000, description="Consecutive overruns that stop")
+    max_missed_deadlines: int = num(
+        20, unit="cycles", ge=1, le=1000,
+        description="Control deadlines the loop may miss (skip) within any 1 s while moving; more e-stop",
+    )
     max_speed_m_s: float = num(6.0, unit="m/s", gt=0, le=15)
     # Lower bounds: an e-stop gentler than 0.5 m/s^2 (12 s from 6 m/s) or a controlled stop
     # gentler than 0.2 m/s^2 is no stop; every stop also has a deadline (docs/runtime.md).

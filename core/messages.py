@@ -220,6 +220,12 @@ class SupervisorStatus(Message):
     state: SupervisorState
     reason: str
     stop_category: StopCategory | None = None
+    # The last stop: what began it (the first cause, e.g. "operator link lost") and what
+    # followed from it, in order (e.g. the roll limit as the vehicle fell); kept after a reset
+    # until the next stop begins.
+    first_cause: str | None = None
+    first_cause_source: str | None = None
+    chain: tuple[str, ...] = ()
 
 
 class SupervisorEvent(Message):

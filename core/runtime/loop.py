@@ -41,7 +41,7 @@ from typing import Any, Protocol
 
 from pydantic import BaseModel
 
-from core.config import ScooterdeckConfig, non_live_changes
+from core.config import ScooterdeckConfig, console_problems, non_live_changes
 from core.control.pipeline import Pipeline, PipelineOutput, SensorFrame
 from core.drivers.base import DriverError, DriverSet, Lifecycle
 from core.messages import (
@@ -354,6 +354,7 @@ class ControlLoop:
         self._last_drivers_t = -math.inf
         self._stop_requested = False
         self._exit_deadline = math.inf
+        self._host_lost = False
         self._heartbeat_seen: float | None = None
         self._pending_events: list[SupervisorEvent] = []
         self.warnings: list[str] = []
@@ -391,9 +392,14 @@ class ControlLoop:
 
     def open_drivers(self) -> None:
         """Open every driver (inactive: reads allowed). Raises DriverError on failure."""
+        self._open_set(self.drivers)
+
+    def _open_set(self, drivers: DriverSet) -> None:
+        """Open one driver set; on a failure close what was opened and raise."""
+        _start_world_now(drivers, self.clock.now())
         opened = []
         try:
-            for d in self.drivers.all():
+            for d in drivers.all():
                 d.open()
                 opened.append(d)
         except Exception:
@@ -541,6 +547,16 @@ class ControlLoop:
         return self.supervisor.actuators_wanted or self._active
 
     def _apply_config(self, t_s: float, config: ScooterdeckConfig) -> None:
+        """Take a new config into use, or refuse it (``Refused`` naming why) with nothing changed.
+
+        Everything the new config needs (the pipeline, and the drivers when a hardware
+        section changed) is built before anything is swapped; only then are the old drivers
+        closed and the new ones opened. If the new ones fail to open, the old ones are opened
+        again and the old config keeps running.
+        """
+        problems = console_problems(config)
+        if problems:
+            raise Refused("; ".join(problems))
         if self._moving():
             changed = non_live_changes(self.config, config)
             if changed:
@@ -548,7 +564,10 @@ class ControlLoop:
             update = getattr(self.pipeline, "apply_config", None)
             if update is None:
                 raise Refused("this pipeline cannot change its parameters while moving; stop first")
-            update(config)
+            try:
+                update(config)
+            except ValueError as exc:
+                raise Refused(f"the controller cannot take these values: {exc}") from None
             self.config = config
             self.supervisor.config = config
             return
@@ -556,20 +575,44 @@ class ControlLoop:
             raise Refused("calibration in progress")
         old = self.config
         hardware_changed = any(getattr(old, s) != getattr(config, s) for s in _HARDWARE_SECTIONS)
-        if hardware_changed and self.driver_factory is not None:
-            new_drivers = self.driver_factory(config)
-            self.close_drivers()
-            self.drivers = new_drivers
-            try:
-                self.open_drivers()
-            except Exception as exc:
-                self.supervisor.trip(t_s, _fault(f"drivers failed to open with the new config: {exc}", "config"))
+        # 1. build (no I/O yet): a failure here changes nothing
+        new_pipeline: Pipeline | None = None
         if self.pipeline_factory is not None:
-            self.pipeline = self.pipeline_factory(config)
-        else:
+            try:
+                new_pipeline = self.pipeline_factory(config)
+            except Exception as exc:
+                raise Refused(f"the controller cannot be built from this config: {_describe(exc)}") from None
+        new_drivers: DriverSet | None = None
+        if hardware_changed and self.driver_factory is not None:
+            try:
+                new_drivers = self.driver_factory(config)
+            except Exception as exc:
+                raise Refused(f"the drivers cannot be built from this config: {_describe(exc)}") from None
+        if new_pipeline is None:
             update = getattr(self.pipeline, "apply_config", None)
             if update is not None:
-                update(config)
+                try:
+                    update(config)
+                except ValueError as exc:
+                    raise Refused(f"the controller cannot take these values: {exc}") from None
+        # 2. swap the drivers: the old ones free their devices, the new ones open
+        if new_drivers is not None:
+            old_drivers = self.drivers
+            self.close_drivers()
+            try:
+                self._open_set(new_drivers)
+            except Exception as exc:
+                reason = f"the drivers failed to open with the new config: {_describe(exc)}"
+                try:
+                    self._open_set(old_drivers)
+                except Exception as again:
+                    self.supervisor.trip(t_s, _fault(
+                        f"{reason}; and the previous drivers failed to reopen: {_describe(again)}", "config"))
+                    raise Refused(f"{reason}; the previous drivers failed to reopen (FAULT)") from None
+                raise Refused(f"{reason}; the previous config keeps running") from None
+            self.drivers = new_drivers
+        if new_pipeline is not None:
+            self.pipeline = new_pipeline
         self.config = config
         self.supervisor.roles = tuple(self._roles(self.drivers))
         self.supervisor.config_changed(t_s, config)
@@ -660,7 +703,9 @@ class ControlLoop:
             sup.heartbeat(hb)
         for req in self.link.requests():
             self._handle(t_s, req)
+        self._check_host(t_s)
         sup.check_cycle(t_s, self.consecutive_overruns)
+        sup.check_deadlines(t_s, self._missed_before)
         # 4. estimator + controller
         frame = SensorFrame(
             t_s=t_s,
@@ -773,12 +818,25 @@ class ControlLoop:
                 "runtime",
             )
             self._dropped_noted, self._dropped_noted_t = dropped, t_s
-        if not self.link.host_alive() and not self._stop_requested:
-            self.supervisor.estop("runtime host process lost", "runtime")
-            self.request_stop()
+        self._check_host(t_s)
         self.outbox.end_cycle()
 
     # ---------------------------------------------------------------- running
+    def _check_host(self, t_s: float) -> None:
+        """The host went away (pipe EOF, re-parented, parent-death signal): cut now and leave.
+
+        No controlled stop here: nobody is left to watch it, reset it or stop it if it does
+        not end, so the drive power is cut in this cycle and the loop exits.
+        """
+        if self._host_lost or self.link.host_alive():
+            return
+        self._host_lost = True
+        self.supervisor.trip(t_s, Trip(S.ESTOP, 0, "runtime host process lost: drive power cut", "runtime"))
+        if self._active:
+            self._cut(t_s)
+        self._stop_requested = True
+        self._exit_deadline = t_s
+
     def request_stop(self) -> None:
         """Leave the loop: after a category 1 stop to standstill if the vehicle is moving."""
         if not self._stop_requested:
@@ -880,6 +938,24 @@ class ControlLoop:
             final_reason=self.supervisor.reason,
             dropped_frames=int(getattr(self.outbox, "dropped_frames", 0)),
         )
+
+
+def _describe(exc: BaseException) -> str:
+    if isinstance(exc, DriverError):
+        return f"{exc.role}: {exc.message}"
+    return f"{type(exc).__name__}: {exc}"
+
+
+def _start_world_now(drivers: DriverSet, t_s: float) -> None:
+    """A simulated world built while the loop runs starts at the loop's time (``SimWorld.start_at``).
+
+    Otherwise its first read steps the physics from 0 to now in one go: seconds of blocked
+    loop after a config change (the spurious "imu stale" after accepting a calibration).
+    """
+    world = drivers.extra.get("world")
+    start_at = getattr(world, "start_at", None)
+    if callable(start_at) and getattr(world, "steps", None) == 0 and t_s > 0:
+        start_at(t_s)
 
 
 def _fault(reason: str, source: str) -> Trip:

@@ -25,10 +25,12 @@ reason; ``estop``, ``heartbeat`` and ``drive`` never wait. Times are loop-clock 
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import importlib
 import itertools
 import math
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -149,6 +151,33 @@ def _set_realtime_priority() -> str:
         return "normal"
 
 
+PR_SET_PDEATHSIG = 1  # prctl(2) on Linux
+HOST_PID_ENV = "SCOOTERDECK_HOST_PID"
+
+
+def _die_with_host(link: ChildLink, host_pid: int | None) -> bool:
+    """Ask Linux to signal this process when its parent dies (``PR_SET_PDEATHSIG``).
+
+    The signal (SIGUSR1) only marks the host gone, for the loop to cut and exit in its
+    next cycle; the loop checks the same on its own too (command pipe EOF, re-parenting).
+    Linux also sends it when the parent *thread* that spawned the process ends, so the
+    handler believes it only when the parent process changed. True if the request took.
+    """
+    def on_signal(signum: int, frame: object) -> None:
+        if host_pid is None or os.getppid() != host_pid:
+            link.host_gone = True
+
+    try:
+        signal.signal(signal.SIGUSR1, on_signal)
+        libc = ctypes.CDLL(None, use_errno=True)
+        ok = libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGUSR1), 0, 0, 0) == 0
+    except (OSError, AttributeError, ValueError):
+        ok = False
+    if host_pid is not None and os.getppid() != host_pid:
+        link.host_gone = True  # the host died before the request took
+    return ok
+
+
 def child_main(argv: Sequence[str]) -> int:
     """Entry point of the loop's process (``python -m core.runtime.runtime --child FDS...``).
 
@@ -161,6 +190,8 @@ def child_main(argv: Sequence[str]) -> int:
     shm = attach_doubles(shm_fd, SHM_SIZE)
     link = ChildLink(cmd, shm, estop_fd)
     outbox = PipeOutbox(data_fd, link)
+    host_pid = os.environ.get(HOST_PID_ENV)
+    _die_with_host(link, int(host_pid) if host_pid and host_pid.isdigit() else None)
     try:
         spec: _ChildSpec = cmd.recv()  # unpickling imports the factories' modules
     except Exception as exc:
@@ -412,6 +443,7 @@ class Runtime:
         fds = [cmd_child.fileno(), data_w, estop_r, shm_fd]
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join(p for p in sys.path if p)  # factories from any importable module
+        env[HOST_PID_ENV] = str(os.getpid())
         self._proc = subprocess.Popen(
             [sys.executable, "-m", "core.runtime.runtime", "--child", *(str(fd) for fd in fds)],
             pass_fds=fds, env=env, close_fds=True,

@@ -84,6 +84,10 @@ MAX_INPUT_VOLTAGE_V = 150.0
 # Slack for a category 1/2 stop to reach standstill beyond v_max / deceleration (s).
 STOP_TIMEOUT_SLACK_S = 3.0
 
+# The window of the missed-deadline monitor (s).
+MISSED_WINDOW_S = 1.0
+_STOPPED_STATES = (S.STOPPING, S.ESTOP, S.FAULT)
+
 SENSOR_ROLES = ("imu", "gnss", "steering", "drive", "wheels")
 ACTUATOR_ROLES = ("steering", "drive", "wheels")
 
@@ -192,6 +196,11 @@ class Supervisor:
         self._warned: set[str] = set()
         self._calibration_return: SupervisorState | None = None
         self.last_estimate: LeanSteerEstimate | SegwayEstimate | None = None
+        # the last stop's first cause and what followed (seam 4; see SupervisorStatus)
+        self.first_cause: str | None = None
+        self.first_cause_source: str | None = None
+        self.chain: list[str] = []
+        self._missed: deque[tuple[float, int]] = deque()
 
     @staticmethod
     def _configured_roles(config: ScooterdeckConfig) -> tuple[str, ...]:
@@ -225,7 +234,15 @@ class Supervisor:
         return self.mode != "hold"
 
     def status(self, t_s: float) -> SupervisorStatus:
-        return SupervisorStatus(t_s=t_s, state=self.state, reason=self.reason, stop_category=self.stop_category)
+        return SupervisorStatus(
+            t_s=t_s, state=self.state, reason=self.reason, stop_category=self.stop_category,
+            first_cause=self.first_cause, first_cause_source=self.first_cause_source, chain=tuple(self.chain),
+        )
+
+    @property
+    def stop_deadline_s(self) -> float:
+        """When the stop in progress is cut (category 0) if it has not reached standstill (inf: none)."""
+        return self._stop_deadline_s if self._braking else math.inf
 
     @property
     def operator(self) -> str | None:
@@ -243,6 +260,8 @@ class Supervisor:
         event = SupervisorEvent(
             t_s=t_s, previous=self.state, state=state, reason=reason, source=source, stop_category=category
         )
+        if state in _STOPPED_STATES:
+            self._note_cause(reason, source, first=self.state not in _STOPPED_STATES)
         self.state = state
         self.reason = reason
         self.stop_category = category
@@ -259,7 +278,17 @@ class Supervisor:
         self.history.append(event)
         self._emit(event)
 
+    def _note_cause(self, reason: str, source: str, *, first: bool) -> None:
+        """Keep the first cause of a stop and, after it, the chain of what followed."""
+        if first:
+            self.first_cause, self.first_cause_source, self.chain = reason, source, []
+        elif reason != self.first_cause and (not self.chain or self.chain[-1] != reason) and len(self.chain) < 20:
+            self.chain.append(reason)
+
     def _stop_timeout(self, decel: float) -> float:
+        """How long a stop at ``decel`` (m/s^2) may take: the time to brake from the present speed
+        (the estimate, at most ``safety.max_speed_m_s``) plus ``STOP_TIMEOUT_SLACK_S``. Past it the
+        drive power is cut whatever the controller does (``check_cycle``)."""
         speed = self.config.safety.max_speed_m_s
         est = self.last_estimate
         if est is not None and math.isfinite(est.speed_m_s):
@@ -269,6 +298,8 @@ class Supervisor:
     def trip(self, t_s: float, trip: Trip) -> bool:
         """Apply a monitor's verdict if it is more severe than the present state; True if applied."""
         if self.state == S.FAULT:
+            if trip.category == 0 or trip.state == S.FAULT:
+                self._note_cause(trip.reason, trip.source, first=False)
             return False
         moving = self.state in (S.RUNNING, S.STOPPING) or (self.state == S.ESTOP and self._braking)
         if trip.state == S.FAULT or trip.category == 0:
@@ -280,6 +311,7 @@ class Supervisor:
             return True
         if trip.state == S.ESTOP:
             if self.state == S.ESTOP:
+                self._note_cause(trip.reason, trip.source, first=False)
                 return False  # latched already; a stop in progress goes on
             self._braking = moving
             self._stop_deadline_s = t_s + self._stop_timeout(self.config.safety.estop_decel_m_s2)
@@ -407,7 +439,8 @@ class Supervisor:
         if self._hw_estop_pressed:
             problems.append("hardware e-stop is still pressed")
         if self._braking:
-            problems.append("the stop is still in progress")
+            left = max(0.0, self._stop_deadline_s - t_s)
+            problems.append(f"the stop is still in progress (drive power is cut within {left:.1f} s at the latest)")
         problems.extend(f"{role} driver still in fault" for role in faulted)
         if problems:
             raise Refused("; ".join(problems))
@@ -607,11 +640,39 @@ class Supervisor:
             elif t_s > self._stop_deadline_s:
                 self.trip(t_s, Trip(S.ESTOP, 0, "stop did not reach standstill in time", "monitor:stop_timeout"))
 
+    def check_deadlines(self, t_s: float, missed: int) -> None:
+        """Once per control cycle with the control deadlines skipped before it: too many in 1 s stop.
+
+        A loop starved of CPU (normal priority under load) comes late by whole periods; the
+        overrun monitor does not see it (each cycle itself is short) but the vehicle went
+        that long without a correction. ``safety.max_missed_deadlines`` within any second
+        while moving is a category 1 stop.
+        """
+        window = self._missed
+        if missed > 0:
+            window.append((t_s, missed))
+        while window and window[0][0] < t_s - MISSED_WINDOW_S:
+            window.popleft()
+        moving = self.state in (S.RUNNING, S.STOPPING) or (self.state == S.ESTOP and self._braking)
+        if not moving or not window:
+            return
+        total = sum(n for _, n in window)
+        limit = self.config.safety.max_missed_deadlines
+        if total > limit:
+            self.trip(t_s, Trip(
+                S.ESTOP, 1, f"loop missed {total} control deadlines within {MISSED_WINDOW_S:g} s (limit {limit})",
+                "monitor:deadlines",
+            ))
+
     def check_cycle(self, t_s: float, consecutive_overruns: int) -> None:
         """Once per control cycle: staleness, the steering stop limit, loop timing, operator link."""
         cfg = self.config
         trips: list[Trip] = []
         moving = self.state in (S.RUNNING, S.STOPPING) or (self.state == S.ESTOP and self._braking)
+        if self._braking and t_s > self._stop_deadline_s:
+            # whatever the controller does (or fails to compute): the stop ends here
+            trips.append(Trip(S.ESTOP, 0, "stop did not reach standstill in time: drive power cut",
+                              "monitor:stop_timeout"))
         if moving:
             for problem in self._stale(t_s, ignore_gnss=True):
                 trips.append(Trip(S.FAULT, 0, problem, "monitor:stale:" + problem.split(" ", 1)[0]))

@@ -197,7 +197,7 @@ class SimImu(_SimSensor):
         self._cal_offset = (cal.accel.offset_x_m_s2, cal.accel.offset_y_m_s2, cal.accel.offset_z_m_s2)
         self._sampler = world.add_sampler(IMU_ODR_HZ)
         self._last_tick = -1
-        self._last_t = 0.0
+        self._last_t: float | None = None
         self._stuck: ImuSample | None = None
         self._gyro_sigma = noise.gyro_noise_rad_s * scale
         self._accel_sigma = noise.accel_noise_m_s2 * scale
@@ -233,7 +233,7 @@ class SimImu(_SimSensor):
         if snap.tick <= self._last_tick:
             return None
         self._last_tick = snap.tick
-        dt = max(snap.t_s - self._last_t, 0.0)
+        dt = 0.0 if self._last_t is None else max(snap.t_s - self._last_t, 0.0)  # None: first read
         self._last_t = snap.t_s
         if fault is not None and fault.kind == "dropout":
             return None
