@@ -285,18 +285,6 @@ class LeanSteerPlant:
             x[5] += h * x[7]
         self._end_stop()
 
-    def start_at(self, t_s: float) -> None:
-        """Begin the world's time at t_s (s) instead of 0, before its first step.
-
-        A world built while the loop has been running for a while (a new config taken into
-        use) starts at the loop's time instead of stepping the physics through all of it on
-        the first read, which blocked the loop for seconds and left the IMU looking stale.
-        """
-        if self._n != 0:
-            raise ValueError("the world has already stepped")
-        self._n = max(0, math.floor(t_s * self.rate_hz + 1e-6))
-        self._ring = [(tuple(self.plant.x), self.plant.inputs)] * len(self._ring)
-
     def stand_up(self) -> None:
         """Stand the scooter up where it is, at rest and held, as a person at the track would."""
         x = self.x
@@ -647,6 +635,18 @@ class SimWorld:
             n += 1
             ring[n % size] = (tuple(x), plant.inputs)
         self._n = n
+
+    def start_at(self, t_s: float) -> None:
+        """Begin the world's time at t_s (s) instead of 0, before its first step.
+
+        A world built while the loop has been running for a while (a new config taken into
+        use) starts at the loop's time instead of stepping the physics through all of it on
+        the first read, which blocked the loop for seconds and left the IMU looking stale.
+        """
+        if self._n != 0:
+            raise ValueError("the world has already stepped")
+        self._n = max(0, math.floor(t_s * self.rate_hz + 1e-6))
+        self._ring = [(tuple(self.plant.x), self.plant.inputs)] * len(self._ring)
 
     def stand_up(self) -> None:
         """Put a fallen or tilted vehicle back upright at rest (the simulator's "pick it up")."""
