@@ -468,6 +468,10 @@ class SafetyConfig(Frozen):
     )
     stop_decel_m_s2: float = num(0.8, unit="m/s^2", ge=0.2, le=10, description="Braking rate of a controlled stop")
     estop_requires_token: bool = Field(False, strict=True)
+    start_requires_recording: bool = Field(
+        False, strict=True,
+        description="Refuse to start a run that would not be recorded (off: start, with a warning)",
+    )
 
     @model_validator(mode="after")
     def _estop_not_gentler(self) -> SafetyConfig:

@@ -69,6 +69,12 @@ class RuntimeStatus(BaseModel):
     loop: LoopStats | None
     calibration_present: bool
     config_version: int | None
+    # seam 4: whether the present stretch (a run, or the time between runs) is being
+    # recorded, and if not, why; and the last stop's first cause and what followed it
+    recording: bool = False
+    recording_problem: str | None = None
+    first_cause: str | None = None
+    chain: tuple[str, ...] = ()
 
 
 class RuntimeApi(Protocol):

@@ -21,10 +21,14 @@ against its CRC) into a new, valid file, adds a ``scooterdeck.recovery`` metadat
 and puts it in the original's place.
 
 Disk: before it starts and at every flush the recorder deletes the oldest finished runs
-while the directory exceeds its quota or the disk's free space falls below a floor; it
-never deletes the run being written. If that is not enough, or any write fails (disk
-full, directory read-only), recording stops with an event (``on_event``: the runtime
-puts it on ``/log`` and ``/supervisor/events``); the loop and the vehicle's control go on.
+while the directory exceeds its quota; it never deletes the run being written, and never
+deletes anything for the disk's free-space floor (other files fill the disk, not ours):
+below the floor it refuses to record. If the quota cannot be met, the disk is below the
+floor, or any write fails (disk full, directory read-only, out of file descriptors),
+recording stops with an event (``on_event``: the runtime puts it on ``/log`` and
+``/supervisor/events``) and ``failed`` says why; the loop and the vehicle's control go
+on. The recorder keeps listening: at the start of every run it tries again (a new file),
+so one error never leaves later runs unrecorded without a word.
 """
 
 from __future__ import annotations
@@ -371,9 +375,10 @@ def _directory_bytes(directory: Path) -> int:
 def enforce_quota(
     directory: Path, quota_bytes: int, min_free_bytes: int, active: Path | None = None
 ) -> tuple[list[str], str | None]:
-    """Delete the oldest finished runs until within quota and free-space floor.
+    """Delete the oldest finished runs until within the quota; never for the free-space floor.
 
-    Returns the deleted run names and, if the limits still cannot be met, why.
+    Returns the deleted run names and, if the quota cannot be met or the disk's free space
+    is below ``min_free_bytes``, why (recording then stops: nothing is deleted for the floor).
     """
     deleted: list[str] = []
     candidates = sorted(
@@ -381,16 +386,13 @@ def enforce_quota(
         key=lambda p: p.stat().st_mtime,
     )
 
-    def problem() -> str | None:
+    def over_quota() -> str | None:
         used = _directory_bytes(directory)
         if used > quota_bytes:
             return f"recordings use {used / 1e6:.1f} MB, quota {quota_bytes / 1e6:.1f} MB"
-        free = shutil.disk_usage(directory).free
-        if free < min_free_bytes:
-            return f"disk has {free / 1e6:.1f} MB free, floor {min_free_bytes / 1e6:.1f} MB"
         return None
 
-    why = problem()
+    why = over_quota()
     while why is not None and candidates:
         victim = candidates.pop(0)
         if _locked_by_other(victim):
@@ -398,8 +400,17 @@ def enforce_quota(
         with contextlib.suppress(OSError):
             delete_run_files(directory, victim.stem)
             deleted.append(victim.stem)
-        why = problem()
-    return deleted, why
+        why = over_quota()
+    return deleted, why or floor_problem(directory, min_free_bytes)
+
+
+def floor_problem(directory: Path, min_free_bytes: int) -> str | None:
+    """Why the disk is too full to record (below the free-space floor), or None."""
+    free = shutil.disk_usage(directory).free
+    if free < min_free_bytes:
+        return (f"disk has {free / 1e6:.1f} MB free, below the floor of {min_free_bytes / 1e6:.1f} MB "
+                "(no recording is deleted for it)")
+    return None
 
 
 # --------------------------------------------------------------------------- the recorder
@@ -483,18 +494,24 @@ class Recorder:
             self._open()
         except (OSError, _NoRoom) as exc:
             self._fail(f"recording not started: {_describe(exc)}")
-            return False
+            self._close_file()
+        # the thread runs either way: after a failure it tries again at the next run's start
         self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
         self._thread.start()
-        return True
+        return self.failed is None
 
     def _open(self) -> None:
         name = new_run_name(self.directory, self.config.vehicle.kind)
         path = self.directory / f"{name}.mcap"
         lock_fd = os.open(_lock_path(path), os.O_RDWR | os.O_CREAT, 0o644)
-        fcntl.flock(lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        try:
+            fcntl.flock(lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            self._file = path.open("xb")
+        except OSError:
+            os.close(lock_fd)
+            _remove_quietly(_lock_path(path))
+            raise
         self._lock_fd = lock_fd
-        self._file = path.open("xb")
         self.path, self.run_name = path, name
         self.paths.append(path)
         self.stats.files += 1
@@ -578,43 +595,82 @@ class Recorder:
     # ---------------------------------------------------------------- the thread
     def _run(self) -> None:
         last_flush = time.monotonic()
-        while not self._stop.is_set() and self.failed is None:
+        while not self._stop.is_set():
             t_cpu = time.thread_time()
+            n = 0
             try:
                 n = self._drain()
                 now = time.monotonic()
-                if now - last_flush >= self.flush_period_s:
+                if now - last_flush >= self.flush_period_s and self._writer is not None:
                     last_flush = now
                     self._flush()
                     self._check_room()
             except (OSError, _NoRoom) as exc:
                 self._fail(f"recording stopped: {_describe(exc)}")
                 self._close_file()
-                return
             self.stats.busy_s += time.thread_time() - t_cpu
             if n == 0:
                 self._stop.wait(min(0.02, self.flush_period_s / 4))
 
     def _drain(self) -> int:
-        tap, writer = self._tap, self._writer
-        if tap is None or writer is None:
+        tap = self._tap
+        if tap is None:
             return 0
-        while self._pending_configs:
+        while self._pending_configs and self._writer is not None:
             config, version = self._pending_configs.pop(0)
             self._write_config(config, version, "scooterdeck.config")
-        batch = tap.drain(5000)
+        batch = tap.drain(5000)  # drained even while not recording: nothing piles up
         for env in batch:
             edge = _run_edge(env)
             if edge == "begin":
-                self._rotate()  # the run's own file starts with its transition to RUNNING
-                if self.path is not None:
+                if self._writer is None:
+                    self._resume()  # after any error, every run tries again
+                else:
+                    self._rotate()  # the run's own file starts with its transition to RUNNING
+                if self._writer is not None and self.path is not None:
                     self.run_paths.append(self.path)
             if self._writer is not None:
                 self._add(self._writer, env)
-            if edge == "end":
+            if edge == "end" and self._writer is not None:
                 self._rotate()  # and ends with the transition out of the run
         self.stats.dropped = tap.dropped
         return len(batch)
+
+    def _resume(self) -> None:
+        """Open a new file for a run after a failure; on failure again say so (every run)."""
+        self._pending_configs.clear()  # the new file starts with the present config anyway
+        try:
+            deleted, why = enforce_quota(self.directory, self.quota_bytes, self.min_free_bytes)
+            for name in deleted:
+                self._event("info", f"recording {name} deleted to stay within the disk quota")
+            if why is not None:
+                raise _NoRoom(why)
+            self._channels.clear()
+            self._schemas.clear()
+            self._sequence.clear()
+            self._open()
+        except (OSError, _NoRoom) as exc:
+            self._close_file()
+            self.failed = f"recording not resumed for this run: {_describe(exc)}"
+            self._event("error", self.failed)
+            return
+        previous, self.failed = self.failed, None
+        self._event("info", f"recording resumed for this run (after: {previous})")
+
+    def problem(self) -> str | None:
+        """Why the next run would not be recorded (None: it will be), without changing anything."""
+        if self.active:
+            return None
+        try:
+            if not os.access(self.directory, os.W_OK):
+                return f"cannot write to {self.directory}"
+            used = _directory_bytes(self.directory)
+            if used > self.quota_bytes:
+                return self.failed or f"recordings use {used / 1e6:.1f} MB, quota {self.quota_bytes / 1e6:.1f} MB"
+            floor = floor_problem(self.directory, self.min_free_bytes)
+        except OSError as exc:
+            return f"cannot check the data directory: {_describe(exc)}"
+        return floor
 
     def _rotate(self) -> None:
         """Finish the current file (footer, fsync, lock released) and open the next one."""

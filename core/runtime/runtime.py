@@ -635,7 +635,21 @@ class Runtime:
             loop=loop_msg if isinstance(loop_msg, LoopStats) else None,
             calibration_present=self._config.calibration.gyro_present,
             config_version=self._config_version,
+            recording=self.recorder is not None and self.recorder.active,
+            recording_problem=self.recording_problem(),
+            first_cause=sup.first_cause,
+            chain=sup.chain,
         )
+
+    def recording_problem(self) -> str | None:
+        """Why the present stretch is not being recorded (None: it is)."""
+        if not self.record:
+            return "recording is off for this runtime"
+        if self.recorder is None:
+            return "the recorder has not started"
+        if self.recorder.active:
+            return None
+        return self.recorder.failed or "the recorder is not writing"
 
     def events(self, limit: int = 100) -> Sequence[SupervisorEvent]:
         """The newest supervisor events (oldest first), at most ``limit``."""
@@ -663,9 +677,22 @@ class Runtime:
 
     # ------------------------------------------------------------------ RuntimeApi: motion
     def start_run(self, speed_m_s: float | None = None, trajectory: str | None = None) -> None:
+        """Start a run; warns (an event) when it would not be recorded, or refuses with
+        ``safety.start_requires_recording``."""
         if speed_m_s is not None and not math.isfinite(speed_m_s):
             raise Refused("speed_m_s must be finite")
+        unrecorded = self._unrecorded_run()
+        if unrecorded is not None and self._config.safety.start_requires_recording:
+            raise Refused(f"the run would not be recorded: {unrecorded} (safety.start_requires_recording)")
         self._request("start", {"speed_m_s": speed_m_s, "trajectory": trajectory})
+        if unrecorded is not None and self.record:  # (recording switched off on purpose: no warning)
+            self._note_host("warning", f"this run is not being recorded: {unrecorded}")
+
+    def _unrecorded_run(self) -> str | None:
+        """Why a run started now would not be recorded, or None (it will be, or resume at its start)."""
+        if not self.record or self.recorder is None:
+            return self.recording_problem()
+        return self.recorder.problem()
 
     def stop_run(self, reason: str = "operator stop") -> None:
         self._request("stop", {"reason": reason, "source": "operator"})

@@ -43,7 +43,8 @@ def test_each_run_has_its_own_complete_file(tmp_path: Path) -> None:
     gyro = base.calibration.gyro.model_copy(update={"obtained_at": "2026-01-01T00:00:00Z", "method": "manual"})
     # Generous timing limits: this test is about files, not about a loaded machine's timing.
     staleness = base.safety.staleness.model_copy(update={"imu_s": 2.0, "wheels_s": 2.0})
-    safety = base.safety.model_copy(update={"max_loop_overruns": 1000, "staleness": staleness})
+    safety = base.safety.model_copy(update={"max_loop_overruns": 1000, "max_missed_deadlines": 1000,
+                                            "staleness": staleness})
     config = base.model_copy(
         update={"calibration": base.calibration.model_copy(update={"gyro": gyro}), "safety": safety}
     )
