@@ -204,6 +204,10 @@ def status(ctx: Ctx, _: Viewer) -> StatusResponse:
         calibration=ctx.runtime.gyro_calibration(),
         server_time_s=time.monotonic(),
         loop_time_s=ctx.runtime.now(),
+        recording=st.recording,
+        recording_problem=st.recording_problem,
+        first_cause=st.first_cause,
+        chain=st.chain,
     )
 
 

@@ -268,6 +268,19 @@ def startup_messages(app: FastAPI, host: str, port: int) -> list[str]:
     return lines
 
 
+def priority_message(runtime: object, asked: bool) -> str:
+    """The loop's scheduling, said plainly (a warning when real-time priority was not obtained)."""
+    priority = getattr(runtime, "loop_priority", None)
+    if not asked:
+        return "loop priority: normal (--no-realtime)"
+    if not isinstance(priority, str):
+        return "loop priority: unknown (this runtime does not say)"
+    if priority.startswith("SCHED_FIFO"):
+        return f"loop priority: {priority}"
+    return (f"WARNING: loop priority: {priority}; could not get real-time priority, so under CPU load the "
+            "loop can come late (spurious link-loss and stale-sensor stops)")
+
+
 RuntimeFactory = Callable[[ConfigStore, ServerSettings], ServedRuntime]
 
 
@@ -280,19 +293,21 @@ def serve(
     runtime_factory: RuntimeFactory | None = None,
     out: TextIO = sys.stdout,
     uvicorn_options: dict[str, Any] | None = None,
+    realtime_priority: bool = True,
 ) -> int:
     """Run the server until interrupted; returns the exit code."""
     import uvicorn
 
     data_dir = data_dir.resolve()
     data_dir.mkdir(parents=True, exist_ok=True)
-    settings = ServerSettings(data_dir=data_dir, host=host, port=port)
+    settings = ServerSettings(data_dir=data_dir, host=host, port=port, realtime_priority=realtime_priority)
     store = ConfigStore(settings.config_dir)
     version, seeded = seed_store(store, config_path, out)
     if not seeded:
         print(f"config: version {version} from {settings.config_dir} ({config_path} is only the seed)", file=out)
     runtime = (runtime_factory or default_runtime)(store, settings)
     try:
+        print(priority_message(runtime, realtime_priority), file=out, flush=True)
         app = create_app(runtime, store, settings)
         for line in startup_messages(app, host, port):
             print(line, file=out, flush=True)
@@ -334,6 +349,7 @@ def default_runtime(store: ConfigStore, settings: ServerSettings) -> ServedRunti
     if latest is None:
         raise RuntimeError(f"the config store {store.directory} is empty")
     version, config = latest
-    runtime = Runtime(config, data_dir=settings.runs_dir, config_version=version, require_operator=True)
+    runtime = Runtime(config, data_dir=settings.runs_dir, config_version=version, require_operator=True,
+                      realtime_priority=settings.realtime_priority)
     runtime.start()
     return runtime

@@ -45,6 +45,9 @@ def register(subparsers: Any) -> None:
     parser.add_argument("--port", type=_port, default=DEFAULT_PORT, help=f"TCP port (default {DEFAULT_PORT})")
     parser.add_argument("--data-dir", type=Path, default=DEFAULT_DATA_DIR,
                         help=f"config store, tokens and recordings (default ./{DEFAULT_DATA_DIR}; created)")
+    parser.add_argument("--realtime", action=argparse.BooleanOptionalAction, default=True,
+                        help="ask for real-time (SCHED_FIFO) priority for the control loop's process; "
+                             "says so when the OS refuses (default: on)")
     parser.set_defaults(handler=run_serve)
 
 
@@ -56,7 +59,7 @@ def run_serve(args: argparse.Namespace) -> int:
     try:
         from server.app import serve
 
-        return serve(args.config, args.host, args.port, args.data_dir)
+        return serve(args.config, args.host, args.port, args.data_dir, realtime_priority=args.realtime)
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

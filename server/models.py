@@ -114,6 +114,10 @@ class StatusResponse(ResponseBody):
     calibration: CalibrationProgress
     server_time_s: float = Field(description="The server's monotonic clock (s)")
     loop_time_s: float = Field(description="The loop clock (s) at the same instant: message t_s are on it")
+    recording: bool = Field(False, description="Whether the present run (or stretch between runs) is recorded")
+    recording_problem: str | None = Field(None, description="Why it is not recorded")
+    first_cause: str | None = Field(None, description="What began the last stop (kept after a reset)")
+    chain: tuple[str, ...] = Field((), description="What followed the first cause of the last stop, in order")
 
 
 class EventsResponse(ResponseBody):

@@ -36,6 +36,8 @@ class ServerSettings:
     drive_max_age_s: float = 0.25
     #: Start the viser 3D scene (tests of the API turn it off; the panel's pages are served anyway).
     start_scene: bool = True
+    #: Ask for real-time priority for the loop process (``serve --no-realtime`` turns it off).
+    realtime_priority: bool = True
     #: Tokens from the environment (None: read or generate the token file in ``data_dir``).
     operator_token: str | None = None
     viewer_token: str | None = None

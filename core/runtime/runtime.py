@@ -137,18 +137,34 @@ class _ChildSpec:
     realtime_priority: bool
 
 
+REALTIME_PRIORITY = 10  # SCHED_FIFO priority of the loop: above ordinary threads, below the kernel's own
+
+
 def _set_realtime_priority() -> str:
-    """Best effort: SCHED_FIFO priority 10, else nice -10; returns what was obtained."""
+    """Best effort: SCHED_FIFO, else nice -10; returns what was obtained and, if less, why.
+
+    Real-time scheduling needs CAP_SYS_NICE or an ``rtprio`` limit (``ulimit -r``,
+    /etc/security/limits.conf); a raised nice value needs CAP_SYS_NICE or ``ulimit -e``.
+    """
+    why: list[str] = []
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
-        return "SCHED_FIFO 10"
-    except (OSError, AttributeError):
-        pass
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(REALTIME_PRIORITY))
+        return f"SCHED_FIFO {REALTIME_PRIORITY}"
+    except AttributeError:
+        why.append("no SCHED_FIFO on this OS")
+    except OSError as exc:
+        why.append(f"SCHED_FIFO refused ({exc.strerror}: needs CAP_SYS_NICE or an rtprio limit)")
     try:
         os.nice(-10)
-        return "nice -10"
-    except OSError:
-        return "normal"
+        return "nice -10 (" + "; ".join(why) + ")"
+    except OSError as exc:
+        why.append(f"nice -10 refused ({exc.strerror})")
+    return "normal (" + "; ".join(why) + ")"
+
+
+def priority_obtained(priority: str) -> bool:
+    """Whether the loop process got real-time (or at least raised) priority."""
+    return not priority.startswith("normal")
 
 
 PR_SET_PDEATHSIG = 1  # prctl(2) on Linux
@@ -170,7 +186,7 @@ def _die_with_host(link: ChildLink, host_pid: int | None) -> bool:
     try:
         signal.signal(signal.SIGUSR1, on_signal)
         libc = ctypes.CDLL(None, use_errno=True)
-        ok = libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGUSR1), 0, 0, 0) == 0
+        ok = int(libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGUSR1), 0, 0, 0)) == 0
     except (OSError, AttributeError, ValueError):
         ok = False
     if host_pid is not None and os.getppid() != host_pid:
@@ -363,6 +379,13 @@ class Runtime:
     def now(self) -> float:
         """The loop clock (s since the runtime was made)."""
         return self.clock.now()
+
+    @property
+    def loop_priority(self) -> str:
+        """The scheduling the loop process obtained ("SCHED_FIFO 10", "nice -10 (...)", "normal (why)")."""
+        if self.isolation == "thread":
+            return "normal (thread isolation: the loop shares the host's priority)"
+        return str(self.child_info.get("priority", "unknown (not started)"))
 
     @property
     def loop(self) -> ControlLoop | None:

@@ -14,7 +14,6 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
-
 import pytest
 from runtime_testkit import (
     FakePipeline,
