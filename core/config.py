@@ -812,6 +812,22 @@ def _field_info(loc: Iterable[str | int]) -> tuple[FieldInfo | None, str, tuple[
     return info, path, tuple(clean)
 
 
+def field_bounds(loc: Iterable[str | int]) -> tuple[float | None, float | None] | None:
+    """The (lower, upper) bounds of the numeric field at a document location, None if not numeric."""
+    info, _, _ = _field_info(loc)
+    if info is None or info.annotation not in (float, int, float | None, int | None):
+        return None
+    lo = hi = None
+    for m in info.metadata:
+        for name in ("ge", "gt"):
+            if getattr(m, name, None) is not None:
+                lo = float(getattr(m, name))
+        for name in ("le", "lt"):
+            if getattr(m, name, None) is not None:
+                hi = float(getattr(m, name))
+    return lo, hi
+
+
 def _tags_of(model: type[BaseModel]) -> tuple[str, ...]:
     field = model.model_fields.get("kind")
     if field is None:
