@@ -92,7 +92,9 @@ def real(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Real]:
     store = ConfigStore(settings.config_dir)
     config = calibrated(load_config(REPO / "configs" / "escooter.yaml"))
     # 2 s: a test process starved on a busy machine must not lose its link by accident
-    config = config.model_copy(update={"safety": config.safety.model_copy(update={"heartbeat_timeout_s": 2.0})})
+    # (and its loop may miss deadlines: the missed-deadline monitor is tested in tests/core)
+    config = config.model_copy(update={"safety": config.safety.model_copy(
+        update={"heartbeat_timeout_s": 2.0, "max_missed_deadlines": 1000})})
     info = store.save(config, author="test", source="fixture")
     runtime = Runtime(store.get(info.version), data_dir=settings.runs_dir, config_version=info.version,
                       isolation="process", require_operator=True)
@@ -292,3 +294,35 @@ def test_a_finished_recording_downloads_resumes_and_exports(ready: Real) -> None
     assert csv.status_code == 200 and csv.text.count("\n") > 1
     assert ready.client.delete(f"/api/logs/{name}", headers=OP).status_code == 200
     assert not Path(ready.settings.runs_dir / f"{name}.mcap").exists()
+
+
+def test_configs_that_cannot_run_are_refused_and_the_old_one_keeps_running(ready: Real) -> None:
+    """Issue 12: the benchmark bicycle, lambda = 1e-300, an e-stop at 1e-300 m/s^2 bricked the loop."""
+    import yaml
+
+    before = ready.client.get("/api/config", headers=VIEW).json()
+    version = ready.store.latest_version()
+    bench = yaml.safe_load((REPO / "configs" / "benchmark-bicycle.yaml").read_text())
+    r = ready.client.put("/api/config", json=bench, headers=OP)
+    assert r.status_code == 409 and "analysis only" in r.json()["detail"], r.text
+    for path, value in ((("vehicle", "lambda_deg"), 1e-300), (("safety", "estop_decel_m_s2"), 1e-300),
+                        (("vehicle", "m_kg"), 1e-300), (("trajectory", "reference_speed_m_s"), "2.5"),
+                        (("name",), "E-scooter \u202e")):
+        doc = yaml.safe_load(yaml.safe_dump(before))
+        node = doc
+        for k in path[:-1]:
+            node = node[k]
+        node[path[-1]] = value
+        r = ready.client.put("/api/config", json=doc, headers=OP)
+        assert r.status_code == 422, (path, r.text)
+        assert any(d["path"] == ".".join(path) for d in r.json()["detail"]), r.text
+    # nothing changed: the same config and version, still READY, and it starts
+    assert ready.client.get("/api/config", headers=VIEW).json() == before
+    assert ready.store.latest_version() == version and ready.state() == "READY"
+    status = ready.client.get("/api/status", headers=VIEW).json()
+    assert status["recording"] is True and status["recording_problem"] is None
+    lease = ready.acquire()
+    with ready.heartbeats(lease):
+        assert ready.client.post("/api/run/start", json={"lease": lease}, headers=OP).status_code == 200
+        ready.wait("RUNNING")
+        ready.client.post("/api/run/stop", json={}, headers=OP)

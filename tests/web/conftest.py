@@ -190,6 +190,8 @@ def _test_config(directory: Path) -> Path:
 
     data = yaml.safe_load((REPO / "configs" / "escooter.yaml").read_text(encoding="utf-8"))
     data.setdefault("safety", {})["heartbeat_timeout_s"] = TEST_HEARTBEAT_TIMEOUT_S
+    # likewise the loop, starved by the browser, misses deadlines (the monitor is tested in tests/core)
+    data["safety"]["max_missed_deadlines"] = 1000
     path = directory / "escooter-web-test.yaml"
     path.write_text(yaml.safe_dump(data, sort_keys=False), encoding="utf-8")
     return path
