@@ -492,7 +492,9 @@ async function startRun() {
   const raw = $("run-speed").value.trim();
   const speed = raw === "" ? null : Number(raw);
   if (speed != null && !Number.isFinite(speed)) { say("refusal", "speed: not a number"); return; }
-  if (speed != null) $("speed-setpoint").value = String(speed);
+  // The segway's set-point is the speed of Forward/Backward: a start at the config's 0 m/s
+  // (its Stand up) must not zero it, or Forward and Backward would do nothing.
+  if (speed != null && !(S.isSegway && speed === 0)) $("speed-setpoint").value = String(speed);
   S.map?.clearPath();
   await act($("start-run"), () => {
     if (!S.lease) throw new ApiError(409, "take control first: only the control holder may start");
