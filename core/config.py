@@ -457,8 +457,8 @@ class SafetyConfig(Frozen):
     staleness: StalenessConfig = StalenessConfig()
     max_loop_overruns: int = num(10, unit="cycles", ge=1, le=1000, description="Consecutive overruns that stop")
     max_missed_deadlines: int = num(
-        20, unit="cycles", ge=1, le=1000,
-        description="Control deadlines the loop may miss (skip) within any 1 s while moving; more e-stop",
+        10, unit="cycles", ge=1, le=1000,
+        description="Control deadlines the loop may miss in a row (one late wake-up) while moving; more e-stop",
     )
     max_speed_m_s: float = num(6.0, unit="m/s", gt=0, le=15)
     # Lower bounds: an e-stop gentler than 0.5 m/s^2 (12 s from 6 m/s) or a controlled stop

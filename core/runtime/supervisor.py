@@ -84,8 +84,6 @@ MAX_INPUT_VOLTAGE_V = 150.0
 # Slack for a category 1/2 stop to reach standstill beyond v_max / deceleration (s).
 STOP_TIMEOUT_SLACK_S = 3.0
 
-# The window of the missed-deadline monitor (s).
-MISSED_WINDOW_S = 1.0
 _STOPPED_STATES = (S.STOPPING, S.ESTOP, S.FAULT)
 
 SENSOR_ROLES = ("imu", "gnss", "steering", "drive", "wheels")
@@ -200,7 +198,6 @@ class Supervisor:
         self.first_cause: str | None = None
         self.first_cause_source: str | None = None
         self.chain: list[str] = []
-        self._missed: deque[tuple[float, int]] = deque()
 
     @staticmethod
     def _configured_roles(config: ScooterdeckConfig) -> tuple[str, ...]:
@@ -641,26 +638,22 @@ class Supervisor:
                 self.trip(t_s, Trip(S.ESTOP, 0, "stop did not reach standstill in time", "monitor:stop_timeout"))
 
     def check_deadlines(self, t_s: float, missed: int) -> None:
-        """Once per control cycle with the control deadlines skipped before it: too many in 1 s stop.
+        """Once per control cycle with the control deadlines skipped just before it.
 
-        A loop starved of CPU (normal priority under load) comes late by whole periods; the
-        overrun monitor does not see it (each cycle itself is short) but the vehicle went
-        that long without a correction. ``safety.max_missed_deadlines`` within any second
-        while moving is a category 1 stop.
+        A loop starved of CPU (normal priority under load) wakes up late by whole periods:
+        the overrun monitor does not see it (the cycle itself is short), but the vehicle
+        went that long without a correction. More than ``safety.max_missed_deadlines`` in a
+        row while moving is a category 1 stop. (Scattered single misses lower the rate a
+        little; the longest blind stretch is what lets a vehicle fall.)
         """
-        window = self._missed
-        if missed > 0:
-            window.append((t_s, missed))
-        while window and window[0][0] < t_s - MISSED_WINDOW_S:
-            window.popleft()
         moving = self.state in (S.RUNNING, S.STOPPING) or (self.state == S.ESTOP and self._braking)
-        if not moving or not window:
-            return
-        total = sum(n for _, n in window)
         limit = self.config.safety.max_missed_deadlines
-        if total > limit:
+        if moving and missed > limit:
+            period = self.config.tasks.control_period_s
             self.trip(t_s, Trip(
-                S.ESTOP, 1, f"loop missed {total} control deadlines within {MISSED_WINDOW_S:g} s (limit {limit})",
+                S.ESTOP, 1,
+                f"loop missed {missed} control deadlines in a row ({missed * period * 1e3:.0f} ms without "
+                f"control, limit {limit})",
                 "monitor:deadlines",
             ))
 

@@ -207,7 +207,7 @@ def test_a_starved_loop_that_misses_deadlines_stops(tmp_path: Path) -> None:
         clock.jump_s = (limit + 3) * c.rt.config.tasks.control_period_s  # one wake-up that late
         c.rt.wait_for_state(S.ESTOP)
         reason = c.rt.status().reason
-        assert "missed" in reason and f"(limit {limit})" in reason
+        assert "missed" in reason and "in a row" in reason and f"limit {limit})" in reason
     finally:
         c.rt.stop()
 
@@ -217,7 +217,7 @@ def test_a_short_hiccup_does_not_stop(tmp_path: Path) -> None:
     c = Console(tmp_path, clock=clock).start()
     try:
         c.run_at(2.0)
-        clock.jump_s = 3 * c.rt.config.tasks.control_period_s
+        clock.jump_s = 0.5 * c.rt.config.safety.max_missed_deadlines * c.rt.config.tasks.control_period_s
         t0 = c.rt.now()
         wait_until(lambda: c.rt.now() > t0 + 1.0, what="a second of loop time")
         assert c.rt.status().state == S.RUNNING
