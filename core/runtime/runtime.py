@@ -25,10 +25,12 @@ reason; ``estop``, ``heartbeat`` and ``drive`` never wait. Times are loop-clock 
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import importlib
 import itertools
 import math
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -135,18 +137,61 @@ class _ChildSpec:
     realtime_priority: bool
 
 
+REALTIME_PRIORITY = 10  # SCHED_FIFO priority of the loop: above ordinary threads, below the kernel's own
+
+
 def _set_realtime_priority() -> str:
-    """Best effort: SCHED_FIFO priority 10, else nice -10; returns what was obtained."""
+    """Best effort: SCHED_FIFO, else nice -10; returns what was obtained and, if less, why.
+
+    Real-time scheduling needs CAP_SYS_NICE or an ``rtprio`` limit (``ulimit -r``,
+    /etc/security/limits.conf); a raised nice value needs CAP_SYS_NICE or ``ulimit -e``.
+    """
+    why: list[str] = []
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
-        return "SCHED_FIFO 10"
-    except (OSError, AttributeError):
-        pass
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(REALTIME_PRIORITY))
+        return f"SCHED_FIFO {REALTIME_PRIORITY}"
+    except AttributeError:
+        why.append("no SCHED_FIFO on this OS")
+    except OSError as exc:
+        why.append(f"SCHED_FIFO refused ({exc.strerror}: needs CAP_SYS_NICE or an rtprio limit)")
     try:
         os.nice(-10)
-        return "nice -10"
-    except OSError:
-        return "normal"
+        return "nice -10 (" + "; ".join(why) + ")"
+    except OSError as exc:
+        why.append(f"nice -10 refused ({exc.strerror})")
+    return "normal (" + "; ".join(why) + ")"
+
+
+def priority_obtained(priority: str) -> bool:
+    """Whether the loop process got real-time (or at least raised) priority."""
+    return not priority.startswith("normal")
+
+
+PR_SET_PDEATHSIG = 1  # prctl(2) on Linux
+HOST_PID_ENV = "SCOOTERDECK_HOST_PID"
+
+
+def _die_with_host(link: ChildLink, host_pid: int | None) -> bool:
+    """Ask Linux to signal this process when its parent dies (``PR_SET_PDEATHSIG``).
+
+    The signal (SIGUSR1) only marks the host gone, for the loop to cut and exit in its
+    next cycle; the loop checks the same on its own too (command pipe EOF, re-parenting).
+    Linux also sends it when the parent *thread* that spawned the process ends, so the
+    handler believes it only when the parent process changed. True if the request took.
+    """
+    def on_signal(signum: int, frame: object) -> None:
+        if host_pid is None or os.getppid() != host_pid:
+            link.host_gone = True
+
+    try:
+        signal.signal(signal.SIGUSR1, on_signal)
+        libc = ctypes.CDLL(None, use_errno=True)
+        ok = int(libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGUSR1), 0, 0, 0)) == 0
+    except (OSError, AttributeError, ValueError):
+        ok = False
+    if host_pid is not None and os.getppid() != host_pid:
+        link.host_gone = True  # the host died before the request took
+    return ok
 
 
 def child_main(argv: Sequence[str]) -> int:
@@ -161,6 +206,8 @@ def child_main(argv: Sequence[str]) -> int:
     shm = attach_doubles(shm_fd, SHM_SIZE)
     link = ChildLink(cmd, shm, estop_fd)
     outbox = PipeOutbox(data_fd, link)
+    host_pid = os.environ.get(HOST_PID_ENV)
+    _die_with_host(link, int(host_pid) if host_pid and host_pid.isdigit() else None)
     try:
         spec: _ChildSpec = cmd.recv()  # unpickling imports the factories' modules
     except Exception as exc:
@@ -334,6 +381,13 @@ class Runtime:
         return self.clock.now()
 
     @property
+    def loop_priority(self) -> str:
+        """The scheduling the loop process obtained ("SCHED_FIFO 10", "nice -10 (...)", "normal (why)")."""
+        if self.isolation == "thread":
+            return "normal (thread isolation: the loop shares the host's priority)"
+        return str(self.child_info.get("priority", "unknown (not started)"))
+
+    @property
     def loop(self) -> ControlLoop | None:
         """The loop object (thread isolation only; None with process isolation)."""
         return self._loop
@@ -412,6 +466,7 @@ class Runtime:
         fds = [cmd_child.fileno(), data_w, estop_r, shm_fd]
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join(p for p in sys.path if p)  # factories from any importable module
+        env[HOST_PID_ENV] = str(os.getpid())
         self._proc = subprocess.Popen(
             [sys.executable, "-m", "core.runtime.runtime", "--child", *(str(fd) for fd in fds)],
             pass_fds=fds, env=env, close_fds=True,
@@ -603,7 +658,21 @@ class Runtime:
             loop=loop_msg if isinstance(loop_msg, LoopStats) else None,
             calibration_present=self._config.calibration.gyro_present,
             config_version=self._config_version,
+            recording=self.recorder is not None and self.recorder.active,
+            recording_problem=self.recording_problem(),
+            first_cause=sup.first_cause,
+            chain=sup.chain,
         )
+
+    def recording_problem(self) -> str | None:
+        """Why the present stretch is not being recorded (None: it is)."""
+        if not self.record:
+            return "recording is off for this runtime"
+        if self.recorder is None:
+            return "the recorder has not started"
+        if self.recorder.active:
+            return None
+        return self.recorder.failed or "the recorder is not writing"
 
     def events(self, limit: int = 100) -> Sequence[SupervisorEvent]:
         """The newest supervisor events (oldest first), at most ``limit``."""
@@ -631,9 +700,22 @@ class Runtime:
 
     # ------------------------------------------------------------------ RuntimeApi: motion
     def start_run(self, speed_m_s: float | None = None, trajectory: str | None = None) -> None:
+        """Start a run; warns (an event) when it would not be recorded, or refuses with
+        ``safety.start_requires_recording``."""
         if speed_m_s is not None and not math.isfinite(speed_m_s):
             raise Refused("speed_m_s must be finite")
+        unrecorded = self._unrecorded_run()
+        if unrecorded is not None and self._config.safety.start_requires_recording:
+            raise Refused(f"the run would not be recorded: {unrecorded} (safety.start_requires_recording)")
         self._request("start", {"speed_m_s": speed_m_s, "trajectory": trajectory})
+        if unrecorded is not None and self.record:  # (recording switched off on purpose: no warning)
+            self._note_host("warning", f"this run is not being recorded: {unrecorded}")
+
+    def _unrecorded_run(self) -> str | None:
+        """Why a run started now would not be recorded, or None (it will be, or resume at its start)."""
+        if not self.record or self.recorder is None:
+            return self.recording_problem()
+        return self.recorder.problem()
 
     def stop_run(self, reason: str = "operator stop") -> None:
         self._request("stop", {"reason": reason, "source": "operator"})
