@@ -94,6 +94,11 @@ class VescLink:
                 if payload[0] == reply_id:
                     return payload
             if time.monotonic() >= deadline:
+                # noise that looked like the start of a long frame may hold a complete
+                # reply behind it: at the deadline, give up on that candidate
+                for payload in self.parser.flush():
+                    if payload[0] == reply_id:
+                        return payload
                 return None
 
     def why_no_reply(self) -> str:

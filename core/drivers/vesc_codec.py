@@ -12,8 +12,12 @@ Layouts follow the bldc firmware (``comm/packet.c`` for framing, ``comm/commands
   its reply comes back unwrapped on the same port.
 
 The firmware refuses payloads longer than ``PACKET_MAX_PL_LEN`` (512 by default); so does
-``StreamParser``, which also resynchronises over garbage the way the firmware does (drop one
-byte, look for the next start byte) and reports every rejected frame with its reason.
+``StreamParser``, which decides on every candidate frame as the firmware's
+``packet_process_byte`` does (wait for the whole announced frame; on a bad frame drop one
+byte and look for the next start byte), so its output does not depend on how the bytes
+were chunked, and reports every rejected frame with its reason. Replies are encoded as
+the firmware encodes them: scaled floats truncated toward zero (``firmware_scaled``), the
+FW_VERSION reply with every trailing field up to the hardware CRC.
 """
 
 from __future__ import annotations
@@ -47,6 +51,7 @@ class CommId(IntEnum):
     GET_VALUES_SELECTIVE = 50
 
 
+# ``mc_fault_code`` of bldc ``datatypes.h`` (FAULT_CODE_<name>), codes 0..33 in enum order.
 FAULT_NAMES: dict[int, str] = {
     0: "NONE",
     1: "OVER_VOLTAGE",
@@ -59,6 +64,29 @@ FAULT_NAMES: dict[int, str] = {
     8: "GATE_DRIVER_UNDER_VOLTAGE",
     9: "MCU_UNDER_VOLTAGE",
     10: "BOOTING_FROM_WATCHDOG_RESET",
+    11: "ENCODER_SPI",
+    12: "ENCODER_SINCOS_BELOW_MIN_AMPLITUDE",
+    13: "ENCODER_SINCOS_ABOVE_MAX_AMPLITUDE",
+    14: "FLASH_CORRUPTION",
+    15: "HIGH_OFFSET_CURRENT_SENSOR_1",
+    16: "HIGH_OFFSET_CURRENT_SENSOR_2",
+    17: "HIGH_OFFSET_CURRENT_SENSOR_3",
+    18: "UNBALANCED_CURRENTS",
+    19: "BRK",
+    20: "RESOLVER_LOT",
+    21: "RESOLVER_DOS",
+    22: "RESOLVER_LOS",
+    23: "FLASH_CORRUPTION_APP_CFG",
+    24: "FLASH_CORRUPTION_MC_CFG",
+    25: "ENCODER_NO_MAGNET",
+    26: "ENCODER_MAGNET_TOO_STRONG",
+    27: "PHASE_FILTER",
+    28: "ENCODER_FAULT",
+    29: "LV_OUTPUT_FAULT",
+    30: "ENCODER_SLIP",
+    31: "OVERSPEED",
+    32: "UNDERSPEED",
+    33: "ABS_OVERSPEED",
 }
 
 
@@ -193,12 +221,19 @@ def decode_frame(frame: bytes, max_payload_len: int = MAX_PAYLOAD_LEN) -> bytes:
 class StreamParser:
     """Frames out of a byte stream that may be chunked arbitrarily and carry garbage.
 
-    ``feed()`` returns the payloads completed by the new bytes, in order. Bytes before a
-    start byte are skipped (counted in ``skipped_bytes``); a candidate frame that fails its
-    length, stop byte or CRC is recorded in ``errors`` and the search resumes one byte
-    later, so a real frame hidden behind garbage is still found; an incomplete candidate
-    with a complete valid frame buffered behind it is a false start and is dropped too.
-    The buffer never holds more than one maximal frame, so memory stays bounded.
+    It decides exactly as the firmware's ``packet_process_byte``/``try_decode_packet`` do:
+    at the first buffered byte, a candidate frame is either still incomplete (wait for more
+    bytes, however long the announced payload), invalid (drop that one byte and try again
+    at the next) or valid (deliver its payload, consume the whole frame). Because every
+    decision depends only on the candidate's own bytes, the payloads delivered do not
+    depend on how the stream was chunked: fed byte by byte or all at once, an outer frame
+    whose payload happens to contain a complete frame is delivered whole, and the inner
+    one is not. ``feed()`` returns the payloads completed by the new bytes, in order.
+    Bytes that cannot start a frame are counted in ``skipped_bytes``; a candidate that
+    fails its length, stop byte or CRC is recorded in ``errors``. ``flush()`` is the end
+    of the stream: the incomplete candidate can never complete, so it is dropped and what
+    follows its start byte is decoded. The buffer never holds more than one maximal
+    frame, so memory stays bounded.
     """
 
     max_payload_len: int = MAX_PAYLOAD_LEN
@@ -211,12 +246,32 @@ class StreamParser:
 
     def feed(self, data: bytes | bytearray) -> list[bytes]:
         self._buf.extend(data)
+        return self._decode()
+
+    def flush(self) -> list[bytes]:
+        """End of stream: give up on the incomplete candidate and decode what follows it.
+
+        For a request/response user whose reply is overdue: a stray start byte (noise on
+        the line) that announced a long frame holds back a complete reply behind it until
+        enough further bytes arrive; the firmware waits for them, a caller at its deadline
+        cannot. Nothing already delivered changes.
+        """
+        out: list[bytes] = []
+        while self._buf:
+            err = self.pending_error()
+            if err is not None:
+                self._reject(err)
+            del self._buf[:1]
+            out += self._decode()
+        return out
+
+    def _decode(self) -> list[bytes]:
         out: list[bytes] = []
         buf = self._buf
         while buf:
             start = buf[0]
             if start not in (_SHORT_START, _LONG_START):
-                # skip to the next possible start byte in one go
+                # not a start byte: the firmware drops it and tries the next; skip them all
                 nxt = _next_start(buf, 1)
                 cut = len(buf) if nxt < 0 else nxt
                 self.skipped_bytes += cut
@@ -231,22 +286,7 @@ class StreamParser:
                 continue
             total = header.start_len + header.payload_len + 3
             if len(buf) < total:
-                # A stray start byte announces a frame longer than what follows; when a
-                # complete valid frame is already buffered behind it, it was a false start.
-                # (Waiting instead would hold a reply back until more bytes arrive.)
-                later = self._complete_frame_after(1)
-                if later < 0:
-                    break
-                self._reject(
-                    FrameError(
-                        "bad-length",
-                        f"false start: {header.payload_len}-byte frame announced, "
-                        f"a complete frame follows {later} bytes later",
-                    )
-                )
-                self.skipped_bytes += later
-                del buf[:later]
-                continue
+                break  # the firmware waits for the whole announced frame
             result = _check_body(buf, header)
             if isinstance(result, FrameError):
                 self._reject(result)
@@ -256,23 +296,6 @@ class StreamParser:
             self.frames += 1
             del buf[:total]
         return out
-
-    def _complete_frame_after(self, pos: int) -> int:
-        """Offset of the first complete, valid frame at or after ``pos``, or -1."""
-        buf = self._buf
-        while True:
-            pos = _next_start(buf, pos)
-            if pos < 0:
-                return -1
-            view = buf[pos:]
-            header = _parse_header(view, self.max_payload_len)
-            if (
-                isinstance(header, _Header)
-                and len(view) >= header.start_len + header.payload_len + 3
-                and not isinstance(_check_body(view, header), FrameError)
-            ):
-                return pos
-            pos += 1
 
     def _reject(self, error: FrameError) -> None:
         self.rejected += 1
@@ -560,46 +583,110 @@ def decode_values(payload: bytes) -> Values:
     return Values(**fields)  # type: ignore[arg-type]
 
 
-def _pack_scaled(code: str, value: float, scale: float, name: str) -> bytes:
-    raw = int(value) if not scale else round(value * scale)
-    limits = {"h": (-(2**15), 2**15 - 1), "i": (_INT32_MIN, _INT32_MAX), "B": (0, 255)}[code]
-    raw = max(limits[0], min(limits[1], raw))  # the firmware's casts saturate similarly
+_FLT_MAX = 3.4028234663852886e38
+_INT_LIMITS = {"h": (-(2**15), 2**15 - 1), "i": (_INT32_MIN, _INT32_MAX), "B": (0, 255)}
+
+
+def _f32(x: float) -> float:
+    """``x`` rounded to the nearest IEEE single (what a C ``float`` holds)."""
+    if math.isnan(x):
+        return x
+    if abs(x) > _FLT_MAX:
+        return math.copysign(math.inf, x)
+    value: float = struct.unpack(">f", struct.pack(">f", x))[0]
+    return value
+
+
+def firmware_scaled(value: float, scale: float, code: str) -> int:
+    """The integer the firmware sends for a float: ``(int16_t)(x * scale)`` / ``(int32_t)(x * scale)``.
+
+    As bldc ``buffer_append_float16/32``: ``x`` and ``scale`` are C floats, their product
+    is rounded to a float, and the cast truncates toward zero (36.26 V x 10 -> 362, not
+    the 363 that rounding gives). Out of the type's range the C cast is undefined; here it
+    saturates, and NaN sends 0.
+    """
+    product = _f32(_f32(value) * _f32(scale))
+    lo, hi = _INT_LIMITS[code]
+    if math.isnan(product):
+        return 0
+    if math.isinf(product):
+        return hi if product > 0 else lo
+    return max(lo, min(hi, math.trunc(product)))
+
+
+def _pack_scaled(code: str, value: float, scale: float) -> bytes:
+    """One GET_VALUES field: scaled floats as the firmware casts them, raw integers as they are."""
+    if scale:
+        raw = firmware_scaled(value, scale, code)
+    else:
+        lo, hi = _INT_LIMITS[code]
+        raw = max(lo, min(hi, int(value)))
     return struct.pack(">" + code, raw)
 
 
 def encode_values(values: Values) -> bytes:
-    """A GET_VALUES reply payload in the current firmware's full layout (for emulators)."""
+    """A GET_VALUES reply payload in the current firmware's full layout (for emulators).
+
+    Every scaled field is encoded as the firmware encodes it (``firmware_scaled``), so the
+    bytes are those a VESC with the same float values would send.
+    """
     out = bytearray((CommId.GET_VALUES,))
     for name, code, scale in _VALUES_REQUIRED:
-        out += _pack_scaled(code, float(getattr(values, name)), scale, name)
-    out += _pack_scaled("i", values.pid_pos_deg or 0.0, 1e6, "pid_pos_deg")
-    out += _pack_scaled("B", float(values.controller_id or 0), 0.0, "controller_id")
+        out += _pack_scaled(code, float(getattr(values, name)), scale)
+    out += _pack_scaled("i", values.pid_pos_deg or 0.0, 1e6)
+    out += _pack_scaled("B", float(values.controller_id or 0), 0.0)
     mos = values.temp_mos_c or (values.temp_fet_c,) * 3
     for t in mos:
-        out += _pack_scaled("h", t, 1e1, "temp_mos_c")
-    out += _pack_scaled("i", values.vd_v or 0.0, 1e3, "vd_v")
-    out += _pack_scaled("i", values.vq_v or 0.0, 1e3, "vq_v")
-    out += _pack_scaled("B", float(values.status or 0), 0.0, "status")
+        out += _pack_scaled("h", t, 1e1)
+    out += _pack_scaled("i", values.vd_v or 0.0, 1e3)
+    out += _pack_scaled("i", values.vq_v or 0.0, 1e3)
+    out += _pack_scaled("B", float(values.status or 0), 0.0)
     return bytes(out)
 
 
 @dataclass(frozen=True)
 class FwVersion:
-    """The FW_VERSION reply: firmware major.minor, hardware name, and the 12-byte UUID."""
+    """The FW_VERSION reply (bldc ``commands.c``), field by field in the firmware's order.
+
+    Firmware major.minor, hardware name, the MCU's 12-byte UUID, then one byte each:
+    pairing done, test version number, hardware type (0 VESC, 1 VESC BMS, 2 custom
+    module), number of custom configs, phase filters (1 present), QML UI on the hardware
+    (0 none, 1, 2 full screen), QML UI in the app slot, NRF flags; then the firmware name
+    and the uint32 hardware CRC (of the hardware's QML and custom config XML). Older
+    firmware ends earlier: the fields it did not send are None.
+    """
 
     major: int
     minor: int
     hw_name: str = ""
     uuid: bytes | None = None
     fw_name: str | None = None
+    pairing_done: int | None = None
+    test_version: int | None = None
+    hw_type: int | None = None
+    custom_configs: int | None = None
+    phase_filters: int | None = None
+    qml_hw: int | None = None
+    qml_app: int | None = None
+    nrf_flags: int | None = None
+    hw_crc: int | None = None
 
     def text(self) -> str:
         parts = [f"firmware {self.major}.{self.minor:02d}"]
+        if self.test_version:
+            parts[0] += f" (test {self.test_version})"
         if self.hw_name:
             parts.append(f"hardware {self.hw_name!r}")
         if self.uuid:
             parts.append(f"uuid {self.uuid.hex()}")
+        if self.hw_crc is not None:
+            parts.append(f"hw crc {self.hw_crc:08x}")
         return ", ".join(parts)
+
+
+_FW_FLAG_FIELDS = (
+    "pairing_done", "test_version", "hw_type", "custom_configs", "phase_filters", "qml_hw", "qml_app", "nrf_flags",
+)
 
 
 def decode_fw_version(payload: bytes) -> FwVersion:
@@ -609,29 +696,37 @@ def decode_fw_version(payload: bytes) -> FwVersion:
         raise PayloadError(f"not a FW_VERSION reply (id {got}, expected {int(CommId.FW_VERSION)})")
     if len(payload) < 3:
         raise PayloadError(f"FW_VERSION reply too short: {len(payload)} bytes")
-    major, minor = payload[1], payload[2]
+    fields: dict[str, object] = {"major": payload[1], "minor": payload[2]}
     rest = payload[3:]
-    if not rest:
-        return FwVersion(major, minor)
-    end = rest.find(b"\x00")
-    hw = rest if end < 0 else rest[:end]
-    hw_name = hw.decode("ascii", errors="replace")
-    rest = b"" if end < 0 else rest[end + 1 :]
-    uuid = rest[:12] if len(rest) >= 12 else None
-    fw_name: str | None = None
-    # pairing, test version, hw type, custom cfgs, phase filters, qml hw, qml app, nrf flags
-    tail = rest[12 + 8 :] if len(rest) > 20 else b""
-    if tail:
-        name_end = tail.find(b"\x00")
-        fw_name = (tail if name_end < 0 else tail[:name_end]).decode("ascii", errors="replace")
-    return FwVersion(major, minor, hw_name, uuid, fw_name)
+    if rest:
+        end = rest.find(b"\x00")
+        hw = rest if end < 0 else rest[:end]
+        fields["hw_name"] = hw.decode("ascii", errors="replace")
+        rest = b"" if end < 0 else rest[end + 1 :]
+        if len(rest) >= 12:
+            fields["uuid"] = rest[:12]
+            flags = rest[12 : 12 + len(_FW_FLAG_FIELDS)]
+            for name, value in zip(_FW_FLAG_FIELDS, flags, strict=False):
+                fields[name] = value
+            tail = rest[12 + len(_FW_FLAG_FIELDS) :] if len(flags) == len(_FW_FLAG_FIELDS) else b""
+            if tail:
+                name_end = tail.find(b"\x00")
+                fields["fw_name"] = (tail if name_end < 0 else tail[:name_end]).decode("ascii", errors="replace")
+                after = b"" if name_end < 0 else tail[name_end + 1 :]
+                if len(after) >= 4:
+                    fields["hw_crc"] = struct.unpack_from(">I", after, 0)[0]
+    return FwVersion(**fields)  # type: ignore[arg-type]
 
 
 def encode_fw_version(fw: FwVersion) -> bytes:
-    """A FW_VERSION reply payload in the current firmware's layout (for emulators)."""
+    """A FW_VERSION reply payload in the current firmware's full layout (for emulators).
+
+    Fields left None are sent as the firmware's defaults (0; an empty firmware name).
+    """
     out = bytearray((CommId.FW_VERSION, fw.major, fw.minor))
     out += fw.hw_name.encode("ascii") + b"\x00"
     out += (fw.uuid or bytes(12))[:12].ljust(12, b"\x00")
-    out += bytes((0, 0, 0, 0, 0, 0, 0, 0))  # pairing .. nrf flags
+    out += bytes((getattr(fw, name) or 0) & 0xFF for name in _FW_FLAG_FIELDS)
     out += (fw.fw_name or "").encode("ascii") + b"\x00"
+    out += struct.pack(">I", (fw.hw_crc or 0) & 0xFFFFFFFF)
     return bytes(out)

@@ -53,7 +53,11 @@ class VescUnit:
 
     controller_id: int = 0
     fw: FwVersion = field(
-        default_factory=lambda: FwVersion(6, 5, "60", bytes.fromhex("0123456789abcdef01234567"), "emu")
+        default_factory=lambda: FwVersion(
+            6, 5, "60", bytes.fromhex("0123456789abcdef01234567"), "emu",
+            pairing_done=0, test_version=0, hw_type=0, custom_configs=0, phase_filters=0,
+            qml_hw=0, qml_app=0, nrf_flags=0, hw_crc=0x5C0DDECC,
+        )
     )
     input_voltage_v: float = 36.0
     temp_fet_c: float = 30.0

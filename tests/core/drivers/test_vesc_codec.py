@@ -34,6 +34,8 @@ from core.drivers.vesc_codec import (
     encode_frame,
     encode_fw_version,
     encode_values,
+    fault_name,
+    firmware_scaled,
 )
 
 # ../shared/REFERENCE.md section 4
@@ -110,7 +112,12 @@ def test_parser_resyncs_over_garbage_and_bad_frames() -> None:
     oversized = bytes((0x03, 0x02, 0x58))  # announces 600 bytes
     stream = b"\xff\x00garbage" + bytes(bad_crc) + b"\x02" + oversized + good + b"\x13\x37" + good
     parser = StreamParser()
-    assert parser.feed(stream) == [good[2:-3], good[2:-3]]
+    # "02 58" inside the oversized header announces 88 bytes: like the firmware, the parser
+    # waits for them (padding) before it rejects that candidate and finds the frames in it
+    assert parser.feed(stream) == []
+    assert parser.feed(bytes(100)) == [good[2:-3], good[2:-3]]
+    again = StreamParser()
+    assert again.feed(stream) + again.flush() == [good[2:-3], good[2:-3]]
     reasons = {e.reason for e in parser.take_errors()}
     assert {"bad-crc", "oversized"} <= reasons
     assert parser.skipped_bytes > 0
@@ -204,7 +211,13 @@ def test_get_values_layout_of_current_firmware() -> None:
     assert v.temp_mos_c == pytest.approx((30.1, 30.2, 30.3))
     assert v.vd_v == pytest.approx(1.5) and v.vq_v == pytest.approx(-2.5)
     assert v.timed_out is True
-    assert encode_values(v) == _firmware_values_payload()
+    # re-encoding truncates like the firmware: each field comes back equal or one LSB
+    # toward zero (0.5555 Wh is 0.55549997f, x 1e4f = 5554.9995f, sent as 5554)
+    fmt = ">hhiiiihihiiiiiiBiBhhhiiB"
+    again = struct.unpack(fmt, encode_values(v)[1:])
+    first = struct.unpack(fmt, _firmware_values_payload()[1:])
+    assert all(a == f or (abs(a) == abs(f) - 1 and a * f > 0) for a, f in zip(again, first, strict=True))
+    assert sum(a != f for a, f in zip(again, first, strict=True)) <= 3
 
 
 def test_get_values_of_older_firmware_and_short_replies() -> None:
@@ -220,10 +233,10 @@ def test_get_values_of_older_firmware_and_short_replies() -> None:
 
 
 def test_fw_version_full_and_old_replies() -> None:
-    fw = FwVersion(6, 5, "60", bytes(range(12)), "release")
+    fw = FwVersion(6, 5, "60", bytes(range(12)), "release", 0, 0, 0, 0, 0, 0, 0, 0, 0xDEADBEEF)
     assert decode_fw_version(encode_fw_version(fw)) == fw
     assert decode_fw_version(bytes((0, 3, 40))) == FwVersion(3, 40)
-    assert "firmware 6.05" in fw.text()
+    assert "firmware 6.05" in fw.text() and "hw crc deadbeef" in fw.text()
     with pytest.raises(PayloadError):
         decode_fw_version(bytes((0, 3)))
 
@@ -262,6 +275,7 @@ def test_every_command_round_trips_through_the_stream_parser(
         got += parser.feed(bytes(stream[pos : pos + cut]))
         pos += cut
     got += parser.feed(bytes(stream[pos:]))
+    got += parser.flush()  # end of stream: a candidate started by garbage near the end gives up
     decoded = [decode_command(p) for p in got]
     # garbage could in principle contain a valid frame (odds about 2^-24 per candidate);
     # every command must be found, in order, as a subsequence of what was decoded
@@ -293,7 +307,116 @@ def test_values_round_trip(erpm: int, current: int, volts: int, tach: int, fault
         status=0,
     )
     back = decode_values(decode_frame(encode_frame(encode_values(v))))
-    assert back.erpm == erpm and back.tachometer == tach and back.fault_code == fault
+    # erpm is a C float in the firmware: exact up to 2^24, float32 resolution beyond
+    assert back.erpm == erpm if abs(erpm) <= 2**24 else abs(back.erpm - erpm) <= abs(erpm) * 2**-23
+    assert back.tachometer == tach and back.fault_code == fault
     assert back.controller_id == cid
-    assert back.motor_current_a == pytest.approx(current / 100, abs=0.006)
-    assert back.input_voltage_v == pytest.approx(volts / 10, abs=0.06)
+    # the firmware truncates toward zero after a float multiply: never away from zero, and
+    # less than one LSB (plus float32 resolution at large magnitudes) toward it
+    for sent, got, lsb in ((current / 100, back.motor_current_a, 0.01), (volts / 10, back.input_voltage_v, 0.1)):
+        slack = abs(sent) * 2**-23 + 1e-9
+        assert abs(got) <= abs(sent) + slack
+        assert abs(sent) - abs(got) < lsb + slack
+
+
+# --------------------------------------------------------------------------- the firmware's behaviour
+# Vectors written here from what bldc's packet.c, buffer.c and commands.c do (not copied).
+
+
+def test_byte_wise_parsing_keeps_an_outer_frame_whose_payload_holds_a_frame() -> None:
+    # payload 99 + a whole ALIVE frame (02 01 1e f3 ff 03), framed again; CRC-16/XMODEM a63c
+    outer = bytes.fromhex("02 07 99 02 01 1e f3 ff 03 a6 3c 03")
+    payload = bytes.fromhex("99 02 01 1e f3 ff 03")
+    assert crc16_xmodem(payload) == 0xA63C and encode_frame(payload) == outer
+    bytewise = StreamParser()
+    got = [p for b in outer for p in bytewise.feed(bytes((b,)))]
+    assert got == [payload]  # the firmware delivers the outer payload, not the inner ALIVE
+    assert bytewise.rejected == 0 and bytewise.pending == 0
+    assert StreamParser().feed(outer) == [payload]
+
+
+def test_a_stray_start_byte_holds_frames_until_its_announced_length_arrives() -> None:
+    # the firmware waits for the 0x30 + 5 bytes 02 30 announces before it rejects it
+    good = encode_command(SetCurrent(5.0))
+    parser = StreamParser()
+    assert parser.feed(b"\x02\x30" + good) == []
+    assert parser.pending == 12
+    assert parser.feed(bytes(0x30 + 5 - 12)) == [good[2:-3]]
+    # a caller whose reply is overdue gives up on the stray candidate instead
+    late = StreamParser()
+    assert late.feed(b"\x02\x30" + good) == []
+    assert late.flush() == [good[2:-3]] and late.pending == 0
+    assert any(e.reason == "truncated" for e in late.take_errors())
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    pieces=st.lists(
+        st.one_of(
+            st.binary(min_size=1, max_size=20).map(encode_frame),
+            st.binary(max_size=8),
+            st.sampled_from([b"\x02", b"\x03", b"\x02\x05", b"\x03\x01\x00"]),
+        ),
+        max_size=12,
+    ),
+    cuts=st.lists(st.integers(1, 30), max_size=40),
+)
+def test_what_is_delivered_does_not_depend_on_the_chunking(pieces: list[bytes], cuts: list[int]) -> None:
+    stream = b"".join(pieces)
+    whole = StreamParser().feed(stream)
+    bytewise = StreamParser()
+    one_by_one = [p for b in stream for p in bytewise.feed(bytes((b,)))]
+    chunked_parser = StreamParser()
+    chunked: list[bytes] = []
+    pos = 0
+    for cut in cuts:
+        chunked += chunked_parser.feed(stream[pos : pos + cut])
+        pos += cut
+    chunked += chunked_parser.feed(stream[pos:])
+    assert one_by_one == whole == chunked
+
+
+def test_get_values_fields_are_truncated_as_the_firmware_casts() -> None:
+    v = Values(temp_fet_c=31.58, motor_current_a=-1.239, duty=0.2999, input_voltage_v=36.26)
+    body = encode_values(v)[1:]
+    temp_fet, _, motor_current = struct.unpack_from(">hhi", body, 0)
+    duty = struct.unpack_from(">h", body, 2 + 2 + 4 * 4)[0]
+    volts = struct.unpack_from(">h", body, 2 + 2 + 4 * 4 + 2 + 4)[0]
+    # (int16_t)(31.58f * 10.0f) = 315; rounding would give 316, 363, -124, 300
+    assert (temp_fet, volts, motor_current, duty) == (315, 362, -123, 299)
+    assert body[:2] == bytes.fromhex("01 3b") and body[4:8] == bytes.fromhex("ff ff ff 85")
+    # the multiply is in float: 36.3 V is 36.29999924f, and x 10.0f rounds to 363.0f
+    assert firmware_scaled(36.3, 10.0, "h") == 363
+    assert firmware_scaled(-0.0099, 100.0, "i") == 0  # toward zero, never away
+    assert firmware_scaled(1e6, 10.0, "h") == 2**15 - 1
+
+
+def test_fault_names_are_the_firmwares_codes_0_to_33() -> None:
+    expected = {
+        0: "NONE", 10: "BOOTING_FROM_WATCHDOG_RESET", 11: "ENCODER_SPI", 14: "FLASH_CORRUPTION",
+        18: "UNBALANCED_CURRENTS", 19: "BRK", 22: "RESOLVER_LOS", 27: "PHASE_FILTER", 29: "LV_OUTPUT_FAULT",
+        31: "OVERSPEED", 32: "UNDERSPEED", 33: "ABS_OVERSPEED",
+    }
+    assert all(fault_name(code) == name for code, name in expected.items())
+    assert all(not fault_name(code).startswith("FAULT_") for code in range(34))
+    assert len({fault_name(code) for code in range(34)}) == 34
+    assert fault_name(34) == "FAULT_34"
+
+
+def test_fw_version_reply_carries_the_trailing_hardware_fields() -> None:
+    fw = FwVersion(
+        6, 5, "60", bytes(range(12)), "emu", pairing_done=1, test_version=2, hw_type=0, custom_configs=1,
+        phase_filters=1, qml_hw=0, qml_app=2, nrf_flags=0, hw_crc=0x12345678,
+    )
+    vector = bytes.fromhex(
+        "00 06 05 36 30 00"  # id, 6.05, "60\0"
+        "00 01 02 03 04 05 06 07 08 09 0a 0b"  # uuid
+        "01 02 00 01 01 00 02 00"  # pairing, test, hw type, custom cfgs, phase filters, qml hw, qml app, nrf
+        "65 6d 75 00"  # "emu\0"
+        "12 34 56 78"  # hardware CRC, big-endian uint32
+    )
+    assert encode_fw_version(fw) == vector
+    assert decode_fw_version(vector) == fw
+    # firmware before the hardware CRC: the name ends the reply
+    old = decode_fw_version(vector[:-4])
+    assert old.fw_name == "emu" and old.hw_crc is None and old.hw_type == 0
