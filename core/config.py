@@ -173,6 +173,59 @@ class DriveMotorConfig(Frozen):
     max_wheel_speed_rad_s: float = num(unit="rad/s", gt=0, le=500)
     max_current_a: float = num(unit="A", gt=0, le=200, description="Motor current limit")
     max_brake_current_a: float = num(unit="A", gt=0, le=200, description="Brake current limit")
+    # --- the VESC's own limits (VESC Tool motor settings; `scooterdeck config import-vesc`).
+    # None: not known. The battery and temperature limits drive the supervisor's drive
+    # health monitors (docs/runtime.md); the rest documents what the VESC enforces itself.
+    max_input_current_a: float | None = num(
+        None, unit="A", gt=0, le=500, description="Battery current limit while driving (VESC l_in_current_max)"
+    )
+    max_regen_input_current_a: float | None = num(
+        None, unit="A", gt=0, le=500,
+        description="Battery current limit while braking, as a magnitude (VESC l_in_current_min)",
+    )
+    max_erpm: float | None = num(
+        None, unit="erpm", gt=0, le=1_000_000, description="Electrical rpm limit forward (VESC l_max_erpm)"
+    )
+    max_reverse_erpm: float | None = num(
+        None, unit="erpm", gt=0, le=1_000_000,
+        description="Electrical rpm limit in reverse, as a magnitude (VESC l_min_erpm)",
+    )
+    wheel_diameter_m: float | None = num(
+        None, unit="m", gt=0, le=3, description="Wheel diameter the VESC computes speed with (si_wheel_diameter)"
+    )
+    battery_cut_start_v: float | None = num(
+        None, unit="V", gt=0, le=150,
+        description="Input voltage below which the VESC starts limiting current; below it the supervisor warns",
+    )
+    battery_cut_end_v: float | None = num(
+        None, unit="V", gt=0, le=150,
+        description="Input voltage at which the VESC allows no current; below it the supervisor stops the run",
+    )
+    fet_temp_start_c: float | None = num(
+        None, unit="degC", ge=-40, le=150, description="FET temperature where current limiting starts; warns"
+    )
+    fet_temp_end_c: float | None = num(
+        None, unit="degC", ge=-40, le=150, description="FET temperature where the VESC allows no current; stops"
+    )
+    motor_temp_start_c: float | None = num(
+        None, unit="degC", ge=-40, le=200, description="Motor temperature where current limiting starts; warns"
+    )
+    motor_temp_end_c: float | None = num(
+        None, unit="degC", ge=-40, le=200, description="Motor temperature where the VESC allows no current; stops"
+    )
+
+    @model_validator(mode="after")
+    def _ordered_vesc_limits(self) -> DriveMotorConfig:
+        pairs = (
+            ("battery_cut_end_v", "battery_cut_start_v"),
+            ("fet_temp_start_c", "fet_temp_end_c"),
+            ("motor_temp_start_c", "motor_temp_end_c"),
+        )
+        for low, high in pairs:
+            a, b = getattr(self, low), getattr(self, high)
+            if a is not None and b is not None and not a < b:
+                raise ValueError(f"{low} ({a:g}) must be below {high} ({b:g})")
+        return self
 
 
 class SteeringMotorConfig(Frozen):

@@ -1,4 +1,4 @@
-"""``scooterdeck config validate|schema|diff``: check, describe and compare config files."""
+"""``scooterdeck config validate|schema|diff|import-vesc``: check, describe, compare and import config files."""
 
 from __future__ import annotations
 
@@ -27,6 +27,7 @@ def register(sub: Any) -> None:
     diff.add_argument("b", metavar="B")
     diff.add_argument("--json", action="store_true", help="machine-readable output")
     diff.set_defaults(handler=_diff)
+    _register_import_vesc(csub)
 
 
 def _validate(args: argparse.Namespace) -> int:
@@ -80,4 +81,49 @@ def _diff(args: argparse.Namespace) -> int:
         width = max(len(c.path) for c in changes)
         for c in changes:
             print(f"{c.path:<{width}}  {c.a!r} -> {c.b!r}")
+    return 0
+
+
+# --------------------------------------------------------------------------- import-vesc
+
+
+def _register_import_vesc(csub: Any) -> None:
+    imp = csub.add_parser(
+        "import-vesc", help="map a VESC Tool export's limits onto the drive motor of a config"
+    )
+    imp.add_argument("motor_xml", metavar="VESCMOTOR.xml")
+    imp.add_argument("app_xml", metavar="VESCAPP.xml", nargs="?", default=None)
+    imp.add_argument("--base", required=True, metavar="CONFIG.yaml", help="the config to start from")
+    imp.add_argument("--out", required=True, metavar="NEW.yaml", help="where the new config goes")
+    imp.add_argument("--json", action="store_true", help="machine-readable output")
+    imp.set_defaults(handler=_import_vesc)
+
+
+def _import_vesc(args: argparse.Namespace) -> int:
+    from core.vesc_import import import_files
+
+    try:
+        result = import_files(args.motor_xml, args.app_xml, args.base, args.out)
+    except ConfigError as exc:
+        if args.json:
+            print(json.dumps({"ok": False, "source": exc.source, "errors": [p.model_dump() for p in exc.problems]},
+                             indent=2, default=str))
+        else:
+            print(f"error: {exc}; nothing written", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps({"ok": True, "out": args.out, **result.as_dict()}, indent=2, default=str))
+        return 0
+    print(f"wrote {args.out} ({result.config.name})")
+    print("mapped:")
+    for m in result.mapped:
+        was = "" if m.previous == m.value else f" (was {m.previous!r})"
+        print(f"  {m.path} = {m.value:g} {m.unit}{was}  <- <{m.source}> {m.source_value:g}: {m.note}")
+    print("left:")
+    for x in result.left:
+        shown = f" = {x.value}" if x.value else ""
+        print(f"  <{x.setting}>{shown}: {x.reason}")
+    print(f"  and {result.ignored} other settings scooterdeck does not use")
+    for w in result.warnings:
+        print(f"warning: {w}")
     return 0
