@@ -72,6 +72,28 @@ class DriveReading(Message):
     motor_current_a: float
     input_voltage_v: float
     fault_code: int = 0
+    # battery current and temperatures, where the device reports them (None: it does not)
+    input_current_a: float | None = None
+    fet_temp_c: float | None = None
+    motor_temp_c: float | None = None
+
+
+class DriveHealth(Message):
+    """The drive controller's battery, current, temperature and fault figures (topic /drive/health).
+
+    Published by the loop at the telemetry period from the newest drive reading, also when
+    that reading carried a fault (the supervisor drops such a reading from control).
+    ``fault_name`` is the firmware's name of ``fault_code`` (VESC ``mc_fault_code``).
+    """
+
+    t_s: float
+    input_voltage_v: float
+    input_current_a: float
+    motor_current_a: float
+    fet_temp_c: float | None = None
+    motor_temp_c: float | None = None
+    fault_code: int = 0
+    fault_name: str = "NONE"
 
 
 class WheelsReading(Message):

@@ -204,6 +204,7 @@ def status(ctx: Ctx, _: Viewer) -> StatusResponse:
         calibration=ctx.runtime.gyro_calibration(),
         server_time_s=time.monotonic(),
         loop_time_s=ctx.runtime.now(),
+        drive_health=st.drive_health,
     )
 
 

@@ -13,7 +13,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from core.config import FieldChange, ScooterdeckConfig
 from core.config_store import VersionInfo
-from core.messages import LoopStats, SupervisorEvent, SupervisorState
+from core.messages import DriveHealth, LoopStats, SupervisorEvent, SupervisorState
 from core.runtime.api import CalibrationProgress, RunInfo
 
 
@@ -114,6 +114,9 @@ class StatusResponse(ResponseBody):
     calibration: CalibrationProgress
     server_time_s: float = Field(description="The server's monotonic clock (s)")
     loop_time_s: float = Field(description="The loop clock (s) at the same instant: message t_s are on it")
+    drive_health: DriveHealth | None = Field(
+        None, description="Newest /drive/health: battery voltage and current, temperatures, fault"
+    )
 
 
 class EventsResponse(ResponseBody):

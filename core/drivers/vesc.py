@@ -320,6 +320,9 @@ class VescDriveMotor(_VescBase):
             motor_current_a=v.motor_current_a,
             input_voltage_v=v.input_voltage_v,
             fault_code=v.fault_code,
+            input_current_a=v.input_current_a,
+            fet_temp_c=v.temp_fet_c,
+            motor_temp_c=v.temp_motor_c,
         )
 
     def command_for(self, command: DriveCommand) -> Command:

@@ -6,7 +6,8 @@ reset only), forwards FORWARD_CAN to emulated VESCs on its CAN bus, and releases
 motor after ``release_after_s`` (1 s, as the firmware) without a command. Faults for
 tests: ``answering = False`` (silent), ``corrupt_replies`` (bad CRC), ``truncate_replies``,
 ``oversize_replies`` (a 600-byte frame instead), ``reply_prefix`` (garbage before each
-reply), ``inject()`` raw bytes, and ``unplug()``.
+reply), ``inject()`` raw bytes, and ``unplug()``. ``set_health()`` makes a unit report a
+low battery, hot FETs or motor, or a fault code in its GET_VALUES replies.
 
 The motor model is deliberately simple (first-order speed response), enough for a driver
 to see its commands take effect in the telemetry.
@@ -179,6 +180,27 @@ class VescEmulator(PtyDevice):
                 **{k: getattr(u, k) for k in u.__dataclass_fields__ if k != "commands"},
                 commands=list(u.commands),
             )
+
+    def set_health(
+        self,
+        can_id: int | None = None,
+        *,
+        input_voltage_v: float | None = None,
+        temp_fet_c: float | None = None,
+        temp_motor_c: float | None = None,
+        fault_code: int | None = None,
+    ) -> None:
+        """Set what a unit reports from now on: a low battery, hot FETs or motor, a fault code."""
+        with self._state_lock:
+            u = self.node(can_id)
+            if input_voltage_v is not None:
+                u.input_voltage_v = input_voltage_v
+            if temp_fet_c is not None:
+                u.temp_fet_c = temp_fet_c
+            if temp_motor_c is not None:
+                u.temp_motor_c = temp_motor_c
+            if fault_code is not None:
+                u.fault_code = fault_code
 
     def inject(self, data: bytes) -> None:
         """Raw bytes onto the line (garbage, crafted frames)."""

@@ -14,7 +14,7 @@ from typing import Protocol
 from pydantic import BaseModel, ConfigDict
 
 from core.config import ScooterdeckConfig
-from core.messages import LoopStats, OperatorCommand, SupervisorEvent, SupervisorState
+from core.messages import DriveHealth, LoopStats, OperatorCommand, SupervisorEvent, SupervisorState
 
 
 class Refused(Exception):
@@ -69,6 +69,7 @@ class RuntimeStatus(BaseModel):
     loop: LoopStats | None
     calibration_present: bool
     config_version: int | None
+    drive_health: DriveHealth | None = None  # newest /drive/health (battery, temperatures, fault)
 
 
 class RuntimeApi(Protocol):

@@ -46,6 +46,7 @@ from core.control.pipeline import Pipeline, PipelineOutput, SensorFrame
 from core.drivers.base import DriverError, DriverSet, Lifecycle
 from core.messages import (
     DriveCommand,
+    DriveReading,
     ImuSample,
     LoopStats,
     OperatorCommand,
@@ -56,7 +57,7 @@ from core.messages import (
 )
 from core.runtime.api import CalibrationResult, Refused
 from core.runtime.supervisor import EstopLatch, Supervisor, Trip
-from core.runtime.topics import CalibrationStatus, DriverStates, LoopCycle
+from core.runtime.topics import CalibrationStatus, DriverStates, LoopCycle, drive_health
 
 S = SupervisorState
 DUE_EPS_S = 50e-6  # tasks due within this of the wake-up run in the same wake-up
@@ -357,6 +358,8 @@ class ControlLoop:
         self._heartbeat_seen: float | None = None
         self._pending_events: list[SupervisorEvent] = []
         self.warnings: list[str] = []
+        self._drive_health_src: DriveReading | None = None  # newest drive reading, faulted or not
+        self._drive_health_t = -math.inf
 
     @staticmethod
     def _roles(drivers: DriverSet) -> list[str]:
@@ -653,6 +656,10 @@ class ControlLoop:
             if reading is not None:
                 self.outbox.emit("/estop_input" if role == "estop" else f"/{role}", reading)
         valid = sup.check_readings(t_s, raw, errors)
+        drive_raw = raw.get("drive")
+        if isinstance(drive_raw, DriveReading):  # battery and temperature limits (seam 3)
+            self._drive_health_src = drive_raw
+            sup.check_drive_limits(t_s, drive_raw)
         # 3. requests (start checks see this cycle's readings) and the operator link
         hb = self.link.heartbeat_t_s()
         if hb is not None and hb != self._heartbeat_seen:
@@ -761,6 +768,10 @@ class ControlLoop:
         self._win_compute.clear()
         self._win_overruns = 0
         self.outbox.emit("/supervisor/state", self.supervisor.status(t_s))
+        drive = self._drive_health_src
+        if drive is not None and drive.t_s != self._drive_health_t:
+            self._drive_health_t = drive.t_s
+            self.outbox.emit("/drive/health", drive_health(drive))
         states = self._driver_states()
         if states != self._last_drivers or t_s - self._last_drivers_t >= 1.0:
             self._last_drivers = states

@@ -47,6 +47,7 @@ from core.config import ScooterdeckConfig
 from core.control.pipeline import Pipeline
 from core.drivers.base import DriverSet
 from core.messages import (
+    DriveHealth,
     LoopStats,
     OperatorCommand,
     SupervisorEvent,
@@ -603,6 +604,8 @@ class Runtime:
             loop=loop_msg if isinstance(loop_msg, LoopStats) else None,
             calibration_present=self._config.calibration.gyro_present,
             config_version=self._config_version,
+            drive_health=health if isinstance(health := self._bus.latest_message("/drive/health"), DriveHealth)
+            else None,
         )
 
     def events(self, limit: int = 100) -> Sequence[SupervisorEvent]:

@@ -52,6 +52,7 @@ from typing import Protocol
 
 from core.config import ScooterdeckConfig
 from core.control.pipeline import PipelineMode, PipelineOutput
+from core.drivers.vesc_codec import fault_name
 from core.messages import (
     DriveCommand,
     DriveReading,
@@ -83,6 +84,13 @@ MAX_SEGWAY_WHEEL_SPEED_RAD_S = 500.0
 MAX_INPUT_VOLTAGE_V = 150.0
 # Slack for a category 1/2 stop to reach standstill beyond v_max / deceleration (s).
 STOP_TIMEOUT_SLACK_S = 3.0
+# Drive health (battery and temperature limits from motors.drive): how long the input
+# voltage must stay below the cut-off end before it stops a run (a current surge sags the
+# battery for a moment; the VESC filters its voltage too), and how far a figure must come
+# back before its warning may be given again.
+BATTERY_STOP_PERSIST_S = 0.5
+BATTERY_HYSTERESIS_V = 0.5
+TEMP_HYSTERESIS_C = 2.0
 
 SENSOR_ROLES = ("imu", "gnss", "steering", "drive", "wheels")
 ACTUATOR_ROLES = ("steering", "drive", "wheels")
@@ -191,6 +199,8 @@ class Supervisor:
         self._hw_estop_pressed = False
         self._warned: set[str] = set()
         self._calibration_return: SupervisorState | None = None
+        self._drive_warned: set[str] = set()  # drive health warnings given (battery, temperatures)
+        self._battery_low_since: float | None = None
         self.last_estimate: LeanSteerEstimate | SegwayEstimate | None = None
 
     @staticmethod
@@ -377,6 +387,7 @@ class Supervisor:
                 problems.append("no operator holds control")
             elif self._heartbeat_age(t_s) > cfg.safety.heartbeat_timeout_s:
                 problems.append("operator heartbeat missing")
+        problems.extend(self.drive_limit_problems())
         if not (0.0 <= speed_m_s <= cfg.safety.max_speed_m_s):
             problems.append(f"speed {speed_m_s:g} m/s outside 0..{cfg.safety.max_speed_m_s:g} m/s")
         return problems
@@ -485,7 +496,7 @@ class Supervisor:
             if not (0.0 <= reading.input_voltage_v <= MAX_INPUT_VOLTAGE_V):
                 return f"drive input voltage {reading.input_voltage_v:.1f} V out of range"
             if reading.fault_code != 0:
-                return f"drive controller fault code {reading.fault_code}"
+                return f"drive controller fault code {reading.fault_code} ({fault_name(reading.fault_code)})"
         elif isinstance(reading, WheelsReading):
             if not _finite(
                 reading.left_speed_rad_s, reading.right_speed_rad_s, reading.left_angle_rad, reading.right_angle_rad
@@ -645,6 +656,81 @@ class Supervisor:
                                   "monitor:heartbeat"))
         for trip in sorted(trips, key=lambda tr: tr.category):
             self.trip(t_s, trip)
+
+
+    # ------------------------------------------------------------------ drive health (seam 3)
+    def drive_limit_problems(self) -> list[str]:
+        """Start checks on the newest drive reading: battery above its cut-off end, temperatures below their end."""
+        d = self.config.motors.drive
+        reading = self.readings.drive
+        if d is None or reading is None or "drive" not in self.roles:
+            return []
+        out = []
+        v = reading.input_voltage_v
+        if d.battery_cut_end_v is not None and v < d.battery_cut_end_v:
+            out.append(f"battery: input voltage {v:.1f} V below the cut-off end {d.battery_cut_end_v:g} V")
+        for what, temp, end in (("FET", reading.fet_temp_c, d.fet_temp_end_c),
+                                ("motor", reading.motor_temp_c, d.motor_temp_end_c)):
+            if temp is not None and end is not None and temp >= end:
+                out.append(f"temperature: {what} {temp:.1f} degC at or past its end {end:g} degC")
+        return out
+
+    def check_drive_limits(self, t_s: float, reading: DriveReading) -> None:
+        """Battery and temperature limits of ``motors.drive`` on each new drive reading.
+
+        Input voltage below ``battery_cut_start_v`` warns (the VESC is limiting current);
+        below ``battery_cut_end_v`` for ``BATTERY_STOP_PERSIST_S`` it stops a run
+        (category 2, reason "battery: ..."): the VESC is about to allow no current at all.
+        A FET or motor temperature past its start warns; at its end (the VESC allows no
+        current) it stops a run with the reason "temperature: ...". Each warning is given
+        once per excursion.
+        """
+        d = self.config.motors.drive
+        if d is None:
+            return
+        v = reading.input_voltage_v
+        if not math.isfinite(v):
+            return  # the plausibility monitor (check_readings) already acted on it
+        start, end = d.battery_cut_start_v, d.battery_cut_end_v
+        if end is not None and v < end:
+            if self._battery_low_since is None:
+                self._battery_low_since = t_s
+            if t_s - self._battery_low_since >= BATTERY_STOP_PERSIST_S and self.state == S.RUNNING:
+                self.trip(t_s, Trip(S.STOPPING, 2,
+                                    f"battery: input voltage {v:.1f} V below the cut-off end {end:g} V",
+                                    "monitor:battery"))
+        else:
+            self._battery_low_since = None
+        if start is not None:
+            self._drive_warn(
+                "battery", v < start, v > start + BATTERY_HYSTERESIS_V,
+                f"battery low: input voltage {v:.1f} V below the cut-off start {start:g} V "
+                "(the VESC is limiting current)",
+            )
+        for key, what, temp, t_start, t_end in (
+            ("fet", "FET", reading.fet_temp_c, d.fet_temp_start_c, d.fet_temp_end_c),
+            ("motor", "motor", reading.motor_temp_c, d.motor_temp_start_c, d.motor_temp_end_c),
+        ):
+            if temp is None or not math.isfinite(temp):
+                continue
+            if t_start is not None:
+                self._drive_warn(
+                    key, temp > t_start, temp < t_start - TEMP_HYSTERESIS_C,
+                    f"{what} temperature {temp:.1f} degC past its limit start {t_start:g} degC "
+                    "(the VESC is limiting current)",
+                )
+            if t_end is not None and temp >= t_end and self.state == S.RUNNING:
+                self.trip(t_s, Trip(S.STOPPING, 2,
+                                    f"temperature: {what} {temp:.1f} degC at its limit end {t_end:g} degC "
+                                    "(the VESC allows no current)",
+                                    f"monitor:{key}_temperature"))
+
+    def _drive_warn(self, key: str, bad: bool, recovered: bool, text: str) -> None:
+        if bad and key not in self._drive_warned:
+            self._drive_warned.add(key)
+            self._warn(text)
+        elif recovered:
+            self._drive_warned.discard(key)
 
 
 def _command_problem(

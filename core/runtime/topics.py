@@ -26,9 +26,11 @@ from typing import Any, Literal
 from pydantic import BaseModel
 
 from core.config import TasksConfig
+from core.drivers.vesc_codec import fault_name
 from core.messages import (
     ControllerInternals,
     DriveCommand,
+    DriveHealth,
     DriveReading,
     EstopReading,
     GnssFix,
@@ -134,6 +136,8 @@ TOPICS: tuple[Topic, ...] = (
     _t("/gnss", GnssFix, "gnss", "GNSS navigation solution", thinning_hz=None),
     _t("/steering", SteeringReading, "control", "Steering encoder"),
     _t("/drive", DriveReading, "control", "Drive motor telemetry"),
+    _t("/drive/health", DriveHealth, "telemetry", "Drive controller battery, temperatures and fault",
+       thinning_hz=None),
     _t("/wheels", WheelsReading, "control", "Segway wheel speeds and angles"),
     _t("/estop_input", EstopReading, "control", "Hardware e-stop input", thinning_hz=10.0),
     # actuator commands as written to the drivers
@@ -258,3 +262,17 @@ def derive(topic_name: str, message: BaseModel, epoch_ns: int) -> Iterable[tuple
 
 
 DERIVED_FROM: frozenset[str] = frozenset({"/estimate", "/sim/truth", "/gnss", "/supervisor/events"})
+
+
+def drive_health(reading: DriveReading, t_s: float | None = None) -> DriveHealth:
+    """The /drive/health view of a drive reading (input current 0 where the device gives none)."""
+    return DriveHealth(
+        t_s=reading.t_s if t_s is None else t_s,
+        input_voltage_v=reading.input_voltage_v,
+        input_current_a=reading.input_current_a if reading.input_current_a is not None else 0.0,
+        motor_current_a=reading.motor_current_a,
+        fet_temp_c=reading.fet_temp_c,
+        motor_temp_c=reading.motor_temp_c,
+        fault_code=reading.fault_code,
+        fault_name=fault_name(reading.fault_code),
+    )

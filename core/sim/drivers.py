@@ -56,7 +56,7 @@ from core.messages import (
     WheelsCommand,
     WheelsReading,
 )
-from core.sim.scenarios import Scenario, SensorFault
+from core.sim.scenarios import DriveCondition, Scenario, SensorFault
 from core.sim.world import SEGWAY_IMU_HEIGHT_ABOVE_AXLE_M, LeanSteerPlant, SegwayPlant, SimWorld, Vec3
 
 STANDARD_GRAVITY = 9.80665
@@ -66,8 +66,8 @@ ACCEL_LSB_M_S2 = 0.122e-3 * STANDARD_GRAVITY
 """LSM9DS1 accelerometer sensitivity at ±4 g: 0.122 mg per LSB."""
 IMU_ODR_HZ = 952.0
 GNSS_RATE_HZ = 10.0
-DRIVE_BATTERY_V = 40.0
-"""Simulated battery voltage at rest (a charged 36 V pack)."""
+DRIVE_BATTERY_V = DriveCondition().battery_v
+"""Simulated battery voltage at rest (a charged 36 V pack); a scenario's ``drive`` changes it."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -459,14 +459,21 @@ class SimDrive(_Polled):
         per = plant.erpm_per_wheel_rad_s
         erpm = float(round(wheel * per))
         current = plant.current_a
+        cond = self.world.scenario.drive
+        elapsed = max(0.0, self.world.t_s)
         volts = (
-            DRIVE_BATTERY_V
+            max(0.0, cond.battery_v - cond.battery_drain_v_s * elapsed)
             - 0.02 * current
             + self._noise.battery_voltage_v * self.world.noise_scale * float(self._rng.standard_normal())
         )
+        # battery current ~ motor current x duty; duty ~ wheel speed / the configured maximum
+        duty = min(1.0, abs(wheel) / plant.drive_cfg.max_wheel_speed_rad_s)
+        heat = cond.temp_rise_c_s * elapsed
         reading = DriveReading(
             t_s=t, erpm=erpm, wheel_speed_rad_s=erpm / per, motor_current_a=round(current, 2),
-            input_voltage_v=round(volts, 1), fault_code=0,
+            input_voltage_v=round(max(0.0, volts), 1), fault_code=0,
+            input_current_a=round(current * duty, 2),
+            fet_temp_c=round(cond.fet_temp_c + heat, 1), motor_temp_c=round(cond.motor_temp_c + heat, 1),
         )
         if fault is None or fault.kind == "spike":
             self._stuck = reading

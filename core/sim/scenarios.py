@@ -103,6 +103,21 @@ class EstopPress(_Window):
     """The hardware e-stop button is held pressed over the window."""
 
 
+class DriveCondition(_Frozen):
+    """What the simulated VESC reports of its battery and temperatures (a low battery, overheating).
+
+    The battery's resting voltage falls by ``battery_drain_v_s`` per second of simulation
+    time (and sags with the motor current); both temperatures rise by ``temp_rise_c_s``
+    per second (a cooling failure). Defaults: a charged 36 V pack (40 V), 30/25 degC.
+    """
+
+    battery_v: float = Field(40.0, ge=0.0, le=150.0, description="Resting voltage at t = 0 (V)")
+    battery_drain_v_s: float = Field(0.0, ge=0.0, le=100.0, description="Voltage lost per second (V/s)")
+    fet_temp_c: float = Field(30.0, ge=-40.0, le=200.0)
+    motor_temp_c: float = Field(25.0, ge=-40.0, le=250.0)
+    temp_rise_c_s: float = Field(0.0, ge=0.0, le=100.0, description="Rise of both temperatures (degC/s)")
+
+
 class Scenario(_Frozen):
     """Initial conditions, disturbances, faults and support of one simulated run.
 
@@ -140,6 +155,7 @@ class Scenario(_Frozen):
     release_speed_m_s: float | None = None
     release_on_command: bool = False
     catch_below_speed_m_s: float | None = None
+    drive: DriveCondition = DriveCondition()  # the drive VESC's battery and temperatures
 
     def sensor_faults(self, role: str) -> tuple[SensorFault, ...]:
         return tuple(f for f in self.faults if isinstance(f, SensorFault) and f.role == role)
