@@ -280,10 +280,26 @@ def serve(
     runtime_factory: RuntimeFactory | None = None,
     out: TextIO = sys.stdout,
     uvicorn_options: dict[str, Any] | None = None,
+    foxglove_port: int | None = None,
+    foxglove_allow_remote: bool = False,
 ) -> int:
-    """Run the server until interrupted; returns the exit code."""
+    """Run the server until interrupted; returns the exit code.
+
+    ``foxglove_port``: also serve the live topics over the Foxglove WebSocket protocol
+    (``core.runtime.foxglove_live``) on ``host``; refused (exit 2, nothing started) on a
+    non-loopback host unless ``foxglove_allow_remote``, since that protocol has no
+    authentication.
+    """
     import uvicorn
 
+    if foxglove_port is not None and not is_loopback(host) and not foxglove_allow_remote:
+        print(
+            f"error: refusing --foxglove-port on {host}: the Foxglove WebSocket protocol has no "
+            "authentication (anyone who reaches it sees every topic); use a loopback --host, or add "
+            "--foxglove-allow-remote to accept that",
+            file=out,
+        )
+        return 2
     data_dir = data_dir.resolve()
     data_dir.mkdir(parents=True, exist_ok=True)
     settings = ServerSettings(data_dir=data_dir, host=host, port=port)
@@ -292,7 +308,17 @@ def serve(
     if not seeded:
         print(f"config: version {version} from {settings.config_dir} ({config_path} is only the seed)", file=out)
     runtime = (runtime_factory or default_runtime)(store, settings)
+    live = None
     try:
+        if foxglove_port is not None:
+            from core.runtime.foxglove_live import FoxgloveLive
+
+            live = FoxgloveLive(
+                runtime.bus, lambda: runtime.config, int(getattr(runtime, "epoch_ns", 0)),
+                host=host, port=foxglove_port, allow_remote=foxglove_allow_remote,
+            ).start()
+            print(f"Foxglove: ws://{host}:{live.port} (Foxglove WebSocket protocol, NO authentication)",
+                  file=out, flush=True)
         app = create_app(runtime, store, settings)
         for line in startup_messages(app, host, port):
             print(line, file=out, flush=True)
@@ -315,6 +341,9 @@ def serve(
         server.run()
         return 0
     finally:
+        if live is not None:
+            with contextlib.suppress(Exception):
+                live.stop()
         with contextlib.suppress(Exception):
             stop = getattr(runtime, "stop", None)
             if callable(stop):

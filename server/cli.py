@@ -45,6 +45,12 @@ def register(subparsers: Any) -> None:
     parser.add_argument("--port", type=_port, default=DEFAULT_PORT, help=f"TCP port (default {DEFAULT_PORT})")
     parser.add_argument("--data-dir", type=Path, default=DEFAULT_DATA_DIR,
                         help=f"config store, tokens and recordings (default ./{DEFAULT_DATA_DIR}; created)")
+    parser.add_argument("--foxglove-port", type=_port, default=None, metavar="N",
+                        help="also serve the live topics over the Foxglove WebSocket protocol on this port, "
+                             "on the same host (off by default; the protocol has no authentication)")
+    parser.add_argument("--foxglove-allow-remote", action="store_true",
+                        help="allow --foxglove-port on a non-loopback --host: anyone who reaches it sees "
+                             "every topic")
     parser.set_defaults(handler=run_serve)
 
 
@@ -56,7 +62,8 @@ def run_serve(args: argparse.Namespace) -> int:
     try:
         from server.app import serve
 
-        return serve(args.config, args.host, args.port, args.data_dir)
+        return serve(args.config, args.host, args.port, args.data_dir,
+                     foxglove_port=args.foxglove_port, foxglove_allow_remote=args.foxglove_allow_remote)
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

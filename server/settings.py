@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
-import ipaddress
 from dataclasses import dataclass
 from pathlib import Path
+
+from core.netaddr import is_loopback
+
+__all__ = ["COOKIE_NAME", "ServerSettings", "is_loopback"]
 
 #: Name of the HttpOnly, SameSite=Strict cookie that logs a browser in (its value is the token).
 COOKIE_NAME = "scooterdeck_token"
@@ -51,13 +54,3 @@ class ServerSettings:
     @property
     def token_file(self) -> Path:
         return self.data_dir / "tokens.json"
-
-
-def is_loopback(host: str) -> bool:
-    """True when ``host`` only accepts connections from this machine."""
-    if host in ("localhost", "localhost.localdomain"):
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False

@@ -55,7 +55,7 @@ from core.config import ScooterdeckConfig, config_to_data, dump_yaml
 from core.messages import SupervisorEvent, SupervisorState
 from core.runtime.api import RunInfo
 from core.runtime.bus import Envelope, Tap
-from core.runtime.topics import TOPIC_BY_NAME, schema_of
+from core.runtime.topics import TOPIC_BY_NAME, channel_spec
 
 MCAP_MAGIC = bytes([137, 77, 67, 65, 80, 48, 13, 10])
 FOOTER_OPCODE = 0x02
@@ -647,20 +647,12 @@ class Recorder:
         self.stats.bytes_in += len(data)
 
     def _register(self, writer: Writer, env: Envelope) -> int:
-        spec = TOPIC_BY_NAME[env.topic]
-        model = next((m for m in spec.models if m.__name__ == env.model_name), spec.models[0])
-        schema_name, schema = schema_of(model)
-        sid = self._schemas.get(schema_name)
+        spec = channel_spec(env.topic, env.model_name, self.config.tasks)
+        sid = self._schemas.get(spec.schema_name)
         if sid is None:
-            sid = writer.register_schema(schema_name, "jsonschema", schema)
-            self._schemas[schema_name] = sid
-        rate = spec.nominal_rate_hz(self.config.tasks)
-        cid = writer.register_channel(
-            env.topic,
-            "json",
-            sid,
-            {"description": spec.description, "nominal_rate_hz": "" if rate is None else f"{rate:g}"},
-        )
+            sid = writer.register_schema(spec.schema_name, spec.schema_encoding, spec.schema)
+            self._schemas[spec.schema_name] = sid
+        cid = writer.register_channel(env.topic, spec.message_encoding, sid, spec.metadata)
         self._channels[(env.topic, env.model_name)] = cid
         return cid
 

@@ -224,6 +224,32 @@ def schema_of(model: type[BaseModel]) -> tuple[str, bytes]:
     return f"scooterdeck.{model.__name__}", json.dumps(schema).encode()
 
 
+SCHEMA_ENCODING = "jsonschema"
+MESSAGE_ENCODING = "json"
+
+
+@dataclass(frozen=True)
+class ChannelSpec:
+    """How one (topic, message model) is described to Foxglove: in the MCAP recording and live."""
+
+    topic: str
+    schema_name: str
+    schema: bytes
+    metadata: dict[str, str]
+    schema_encoding: str = SCHEMA_ENCODING
+    message_encoding: str = MESSAGE_ENCODING
+
+
+def channel_spec(topic_name: str, model_name: str, tasks: TasksConfig) -> ChannelSpec:
+    """The channel of a topic's message model: the recorder and the live Foxglove server both use it."""
+    spec = TOPIC_BY_NAME[topic_name]
+    model = next((m for m in spec.models if m.__name__ == model_name), spec.models[0])
+    schema_name, schema = schema_of(model)
+    rate = spec.nominal_rate_hz(tasks)
+    metadata = {"description": spec.description, "nominal_rate_hz": "" if rate is None else f"{rate:g}"}
+    return ChannelSpec(topic_name, schema_name, schema, metadata)
+
+
 def encode(message: BaseModel) -> bytes:
     """The JSON bytes of a message as recorded and streamed (unset optional Foxglove fields left out)."""
     if type(message) in foxglove.SCHEMA_NAME_OF:
