@@ -34,6 +34,14 @@ motors:
     max_wheel_speed_rad_s: 56.0  # S1: about 56 rad/s, about 22 km/h
     max_current_a: 60.0        # VESC 6: operating current 60 A (S1 appendix B)
     max_brake_current_a: 30.0  # our choice: half the drive limit
+    # the VESC's own battery and temperature limits: the team's VESC config file
+    # (../shared/reference/vesc-configs/scooter; `scooterdeck config import-vesc` maps them)
+    battery_cut_start_v: 34.0  # l_battery_cut_start: below it the supervisor warns
+    battery_cut_end_v: 30.0    # l_battery_cut_end: below it a run stops ("battery")
+    fet_temp_start_c: 85.0     # l_temp_fet_start: warns
+    fet_temp_end_c: 100.0      # l_temp_fet_end: stops
+    motor_temp_start_c: 85.0   # l_temp_motor_start: warns
+    motor_temp_end_c: 100.0    # l_temp_motor_end: stops
   steering:                    # Transmotec SD3039 + ESCON 50/5 in speed mode (S1 appendix B)
     gearbox_ratio: 100.0       # S1 appendix B: 100:1 gearbox
     encoder_counts_per_rev: 14 # S1 appendix B: 14 counts per revolution
