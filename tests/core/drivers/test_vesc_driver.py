@@ -215,6 +215,25 @@ def test_garbage_between_replies_is_skipped(vesc_emu: VescEmulator, drive_motor:
         drive.close()
 
 
+def test_a_reply_behind_a_stray_long_frame_header_is_still_read(
+    vesc_emu: VescEmulator, drive_motor: DriveMotorConfig
+) -> None:
+    # "02 f0" announces a 240-byte frame: like the firmware, the parser waits for it; at its
+    # deadline the driver gives up on that candidate and finds the reply inside it
+    vesc_emu.reply_prefix = b"\x02\xf0"
+    drive = make_drive(vesc_emu.port, drive_motor, max_missed_replies=1)
+    drive.open()
+    try:
+        vesc_emu.set_health(input_voltage_v=33.3, temp_fet_c=71.2, temp_motor_c=55.5)
+        for i in range(5):
+            r = drive.read(float(i))
+            assert r is not None
+        assert (r.input_voltage_v, r.fet_temp_c, r.motor_temp_c) == pytest.approx((33.3, 71.2, 55.5))
+        assert r.input_current_a is not None
+    finally:
+        drive.close()
+
+
 def test_unplugged_port_is_a_driver_error(vesc_emu: VescEmulator, drive_motor: DriveMotorConfig) -> None:
     drive = make_drive(vesc_emu.port, drive_motor)
     drive.open()
