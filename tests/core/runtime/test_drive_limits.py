@@ -90,7 +90,13 @@ def test_temperatures_warn_past_their_start_and_stop_at_their_end(fet: float, mo
 def test_no_limits_configured_means_no_monitor() -> None:
     events: list[SupervisorEvent] = []
     warnings: list[str] = []
-    sup = Supervisor(escooter_config(), roles=("drive",), emit=events.append, warn=warnings.append)
+    cfg = escooter_config()
+    assert cfg.motors.drive is not None
+    limits = ("battery_cut_start_v", "battery_cut_end_v", "fet_temp_start_c", "fet_temp_end_c",
+              "motor_temp_start_c", "motor_temp_end_c")
+    drive = cfg.motors.drive.model_copy(update=dict.fromkeys(limits))
+    cfg = cfg.model_copy(update={"motors": cfg.motors.model_copy(update={"drive": drive})})
+    sup = Supervisor(cfg, roles=("drive",), emit=events.append, warn=warnings.append)
     sup.boot(0.0)
     sup.state = S.RUNNING
     sup.check_drive_limits(0.0, reading(0.0, volts=5.0, fet=140.0, motor=190.0))
