@@ -275,7 +275,8 @@ class VescDriveMotor(_VescBase):
     """The lean-steer vehicle's drive (hub) motor behind one VESC (S1: VESC 6, front wheel).
 
     ``DriveCommand`` modes: ``current`` (A, clamped to +-max_current_a), ``rpm`` (electrical
-    rpm, clamped to the erpm of max_wheel_speed_rad_s), ``brake`` (A, clamped to
+    rpm, clamped to the erpm of max_wheel_speed_rad_s and to the VESC's own ``max_erpm`` /
+    ``max_reverse_erpm`` where configured), ``brake`` (A, clamped to
     0..max_brake_current_a) and ``release`` (zero current: the motor coasts).
     """
 
@@ -304,7 +305,12 @@ class VescDriveMotor(_VescBase):
         self._endpoint = _VescEndpoint(link, settings.can_id, name)
         self._endpoints = [self._endpoint]
         self._erpm_per_rad_s = erpm_per_wheel_rad_s(motor.motor_poles, motor.gear_ratio)
-        self.max_erpm = motor.max_wheel_speed_rad_s * self._erpm_per_rad_s
+        wheel_limit = motor.max_wheel_speed_rad_s * self._erpm_per_rad_s
+        # the VESC's own erpm limits, where the config has them (`config import-vesc`)
+        self.max_erpm = min(wheel_limit, motor.max_erpm if motor.max_erpm is not None else math.inf)
+        self.max_reverse_erpm = min(
+            wheel_limit, motor.max_reverse_erpm if motor.max_reverse_erpm is not None else math.inf
+        )
         self.last_sent: Command | None = None
 
     def read(self, t_s: float) -> DriveReading | None:
@@ -332,7 +338,7 @@ class VescDriveMotor(_VescBase):
         if command.mode == "current":
             return SetCurrent(clamp(value, -m.max_current_a, m.max_current_a))
         if command.mode == "rpm":
-            return SetRpm(clamp(value, -self.max_erpm, self.max_erpm))
+            return SetRpm(clamp(value, -self.max_reverse_erpm, self.max_erpm))
         if command.mode == "brake":
             return SetCurrentBrake(clamp(value, 0.0, m.max_brake_current_a))
         return SetCurrent(0.0)

@@ -215,6 +215,14 @@ def test_garbage_between_replies_is_skipped(vesc_emu: VescEmulator, drive_motor:
         drive.close()
 
 
+def test_rpm_set_points_keep_to_the_vescs_own_erpm_limits(drive_motor: DriveMotorConfig) -> None:
+    motor = drive_motor.model_copy(update={"max_erpm": 5000.0, "max_reverse_erpm": 2000.0})
+    drive = make_drive("/dev/null-not-opened", motor)
+    assert drive.command_for(DriveCommand(t_s=0, mode="rpm", value=1e6)) == SetRpm(5000.0)
+    assert drive.command_for(DriveCommand(t_s=0, mode="rpm", value=-3000.0)) == SetRpm(-2000.0)
+    assert drive.command_for(DriveCommand(t_s=0, mode="rpm", value=-1500.0)) == SetRpm(-1500.0)
+
+
 def test_a_reply_behind_a_stray_long_frame_header_is_still_read(
     vesc_emu: VescEmulator, drive_motor: DriveMotorConfig
 ) -> None:

@@ -123,3 +123,17 @@ def test_the_simulated_vesc_drains_its_battery_and_heats_up_as_the_scenario_says
     assert later.input_voltage_v == pytest.approx(30.0, abs=0.3)
     assert first.fet_temp_c == pytest.approx(40.0) and later.fet_temp_c == pytest.approx(70.0)
     assert later.motor_temp_c == pytest.approx(55.0) and later.input_current_a is not None
+
+
+def test_a_draining_simulated_battery_stops_a_closed_loop_run_with_battery() -> None:
+    from core.closedloop import run_closed_loop
+
+    cfg = escooter_config()  # the shipped limits: cut-off start 34 V, end 30 V
+    # 36 V, losing 1 V/s: below the start at about 2 s (warns), below the end at about 6 s
+    scenario = Scenario(drive=DriveCondition(battery_v=36.0, battery_drain_v_s=1.0))
+    result = run_closed_loop(cfg, duration_s=10.0, speed_m_s=2.5, seed=3, scenario=scenario)
+    m = result.metrics
+    assert m.stop_reason is not None and m.stop_reason.startswith("battery: input voltage"), m.stop_reason
+    assert m.stop_state == "STOPPING"
+    warnings = [e.reason for e in result.events if e.previous == e.state]
+    assert any(w.startswith("battery low: input voltage") for w in warnings), warnings
