@@ -111,6 +111,10 @@ def _import_vesc(args: argparse.Namespace) -> int:
         else:
             print(f"error: {exc}; nothing written", file=sys.stderr)
         return 2
+    except OSError as exc:
+        where = exc.filename or args.out
+        print(f"error: cannot write {where}: {exc.strerror or exc}; nothing written", file=sys.stderr)
+        return 2
     if args.json:
         print(json.dumps({"ok": True, "out": args.out, **result.as_dict()}, indent=2, default=str))
         return 0

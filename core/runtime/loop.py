@@ -776,7 +776,9 @@ class ControlLoop:
         drive = self._drive_health_src
         if drive is not None and drive.t_s != self._drive_health_t:
             self._drive_health_t = drive.t_s
-            self.outbox.emit("/drive/health", drive_health(drive))
+            health = drive_health(drive)
+            if health is not None:
+                self.outbox.emit("/drive/health", health)
         states = self._driver_states()
         if states != self._last_drivers or t_s - self._last_drivers_t >= 1.0:
             self._last_drivers = states

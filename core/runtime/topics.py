@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import copy
 import json
+import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 from functools import cache
@@ -290,8 +291,16 @@ def derive(topic_name: str, message: BaseModel, epoch_ns: int) -> Iterable[tuple
 DERIVED_FROM: frozenset[str] = frozenset({"/estimate", "/sim/truth", "/gnss", "/supervisor/events"})
 
 
-def drive_health(reading: DriveReading, t_s: float | None = None) -> DriveHealth:
-    """The /drive/health view of a drive reading (input current 0 where the device gives none)."""
+def drive_health(reading: DriveReading, t_s: float | None = None) -> DriveHealth | None:
+    """The /drive/health view of a drive reading (input current 0 where the device gives none).
+
+    None when a figure is NaN or infinite: such a reading is the plausibility monitor's
+    (it stops with FAULT), and JSON has no NaN, so it would not survive the pipe or a client.
+    """
+    figures = (reading.input_voltage_v, reading.motor_current_a, reading.input_current_a,
+               reading.fet_temp_c, reading.motor_temp_c)
+    if not all(v is None or math.isfinite(v) for v in figures):
+        return None
     return DriveHealth(
         t_s=reading.t_s if t_s is None else t_s,
         input_voltage_v=reading.input_voltage_v,

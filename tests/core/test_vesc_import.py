@@ -111,3 +111,14 @@ def test_a_base_without_a_drive_motor_is_refused(shared_reference: Path, tmp_pat
     assert main(["config", "import-vesc", str(src), "--base", str(CONFIGS / "segway.yaml"),
                  "--out", str(out), "--json"]) == 2
     assert not out.exists()
+
+
+def test_an_unwritable_output_is_an_error_and_leaves_nothing(
+    shared_reference: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    src = shared_reference / "vesc-configs" / "scooter" / "VESCMOTOR.xml"
+    out = tmp_path / "adir"
+    out.mkdir()  # a directory where the file should go
+    assert main(["config", "import-vesc", str(src), "--base", str(CONFIGS / "escooter.yaml"), "--out", str(out)]) == 2
+    assert "cannot write" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == [out] and list(out.iterdir()) == []

@@ -106,6 +106,8 @@ def test_no_limits_configured_means_no_monitor() -> None:
 def test_drive_health_names_the_fault_and_keeps_missing_temperatures_missing() -> None:
     r = reading(2.0, fet=None, motor=None).model_copy(update={"fault_code": 5})
     h = drive_health(r)
+    assert h is not None
+    assert drive_health(r.model_copy(update={"input_voltage_v": float("nan")})) is None
     assert (h.t_s, h.fault_code, h.fault_name, h.fet_temp_c, h.input_current_a) == (2.0, 5, "OVER_TEMP_FET", None, 0.5)
 
 
