@@ -208,6 +208,7 @@ def status(ctx: Ctx, _: Viewer) -> StatusResponse:
         recording_problem=st.recording_problem,
         first_cause=st.first_cause,
         chain=st.chain,
+        drive_health=st.drive_health,
     )
 
 

@@ -48,6 +48,12 @@ def register(subparsers: Any) -> None:
     parser.add_argument("--realtime", action=argparse.BooleanOptionalAction, default=True,
                         help="ask for real-time (SCHED_FIFO) priority for the control loop's process; "
                              "says so when the OS refuses (default: on)")
+    parser.add_argument("--foxglove-port", type=_port, default=None, metavar="N",
+                        help="also serve the live topics over the Foxglove WebSocket protocol on this port, "
+                             "on the same host (off by default; the protocol has no authentication)")
+    parser.add_argument("--foxglove-allow-remote", action="store_true",
+                        help="allow --foxglove-port on a non-loopback --host: anyone who reaches it sees "
+                             "every topic")
     parser.set_defaults(handler=run_serve)
 
 
@@ -59,7 +65,8 @@ def run_serve(args: argparse.Namespace) -> int:
     try:
         from server.app import serve
 
-        return serve(args.config, args.host, args.port, args.data_dir, realtime_priority=args.realtime)
+        return serve(args.config, args.host, args.port, args.data_dir, realtime_priority=args.realtime,
+                     foxglove_port=args.foxglove_port, foxglove_allow_remote=args.foxglove_allow_remote)
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -13,7 +13,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from core.config import FieldChange, ScooterdeckConfig
 from core.config_store import VersionInfo
-from core.messages import LoopStats, SupervisorEvent, SupervisorState
+from core.messages import DriveHealth, LoopStats, SupervisorEvent, SupervisorState
 from core.runtime.api import CalibrationProgress, RunInfo
 
 
@@ -118,6 +118,9 @@ class StatusResponse(ResponseBody):
     recording_problem: str | None = Field(None, description="Why it is not recorded")
     first_cause: str | None = Field(None, description="What began the last stop (kept after a reset)")
     chain: tuple[str, ...] = Field((), description="What followed the first cause of the last stop, in order")
+    drive_health: DriveHealth | None = Field(
+        None, description="Newest /drive/health: battery voltage and current, temperatures, fault"
+    )
 
 
 class EventsResponse(ResponseBody):

@@ -14,7 +14,7 @@ from typing import Protocol
 from pydantic import BaseModel, ConfigDict
 
 from core.config import ScooterdeckConfig
-from core.messages import LoopStats, OperatorCommand, SupervisorEvent, SupervisorState
+from core.messages import DriveHealth, LoopStats, OperatorCommand, SupervisorEvent, SupervisorState
 
 
 class Refused(Exception):
@@ -75,6 +75,7 @@ class RuntimeStatus(BaseModel):
     recording_problem: str | None = None
     first_cause: str | None = None
     chain: tuple[str, ...] = ()
+    drive_health: DriveHealth | None = None  # newest /drive/health (battery, temperatures, fault)
 
 
 class RuntimeApi(Protocol):

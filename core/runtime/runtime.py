@@ -49,6 +49,7 @@ from core.config import ScooterdeckConfig
 from core.control.pipeline import Pipeline
 from core.drivers.base import DriverSet
 from core.messages import (
+    DriveHealth,
     LoopStats,
     OperatorCommand,
     SupervisorEvent,
@@ -662,6 +663,8 @@ class Runtime:
             recording_problem=self.recording_problem(),
             first_cause=sup.first_cause,
             chain=sup.chain,
+            drive_health=health if isinstance(health := self._bus.latest_message("/drive/health"), DriveHealth)
+            else None,
         )
 
     def recording_problem(self) -> str | None:

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import copy
 import json
+import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 from functools import cache
@@ -26,9 +27,11 @@ from typing import Any, Literal
 from pydantic import BaseModel
 
 from core.config import TasksConfig
+from core.drivers.vesc_codec import fault_name
 from core.messages import (
     ControllerInternals,
     DriveCommand,
+    DriveHealth,
     DriveReading,
     EstopReading,
     GnssFix,
@@ -134,6 +137,8 @@ TOPICS: tuple[Topic, ...] = (
     _t("/gnss", GnssFix, "gnss", "GNSS navigation solution", thinning_hz=None),
     _t("/steering", SteeringReading, "control", "Steering encoder"),
     _t("/drive", DriveReading, "control", "Drive motor telemetry"),
+    _t("/drive/health", DriveHealth, "telemetry", "Drive controller battery, temperatures and fault",
+       thinning_hz=None),
     _t("/wheels", WheelsReading, "control", "Segway wheel speeds and angles"),
     _t("/estop_input", EstopReading, "control", "Hardware e-stop input", thinning_hz=10.0),
     # actuator commands as written to the drivers
@@ -220,6 +225,32 @@ def schema_of(model: type[BaseModel]) -> tuple[str, bytes]:
     return f"scooterdeck.{model.__name__}", json.dumps(schema).encode()
 
 
+SCHEMA_ENCODING = "jsonschema"
+MESSAGE_ENCODING = "json"
+
+
+@dataclass(frozen=True)
+class ChannelSpec:
+    """How one (topic, message model) is described to Foxglove: in the MCAP recording and live."""
+
+    topic: str
+    schema_name: str
+    schema: bytes
+    metadata: dict[str, str]
+    schema_encoding: str = SCHEMA_ENCODING
+    message_encoding: str = MESSAGE_ENCODING
+
+
+def channel_spec(topic_name: str, model_name: str, tasks: TasksConfig) -> ChannelSpec:
+    """The channel of a topic's message model: the recorder and the live Foxglove server both use it."""
+    spec = TOPIC_BY_NAME[topic_name]
+    model = next((m for m in spec.models if m.__name__ == model_name), spec.models[0])
+    schema_name, schema = schema_of(model)
+    rate = spec.nominal_rate_hz(tasks)
+    metadata = {"description": spec.description, "nominal_rate_hz": "" if rate is None else f"{rate:g}"}
+    return ChannelSpec(topic_name, schema_name, schema, metadata)
+
+
 def encode(message: BaseModel) -> bytes:
     """The JSON bytes of a message as recorded and streamed (unset optional Foxglove fields left out)."""
     if type(message) in foxglove.SCHEMA_NAME_OF:
@@ -258,3 +289,25 @@ def derive(topic_name: str, message: BaseModel, epoch_ns: int) -> Iterable[tuple
 
 
 DERIVED_FROM: frozenset[str] = frozenset({"/estimate", "/sim/truth", "/gnss", "/supervisor/events"})
+
+
+def drive_health(reading: DriveReading, t_s: float | None = None) -> DriveHealth | None:
+    """The /drive/health view of a drive reading (input current 0 where the device gives none).
+
+    None when a figure is NaN or infinite: such a reading is the plausibility monitor's
+    (it stops with FAULT), and JSON has no NaN, so it would not survive the pipe or a client.
+    """
+    figures = (reading.input_voltage_v, reading.motor_current_a, reading.input_current_a,
+               reading.fet_temp_c, reading.motor_temp_c)
+    if not all(v is None or math.isfinite(v) for v in figures):
+        return None
+    return DriveHealth(
+        t_s=reading.t_s if t_s is None else t_s,
+        input_voltage_v=reading.input_voltage_v,
+        input_current_a=reading.input_current_a if reading.input_current_a is not None else 0.0,
+        motor_current_a=reading.motor_current_a,
+        fet_temp_c=reading.fet_temp_c,
+        motor_temp_c=reading.motor_temp_c,
+        fault_code=reading.fault_code,
+        fault_name=fault_name(reading.fault_code),
+    )
