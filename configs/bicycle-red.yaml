@@ -37,6 +37,7 @@ trajectory:
 safety:
   max_roll_deg: 30.0
   steer_stop_limit_deg: 35.0
+  catch_speed_m_s: 2.3          # stop with catch: above the red bike's minimum stable speed, 2.0 m/s (figs 26-35)
 drivers:
   imu: {kind: sim}
   gnss: {kind: sim}

@@ -45,7 +45,7 @@ from core.config import (
     config_to_data,
     parse_config,
 )
-from core.control.pipeline import PipelineMode, SensorFrame
+from core.control.pipeline import PipelineMode, PipelineOverrides, SensorFrame
 from core.control.pipelines import make_pipeline
 from core.control.trajectory import make_trajectory, path_errors
 from core.messages import OperatorCommand, SimTruth
@@ -237,7 +237,7 @@ def run_closed_loop(
     if pitch_ref_deg is not None:
         if lean or config.control.active != "backstepping":
             raise ValueError("pitch_ref_deg is for the segway's backstepping controller")
-        pipeline.pitch_ref_override_rad = math.radians(pitch_ref_deg)  # type: ignore[attr-defined]
+        pipeline.set_overrides(PipelineOverrides(pitch_ref_rad=math.radians(pitch_ref_deg)))
     for d in drivers.all():
         d.open()
         d.activate()

@@ -442,6 +442,15 @@ class SafetyConfig(Frozen):
     )
     stop_decel_m_s2: float = num(0.8, unit="m/s^2", gt=0, le=10, description="Braking rate of a controlled stop")
     estop_requires_token: bool = False
+    # perf: stop with catch (lean-steer). A controlled stop brakes to this speed, holds it
+    # and waits for the operator to catch the vehicle (docs/runtime.md "Stopping the
+    # e-scooter"). Default just above the e-scooter's minimum stable speed: v_min =
+    # sqrt(b g / k2) = 1.7 m/s (S1 eq. (12)), 1.7-1.8 m/s in the thesis' tests.
+    catch_speed_m_s: float = num(
+        2.0, unit="m/s", gt=0, le=5,
+        description="Lean-steer: a controlled stop brakes to this speed (just above the minimum stable "
+        "speed), holds it and waits for the operator to catch the vehicle",
+    )
 
 
 # --------------------------------------------------------------------------- drivers

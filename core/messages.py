@@ -13,7 +13,7 @@ steering LEFT; yaw psi about +z, counter-clockwise from east; the segway's pitch
 from __future__ import annotations
 
 from enum import StrEnum
-from typing import Literal
+from typing import Any, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict
 
@@ -220,6 +220,9 @@ class SupervisorStatus(Message):
     state: SupervisorState
     reason: str
     stop_category: StopCategory | None = None
+    # perf (stop with catch, lean-steer): the controlled stop holds the catch speed and
+    # waits for the operator to confirm the catch (POST /api/run/catch)
+    awaiting_catch: bool = False
 
 
 class SupervisorEvent(Message):
@@ -245,3 +248,56 @@ class LoopStats(Message):
     compute_p99_s: float
     overruns: int
     consecutive_overruns: int
+
+
+# --------------------------------------------------------------------------- trusted construction
+
+_M = TypeVar("_M", bound=Message)
+_TEMPLATES: dict[type[Message], tuple[dict[str, Any], frozenset[str]]] = {}
+_REQUIRED = object()
+
+
+def _template(cls: type[Message]) -> tuple[dict[str, Any], frozenset[str]]:
+    """Every field in declaration order with its default (or a marker), and the required names."""
+    fields = cls.model_fields
+    template = {n: (_REQUIRED if f.is_required() else f.default) for n, f in fields.items()}
+    entry = (template, frozenset(n for n, f in fields.items() if f.is_required()))
+    _TEMPLATES[cls] = entry
+    return entry
+
+
+def trusted(cls: type[_M], **values: Any) -> _M:
+    """A message of ``cls`` built WITHOUT validation, for values the loop computed itself.
+
+    Validation belongs at the boundaries (drivers, the network, files); inside the cycle
+    the pipeline builds its estimates, internals and commands from Python floats, bools
+    and strings of the declared types, and validating them again costs more than the
+    arithmetic. The result is the same frozen model, equal to and serialized exactly as
+    ``cls(**values)`` (tests/core/test_messages.py) provided the values already have the
+    field types (a Python float for a float field: an int would serialize as ``1``, not
+    ``1.0``). A missing or unknown field raises TypeError. ``model_construct`` would do the
+    same but costs more than the validation it skips (pydantic 2 builds it in Python).
+    """
+    entry = _TEMPLATES.get(cls)
+    template, required = entry if entry is not None else _template(cls)
+    data = dict(template)  # field order, which the serializer keeps
+    data.update(values)  # an existing key keeps its place
+    if len(data) != len(template) or not required <= values.keys():
+        unknown = sorted(set(values) - set(template))
+        missing = sorted(required - values.keys())
+        raise TypeError(f"{cls.__name__}: unknown fields {unknown}, missing fields {missing}")
+    message = cls.__new__(cls)
+    object.__setattr__(message, "__dict__", data)
+    object.__setattr__(message, "__pydantic_fields_set__", set(values))
+    object.__setattr__(message, "__pydantic_extra__", None)
+    object.__setattr__(message, "__pydantic_private__", None)
+    return message
+
+
+def released_commands(t_s: float) -> tuple[SteeringCommand, DriveCommand, WheelsCommand]:
+    """Every actuator released: steering disabled, drive released, wheels released (the cut)."""
+    return (
+        trusted(SteeringCommand, t_s=t_s, steer_rate_rad_s=0.0, enabled=False),
+        trusted(DriveCommand, t_s=t_s, mode="release", value=0.0),
+        trusted(WheelsCommand, t_s=t_s, left_torque_nm=0.0, right_torque_nm=0.0, released=True),
+    )

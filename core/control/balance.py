@@ -16,12 +16,15 @@ by 0 and ``limit_hit`` is reported (the pipeline passes it to the supervisor); a
 toward the centre passes. The rate itself is clipped to the motor's maximum.
 
 Every function works element-wise on floats or on numpy arrays of many vehicles (the
-batch sweeps), and is pure.
+batch sweeps), and is pure. On floats it stays in Python floats (no 0-d arrays: a numpy
+call on a scalar costs a microsecond, and the loop runs these every cycle); the result has
+the type of the first argument (``Num``).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any, TypeVar, cast
 
 import numpy as np
 import numpy.typing as npt
@@ -30,6 +33,22 @@ from core.config import BalancePD, ScooterdeckConfig
 
 FloatArray = npt.NDArray[np.float64]
 ArrayLike = float | FloatArray
+Num = TypeVar("Num", float, FloatArray)
+"""A float, or an array of many vehicles: what goes in comes out."""
+
+
+def clip(value: Any, lo: Any, hi: Any) -> Any:
+    """np.clip, in Python floats for a float (NaN passes through as in numpy)."""
+    if isinstance(value, float) and isinstance(lo, float | int) and isinstance(hi, float | int):
+        return lo if value < lo else hi if value > hi else value
+    return np.clip(value, lo, hi)
+
+
+def where(condition: Any, yes: Any, no: Any) -> Any:
+    """np.where, in Python for a bool condition."""
+    if isinstance(condition, bool | np.bool_):
+        return yes if condition else no
+    return np.where(condition, yes, no)
 
 
 @dataclass(frozen=True, slots=True)
@@ -62,20 +81,25 @@ class SteerLimits:
         )
 
 
-def balance_pd(roll_rad: ArrayLike, roll_rate_rad_s: ArrayLike, roll_ref_rad: ArrayLike, gains: PdGains) -> FloatArray:
+def balance_pd(roll_rad: Num, roll_rate_rad_s: ArrayLike, roll_ref_rad: ArrayLike, gains: PdGains) -> Num:
     """delta_dot = Kp (phi_ref - phi) - Kd phi_dot (rad/s), S1 sec. 2.4."""
-    roll = np.asarray(roll_rad, dtype=np.float64)
-    rate = np.asarray(roll_rate_rad_s, dtype=np.float64)
-    ref = np.asarray(roll_ref_rad, dtype=np.float64)
-    return np.asarray(gains.kp_1_s * (ref - roll) - gains.kd * rate, dtype=np.float64)
+    out: Any = gains.kp_1_s * (roll_ref_rad - roll_rad) - gains.kd * roll_rate_rad_s
+    return cast(Num, out)
 
 
 def limit_steer_rate(
     steer_rate_rad_s: ArrayLike, steer_rad: ArrayLike, limits: SteerLimits
 ) -> tuple[FloatArray, npt.NDArray[np.bool_]]:
-    """(rate, limit_hit): clip to the motor's rate; stop at the angle limit, back toward 0 allowed."""
-    rate = np.clip(np.asarray(steer_rate_rad_s, dtype=np.float64), -limits.max_rate_rad_s, limits.max_rate_rad_s)
-    angle = np.asarray(steer_rad, dtype=np.float64)
+    """(rate, limit_hit): clip to the motor's rate; stop at the angle limit, back toward 0 allowed.
+
+    For a float rate and angle: numpy scalars (computed in Python floats).
+    """
+    if isinstance(steer_rate_rad_s, float) and isinstance(steer_rad, float):
+        r = clip(steer_rate_rad_s, -limits.max_rate_rad_s, limits.max_rate_rad_s)
+        out = (steer_rad >= limits.max_angle_rad and r > 0.0) or (steer_rad <= -limits.max_angle_rad and r < 0.0)
+        return cast(FloatArray, np.float64(0.0 if out else r)), cast(npt.NDArray[np.bool_], np.bool_(out))
+    rate = clip(steer_rate_rad_s, -limits.max_rate_rad_s, limits.max_rate_rad_s)
+    angle = steer_rad
     outward = ((angle >= limits.max_angle_rad) & (rate > 0.0)) | ((angle <= -limits.max_angle_rad) & (rate < 0.0))
     return np.asarray(np.where(outward, 0.0, rate), dtype=np.float64), np.asarray(outward, dtype=np.bool_)
 

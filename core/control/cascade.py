@@ -22,12 +22,12 @@ Element-wise on floats or arrays; pure.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
-
-import numpy as np
+from typing import cast
 
 from core.config import RollTracking
-from core.control.balance import ArrayLike, FloatArray, PdGains
+from core.control.balance import ArrayLike, Num, PdGains, clip
 
 
 @dataclass(frozen=True, slots=True)
@@ -43,7 +43,7 @@ class CascadeGains:
             outer_kp_1_s=rt.outer_kp,
             inner_kp=rt.inner_kp,
             inner_kd=rt.inner_kd,
-            max_roll_ref_rad=float(np.radians(rt.max_roll_ref_deg)),
+            max_roll_ref_rad=math.radians(rt.max_roll_ref_deg),
         )
 
 
@@ -52,17 +52,15 @@ def equivalent_pd(gains: CascadeGains) -> PdGains:
     return PdGains(kp_1_s=gains.inner_kp * gains.outer_kp_1_s, kd=gains.inner_kp + gains.inner_kd)
 
 
-def clip_roll_ref(roll_ref_rad: ArrayLike, max_roll_ref_rad: float) -> FloatArray:
-    return np.clip(np.asarray(roll_ref_rad, dtype=np.float64), -max_roll_ref_rad, max_roll_ref_rad)
+def clip_roll_ref(roll_ref_rad: Num, max_roll_ref_rad: float) -> Num:
+    return cast(Num, clip(roll_ref_rad, -max_roll_ref_rad, max_roll_ref_rad))
 
 
 def cascade_steer_rate(
-    roll_rad: ArrayLike, roll_rate_rad_s: ArrayLike, roll_ref_rad: ArrayLike, gains: CascadeGains
-) -> tuple[FloatArray, FloatArray]:
+    roll_rad: Num, roll_rate_rad_s: ArrayLike, roll_ref_rad: ArrayLike, gains: CascadeGains
+) -> tuple[Num, Num]:
     """(delta_dot (rad/s), phi_dot_ref (rad/s)) of the cascade for a roll reference (rad)."""
-    roll = np.asarray(roll_rad, dtype=np.float64)
-    rate = np.asarray(roll_rate_rad_s, dtype=np.float64)
-    ref = clip_roll_ref(roll_ref_rad, gains.max_roll_ref_rad)
-    rate_ref = gains.outer_kp_1_s * (ref - roll)
-    steer_rate = gains.inner_kp * (rate_ref - rate) - gains.inner_kd * rate
-    return np.asarray(steer_rate, dtype=np.float64), np.asarray(rate_ref, dtype=np.float64)
+    ref = clip(roll_ref_rad, -gains.max_roll_ref_rad, gains.max_roll_ref_rad)
+    rate_ref = gains.outer_kp_1_s * (ref - roll_rad)
+    steer_rate = gains.inner_kp * (rate_ref - roll_rate_rad_s) - gains.inner_kd * roll_rate_rad_s
+    return cast(Num, steer_rate), cast(Num, rate_ref)

@@ -30,9 +30,11 @@ turn; below 1 m/s the 1 m/s coefficients, near the trail speed the relation dege
 
 from __future__ import annotations
 
+import bisect
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
+from typing import Any, cast
 
 import control
 import numpy as np
@@ -92,6 +94,34 @@ class PathTracker:
     roll_per_steer: FloatArray
     wheelbase_m: float
     sin_lambda: float
+    # the schedule as Python lists, for one vehicle per call (the loop) without numpy
+    _speeds: list[float] = field(init=False, repr=False, compare=False)
+    _rows: list[list[float]] = field(init=False, repr=False, compare=False)
+    _rps: list[float] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_speeds", [float(v) for v in self.speeds_m_s])
+        object.__setattr__(self, "_rows", [[float(g) for g in row] for row in self.gains])
+        object.__setattr__(self, "_rps", [float(v) for v in self.roll_per_steer])
+
+    def _bracket(self, v: float) -> tuple[int, float]:
+        """(i, w): |v| lies between speeds i and i + 1 at fraction w (np.interp's clamping)."""
+        sp = self._speeds
+        if v <= sp[0]:
+            return 0, 0.0
+        if v >= sp[-1]:
+            return len(sp) - 2, 1.0
+        i = bisect.bisect_right(sp, v) - 1
+        return i, (v - sp[i]) / (sp[i + 1] - sp[i])
+
+    def _scalar(self, curvature: float, speed: float) -> tuple[list[float], float, float]:
+        """(K, delta_ff, phi_ff) at one speed and curvature: ``gain_at`` and ``feedforward`` in floats."""
+        i, w = self._bracket(abs(speed))
+        lo, hi = self._rows[i], self._rows[i + 1]
+        K = [a + (b - a) * w for a, b in zip(lo, hi, strict=True)]
+        rps = self._rps[i] + (self._rps[i + 1] - self._rps[i]) * w
+        delta_ff = math.atan(math.tan(math.atan(self.wheelbase_m * curvature)) / self.sin_lambda)
+        return K, delta_ff, rps * delta_ff
 
     @classmethod
     def build(cls, params: LeanSteerParams, weights: PathLQR, inner: PdGains) -> PathTracker:
@@ -137,7 +167,12 @@ def path_tracking(
     speed_m_s: ArrayLike,
     tracker: PathTracker,
 ) -> FloatArray:
-    """The roll reference phi_ref (rad) for the path errors and the balancing states."""
+    """The roll reference phi_ref (rad) for the path errors and the balancing states.
+
+    One vehicle (float states, 0-d errors) in Python floats; many with numpy.
+    """
+    if isinstance(speed_m_s, float) and np.ndim(errors.lateral_m) == 0:
+        return _path_tracking_scalar(errors, roll_rad, roll_rate_rad_s, steer_rad, speed_m_s, tracker)
     delta_ff, phi_ff = tracker.feedforward(errors.curvature_1_m, speed_m_s)
     K = tracker.gain_at(speed_m_s)
     z = np.stack(
@@ -151,3 +186,12 @@ def path_tracking(
         axis=-1,
     )
     return np.asarray(phi_ff - np.sum(K * z, axis=-1), dtype=np.float64)
+
+
+def _path_tracking_scalar(
+    errors: PathErrors, roll: Any, roll_rate: Any, steer: Any, speed: float, tracker: PathTracker
+) -> FloatArray:
+    """``path_tracking`` of one vehicle in Python floats (a numpy float64 as result: 0-d, like the array path)."""
+    K, delta_ff, phi_ff = tracker._scalar(float(errors.curvature_1_m), speed)
+    z = (float(errors.lateral_m), float(errors.heading_rad), roll - phi_ff, roll_rate, steer - delta_ff)
+    return cast(FloatArray, np.float64(phi_ff - sum(k * v for k, v in zip(K, z, strict=True))))

@@ -18,13 +18,27 @@ releases every actuator (steering disabled, drive released, wheels released) whi
 estimator keeps running. A measurement the estimator refuses (NaN, wrong shape) is left
 out of that cycle and counted in ``rejected``; the estimate stays valid.
 
-``apply_config(config)`` takes new live-tunable gains without losing the estimate.
+Stop with catch (lean-steer): below its minimum stable speed no steering law holds the
+vehicle up, so ``stop`` ramps the speed reference down only to ``safety.catch_speed_m_s``
+(or keeps a lower reference), holds it while balancing, and reports ``at_catch_speed``
+once the estimated speed is within ``CATCH_SPEED_TOLERANCE_M_S`` of it. After the operator
+has caught the vehicle the supervisor switches to ``catch``: the drive is released and the
+bar is steered back to centre (``CENTRE_GAIN_1_S``), ``standstill`` once within
+``CENTRED_RAD``. (A vehicle already at rest still stops to standstill.)
+
+What both pipelines share is written once in ``_Common``: the speed reference of each
+mode, the standstill rule, the released commands of ``hold`` and the assembly of the
+output; each vehicle adds its estimator and its control law. ``apply_config(config)``
+takes new live-tunable gains without losing the estimate; ``set_overrides`` the typed
+research overrides. The messages of the output are built with
+``core.messages.trusted`` (no validation inside the cycle: the values are this code's
+own floats; the supervisor checks them for NaN).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -38,7 +52,7 @@ from core.config import (
 from core.control.balance import PdGains, SteerLimits, balance_pd, limit_steer_rate
 from core.control.cascade import CascadeGains, cascade_steer_rate, clip_roll_ref, equivalent_pd
 from core.control.path import PathTracker, path_tracking
-from core.control.pipeline import Pipeline, PipelineMode, PipelineOutput, SensorFrame
+from core.control.pipeline import Pipeline, PipelineMode, PipelineOutput, PipelineOverrides, SensorFrame
 from core.control.segway import (
     BacksteppingGains,
     TurnParams,
@@ -82,6 +96,8 @@ from core.messages import (
     SegwayEstimate,
     SteeringCommand,
     WheelsCommand,
+    released_commands,
+    trusted,
 )
 from core.models.leansteer import LeanSteerParams
 from core.models.segway import SegwayParams
@@ -97,10 +113,105 @@ ACCEL_FILTER_GAIN = 0.5
 """First-order smoothing of the axle acceleration differentiated from the wheel speeds."""
 SEGWAY_SPEED_RAMP_M_S2 = 0.5
 """How fast the segway's speed reference follows a new command in ``run`` (ours)."""
+CATCH_SPEED_TOLERANCE_M_S = 0.2
+"""A stop holds the catch speed once the estimated speed is this close to it (ours)."""
+CENTRE_GAIN_1_S = 3.0
+"""``catch``: steer rate (rad/s) per rad of steer angle that brings the bar back to centre (ours)."""
+CENTRED_RAD = math.radians(1.0)
+"""``catch``: the bar counts as centred within this angle (four encoder steps of the e-scooter)."""
 
 
 def _finite(*values: float) -> bool:
     return all(math.isfinite(v) for v in values)
+
+
+# --------------------------------------------------------------------------- shared
+
+
+class _Common:
+    """What both pipelines do the same way; see the module docstring."""
+
+    config: ScooterdeckConfig
+    controller: str
+    rejected: dict[str, int]
+    overrides: PipelineOverrides
+
+    def __init__(self, config: ScooterdeckConfig) -> None:
+        self.rejected = {}
+        self.overrides = PipelineOverrides()
+        self.apply_config(config)
+        self.reset()
+
+    def apply_config(self, config: ScooterdeckConfig) -> None:  # pragma: no cover - each vehicle's own
+        raise NotImplementedError
+
+    def reset(self) -> None:  # pragma: no cover - each vehicle's own
+        raise NotImplementedError
+
+    def set_overrides(self, overrides: PipelineOverrides) -> None:
+        """Research overrides (``core.control.pipeline.PipelineOverrides``); replaces the previous ones."""
+        if not isinstance(overrides, PipelineOverrides):
+            raise TypeError(f"expected PipelineOverrides, got {type(overrides).__name__}")
+        self.overrides = overrides
+
+    def _reject(self, role: str) -> None:
+        self.rejected[role] = self.rejected.get(role, 0) + 1
+
+    def _speed_reference(
+        self,
+        ref: float,
+        speed: float,
+        mode: PipelineMode,
+        command: OperatorCommand,
+        dt_s: float,
+        run_ramp_m_s2: float | None,
+        catch_speed_m_s: float | None,
+    ) -> float:
+        """The speed reference of this cycle (m/s) from the previous one.
+
+        run: the command, clipped to +-max_speed (stepped, or ramped at ``run_ramp_m_s2``);
+        stop / estop: ramped toward 0 (stop with ``catch_speed_m_s``: toward the catch
+        speed, never up) at the stop's deceleration; hold and catch: the estimated speed.
+        """
+        safety = self.config.safety
+        if mode == "run":
+            target = max(-safety.max_speed_m_s, min(safety.max_speed_m_s, command.speed_m_s))
+            return target if run_ramp_m_s2 is None else ramp_toward(ref, target, run_ramp_m_s2, dt_s)
+        if mode == "stop" or mode == "estop":
+            target = 0.0
+            if mode == "stop" and catch_speed_m_s is not None:
+                target = math.copysign(min(abs(ref), catch_speed_m_s), ref)
+            decel = safety.stop_decel_m_s2 if mode == "stop" else safety.estop_decel_m_s2
+            return ramp_toward(ref, target, decel, dt_s)
+        return speed
+
+    @staticmethod
+    def _standstill(mode: PipelineMode, ref: float, speed: float) -> bool:
+        """The stop asked for has reached standstill: reference 0 and speed below STANDSTILL_SPEED_M_S."""
+        if mode == "run":
+            return False
+        slow = abs(speed) < STANDSTILL_SPEED_M_S
+        return slow if mode == "hold" else slow and ref == 0.0
+
+    def _output(
+        self,
+        commands: tuple[SteeringCommand | None, DriveCommand | None, WheelsCommand | None],
+        estimate: LeanSteerEstimate | SegwayEstimate,
+        standstill: bool,
+        at_catch_speed: bool = False,
+        **internals: float | bool,
+    ) -> PipelineOutput:
+        """The cycle's output: the commands, the estimate and the internals (controller added)."""
+        steering, drive, wheels = commands
+        return PipelineOutput(
+            steering=steering,
+            drive=drive,
+            wheels=wheels,
+            estimate=estimate,
+            internals=trusted(ControllerInternals, t_s=estimate.t_s, controller=self.controller, **internals),
+            standstill=standstill,
+            at_catch_speed=at_catch_speed,
+        )
 
 
 # --------------------------------------------------------------------------- lean-steer
@@ -117,55 +228,58 @@ class _LeanSteerState:
     started: bool = False
 
 
-@dataclass
-class LeanSteerPipeline:
+class LeanSteerPipeline(_Common):
     """Autobike estimator and the lean-steer controllers; see the module docstring."""
 
-    config: ScooterdeckConfig
-    rejected: dict[str, int] = field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        self.apply_config(self.config)
-        self.reset()
+    state: _LeanSteerState
 
     def apply_config(self, config: ScooterdeckConfig) -> None:
-        """Take the config's gains, limits and trajectory (the estimate is kept)."""
+        """Take the config's gains, limits and trajectory (the estimate is kept).
+
+        ValueError, with nothing changed, when the config does not suit this pipeline.
+        """
         vehicle = config.vehicle
         if not isinstance(vehicle, LeanSteerVehicle):
             raise ValueError(f"{config.name!r} is not a lean-steer vehicle")
-        self.config = config
-        self.controller = config.control.active
-        self.kf_params = EscooterKfParams.from_config(config)
-        self.model = LeanSteerParams.from_vehicle(vehicle)
+        controller = config.control.active
         balance = config.control.balance
-        self.pd = PdGains.from_config(balance) if balance is not None else None
+        pd = PdGains.from_config(balance) if balance is not None else None
         rt = config.control.roll_tracking
-        self.cascade = CascadeGains.from_config(rt) if rt is not None else None
-        self.max_roll_ref_rad = math.radians(rt.max_roll_ref_deg if rt is not None else DEFAULT_MAX_ROLL_REF_DEG)
-        self.limits = SteerLimits.from_config(config)
-        drive = config.motors.drive
-        assert drive is not None
-        self.speed_pi = SpeedPiGains.from_config(config.control.speed_pi or DEFAULT_SPEED_PI, drive.max_current_a)
-        self.trajectory: Trajectory = make_trajectory(config.trajectory.shape)
-        if self.controller == "pd" and self.pd is None:
+        cascade = CascadeGains.from_config(rt) if rt is not None else None
+        if controller == "pd" and pd is None:
             raise ValueError("control.balance: required by the pd controller")
-        if self.controller in ("cascade", "path") and self.cascade is None:
-            raise ValueError(f"control.roll_tracking: required by the {self.controller} controller")
-        inner = self.pd if self.controller == "pd" else equivalent_pd(self.cascade)  # type: ignore[arg-type]
+        if controller in ("cascade", "path") and cascade is None:
+            raise ValueError(f"control.roll_tracking: required by the {controller} controller")
+        drive, steering = config.motors.drive, config.motors.steering
+        if drive is None or steering is None:
+            raise ValueError("motors.drive and motors.steering: required by the lean-steer pipeline")
+        model = LeanSteerParams.from_vehicle(vehicle)
+        inner = pd if controller == "pd" else equivalent_pd(cascade)  # type: ignore[arg-type]
         assert inner is not None
-        self.tracker = PathTracker.build(self.model, config.control.path_lqr or DEFAULT_PATH_LQR, inner)
-        steering = config.motors.steering
-        assert steering is not None
+        tracker = PathTracker.build(model, config.control.path_lqr or DEFAULT_PATH_LQR, inner)
+        limits = SteerLimits.from_config(config)
+        kf_params = EscooterKfParams.from_config(config)
+        speed_pi = SpeedPiGains.from_config(config.control.speed_pi or DEFAULT_SPEED_PI, drive.max_current_a)
+        trajectory: Trajectory = make_trajectory(config.trajectory.shape)
+        # everything checked and built: take it
+        self.config = config
+        self.controller = controller
+        self.kf_params = kf_params
+        self.model = model
+        self.pd, self.cascade = pd, cascade
+        self.max_roll_ref_rad = math.radians(rt.max_roll_ref_deg if rt is not None else DEFAULT_MAX_ROLL_REF_DEG)
+        self.limits = limits
+        self.speed_pi = speed_pi
+        self.trajectory = trajectory
+        self.tracker = tracker
         self.steer_tau_s = steering.time_constant_s
+        self.catch_speed_m_s = config.safety.catch_speed_m_s
 
     def reset(self) -> None:
         self.state = _LeanSteerState(kf=escooter_kf_init(self.kf_params))
         self.rejected = {}
 
     # -- measurements ---------------------------------------------------------------
-    def _reject(self, role: str) -> None:
-        self.rejected[role] = self.rejected.get(role, 0) + 1
-
     def _measurements(self, frame: SensorFrame) -> EscooterMeasurements:
         imu_accel = imu_gyro = None
         if frame.imu is not None:
@@ -209,6 +323,7 @@ class LeanSteerPipeline:
     def step(self, frame: SensorFrame, command: OperatorCommand, mode: PipelineMode, dt_s: float) -> PipelineOutput:
         st = self.state
         meas = self._measurements(frame)
+        t = float(frame.t_s)
         # the steering motor's speed loop lags the command (first order, time_constant_s):
         # the estimator's input is the mean rate it applied over the period
         before = st.applied_rate_rad_s
@@ -221,94 +336,85 @@ class LeanSteerPipeline:
             self._reject("estimator")
             kf = escooter_kf_step(st.kf, EscooterMeasurements(), u, dt_s, self.kf_params)
         st.kf = kf
-        x = kf.x
-        roll, roll_rate, steer, speed = float(x[IPHI]), float(x[IPHI_DOT]), float(x[IDELTA]), float(x[IV])
-        yaw = wrapped_yaw(kf)
-        t = frame.t_s
-        safety = self.config.safety
+        x, yaw = kf.x.tolist(), wrapped_yaw(kf)
+        roll, roll_rate, steer, speed = x[IPHI], x[IPHI_DOT], x[IDELTA], x[IV]
         if not st.started:
             st.speed_ref_m_s = speed
             st.started = True
 
-        # speed reference
-        if mode == "run":
-            target = max(-safety.max_speed_m_s, min(safety.max_speed_m_s, command.speed_m_s))
-            st.speed_ref_m_s = target
-        elif mode in ("stop", "estop"):
-            decel = safety.stop_decel_m_s2 if mode == "stop" else safety.estop_decel_m_s2
-            st.speed_ref_m_s = float(ramp_toward(st.speed_ref_m_s, 0.0, decel, dt_s))
-        else:
-            st.speed_ref_m_s = speed
-        standstill = mode != "run" and st.speed_ref_m_s == 0.0 and abs(speed) < STANDSTILL_SPEED_M_S
-        if mode == "hold":
-            standstill = abs(speed) < STANDSTILL_SPEED_M_S
+        st.speed_ref_m_s = ref = self._speed_reference(
+            st.speed_ref_m_s, speed, mode, command, dt_s, None, self.catch_speed_m_s
+        )
+        standstill = self._standstill(mode, ref, speed)
+        at_catch = mode == "stop" and ref != 0.0 and abs(speed - ref) < CATCH_SPEED_TOLERANCE_M_S
 
         # roll reference
         lateral = heading_err = 0.0
         follow = self.controller == "path" or (command.follow_trajectory and mode == "run")
         if follow:
-            errs = path_errors(self.trajectory, float(x[IX]), float(x[IY]), yaw, st.path_index)
+            errs = path_errors(self.trajectory, x[IX], x[IY], yaw, st.path_index)
             st.path_index = int(errs.index)
             lateral, heading_err = float(errs.lateral_m), float(errs.heading_rad)
             roll_ref = float(path_tracking(errs, roll, roll_rate, steer, speed, self.tracker))
         else:
             roll_ref = max(-1.0, min(1.0, command.turn)) * self.max_roll_ref_rad if mode == "run" else 0.0
-        roll_ref = float(clip_roll_ref(roll_ref, self.max_roll_ref_rad))
+        roll_ref = clip_roll_ref(roll_ref, self.max_roll_ref_rad)
 
-        # balancing law
-        if self.controller == "pd":
+        # balancing law (catch: back to centre instead)
+        measured_steer = meas.steer_rad if meas.steer_rad is not None else steer
+        if mode == "catch":
+            rate = -CENTRE_GAIN_1_S * measured_steer
+            standstill = abs(measured_steer) < CENTRED_RAD
+        elif self.controller == "pd":
             assert self.pd is not None
-            rate = float(balance_pd(roll, roll_rate, roll_ref, self.pd))
+            rate = balance_pd(roll, roll_rate, roll_ref, self.pd)
         else:
             assert self.cascade is not None
-            rate = float(cascade_steer_rate(roll, roll_rate, roll_ref, self.cascade)[0])
-        measured_steer = meas.steer_rad if meas.steer_rad is not None else steer
-        rate_arr, hit_arr = limit_steer_rate(rate, float(measured_steer), self.limits)
-        rate, limit_hit = float(rate_arr), bool(hit_arr)
+            rate = cascade_steer_rate(roll, roll_rate, roll_ref, self.cascade)[0]
+        limited, limit_hit = limit_steer_rate(float(rate), float(measured_steer), self.limits)
+        rate = float(limited)
 
         # drive
+        released_steer, released_drive, _ = released_commands(t)
+        current = 0.0
         if mode == "hold":
             st.integral_a = 0.0
-            current = 0.0
-            steer_cmd = SteeringCommand(t_s=t, steer_rate_rad_s=0.0, enabled=False)
-            drive_cmd = DriveCommand(t_s=t, mode="release", value=0.0)
-            st.last_rate_rad_s = 0.0
+            steer_cmd, drive_cmd = released_steer, released_drive
+            rate = 0.0
+        elif mode == "catch":
+            st.integral_a = 0.0
+            steer_cmd = trusted(SteeringCommand, t_s=t, steer_rate_rad_s=rate, enabled=True)
+            drive_cmd = released_drive
         else:
-            integral, current_arr = speed_pi_step(st.integral_a, st.speed_ref_m_s, speed, dt_s, self.speed_pi)
-            st.integral_a, current = float(integral), float(current_arr)
-            steer_cmd = SteeringCommand(t_s=t, steer_rate_rad_s=rate, enabled=True)
-            drive_cmd = DriveCommand(t_s=t, mode="current", value=current)
-            st.last_rate_rad_s = rate
+            st.integral_a, current = speed_pi_step(st.integral_a, ref, speed, dt_s, self.speed_pi)
+            steer_cmd = trusted(SteeringCommand, t_s=t, steer_rate_rad_s=rate, enabled=True)
+            drive_cmd = trusted(DriveCommand, t_s=t, mode="current", value=float(current))
+        st.last_rate_rad_s = rate
 
-        estimate = LeanSteerEstimate(
+        estimate = trusted(
+            LeanSteerEstimate,
             t_s=t,
-            x_m=float(x[IX]),
-            y_m=float(x[IY]),
+            x_m=x[IX],
+            y_m=x[IY],
             yaw_rad=yaw,
             roll_rad=roll,
             roll_rate_rad_s=roll_rate,
             steer_rad=steer,
             speed_m_s=speed,
-            covariance_diag=tuple(float(v) for v in np.diag(kf.P)),
+            covariance_diag=tuple(kf.P.diagonal().tolist()),
         )
-        internals = ControllerInternals(
-            t_s=t,
-            controller=self.controller,
-            roll_ref_rad=roll_ref,
+        return self._output(
+            (steer_cmd, drive_cmd, None),
+            estimate,
+            standstill,
+            at_catch,
+            roll_ref_rad=float(roll_ref),
             lateral_error_m=lateral,
             heading_error_rad=heading_err,
-            speed_ref_m_s=st.speed_ref_m_s,
-            steer_rate_cmd_rad_s=steer_cmd.steer_rate_rad_s,
-            drive_current_a=current,
-            steer_limit_hit=limit_hit,
-        )
-        return PipelineOutput(
-            steering=steer_cmd,
-            drive=drive_cmd,
-            wheels=None,
-            estimate=estimate,
-            internals=internals,
-            standstill=standstill,
+            speed_ref_m_s=ref,
+            steer_rate_cmd_rad_s=rate,
+            drive_current_a=float(current),
+            steer_limit_hit=bool(limit_hit),
         )
 
 
@@ -328,41 +434,43 @@ class _SegwayState:
     accel_m_s2: float | None = None
 
 
-@dataclass
-class SegwayPipeline:
+class SegwayPipeline(_Common):
     """ASAC pitch filter, wheel odometry and the segway controllers; see the module docstring."""
 
-    config: ScooterdeckConfig
-    rejected: dict[str, int] = field(default_factory=dict)
-    pitch_ref_override_rad: float | None = None
-    """Backstepping: track this pitch (rad) instead of the outer loop's (S0 figs. 10-11)."""
-
-    def __post_init__(self) -> None:
-        self.apply_config(self.config)
-        self.reset()
+    state: _SegwayState
 
     def apply_config(self, config: ScooterdeckConfig) -> None:
+        """Take the config's gains and limits (the estimate is kept).
+
+        ValueError, with nothing changed, when the config does not suit this pipeline.
+        """
         vehicle = config.vehicle
         if not isinstance(vehicle, SegwayVehicle):
             raise ValueError(f"{config.name!r} is not a segway")
         wheels = config.motors.wheels
-        assert wheels is not None
-        self.config = config
-        self.controller = config.control.active
-        self.model = SegwayParams.from_vehicle(vehicle)
-        self.pitch_params = PitchFilterParams.from_config(config)
-        self.odo_params = OdometryParams.from_config(config)
-        self.max_torque_nm = wheels.torque_constant_nm_a * wheels.max_current_a * wheels.gear_ratio
-        self.turn = TurnParams.build(self.model, self.max_torque_nm)
+        if wheels is None:
+            raise ValueError("motors.wheels: required by the segway pipeline")
+        controller = config.control.active
+        model = SegwayParams.from_vehicle(vehicle)
         pp = config.control.pole_placement
-        self.K = pole_placement_gain(self.model, pp) if pp is not None else None
+        K = pole_placement_gain(model, pp) if pp is not None else None
         bs = config.control.backstepping
         max_ref = math.radians(max(1.0, config.safety.max_pitch_deg - 5.0))
-        self.bs = BacksteppingGains.from_config(bs, max_ref) if bs is not None else None
-        if self.controller == "pole-placement" and self.K is None:
+        gains = BacksteppingGains.from_config(bs, max_ref) if bs is not None else None
+        if controller == "pole-placement" and K is None:
             raise ValueError("control.pole_placement: required by the pole-placement controller")
-        if self.controller == "backstepping" and self.bs is None:
+        if controller == "backstepping" and gains is None:
             raise ValueError("control.backstepping: required by the backstepping controller")
+        max_torque = wheels.torque_constant_nm_a * wheels.max_current_a * wheels.gear_ratio
+        self.config = config
+        self.controller = controller
+        self.model = model
+        self.pitch_params = PitchFilterParams.from_config(config)
+        self.odo_params = OdometryParams.from_config(config)
+        self.max_torque_nm = max_torque
+        self.turn = TurnParams.build(model, max_torque)
+        self.K = K
+        self.bs = gains
 
     def reset(self) -> None:
         self.state = _SegwayState(pitch=pitch_filter_init(self.pitch_params), odo=OdometryState())
@@ -376,7 +484,7 @@ class SegwayPipeline:
             if _finite(*imu.accel_m_s2, *imu.gyro_rad_s):
                 accel, gyro = imu.accel_m_s2, imu.gyro_rad_s
             else:
-                self.rejected["imu"] = self.rejected.get("imu", 0) + 1
+                self._reject("imu")
         # wheel odometry first (with the previous pitch rate): it gives the axle's
         # acceleration, which the pitch filter removes from the accelerometer's tilt
         w = frame.wheels
@@ -389,7 +497,7 @@ class SegwayPipeline:
                         st.odo, speeds, angles, st.pitch.pitch_rad, st.pitch.pitch_rate_rad_s, self.odo_params
                     )
                 except MeasurementError:
-                    self.rejected["wheels"] = self.rejected.get("wheels", 0) + 1
+                    self._reject("wheels")
                 else:
                     if st.last_speed_m_s is not None and st.last_wheels_t_s is not None and w.t_s > st.last_wheels_t_s:
                         raw = (st.odo.speed_m_s - st.last_speed_m_s) / (w.t_s - st.last_wheels_t_s)
@@ -397,7 +505,7 @@ class SegwayPipeline:
                         st.accel_m_s2 = prev + (raw - prev) * ACCEL_FILTER_GAIN
                     st.last_speed_m_s, st.last_wheels_t_s = st.odo.speed_m_s, w.t_s
             else:
-                self.rejected["wheels"] = self.rejected.get("wheels", 0) + 1
+                self._reject("wheels")
         axle_accel = st.accel_m_s2 if st.accel_m_s2 is not None else 0.0
         waiting = not st.started and (accel is None or st.accel_m_s2 is None)
         if not st.started and not waiting:
@@ -405,22 +513,21 @@ class SegwayPipeline:
             # two wheel readings gave that acceleration the controller waits (torque 0)
             st.pitch = pitch_filter_init(self.pitch_params, accel, axle_accel)
         st.pitch = pitch_filter_step(st.pitch, accel, gyro, dt_s, self.pitch_params, axle_accel)
-        theta, theta_dot = st.pitch.pitch_rad, st.pitch.pitch_rate_rad_s
+        theta, theta_dot, bias = st.pitch.x.tolist()
         odo = st.odo
         pos, speed = odo.position_m, odo.speed_m_s
-        t = frame.t_s
-        safety = self.config.safety
-        if waiting or not st.started or mode == "hold":
+        t = float(frame.t_s)
+        holding = mode == "hold" or mode == "catch"
+        if waiting or not st.started or holding:
             st.position_ref_m, st.speed_ref_m_s, st.z1 = pos, speed, 0.0
             st.started = not waiting
 
-        if mode == "run":
-            target = max(-safety.max_speed_m_s, min(safety.max_speed_m_s, command.speed_m_s))
-            st.speed_ref_m_s = float(ramp_toward(st.speed_ref_m_s, target, SEGWAY_SPEED_RAMP_M_S2, dt_s))
-        elif mode in ("stop", "estop"):
-            decel = safety.stop_decel_m_s2 if mode == "stop" else safety.estop_decel_m_s2
-            st.speed_ref_m_s = float(ramp_toward(st.speed_ref_m_s, 0.0, decel, dt_s))
-        st.position_ref_m += st.speed_ref_m_s * dt_s
+        if not holding:
+            st.speed_ref_m_s = self._speed_reference(
+                st.speed_ref_m_s, speed, mode, command, dt_s, SEGWAY_SPEED_RAMP_M_S2, None
+            )
+        ref = st.speed_ref_m_s
+        st.position_ref_m += ref * dt_s
 
         pitch_ref = 0.0
         if self.controller == "pole-placement":
@@ -428,16 +535,17 @@ class SegwayPipeline:
             torque = float(
                 pole_placement_torque(
                     np.array([theta, theta_dot, pos, speed]),
-                    np.array([0.0, 0.0, st.position_ref_m, st.speed_ref_m_s]),
+                    np.array([0.0, 0.0, st.position_ref_m, ref]),
                     self.K,
                 )
             )
         else:
             assert self.bs is not None
-            if self.pitch_ref_override_rad is not None and mode == "run":
-                pitch_ref = self.pitch_ref_override_rad
+            override = self.overrides.pitch_ref_rad
+            if override is not None and mode == "run":
+                pitch_ref = override
             else:
-                pitch_ref = float(pitch_reference(st.position_ref_m, pos, st.speed_ref_m_s, speed, self.bs))
+                pitch_ref = float(pitch_reference(st.position_ref_m, pos, ref, speed, self.bs))
             z1, torque_arr = backstepping_step(st.z1, theta, theta_dot, pitch_ref, dt_s, self.bs, self.model)
             st.z1, torque = float(z1), float(torque_arr)
         torque = max(-2.0 * self.max_torque_nm, min(2.0 * self.max_torque_nm, torque))
@@ -445,41 +553,33 @@ class SegwayPipeline:
             torque = 0.0
         turn = command.turn if mode == "run" else 0.0
         left, right, diff = (float(v) for v in wheel_torques(torque, turn, odo.yaw_rate_rad_s, self.turn))
-        standstill = mode != "run" and st.speed_ref_m_s == 0.0 and abs(speed) < STANDSTILL_SPEED_M_S
-        if mode == "hold":
-            wheels_cmd = WheelsCommand(t_s=t, left_torque_nm=0.0, right_torque_nm=0.0, released=True)
+        standstill = self._standstill("hold" if holding else mode, ref, speed)
+        if holding:
+            wheels_cmd = released_commands(t)[2]
             torque = diff = 0.0
-            standstill = abs(speed) < STANDSTILL_SPEED_M_S
         else:
-            wheels_cmd = WheelsCommand(t_s=t, left_torque_nm=left, right_torque_nm=right, released=False)
-        P = st.pitch.P
-        estimate = SegwayEstimate(
+            wheels_cmd = trusted(WheelsCommand, t_s=t, left_torque_nm=left, right_torque_nm=right, released=False)
+        estimate = trusted(
+            SegwayEstimate,
             t_s=t,
             pitch_rad=theta,
             pitch_rate_rad_s=theta_dot,
-            gyro_bias_rad_s=st.pitch.gyro_bias_rad_s,
+            gyro_bias_rad_s=bias,
             position_m=pos,
             speed_m_s=speed,
             yaw_rad=odo.yaw_rad,
             x_m=odo.x_m,
             y_m=odo.y_m,
-            covariance_diag=tuple(float(v) for v in np.diag(P)),
+            covariance_diag=tuple(st.pitch.P.diagonal().tolist()),
         )
-        internals = ControllerInternals(
-            t_s=t,
-            controller=self.controller,
+        return self._output(
+            (None, None, wheels_cmd),
+            estimate,
+            standstill,
             pitch_ref_rad=pitch_ref,
-            speed_ref_m_s=st.speed_ref_m_s,
+            speed_ref_m_s=ref,
             torque_nm=torque,
             turn_torque_nm=diff,
-        )
-        return PipelineOutput(
-            steering=None,
-            drive=None,
-            wheels=wheels_cmd,
-            estimate=estimate,
-            internals=internals,
-            standstill=standstill,
         )
 
 

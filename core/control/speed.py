@@ -18,11 +18,10 @@ Element-wise on floats or arrays; pure.
 from __future__ import annotations
 
 from dataclasses import dataclass
-
-import numpy as np
+from typing import cast
 
 from core.config import SpeedPI
-from core.control.balance import ArrayLike, FloatArray
+from core.control.balance import ArrayLike, Num, clip, where
 
 
 @dataclass(frozen=True, slots=True)
@@ -38,21 +37,19 @@ class SpeedPiGains:
 
 
 def speed_pi_step(
-    integral_a: ArrayLike, speed_ref_m_s: ArrayLike, speed_m_s: ArrayLike, dt_s: float, gains: SpeedPiGains
-) -> tuple[FloatArray, FloatArray]:
+    integral_a: Num, speed_ref_m_s: ArrayLike, speed_m_s: ArrayLike, dt_s: float, gains: SpeedPiGains
+) -> tuple[Num, Num]:
     """(new integral (A), current set-point (A)) of one PI step of dt_s seconds."""
-    e = np.asarray(speed_ref_m_s, dtype=np.float64) - np.asarray(speed_m_s, dtype=np.float64)
-    integral = np.asarray(integral_a, dtype=np.float64)
+    e = speed_ref_m_s - speed_m_s
+    integral = integral_a
     raw = gains.kp_a_s_m * e + integral
     saturated_same_way = ((raw >= gains.max_current_a) & (e > 0)) | ((raw <= -gains.max_current_a) & (e < 0))
-    grown = np.where(saturated_same_way, integral, integral + gains.ki_a_m * e * dt_s)
-    new_integral = np.clip(grown, -gains.integral_limit_a, gains.integral_limit_a)
-    current = np.clip(gains.kp_a_s_m * e + new_integral, -gains.max_current_a, gains.max_current_a)
-    return np.asarray(new_integral, dtype=np.float64), np.asarray(current, dtype=np.float64)
+    grown = where(saturated_same_way, integral, integral + gains.ki_a_m * e * dt_s)
+    new_integral = clip(grown, -gains.integral_limit_a, gains.integral_limit_a)
+    current = clip(gains.kp_a_s_m * e + new_integral, -gains.max_current_a, gains.max_current_a)
+    return new_integral, current
 
 
-def ramp_toward(value: ArrayLike, target: ArrayLike, max_rate: float, dt_s: float) -> FloatArray:
+def ramp_toward(value: Num, target: ArrayLike, max_rate: float, dt_s: float) -> Num:
     """``value`` moved toward ``target`` by at most max_rate dt_s."""
-    v = np.asarray(value, dtype=np.float64)
-    step = np.clip(np.asarray(target, dtype=np.float64) - v, -max_rate * dt_s, max_rate * dt_s)
-    return np.asarray(v + step, dtype=np.float64)
+    return cast(Num, value + clip(target - value, -max_rate * dt_s, max_rate * dt_s))

@@ -124,6 +124,8 @@ def path_errors(
     closest segment), so a path that crosses itself is followed in order and a long table
     stays cheap; None searches every segment.
     """
+    if traj.kind in ("circle", "line") and type(x_m) is float and type(y_m) is float and type(yaw_rad) is float:
+        return _analytic_errors_scalar(traj, x_m, y_m, yaw_rad)
     x = np.asarray(x_m, dtype=np.float64)
     y = np.asarray(y_m, dtype=np.float64)
     yaw = np.asarray(yaw_rad, dtype=np.float64)
@@ -151,6 +153,33 @@ def path_errors(
             index=np.zeros(np.shape(x), dtype=np.int64),
         )
     return _polyline_errors(traj, x, y, yaw, hint_index, window)
+
+
+def _wrap(a: float) -> float:
+    """``wrap_angle`` of one float, in Python (the same formula)."""
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def _analytic_errors_scalar(traj: Trajectory, x: float, y: float, yaw: float) -> PathErrors:
+    """``path_errors`` of one vehicle on a circle or a line, in Python floats (the loop's case).
+
+    The fields are 0-d arrays as for array input, so callers see one shape.
+    """
+    if traj.kind == "circle":
+        r = traj.radius_m
+        dy = y - r
+        path_heading = math.atan2(dy, x) + math.pi / 2
+        lateral, curvature = r - math.hypot(x, dy), 1.0 / r
+    else:
+        path_heading = traj.heading_rad
+        lateral, curvature = -math.sin(path_heading) * x + math.cos(path_heading) * y, 0.0
+    return PathErrors(
+        lateral_m=np.float64(lateral),  # type: ignore[arg-type]
+        heading_rad=np.float64(_wrap(yaw - path_heading)),  # type: ignore[arg-type]
+        curvature_1_m=np.float64(curvature),  # type: ignore[arg-type]
+        path_heading_rad=np.float64(_wrap(path_heading)),  # type: ignore[arg-type]
+        index=np.int64(0),  # type: ignore[arg-type]
+    )
 
 
 def _polyline_errors(

@@ -42,6 +42,15 @@ def checked_vector(name: str, value: object, size: int) -> FloatArray:
     return arr
 
 
+def checked_floats(name: str, value: object, size: int) -> tuple[float, ...]:
+    """``checked_vector`` as a tuple of Python floats; a tuple of floats passes without numpy."""
+    if type(value) is tuple and len(value) == size and all(type(v) is float for v in value):
+        if not all(math.isfinite(v) for v in value):
+            raise MeasurementError(f"{name}: not finite: {list(value)}")
+        return value
+    return tuple(float(v) for v in checked_vector(name, value, size))
+
+
 def checked_scalar(name: str, value: object) -> float:
     """``value`` as one finite float, or MeasurementError."""
     if type(value) is float or type(value) is int:
@@ -66,11 +75,6 @@ def checked_scalar(name: str, value: object) -> float:
 def checked_dt(dt_s: float) -> float:
     """A time step must be a positive finite number of seconds."""
     dt = float(dt_s)
-    if not np.isfinite(dt) or dt <= 0.0:
+    if not math.isfinite(dt) or dt <= 0.0:
         raise ValueError(f"dt_s must be positive and finite, got {dt_s}")
     return dt
-
-
-def symmetrized(P: FloatArray) -> FloatArray:
-    """(P + P^T) / 2: removes the round-off asymmetry the update leaves."""
-    return 0.5 * (P + P.T)

@@ -25,8 +25,10 @@ axle accelerates forward at a, so the plain tilt is off by atan(a / g): 18 degre
 odometry) the tilt is taken with it removed, theta_acc = atan2(-a_x + cos(theta-) a,
 a_z - sin(theta-) a) at the predicted pitch theta-. What is left of the error grows the
 tilt's variance with how far the compensated |a| is from g:
-R_tilt = r_tilt^2 + (tilt_accel_gain (|a_comp| - g))^2. The prediction and the updates are
-filterpy's ``predict`` and ``update`` (Joseph form), then P is symmetrized.
+R_tilt = r_tilt^2 + (tilt_accel_gain (|a_comp| - g))^2. The prediction and the two scalar
+updates are filterpy's ``predict`` and ``update`` written out for three states in Python
+floats (equal up to round-off: tests/core/estimation/test_segway_kf.py checks it against
+filterpy), then P is symmetrized.
 
 Wheel odometry integrates the Hall-sensor wheel speeds (speed and angle of each wheel
 relative to the body, as a hub motor measures them) into position along the heading,
@@ -40,10 +42,9 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from filterpy.kalman import predict, update
 
 from core.config import ScooterdeckConfig, SegwayVehicle
-from core.estimation import FloatArray, checked_dt, checked_scalar, checked_vector, symmetrized
+from core.estimation import FloatArray, checked_dt, checked_floats, checked_scalar, checked_vector
 
 PITCH = 0
 PITCH_RATE = 1
@@ -101,12 +102,6 @@ def accel_tilt_rad(accel_m_s2: FloatArray, axle_accel_m_s2: float = 0.0, pitch_r
     return math.atan2(-float(accel_m_s2[0]) + math.cos(pitch_rad) * a, float(accel_m_s2[2]) - math.sin(pitch_rad) * a)
 
 
-def _compensated(accel_m_s2: FloatArray, axle_accel_m_s2: float, pitch_rad: float) -> FloatArray:
-    s, c = math.sin(pitch_rad), math.cos(pitch_rad)
-    a = axle_accel_m_s2
-    return np.array([accel_m_s2[0] - c * a, accel_m_s2[1], accel_m_s2[2] - s * a])
-
-
 def pitch_filter_init(
     params: PitchFilterParams, accel_m_s2: object | None = None, axle_accel_m_s2: float = 0.0
 ) -> PitchFilterState:
@@ -121,6 +116,7 @@ def pitch_filter_init(
 
 
 def _process(dt: float, params: PitchFilterParams) -> tuple[FloatArray, FloatArray]:
+    """F and Q of the constant-rate model over dt (s): the matrices of the module docstring."""
     F = np.array([[1.0, dt, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
     q = params.q_rate
     Q = np.array(
@@ -133,8 +129,24 @@ def _process(dt: float, params: PitchFilterParams) -> tuple[FloatArray, FloatArr
     return F, Q
 
 
-_H_TILT = np.array([[1.0, 0.0, 0.0]])
-_H_GYRO = np.array([[0.0, 1.0, 1.0]])
+Sym3 = list[list[float]]
+
+
+def _scalar_update(x: list[float], P: Sym3, h: tuple[float, float, float], z: float, r: float) -> None:
+    """Kalman update of (x, P) in place on one scalar measurement z = h x + v, var(v) = r.
+
+    k = P h / s, s = h P h + r; x += k (z - h x); P -= k (P h)^T. Equal to filterpy's
+    ``update`` (Joseph form) for the optimal gain, in Python floats (3 states: no numpy).
+    """
+    ph = [P[i][0] * h[0] + P[i][1] * h[1] + P[i][2] * h[2] for i in range(3)]
+    s = h[0] * ph[0] + h[1] * ph[1] + h[2] * ph[2] + r
+    k = [v / s for v in ph]
+    y = z - (h[0] * x[0] + h[1] * x[1] + h[2] * x[2])
+    for i in range(3):
+        x[i] += k[i] * y
+        row = P[i]
+        for j in range(3):
+            row[j] -= k[i] * ph[j]
 
 
 def pitch_filter_step(
@@ -149,23 +161,35 @@ def pitch_filter_step(
 
     ``axle_accel_m_s2``: the axle's forward acceleration, removed from the tilt (0 if unknown).
     Raises MeasurementError (ValueError) for a non-finite or wrongly shaped vector before
-    anything changes; ``state`` itself is never modified.
+    anything changes; ``state`` itself is never modified. The predict is ``F P F^T + Q``
+    written out for this F (``_process``), the updates ``_scalar_update``, in floats.
     """
     dt = checked_dt(dt_s)
     a_axle = checked_scalar("axle_accel_m_s2", axle_accel_m_s2)
-    accel = None if accel_m_s2 is None else checked_vector("accel_m_s2", accel_m_s2, 3)
-    gyro = None if gyro_rad_s is None else checked_vector("gyro_rad_s", gyro_rad_s, 3)
-    F, Q = _process(dt, params)
-    x, P = predict(state.x, state.P, F=F, Q=Q)
+    accel = None if accel_m_s2 is None else checked_floats("accel_m_s2", accel_m_s2, 3)
+    gyro = None if gyro_rad_s is None else checked_floats("gyro_rad_s", gyro_rad_s, 3)
+    (p00, p01, p02), (p10, p11, p12), (p20, p21, p22) = state.P.tolist()
+    th, thd, b = state.x.tolist()
+    q = params.q_rate
+    # predict: x = F x, P = F P F^T + Q with F = [[1, dt, 0], [0, 1, 0], [0, 0, 1]]
+    x = [th + dt * thd, thd, b]
+    r0 = [p00 + dt * (p10 + p01) + dt * dt * p11 + q * dt**3 / 3.0, p01 + dt * p11 + q * dt**2 / 2.0, p02 + dt * p12]
+    r1 = [p10 + dt * p11 + q * dt**2 / 2.0, p11 + q * dt, p12]
+    r2 = [p20 + dt * p21, p21, p22 + params.q_bias * dt]
+    P = [r0, r1, r2]
     if accel is not None:
-        pitch_pred = float(np.asarray(x).reshape(3)[PITCH])
-        excess = float(np.linalg.norm(_compensated(accel, a_axle, pitch_pred))) - params.g
+        pitch_pred = x[PITCH]
+        sp, cp = math.sin(pitch_pred), math.cos(pitch_pred)
+        ax, ay, az = accel[0] - cp * a_axle, accel[1], accel[2] - sp * a_axle
+        excess = math.sqrt(ax * ax + ay * ay + az * az) - params.g
         r = params.r_tilt_rad**2 + (params.tilt_accel_gain * excess) ** 2
-        tilt = accel_tilt_rad(accel, a_axle, pitch_pred)
-        x, P = update(x, P, np.array([tilt]), np.array([[r]]), _H_TILT)
+        _scalar_update(x, P, (1.0, 0.0, 0.0), math.atan2(-ax, az), r)
     if gyro is not None:
-        x, P = update(x, P, np.array([gyro[1]]), np.array([[params.r_gyro_rad_s**2]]), _H_GYRO)
-    return PitchFilterState(x=np.asarray(x, dtype=np.float64).reshape(3), P=symmetrized(np.asarray(P)))
+        _scalar_update(x, P, (0.0, 1.0, 1.0), gyro[1], params.r_gyro_rad_s**2)
+    for i in range(3):  # symmetrize: the round-off asymmetry the updates leave
+        for j in range(i + 1, 3):
+            P[i][j] = P[j][i] = 0.5 * (P[i][j] + P[j][i])
+    return PitchFilterState(x=np.array(x), P=np.array(P))
 
 
 # --------------------------------------------------------------------------- odometry
@@ -215,8 +239,8 @@ def odometry_step(
     """
     if wheel_speeds_rad_s is None or wheel_angles_rad is None:
         return state
-    w = checked_vector("wheel_speeds_rad_s", wheel_speeds_rad_s, 2)
-    a = checked_vector("wheel_angles_rad", wheel_angles_rad, 2)
+    w = checked_floats("wheel_speeds_rad_s", wheel_speeds_rad_s, 2)
+    a = checked_floats("wheel_angles_rad", wheel_angles_rad, 2)
     R, D = params.wheel_radius_m, params.track_width_m
     speed = R * (0.5 * (w[0] + w[1]) + pitch_rate_rad_s)
     yaw_rate = R * (w[1] - w[0]) / D
@@ -228,7 +252,7 @@ def odometry_step(
             yaw_rate_rad_s=yaw_rate,
             x_m=state.x_m,
             y_m=state.y_m,
-            last_angles_rad=(float(a[0]), float(a[1])),
+            last_angles_rad=(a[0], a[1]),
             last_pitch_rad=pitch_rad,
         )
     dl = a[0] - state.last_angles_rad[0]
@@ -244,6 +268,6 @@ def odometry_step(
         yaw_rate_rad_s=yaw_rate,
         x_m=state.x_m + ds * math.cos(mid),
         y_m=state.y_m + ds * math.sin(mid),
-        last_angles_rad=(float(a[0]), float(a[1])),
+        last_angles_rad=(a[0], a[1]),
         last_pitch_rad=pitch_rad,
     )

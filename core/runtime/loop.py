@@ -545,10 +545,10 @@ class ControlLoop:
             changed = non_live_changes(self.config, config)
             if changed:
                 raise Refused("only live-tunable fields may change while moving: " + ", ".join(changed[:10]))
-            update = getattr(self.pipeline, "apply_config", None)
-            if update is None:
-                raise Refused("this pipeline cannot change its parameters while moving; stop first")
-            update(config)
+            try:
+                self.pipeline.apply_config(config)
+            except ValueError as exc:
+                raise Refused(f"the pipeline cannot take this config while moving: {exc}") from None
             self.config = config
             self.supervisor.config = config
             return
@@ -567,9 +567,7 @@ class ControlLoop:
         if self.pipeline_factory is not None:
             self.pipeline = self.pipeline_factory(config)
         else:
-            update = getattr(self.pipeline, "apply_config", None)
-            if update is not None:
-                update(config)
+            self.pipeline.apply_config(config)
         self.config = config
         self.supervisor.roles = tuple(self._roles(self.drivers))
         self.supervisor.config_changed(t_s, config)

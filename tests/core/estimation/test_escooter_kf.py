@@ -15,7 +15,9 @@ from core.closedloop import run_closed_loop, with_overrides
 from core.config import ScooterdeckConfig, load_config
 from core.estimation import MeasurementError
 from core.estimation.escooter_kf import (
+    IDELTA,
     IPHI,
+    IV,
     IX,
     IY,
     EscooterKfParams,
@@ -188,3 +190,126 @@ def test_covariance_stays_symmetric_positive_semidefinite(params: EscooterKfPara
         assert np.min(np.linalg.eigvalsh(st_.P)) >= -1e-9 * max(1.0, float(np.max(np.abs(st_.P))))
         assert np.all(np.isfinite(st_.x))
         assert abs(st_.x[IPHI]) < 10.0
+
+
+# --------------------------------------------------------------------------- analytic Jacobians
+
+
+def _central(fun: object, x: np.ndarray, states: tuple[int, ...] | range, rel: float = 1e-6) -> np.ndarray:
+    """d fun / dx by central differences (step rel * max(1, |x_i|)) over ``states``."""
+    assert callable(fun)
+    cols = []
+    for i in states:
+        eps = rel * max(1.0, abs(float(x[i])))
+        xp, xm = x.copy(), x.copy()
+        xp[i] += eps
+        xm[i] -= eps
+        cols.append((np.asarray(fun(xp)) - np.asarray(fun(xm))) / (2.0 * eps))
+    return np.column_stack(cols)
+
+
+states_7 = st.tuples(
+    st.floats(-50, 50), st.floats(-50, 50), st.floats(-4, 4), st.floats(-0.6, 0.6),
+    st.floats(-2, 2), st.floats(-0.6, 0.6), st.floats(-2, 9),
+)
+
+
+@settings(max_examples=150, deadline=None)
+@given(x=states_7, rate=st.floats(-3, 3))
+def test_analytic_jacobians_match_differences_of_the_model(
+    params: EscooterKfParams, x: tuple[float, ...], rate: float
+) -> None:
+    """f, h_imu and h_wheel and their Jacobians (written out in escooter_kf) against the model
+    itself (``leansteer_rates`` / ``leansteer_imu``) and its central differences.
+
+    Tolerance: 1e-6 (central differences at a relative step of 1e-6 err by ~1e-9 here; an
+    error in a term of the derivation shows as 1e-2 or more).
+    """
+    from core.estimation import escooter_kf as kf
+
+    xa = np.array(x)
+    f, J = kf._f_and_jacobian(xa, rate, params)
+    np.testing.assert_allclose(f, kf._f(xa, rate, params), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(J, _central(lambda s: kf._f(s, rate, params), xa, range(7)), rtol=1e-6, atol=1e-6)
+    h, dh = kf._imu_and_jacobian(xa, rate, params)
+    np.testing.assert_allclose(h, kf._h_imu(xa, rate, params), rtol=1e-12, atol=1e-12)
+    numeric = _central(lambda s: kf._h_imu(s, rate, params), xa, kf._ROLLING)
+    np.testing.assert_allclose(np.reshape(dh, (3, 4)), numeric, rtol=1e-6, atol=1e-6)
+    hw, hw_d, hw_v = kf._wheel_and_jacobian(xa, params)
+    assert hw == pytest.approx(float(kf._h_wheel(xa, params)[0]), rel=1e-12, abs=1e-12)
+    numeric_w = _central(lambda s: kf._h_wheel(s, params), xa, (IDELTA, IV))
+    np.testing.assert_allclose([hw_d, hw_v], numeric_w[0], rtol=1e-6, atol=1e-6)
+
+
+def _numeric_ekf_step(
+    state: object, meas: EscooterMeasurements, u: float, dt: float, p: EscooterKfParams
+) -> tuple[np.ndarray, np.ndarray]:
+    """The EKF as it was before the analytic Jacobians: numerical df/dx and dh/dx, filterpy's update."""
+    from filterpy.kalman import update
+
+    from core.estimation import escooter_kf as kf
+
+    x0, P0 = state.x, state.P  # type: ignore[attr-defined]
+    F = np.eye(7) + dt * _central(lambda s: kf._f(s, u, p), x0, range(7))
+    x = x0 + dt * kf._f(x0, u, p)
+    P = F @ P0 @ F.T + np.diag(p._q_density * dt)
+    z, hx, H, r = [], [], [], []
+    if meas.accel_m_s2 is not None and meas.gyro_rad_s is not None:
+        z += [meas.accel_m_s2[1], meas.gyro_rad_s[0], meas.gyro_rad_s[2]]  # type: ignore[index]
+        hx += list(kf._h_imu(x, u, p))
+        H.append(_central(lambda s: kf._h_imu(s, u, p), x, range(7)))
+        r += [p.sigma_accel_m_s2**2, p.sigma_gyro_rad_s**2, p.sigma_gyro_rad_s**2]
+    if meas.steer_rad is not None:
+        z.append(meas.steer_rad)
+        hx.append(x[5])
+        H.append(np.eye(1, 7, 5))
+        r.append(p.sigma_steer_rad**2)
+    if meas.wheel_speed_rad_s is not None:
+        z.append(meas.wheel_speed_rad_s * p.r_wheel_m)
+        hx += list(kf._h_wheel(x, p))
+        H.append(_central(lambda s: kf._h_wheel(s, p), x, range(7)))
+        r.append(p.sigma_speed_m_s**2)
+    Hm = np.vstack(H)
+    x, P = update(x, P, np.array(z) - np.array(hx) + Hm @ x, np.diag(r), Hm)
+    return np.asarray(x).ravel(), 0.5 * (P + P.T)
+
+
+def test_estimates_equal_the_numerical_jacobian_filter(scooter: ScooterdeckConfig, params: EscooterKfParams) -> None:
+    """Old against new: one step from the same estimate, over 300 cycles of simulated readings.
+
+    Each cycle starts both filters from the analytic filter's estimate and compares the
+    next: x within 1e-8 and P within 1e-6 of its largest entry (the numerical filter's own
+    difference error), so a wrong term cannot hide behind the filter's convergence.
+    """
+    from core.control.pipeline import SensorFrame
+    from core.control.pipelines import make_pipeline
+    from core.messages import OperatorCommand
+    from core.sim import Scenario, build_sim_drivers
+
+    drivers = build_sim_drivers(scooter, seed=5, scenario=Scenario(initial_roll_deg=2.0, initial_speed_m_s=2.5))
+    for d in drivers.all():
+        d.open()
+        d.activate()
+    assert drivers.steering is not None and drivers.drive is not None
+    pipeline = make_pipeline(scooter)
+    state = escooter_kf_init(params)
+    period = scooter.tasks.control_period_s
+    for k in range(300):
+        t = k * period
+        steer, drive = drivers.steering.read(t), drivers.drive.read(t)
+        imu = drivers.imu.read(t)
+        out = pipeline.step(SensorFrame(t_s=t, imu=imu, steering=steer, drive=drive),
+                            OperatorCommand(t_s=t, speed_m_s=2.5), "run", period)
+        assert out.steering is not None and out.drive is not None
+        drivers.steering.write(out.steering)
+        drivers.drive.write(out.drive)
+        meas = EscooterMeasurements(
+            accel_m_s2=imu.accel_m_s2 if imu else None, gyro_rad_s=imu.gyro_rad_s if imu else None,
+            steer_rad=steer.angle_rad if steer else None, wheel_speed_rad_s=drive.wheel_speed_rad_s if drive else None,
+        )
+        u = out.internals.steer_rate_cmd_rad_s
+        new = escooter_kf_step(state, meas, u, period, params)
+        x_old, P_old = _numeric_ekf_step(state, meas, u, period, params)
+        np.testing.assert_allclose(new.x, x_old, rtol=0, atol=1e-8)
+        np.testing.assert_allclose(new.P, P_old, rtol=0, atol=1e-6 * float(np.max(np.abs(P_old))))
+        state = new

@@ -153,3 +153,42 @@ def test_odometry_adds_the_pitch_to_hall_angles() -> None:
     assert st_.speed_m_s == pytest.approx(0.0, abs=1e-12)
     with pytest.raises(MeasurementError):
         odometry_step(st_, (math.nan, 0.0), (0.0, 0.0), 0.0, 0.0, p)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    steps=st.lists(
+        st.tuples(st.booleans(), st.booleans(), st.floats(-0.4, 0.4), st.floats(-2, 2), st.floats(-3, 3),
+                  st.floats(0.001, 0.02)),
+        min_size=1, max_size=30,
+    )
+)
+def test_equals_filterpy_predict_and_update(steps: list[tuple]) -> None:
+    """The filter written out in floats against filterpy's predict/update on the same matrices.
+
+    Tolerance 1e-9 on x and P (round-off of two ways of summing; the Joseph form and
+    P - k (P h)^T are the same for the optimal gain).
+    """
+    from filterpy.kalman import predict, update
+
+    from core.estimation.segway_kf import _process, accel_tilt_rad
+
+    state = pitch_filter_init(PARAMS)
+    x, P = state.x.copy(), state.P.copy()
+    for has_a, has_g, theta, rate, axle, dt in steps:
+        accel, gyro = imu_at(theta, rate, 0.01, axle)
+        state = pitch_filter_step(state, accel if has_a else None, gyro if has_g else None, dt, PARAMS, axle)
+        F, Q = _process(dt, PARAMS)
+        x, P = predict(x, P, F=F, Q=Q)
+        if has_a:
+            pitch = float(np.asarray(x).ravel()[0])
+            comp = np.array([accel[0] - math.cos(pitch) * axle, accel[1], accel[2] - math.sin(pitch) * axle])
+            r = PARAMS.r_tilt_rad**2 + (PARAMS.tilt_accel_gain * (np.linalg.norm(comp) - G)) ** 2
+            tilt = np.array([accel_tilt_rad(accel, axle, pitch)])
+            x, P = update(x, P, tilt, np.array([[r]]), np.array([[1.0, 0, 0]]))
+        if has_g:
+            x, P = update(x, P, np.array([gyro[1]]), np.array([[PARAMS.r_gyro_rad_s**2]]), np.array([[0.0, 1, 1]]))
+        P = 0.5 * (P + P.T)
+        x = np.asarray(x).ravel()
+        np.testing.assert_allclose(state.x, x, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(state.P, P, rtol=0, atol=1e-9)

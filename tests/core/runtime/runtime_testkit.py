@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from core.config import ScooterdeckConfig, load_config
-from core.control.pipeline import PipelineMode, PipelineOutput, SensorFrame
+from core.control.pipeline import PipelineMode, PipelineOutput, PipelineOverrides, SensorFrame
 from core.drivers.base import BaseDriver, DeviceCheck, DriverError, DriverSet
 from core.messages import (
     ControllerInternals,
@@ -169,6 +169,9 @@ class FakePipeline:
 
     def apply_config(self, config: ScooterdeckConfig) -> None:
         self.config = config
+
+    def set_overrides(self, overrides: PipelineOverrides) -> None:
+        self.overrides = overrides
 
     def step(self, frame: SensorFrame, command: OperatorCommand, mode: PipelineMode, dt_s: float) -> PipelineOutput:
         w = self.world

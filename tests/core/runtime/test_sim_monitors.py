@@ -21,7 +21,7 @@ import pytest
 from runtime_testkit import escooter_config, read_messages, wait_until
 
 from core.config import ScooterdeckConfig
-from core.control.pipeline import PipelineMode, PipelineOutput, SensorFrame
+from core.control.pipeline import PipelineMode, PipelineOutput, PipelineOverrides, SensorFrame
 from core.control.pipelines import make_pipeline
 from core.messages import OperatorCommand, SupervisorState
 from core.runtime.loop import SteppedClock
@@ -44,6 +44,12 @@ class SlowAfter:
 
     def reset(self) -> None:
         self.inner.reset()
+
+    def apply_config(self, config: ScooterdeckConfig) -> None:
+        self.inner.apply_config(config)
+
+    def set_overrides(self, overrides: PipelineOverrides) -> None:
+        self.inner.set_overrides(overrides)
 
     def step(self, frame: SensorFrame, command: OperatorCommand, mode: PipelineMode, dt_s: float) -> PipelineOutput:
         out = self.inner.step(frame, command, mode, dt_s)
