@@ -134,6 +134,29 @@ class Neighbours:
         self.proc.join(5)
 
 
+def recording_extent(paths: list[Path], fallback_s: float) -> tuple[int, float]:
+    """(bytes, seconds) of a session's recording: every file of it (one per run, one per
+    stretch between runs), from the first message of the first to the last of the last.
+
+    The recorder's ``stats`` count the messages of the whole session, so the rate and the
+    CPU share are taken over the whole span, not over the last file (which, after a run,
+    is the short idle stretch that follows it: that gave 58785256 msgs/s and 54198.9 % of
+    a core).
+    """
+    size, start, end = 0, None, None
+    for path in paths:
+        if not path.exists():
+            continue
+        size += path.stat().st_size
+        with path.open("rb") as f:
+            stats = make_reader(f).get_summary().statistics  # type: ignore[union-attr]
+        if stats is not None and stats.message_count:
+            start = stats.message_start_time if start is None else min(start, stats.message_start_time)
+            end = stats.message_end_time if end is None else max(end, stats.message_end_time)
+    span = (end - start) / 1e9 if start is not None and end is not None and end > start else fallback_s
+    return size, span
+
+
 def start_when_ready(rt: Runtime, speed: float, timeout_s: float = 30.0) -> None:
     deadline = time.monotonic() + timeout_s
     while True:
@@ -166,10 +189,7 @@ def runtime_case(cfg: ScooterdeckConfig, isolation: str, duration_s: float, spee
     cycles = [e.message for e in tap.drain() if t_from <= e.t_s <= t_to]
     rec = rt.recorder
     assert rec is not None and rec.path is not None
-    size = rec.path.stat().st_size
-    with rec.path.open("rb") as f:  # the span the recording covers (the loop's life, without start-up)
-        stats = make_reader(f).get_summary().statistics  # type: ignore[union-attr]
-    span = (stats.message_end_time - stats.message_start_time) / 1e9 if stats is not None else wall
+    size, span = recording_extent(rec.paths or [rec.path], wall)
     return {
         "lateness": [c.lateness_s for c in cycles],  # type: ignore[attr-defined]
         "compute": [c.compute_s for c in cycles],  # type: ignore[attr-defined]

@@ -385,6 +385,17 @@ def sim_stand_up(ctx: Ctx, principal: Operator, request: Request) -> StateRespon
     return _state(ctx)
 
 
+@router.post("/run/catch", response_model=StateResponse, responses=_errors(401, 403, 409), tags=["motion"])
+def run_catch(ctx: Ctx, principal: Operator, request: Request) -> StateResponse:
+    """Confirm that the vehicle is caught: the stop holding the catch speed cuts the drive and centres the
+    steering (409 when no stop waits for a catch)."""
+    try:
+        ctx.runtime.catch_vehicle(client_label(request, principal))
+    except Refused as exc:
+        raise _refused(exc) from None
+    return _state(ctx)
+
+
 def loop_command(ctx: ServerContext, speed_m_s: float, turn: float, follow: bool) -> OperatorCommand:
     """An operator command stamped on the runtime's clock."""
     return OperatorCommand(t_s=ctx.runtime.now(), speed_m_s=speed_m_s, turn=turn, follow_trajectory=follow)

@@ -39,12 +39,13 @@ from __future__ import annotations
 import itertools
 import math
 from dataclasses import dataclass
+from typing import Any, cast
 
 import control
 import numpy as np
 
 from core.config import Backstepping, PolePlacement
-from core.control.balance import ArrayLike, FloatArray
+from core.control.balance import ArrayLike, FloatArray, Num, clip
 from core.models.segway import SegwayParams, segway_linearization, segway_terms
 
 DEFAULT_MAX_YAW_RATE_RAD_S = 1.0
@@ -132,50 +133,45 @@ class BacksteppingGains:
 
 
 def pitch_dynamics_affine(
-    theta: ArrayLike, theta_dot: ArrayLike, params: SegwayParams
-) -> tuple[FloatArray, FloatArray]:
+    theta: Num, theta_dot: ArrayLike, params: SegwayParams
+) -> tuple[Num, Num]:
     """(f, g1) with theta_ddot = f + g1 C, from the model (S0's f1 + f2 and g1; 1/s^2, 1/(N m s^2))."""
-    th = np.asarray(theta, dtype=np.float64)
-    thd = np.asarray(theta_dot, dtype=np.float64)
-    f0, _ = segway_terms(th, thd, 0.0, 0.0, params, np)
-    f1, _ = segway_terms(th, thd, 1.0, 0.0, params, np)
-    return np.asarray(f0, dtype=np.float64), np.asarray(f1 - f0, dtype=np.float64)
+    xp: Any = math if isinstance(theta, float) and isinstance(theta_dot, float) else np
+    f0, _ = segway_terms(theta, theta_dot, 0.0, 0.0, params, xp)
+    f1, _ = segway_terms(theta, theta_dot, 1.0, 0.0, params, xp)
+    return cast(Num, f0), cast(Num, f1 - f0)
 
 
 def backstepping_step(
     z1: ArrayLike,
-    theta: ArrayLike,
+    theta: Num,
     theta_dot: ArrayLike,
     theta_ref: ArrayLike,
     dt_s: float,
     gains: BacksteppingGains,
     params: SegwayParams,
-) -> tuple[FloatArray, FloatArray]:
+) -> tuple[Num, Num]:
     """(new z1 (rad s), torque C (N m)) of S0 eq. (16) for one control period of dt_s seconds."""
-    th = np.asarray(theta, dtype=np.float64)
-    thd = np.asarray(theta_dot, dtype=np.float64)
-    e1 = np.asarray(theta_ref, dtype=np.float64) - th
-    z = np.asarray(z1, dtype=np.float64)
+    th, thd, z = theta, theta_dot, z1
+    e1 = theta_ref - th
     k1, k2, c1 = gains.k1, gains.k2, gains.c1
     e2 = k1 * e1 + c1 * z - thd
     f, g1 = pitch_dynamics_affine(th, thd, params)
-    torque = ((1.0 + c1 - k1 * k1) * e1 + (k1 + k2) * e2 - k1 * c1 * z - f) / g1
-    new_z = np.clip(z + e1 * dt_s, -gains.z1_limit, gains.z1_limit)
-    return np.asarray(new_z, dtype=np.float64), np.asarray(torque, dtype=np.float64)
+    torque: Any = ((1.0 + c1 - k1 * k1) * e1 + (k1 + k2) * e2 - k1 * c1 * z - f) / g1
+    new_z: Any = clip(z + e1 * dt_s, -gains.z1_limit, gains.z1_limit)
+    return cast(Num, new_z), cast(Num, torque)
 
 
 def pitch_reference(
-    position_ref_m: ArrayLike,
+    position_ref_m: Num,
     position_m: ArrayLike,
     speed_ref_m_s: ArrayLike,
     speed_m_s: ArrayLike,
     gains: BacksteppingGains,
-) -> FloatArray:
+) -> Num:
     """theta_ref = position_kp (p_ref - p) + velocity_kp (v_ref - v), clipped (rad)."""
-    ref = gains.position_kp * (np.asarray(position_ref_m) - np.asarray(position_m)) + gains.velocity_kp * (
-        np.asarray(speed_ref_m_s) - np.asarray(speed_m_s)
-    )
-    return np.clip(np.asarray(ref, dtype=np.float64), -gains.max_pitch_ref_rad, gains.max_pitch_ref_rad)
+    ref = gains.position_kp * (position_ref_m - position_m) + gains.velocity_kp * (speed_ref_m_s - speed_m_s)
+    return cast(Num, clip(ref, -gains.max_pitch_ref_rad, gains.max_pitch_ref_rad))
 
 
 # --------------------------------------------------------------------------- turning
@@ -200,22 +196,22 @@ class TurnParams:
 
 
 def wheel_torques(
-    total_torque_nm: ArrayLike, turn: ArrayLike, yaw_rate_rad_s: ArrayLike, tp: TurnParams
-) -> tuple[FloatArray, FloatArray, FloatArray]:
+    total_torque_nm: Num, turn: ArrayLike, yaw_rate_rad_s: ArrayLike, tp: TurnParams
+) -> tuple[Num, Num, Num]:
     """(C_L, C_R, dC) (N m): the total torque split with the yaw-rate loop's difference.
 
     ``turn`` -1 (full left) .. 1 (full right); the difference is bounded so that it never
     takes more than the torque the balance leaves to the wheel.
     """
-    c = np.asarray(total_torque_nm, dtype=np.float64)
-    rate_ref = -np.clip(np.asarray(turn, dtype=np.float64), -1.0, 1.0) * tp.max_yaw_rate_rad_s
-    diff = tp.k_yaw_nm_s * (rate_ref - np.asarray(yaw_rate_rad_s, dtype=np.float64))
+    c: Any = total_torque_nm
+    rate_ref = -clip(turn, -1.0, 1.0) * tp.max_yaw_rate_rad_s
+    diff = tp.k_yaw_nm_s * (rate_ref - yaw_rate_rad_s)
     lim = tp.max_wheel_torque_nm
-    room = np.maximum(0.0, 2.0 * lim - np.abs(c))
-    diff = np.clip(diff, -room, room)
-    left = np.clip(0.5 * (c - diff), -lim, lim)
-    right = np.clip(0.5 * (c + diff), -lim, lim)
-    return np.asarray(left, dtype=np.float64), np.asarray(right, dtype=np.float64), np.asarray(diff, dtype=np.float64)
+    room = clip(2.0 * lim - abs(c), 0.0, math.inf)
+    diff = clip(diff, -room, room)
+    left: Any = clip(0.5 * (c - diff), -lim, lim)
+    right: Any = clip(0.5 * (c + diff), -lim, lim)
+    return left, right, cast(Num, diff)
 
 
 def settle_time_constant(poles: list[complex]) -> float:

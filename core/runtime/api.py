@@ -90,6 +90,10 @@ class RuntimeApi(Protocol):
         """Simulation only: stand a fallen or tilted vehicle back up at rest."""
         ...
 
+    def catch_vehicle(self, source: str) -> None:
+        """The operator has caught the vehicle a stop holds at the catch speed (Refused otherwise)."""
+        ...
+
     def drive(self, command: OperatorCommand) -> None: ...
 
     # operator link (the server's control ownership feeds these)

@@ -486,6 +486,8 @@ class ControlLoop:
                 self._start_calibration(t_s, float(req.args["duration_s"]))
             elif req.kind == "stand_up":
                 self._stand_up(t_s, req.args.get("source", "operator"))
+            elif req.kind == "catch":
+                self._catch(t_s, req.args.get("source", "operator"))
             elif req.kind == "shutdown":
                 self.request_stop()
             elif req.kind == "status":
@@ -508,6 +510,13 @@ class ControlLoop:
             raise Refused(f"the vehicle is {state.value}: stand it up only when it is not moving")
         stand_up()
         self.supervisor.note(t_s, "simulated vehicle stood up at rest", source)
+
+    def _catch(self, t_s: float, source: str) -> None:
+        """The operator caught the vehicle in a stop (``Supervisor.catch``); a simulated one is held upright."""
+        self.supervisor.catch(t_s, source)
+        catch = getattr(self.drivers.extra.get("world"), "catch", None)
+        if callable(catch):
+            catch()
 
     def _start(self, t_s: float, speed: float | None, trajectory: str | None) -> None:
         cfg = self.config

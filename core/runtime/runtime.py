@@ -653,6 +653,10 @@ class Runtime:
         """Simulation only: put the vehicle back upright at rest (Refused on hardware or in motion)."""
         self._request("stand_up", {"source": source})
 
+    def catch_vehicle(self, source: str) -> None:
+        """Confirm the catch of a stop holding the catch speed: drive cut, steering centred (Refused otherwise)."""
+        self._request("catch", {"source": source})
+
     def drive(self, command: OperatorCommand) -> None:
         """Take an operator command (used while RUNNING); Refused if it is not plausible."""
         if not all(math.isfinite(v) for v in (command.speed_m_s, command.turn)):

@@ -35,6 +35,14 @@ actuator is released. Below v_min the vehicle must be caught by its stand, suppo
 wheels or the operator: the software does not claim to keep it upright there. The
 segway balances at any speed, so for it "controlled" means balanced to standstill.
 
+Stop with catch (lean-steer, category 2 only): the pipeline brakes only to
+``safety.catch_speed_m_s`` (just above v_min) and holds it, still balancing; once it
+reports ``at_catch_speed`` the supervisor raises ``awaiting_catch`` ("catch the scooter",
+in ``SupervisorStatus``) and the stop waits, without the stop timeout, for the operator.
+``catch()`` (the operator has caught it: ``POST /api/run/catch``) switches the pipeline to
+``catch``: drive released, bar steered back to centre; centred, the stop is complete
+(READY) and every actuator released. An e-stop or any monitor still wins at every point.
+
 Threads: ``estop()`` may be called from any thread at any time. It never takes a lock:
 it appends to a ``deque`` and sets a flag (``EstopLatch``), and the loop acts on it at the
 start of its next cycle, before it computes commands. Every other method runs in the
@@ -192,6 +200,9 @@ class Supervisor:
         self._warned: set[str] = set()
         self._calibration_return: SupervisorState | None = None
         self.last_estimate: LeanSteerEstimate | SegwayEstimate | None = None
+        # stop with catch (perf): holding the catch speed / the operator has caught it
+        self._awaiting_catch = False
+        self._caught = False
 
     @staticmethod
     def _configured_roles(config: ScooterdeckConfig) -> tuple[str, ...]:
@@ -214,7 +225,7 @@ class Supervisor:
         if self.state == S.RUNNING:
             return "run"
         if self.state == S.STOPPING and self._braking:
-            return "stop"
+            return "catch" if self._caught else "stop"
         if self.state == S.ESTOP and self._braking:
             return "estop"
         return "hold"
@@ -225,7 +236,13 @@ class Supervisor:
         return self.mode != "hold"
 
     def status(self, t_s: float) -> SupervisorStatus:
-        return SupervisorStatus(t_s=t_s, state=self.state, reason=self.reason, stop_category=self.stop_category)
+        return SupervisorStatus(t_s=t_s, state=self.state, reason=self.reason, stop_category=self.stop_category,
+                                awaiting_catch=self.awaiting_catch)
+
+    @property
+    def awaiting_catch(self) -> bool:
+        """A controlled stop holds the catch speed and waits for the operator to catch the vehicle."""
+        return self.state == S.STOPPING and self._awaiting_catch and not self._caught
 
     @property
     def operator(self) -> str | None:
@@ -247,6 +264,7 @@ class Supervisor:
         self.reason = reason
         self.stop_category = category
         self.since_t_s = t_s
+        self._awaiting_catch = self._caught = False  # a catch belongs to the stop it was raised in
         self.history.append(event)
         self._emit(event)
 
@@ -597,6 +615,8 @@ class Supervisor:
                                         f"pitch {math.degrees(est.pitch_rad):.1f} deg beyond the limit {lim:g} deg",
                                         "monitor:pitch"))
                     return
+        if self._braking and self.state == S.STOPPING and self._check_catch(t_s, output):
+            return
         if self._braking and self.mode in ("stop", "estop"):
             if output.standstill:
                 self._braking = False
@@ -606,6 +626,40 @@ class Supervisor:
                     self.reason = f"{self.reason}; standstill reached, drive power cut"
             elif t_s > self._stop_deadline_s:
                 self.trip(t_s, Trip(S.ESTOP, 0, "stop did not reach standstill in time", "monitor:stop_timeout"))
+
+    # ------------------------------------------------------------------ stop with catch (perf)
+    def catch(self, t_s: float, source: str = "operator") -> None:
+        """The operator has caught the vehicle: cut the drive, centre the steering, then READY.
+
+        Refused unless a controlled stop is waiting for the catch (``awaiting_catch``).
+        """
+        if not self.awaiting_catch:
+            what = "the stop is not holding the catch speed yet" if self.state == S.STOPPING else (
+                f"no stop is waiting for a catch: state is {self.state}")
+            raise Refused(what)
+        self._caught = True
+        self._stop_deadline_s = t_s + STOP_TIMEOUT_SLACK_S  # to centre the steering
+        self.note(t_s, "caught by the operator: drive cut, centring the steering", source)
+
+    def _check_catch(self, t_s: float, output: PipelineOutput) -> bool:
+        """The catch part of a controlled stop; True when it decided this cycle."""
+        mode = self.mode
+        if mode == "catch":
+            if output.standstill:
+                self._braking = False
+                self._go(t_s, S.READY, "caught by the operator: drive cut, steering centred", "supervisor")
+            elif t_s > self._stop_deadline_s:
+                self.trip(t_s, Trip(S.ESTOP, 0, "steering did not centre after the catch", "monitor:catch"))
+            return True
+        if mode == "stop" and output.at_catch_speed and not output.standstill:
+            if not self._awaiting_catch:
+                self._awaiting_catch = True
+                speed = self.last_estimate.speed_m_s if self.last_estimate is not None else math.nan
+                self.note(t_s, f"catch the scooter: holding {speed:.1f} m/s until the operator confirms the catch",
+                          "supervisor")
+            self._stop_deadline_s = math.inf  # waits for the operator (the link monitor still runs)
+            return True
+        return False
 
     def check_cycle(self, t_s: float, consecutive_overruns: int) -> None:
         """Once per control cycle: staleness, the steering stop limit, loop timing, operator link."""

@@ -135,6 +135,7 @@ class LeanSteerPlant:
             self.x[4] = 0.0
         self.released_once = not s.held
         self.fallen = False
+        self.caught = False  # held by the operator's catch of a stop (``catch``)
         # Commands as received and as applied.
         self.steer_cmd = 0.0
         self.steer_enabled = False
@@ -293,6 +294,21 @@ class LeanSteerPlant:
         self.hold_roll = 0.0
         self.released_once = False
         self.fallen = False
+        self.caught = False
+
+    def catch(self) -> None:
+        """A person catches the moving scooter and holds it upright (S1's tests: caught by hand).
+
+        Roll and roll rate go to zero and stay there while held; it rolls on, slowed by
+        the rolling resistance and the drive (released by then), and the steering still moves.
+        """
+        if self.fallen:
+            return
+        x = self.x
+        x[3] = x[4] = 0.0
+        self.held = True
+        self.caught = True
+        self.hold_roll = 0.0
 
     def _end_stop(self) -> None:
         x = self.x
@@ -313,7 +329,10 @@ class LeanSteerPlant:
         if self.held:
             x[3] = self.hold_roll
             x[4] = 0.0
-            if s.release_speed_m_s is not None and abs(x[6]) >= s.release_speed_m_s:
+            if self.caught:
+                # a caught scooter is held until it has rolled to rest (then as at the start)
+                self.caught = abs(x[6]) >= CAUGHT_REST_SPEED_M_S
+            elif s.release_speed_m_s is not None and abs(x[6]) >= s.release_speed_m_s:
                 self._release()
         elif (
             self.released_once
@@ -367,6 +386,9 @@ class LeanSteerPlant:
         return self.x[0], self.x[1], self.x[2]
 
 
+CAUGHT_REST_SPEED_M_S = 0.05
+"""A caught scooter is let go (held as at the start) once slower than this (m/s)."""
+
 # A runtime segway whose motors are cut near standstill and upright rests on its stand.
 STAND_MAX_PITCH_RAD = math.radians(15.0)
 STAND_MAX_SPEED_M_S = 0.3
@@ -413,6 +435,10 @@ class SegwayPlant:
         self.held = True
         self.hold_pitch = 0.0
         self.fallen = False
+
+    def catch(self) -> None:
+        """A person takes hold of the segway: it is held upright where it is (pitch stays put)."""
+        self.held = True
 
     def set_wheels(self, left_nm: float, right_nm: float, released: bool) -> None:
         self.cmd_left = left_nm if math.isfinite(left_nm) else 0.0
@@ -639,6 +665,11 @@ class SimWorld:
     def stand_up(self) -> None:
         """Put a fallen or tilted vehicle back upright at rest (the simulator's "pick it up")."""
         self.plant.stand_up()
+        self._ring = [(tuple(self.plant.x), self.plant.inputs)] * len(self._ring)
+
+    def catch(self) -> None:
+        """The operator's catch of a stop (``ControlLoop`` on ``catch``): the vehicle is held upright."""
+        self.plant.catch()
         self._ring = [(tuple(self.plant.x), self.plant.inputs)] * len(self._ring)
 
     def truth(self, t_s: float | None = None) -> SimTruth:

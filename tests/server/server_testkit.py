@@ -123,6 +123,9 @@ class FakeRuntime:
             raise Refused(f"the vehicle is {self.state}: stand it up only when it is not moving")
         self.stood_up += 1
 
+    def catch_vehicle(self, source: str) -> None:
+        raise Refused(f"no stop is waiting for a catch: state is {self.state}")
+
     def drive(self, command: OperatorCommand) -> None:
         if self.state != SupervisorState.RUNNING:
             raise Refused(f"not running ({self.state})")
