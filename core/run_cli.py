@@ -10,7 +10,8 @@ moves: the loop reads the sensors, runs the estimator and records. ``--calibrate
 runs the gyro calibration for S seconds and uses its result for this run (as the server
 does once an operator accepts it; nothing is saved). ``--speed V`` also starts a run at
 V m/s once the start checks pass (they must: a refusal is printed with its reasons and
-the exit code is 1) and ends it with a controlled stop a second before the end.
+the exit code is 1) and ends it with a controlled stop a second before the end (a
+simulated lean-steer vehicle is caught at the stop's catch speed, docs/runtime.md).
 Ctrl-C ends early, the same way. Prints the loop statistics, the supervisor's events and
 the path of the recording (``--json``: one JSON document).
 """
@@ -18,6 +19,7 @@ the path of the recording (``--json``: one JSON document).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import signal
 import sys
@@ -85,6 +87,7 @@ def _run(args: argparse.Namespace) -> int:
         if args.speed is not None and rt.status().state == SupervisorState.RUNNING:
             try:
                 rt.stop_run("end of the headless run")
+                _catch_if_simulated(rt, config)
                 rt.wait_for_state([SupervisorState.READY, SupervisorState.ESTOP, SupervisorState.FAULT], 30.0)
             except (Refused, TimeoutError):
                 pass
@@ -114,6 +117,26 @@ def _run(args: argparse.Namespace) -> int:
     else:
         _print_human(result)
     return 1 if refused else 0
+
+
+def _catch_if_simulated(rt: Any, config: Any, timeout_s: float = 30.0) -> None:
+    """A lean-steer stop waits at the catch speed for the operator's catch: in simulation the
+    run confirms it (the simulator's person holds the scooter upright); on hardware nobody is
+    there to catch it, so nothing is confirmed and the shutdown's e-stop ends the run."""
+    drivers = config.drivers
+    roles = (drivers.imu, drivers.gnss, drivers.steering, drivers.drive, drivers.wheels)
+    if any(d is not None and d.kind != "sim" for d in roles):
+        return
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        status = rt.bus.latest_message("/supervisor/state")
+        if status is None or status.state != SupervisorState.STOPPING:
+            return
+        if getattr(status, "awaiting_catch", False):
+            with contextlib.suppress(Refused):
+                rt.catch_vehicle("run: simulated catch")
+            return
+        time.sleep(0.02)
 
 
 def _calibrate(rt: Any, duration_s: float, stop: threading.Event) -> str | None:

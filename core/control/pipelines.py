@@ -346,7 +346,10 @@ class LeanSteerPipeline(_Common):
             st.speed_ref_m_s, speed, mode, command, dt_s, None, self.catch_speed_m_s
         )
         standstill = self._standstill(mode, ref, speed)
-        at_catch = mode == "stop" and ref != 0.0 and abs(speed - ref) < CATCH_SPEED_TOLERANCE_M_S
+        # the ramp has ended at the catch speed (or below it) and the speed followed
+        at_catch = (
+            mode == "stop" and 0.0 < abs(ref) <= self.catch_speed_m_s and abs(speed - ref) < CATCH_SPEED_TOLERANCE_M_S
+        )
 
         # roll reference
         lateral = heading_err = 0.0
@@ -375,16 +378,15 @@ class LeanSteerPipeline(_Common):
         rate = float(limited)
 
         # drive
-        released_steer, released_drive, _ = released_commands(t)
         current = 0.0
         if mode == "hold":
             st.integral_a = 0.0
-            steer_cmd, drive_cmd = released_steer, released_drive
+            steer_cmd, drive_cmd, _ = released_commands(t)
             rate = 0.0
         elif mode == "catch":
             st.integral_a = 0.0
             steer_cmd = trusted(SteeringCommand, t_s=t, steer_rate_rad_s=rate, enabled=True)
-            drive_cmd = released_drive
+            drive_cmd = released_commands(t)[1]
         else:
             st.integral_a, current = speed_pi_step(st.integral_a, ref, speed, dt_s, self.speed_pi)
             steer_cmd = trusted(SteeringCommand, t_s=t, steer_rate_rad_s=rate, enabled=True)

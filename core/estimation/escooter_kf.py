@@ -20,10 +20,17 @@ a GNSS fix. This one keeps the same states, input and measurements but linearize
 every step (EKF), so the gain follows the speed and the heading:
 
     predict   x- = x + dt f(x, u)                        f: leansteer_rates (S1 (1)-(8))
-              P- = F P F^T + Q dt,  F = I + dt df/dx     (df/dx by central differences)
-    update    z - h(x-) with H = dh/dx (forward differences; GNSS analytic), one
-              stacked update of whatever arrived
-              (filterpy ``update``, Joseph form), then P symmetrized.
+              P- = F P F^T + Q dt,  F = I + dt df/dx
+    update    y = z - h(x-), H = dh/dx, one stacked update of whatever arrived:
+              S = H P- H^T + R, K = P- H^T S^-1, x = x- + K y, P = P- - K (P- H^T)^T,
+              then P symmetrized.
+
+df/dx and dh/dx are analytic (``_rolling``, ``_f_and_jacobian``, ``_imu_and_jacobian``,
+``_wheel_and_jacobian``: the model is), computed once per evaluation point together with
+f and h; tests/core/estimation/test_escooter_kf.py checks them against central
+differences of ``leansteer_rates`` / ``leansteer_imu``, and the whole step against the
+filter with numerical Jacobians and filterpy's ``update`` it replaced (no numpy call on a
+scalar, no array built twice: a Pi-class computer runs this at 100 Hz with room to spare).
 
 h for the IMU is ``core.models.leansteer.leansteer_imu``: specific force and rates at the
 IMU point of the rolling frame (gravity, centripetal v psi_dot, the roll and yaw
@@ -438,8 +445,10 @@ def escooter_kf_step(
         r.append(p.sigma_speed_m_s**2)
 
     if r:
-        # EKF update in filterpy's form (``filterpy.kalman.update``: gain through the inverse
-        # of S, Joseph form) on the innovations y = z - h(x-), H = dh/dx at x-
+        # EKF update on the innovations y = z - h(x-), H = dh/dx at x-: S = H P H^T + R,
+        # K = P H^T S^-1, x += K y, P -= K (P H^T)^T. filterpy's ``update`` computes the same
+        # P in Joseph form, (I - KH) P (I - KH)^T + K R K^T, equal for this (optimal) K up to
+        # round-off (tests: 1e-6 of P's largest entry) at a third of the matrix products.
         H = np.zeros((len(r), N_STATES))
         for row, states, values in rows:
             for i, value in zip(states, values, strict=True):
@@ -449,8 +458,7 @@ def escooter_kf_step(
         S.flat[:: len(r) + 1] += r
         K = PHt @ np.linalg.inv(S)
         x += K @ np.array(z)
-        I_KH = _EYE - K @ H
-        P = I_KH @ P @ I_KH.T + (K * r) @ K.T
+        P -= K @ PHt.T
     P += P.T
     P *= 0.5
     return EscooterKfState(x=x, P=P, origin_deg=origin)

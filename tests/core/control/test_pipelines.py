@@ -10,7 +10,7 @@ import pytest
 
 from core.closedloop import run_closed_loop, with_overrides
 from core.config import load_config
-from core.control.pipeline import Pipeline, SensorFrame
+from core.control.pipeline import Pipeline, PipelineOverrides, SensorFrame
 from core.control.pipelines import LeanSteerPipeline, SegwayPipeline, make_pipeline
 from core.messages import (
     DriveReading,
@@ -143,3 +143,72 @@ def test_estop_ramps_the_scooter_speed_reference_and_reports_standstill() -> Non
     assert outs[50].drive is not None and outs[50].drive.mode == "current"
     assert not outs[50].standstill and outs[-1].standstill
     assert all(o.steering is not None and o.steering.enabled for o in outs)  # balancing throughout
+
+
+def test_protocol_apply_config_refuses_a_wrong_config_and_changes_nothing() -> None:
+    for pipe, other in ((make_pipeline(SCOOTER), SEGWAY), (make_pipeline(SEGWAY), SCOOTER)):
+        before = pipe.config  # type: ignore[attr-defined]
+        with pytest.raises(ValueError, match="not a"):
+            pipe.apply_config(other)
+        assert pipe.config is before  # type: ignore[attr-defined]
+    p = make_pipeline(SCOOTER)
+    no_roll_tracking = with_overrides(SCOOTER, controller="cascade").model_copy(
+        update={"control": with_overrides(SCOOTER, controller="cascade").control.model_copy(
+            update={"roll_tracking": None})})
+    with pytest.raises(ValueError, match="roll_tracking"):
+        p.apply_config(no_roll_tracking)
+    assert p.controller == "pd"  # type: ignore[attr-defined]
+
+
+def test_protocol_overrides_the_segway_pitch_reference() -> None:
+    cfg = with_overrides(SEGWAY, controller="backstepping")
+    frame = SensorFrame(
+        t_s=0.0, imu=ImuSample(t_s=0.0, gyro_rad_s=(0.0, 0.0, 0.0), accel_m_s2=(0.0, 0.0, 9.81)),
+        wheels=WheelsReading(t_s=0.0, left_speed_rad_s=0.0, right_speed_rad_s=0.0, left_angle_rad=0.0,
+                             right_angle_rad=0.0),
+    )
+    p: Pipeline = make_pipeline(cfg)
+    p.set_overrides(PipelineOverrides(pitch_ref_rad=0.2))
+    outs = [p.step(frame, OperatorCommand(t_s=0.0), "run", 0.005) for _ in range(3)]
+    assert outs[-1].internals.pitch_ref_rad == 0.2
+    assert p.step(frame, OperatorCommand(t_s=0.0), "stop", 0.005).internals.pitch_ref_rad != 0.2  # run only
+    p.set_overrides(PipelineOverrides())
+    assert p.step(frame, OperatorCommand(t_s=0.0), "run", 0.005).internals.pitch_ref_rad != 0.2
+    with pytest.raises(TypeError):
+        p.set_overrides({"pitch_ref_rad": 0.2})  # type: ignore[arg-type]
+
+
+def test_stop_ramps_the_scooter_to_the_catch_speed_and_holds_it() -> None:
+    """Under stop the reference ramps at stop_decel to safety.catch_speed_m_s and stays there."""
+    p = make_pipeline(SCOOTER)
+    catch = SCOOTER.safety.catch_speed_m_s
+    outs = []
+    v = 2.5
+    for k in range(400):
+        t = k * 0.01
+        mode = "run" if k < 20 else "stop"
+        outs.append(p.step(lean_frame(t, wheel=v / 0.1079), OperatorCommand(t_s=t, speed_m_s=2.5), mode, 0.01))
+        v = max(catch, v - SCOOTER.safety.stop_decel_m_s2 * 0.01) if mode == "stop" else v
+    refs = [o.internals.speed_ref_m_s for o in outs]
+    assert refs[21] - refs[22] == pytest.approx(SCOOTER.safety.stop_decel_m_s2 * 0.01, rel=1e-6)
+    assert refs[-1] == pytest.approx(catch) and min(refs) == pytest.approx(catch)  # never below
+    assert not any(o.standstill for o in outs)
+    assert not outs[25].at_catch_speed and outs[-1].at_catch_speed
+    assert all(o.steering is not None and o.steering.enabled for o in outs)  # balancing throughout
+    assert outs[-1].drive is not None and outs[-1].drive.mode == "current"
+    # a scooter already slower than the catch speed is not sped up; one at rest stops to standstill
+    q = make_pipeline(SCOOTER)
+    slow = [q.step(lean_frame(k * 0.01, wheel=0.0), OperatorCommand(t_s=0.0), "stop", 0.01) for k in range(50)]
+    assert slow[-1].internals.speed_ref_m_s == 0.0 and slow[-1].standstill and not slow[-1].at_catch_speed
+
+
+def test_catch_cuts_the_drive_and_centres_the_steering() -> None:
+    p = make_pipeline(SCOOTER)
+    left = p.step(lean_frame(0.0, steer=0.2), OperatorCommand(t_s=0.0), "catch", 0.01)
+    assert left.drive is not None and left.drive.mode == "release"
+    assert left.steering is not None and left.steering.enabled and left.steering.steer_rate_rad_s < 0.0
+    assert not left.standstill
+    right = p.step(lean_frame(0.01, steer=-0.1), OperatorCommand(t_s=0.0), "catch", 0.01)
+    assert right.steering is not None and right.steering.steer_rate_rad_s > 0.0
+    centred = p.step(lean_frame(0.02, steer=0.005), OperatorCommand(t_s=0.0), "catch", 0.01)
+    assert centred.standstill  # within CENTRED_RAD: the supervisor ends the stop
