@@ -34,7 +34,7 @@ import math
 from typing import Literal, NamedTuple
 
 from core.config import LeanSteerVehicle, ScooterdeckConfig, SegwayVehicle
-from core.messages import DriveMode, SimTruth
+from core.messages import DriveMode, SimTruth, trusted
 from core.models.leansteer import (
     LeanSteerParams,
     imu_kinematics,
@@ -376,8 +376,9 @@ class LeanSteerPlant:
 
     def truth(self, t_s: float) -> SimTruth:
         x = self.x
-        return SimTruth(
-            t_s=t_s, x_m=x[0], y_m=x[1], yaw_rad=x[2], roll_rad=x[3], roll_rate_rad_s=x[4],
+        # the state list holds Python floats: built without validation (core.messages.trusted)
+        return trusted(
+            SimTruth, t_s=float(t_s), x_m=x[0], y_m=x[1], yaw_rad=x[2], roll_rad=x[3], roll_rate_rad_s=x[4],
             steer_rad=x[5], speed_m_s=x[6], fallen=self.fallen,
         )
 
@@ -571,8 +572,8 @@ class SegwayPlant:
 
     def truth(self, t_s: float) -> SimTruth:
         x = self.x
-        return SimTruth(
-            t_s=t_s, x_m=x[6], y_m=x[7], yaw_rad=x[4], pitch_rad=x[0], pitch_rate_rad_s=x[1],
+        return trusted(
+            SimTruth, t_s=float(t_s), x_m=x[6], y_m=x[7], yaw_rad=x[4], pitch_rad=x[0], pitch_rate_rad_s=x[1],
             speed_m_s=x[3], fallen=self.fallen,
         )
 

@@ -117,6 +117,8 @@ def ready(real: Real) -> Real:
         # a latched stop resets only once the vehicle is at standstill: retry until then
         if st in ("ESTOP", "FAULT"):
             real.client.post("/api/estop/reset", headers=OP)
+        elif st == "STOPPING":  # the e-scooter's stop waits at the catch speed for the catch
+            real.client.post("/api/run/catch", headers=OP)
         assert time.monotonic() < deadline, f"stuck in {st}"
         time.sleep(0.05)
     ctx = real.client.app.state.ctx  # type: ignore[attr-defined]
@@ -210,6 +212,35 @@ def link_loss_scenario(ready: Real) -> None:
     events = ready.client.get("/api/events?limit=20", headers=VIEW).json()["events"]
     estop = [e for e in events if e["state"] == "ESTOP"][-1]
     assert estop["reason"].startswith("operator link lost")
+
+
+def test_a_stop_is_caught_over_rest(ready: Real) -> None:
+    """Stop with catch on the real cycle: the stop holds the catch speed, POST /api/run/catch ends it upright."""
+    assert ready.client.post("/api/run/catch", headers=OP).status_code == 409  # nothing to catch
+    lease = ready.acquire()
+    with ready.heartbeats(lease):
+        r = ready.client.post("/api/run/start", json={"lease": lease, "speed_m_s": 2.8}, headers=OP)
+        assert r.status_code == 200, r.text
+        assert ready.wait("RUNNING") == "RUNNING"
+        time.sleep(3.0)
+        assert ready.client.post("/api/run/stop", json={}, headers=OP).status_code == 200
+        deadline = time.monotonic() + 20
+        while True:
+            status = ready.runtime.bus.latest_message("/supervisor/state")
+            if status is not None and status.awaiting_catch:
+                break
+            assert status is not None and status.state == SupervisorState.STOPPING, status
+            assert time.monotonic() < deadline, "the stop never reached the catch speed"
+            time.sleep(0.05)
+        r = ready.client.post("/api/run/catch", headers=OP)
+        assert r.status_code == 200, r.text
+        assert ready.wait("READY") == "READY"
+    truth = ready.runtime.bus.latest_message("/sim/truth")
+    assert truth is not None and not truth.fallen
+    events = ready.client.get("/api/events?limit=30", headers=VIEW).json()["events"]
+    reasons = [e["reason"] for e in events]
+    assert any(r.startswith("catch the scooter") for r in reasons)
+    assert any("steering centred" in r for r in reasons)
 
 
 def test_rest_and_websocket_estop_reach_the_real_supervisor(ready: Real) -> None:

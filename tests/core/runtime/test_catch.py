@@ -11,13 +11,13 @@ import math
 from pathlib import Path
 
 import pytest
+from runtime_testkit import escooter_config, wait_until
 
 from core.messages import SimTruth, SupervisorState, SupervisorStatus
 from core.runtime.api import Refused
 from core.runtime.loop import SteppedClock
 from core.runtime.runtime import Runtime
 from core.sim.drivers import build_sim_drivers, world_of
-from runtime_testkit import escooter_config, wait_until
 
 S = SupervisorState
 CRUISE_M_S = 2.8
