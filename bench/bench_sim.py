@@ -1,4 +1,4 @@
-"""Simulator figures: one closed-loop-ready step, real-time factor at 1 kHz, batch vs python-control.
+"""Simulator figures: a closed-loop-ready step, real-time factors (devices; devices + pipeline), batch runs.
 
 Every figure is the best of a few repeats, in wall-clock time and in this process's CPU
 time (the latter less disturbed by other work on a shared machine); ratios compare runs
@@ -177,10 +177,24 @@ def bench_batch() -> None:
     print("  goal >= 20x")
 
 
+def bench_full_cycle_factor() -> None:
+    """``scooterdeck sim``: the simulated devices and the whole pipeline (estimator, controller) per cycle."""
+    from core.closedloop import run_closed_loop
+
+    sim_s = 10.0
+    for name in ("escooter", "segway"):
+        config = load_config(CONFIGS / f"{name}.yaml")
+        wall, cpu = _best(lambda c=config: run_closed_loop(c, duration_s=sim_s, seed=3), repeat=2)
+        print(f"{name}: sim (simulated devices + the pipeline, {1 / config.tasks.control_period_s:.0f} Hz control, "
+              f"{config.simulation.physics_rate_hz:.0f} Hz physics): {sim_s / wall:5.0f}x real time by the wall "
+              f"clock, {sim_s / cpu:5.0f}x by CPU time (goal >= 100x)")
+
+
 def main() -> None:
     print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} when started")
     bench_single_step()
     bench_real_time_factor()
+    bench_full_cycle_factor()
     bench_batch()
 
 

@@ -32,6 +32,7 @@ import numpy.typing as npt
 from core.config import BalancePD, ScooterdeckConfig
 
 FloatArray = npt.NDArray[np.float64]
+BoolArray = npt.NDArray[np.bool_]
 ArrayLike = float | FloatArray
 Num = TypeVar("Num", float, FloatArray)
 """A float, or an array of many vehicles: what goes in comes out."""
@@ -89,7 +90,7 @@ def balance_pd(roll_rad: Num, roll_rate_rad_s: ArrayLike, roll_ref_rad: ArrayLik
 
 def limit_steer_rate(
     steer_rate_rad_s: ArrayLike, steer_rad: ArrayLike, limits: SteerLimits
-) -> tuple[FloatArray, npt.NDArray[np.bool_]]:
+) -> tuple[FloatArray, BoolArray]:
     """(rate, limit_hit): clip to the motor's rate; stop at the angle limit, back toward 0 allowed.
 
     For a float rate and angle: numpy scalars (computed in Python floats).
@@ -97,7 +98,7 @@ def limit_steer_rate(
     if isinstance(steer_rate_rad_s, float) and isinstance(steer_rad, float):
         r = clip(steer_rate_rad_s, -limits.max_rate_rad_s, limits.max_rate_rad_s)
         out = (steer_rad >= limits.max_angle_rad and r > 0.0) or (steer_rad <= -limits.max_angle_rad and r < 0.0)
-        return cast(FloatArray, np.float64(0.0 if out else r)), cast(npt.NDArray[np.bool_], np.bool_(out))
+        return cast(FloatArray, np.float64(0.0 if out else r)), cast(BoolArray, np.bool_(out))
     rate = clip(steer_rate_rad_s, -limits.max_rate_rad_s, limits.max_rate_rad_s)
     angle = steer_rad
     outward = ((angle >= limits.max_angle_rad) & (rate > 0.0)) | ((angle <= -limits.max_angle_rad) & (rate < 0.0))

@@ -22,8 +22,8 @@ every step (EKF), so the gain follows the speed and the heading:
     predict   x- = x + dt f(x, u)                        f: leansteer_rates (S1 (1)-(8))
               P- = F P F^T + Q dt,  F = I + dt df/dx
     update    y = z - h(x-), H = dh/dx, one stacked update of whatever arrived:
-              S = H P- H^T + R, K = P- H^T S^-1, x = x- + K y, P = P- - K (P- H^T)^T,
-              then P symmetrized.
+              S = H P- H^T + R, K = P- H^T S^-1 (Cholesky), x = x- + K y,
+              P = P- - K (P- H^T)^T, then P symmetrized.
 
 df/dx and dh/dx are analytic (``_rolling``, ``_f_and_jacobian``, ``_imu_and_jacobian``,
 ``_wheel_and_jacobian``: the model is), computed once per evaluation point together with
@@ -50,6 +50,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pymap3d
+from scipy.linalg import lapack
 
 from core.config import LeanSteerVehicle, ScooterdeckConfig
 from core.estimation import (
@@ -456,9 +457,13 @@ def escooter_kf_step(
         PHt = P @ H.T
         S = H @ PHt
         S.flat[:: len(r) + 1] += r
-        K = PHt @ np.linalg.inv(S)
-        x += K @ np.array(z)
-        P -= K @ PHt.T
+        # K^T = S^-1 (P H^T)^T by Cholesky (LAPACK dposv: S is symmetric positive definite,
+        # R > 0), a third of the cost of numpy's inv for a 7 x 7; then x += K y, P -= K (P H^T)^T
+        _, Kt, info = lapack.dposv(S, PHt.T)
+        if info != 0:  # pragma: no cover - S is positive definite unless P went bad
+            Kt = np.linalg.solve(S, PHt.T)
+        x += np.array(z) @ Kt
+        P -= PHt @ Kt
     P += P.T
     P *= 0.5
     return EscooterKfState(x=x, P=P, origin_deg=origin)
