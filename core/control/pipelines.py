@@ -95,6 +95,7 @@ from core.messages import (
     OperatorCommand,
     SegwayEstimate,
     SteeringCommand,
+    Vec3,
     WheelsCommand,
     released_commands,
     trusted,
@@ -156,6 +157,16 @@ class _Common:
 
     def _reject(self, role: str) -> None:
         self.rejected[role] = self.rejected.get(role, 0) + 1
+
+    def _imu(self, frame: SensorFrame) -> tuple[Vec3 | None, Vec3 | None]:
+        """(accel, gyro) of the cycle's IMU sample, or (None, None): none, or not finite (rejected)."""
+        imu = frame.imu
+        if imu is None:
+            return None, None
+        if _finite(*imu.accel_m_s2, *imu.gyro_rad_s):
+            return imu.accel_m_s2, imu.gyro_rad_s
+        self._reject("imu")
+        return None, None
 
     def _speed_reference(
         self,
@@ -281,12 +292,7 @@ class LeanSteerPipeline(_Common):
 
     # -- measurements ---------------------------------------------------------------
     def _measurements(self, frame: SensorFrame) -> EscooterMeasurements:
-        imu_accel = imu_gyro = None
-        if frame.imu is not None:
-            if _finite(*frame.imu.accel_m_s2, *frame.imu.gyro_rad_s):
-                imu_accel, imu_gyro = frame.imu.accel_m_s2, frame.imu.gyro_rad_s
-            else:
-                self._reject("imu")
+        imu_accel, imu_gyro = self._imu(frame)
         gnss = h_acc = speed = heading = None
         fix = frame.gnss
         if fix is not None and fix.has_fix:
@@ -480,13 +486,7 @@ class SegwayPipeline(_Common):
 
     def step(self, frame: SensorFrame, command: OperatorCommand, mode: PipelineMode, dt_s: float) -> PipelineOutput:
         st = self.state
-        imu = frame.imu
-        accel = gyro = None
-        if imu is not None:
-            if _finite(*imu.accel_m_s2, *imu.gyro_rad_s):
-                accel, gyro = imu.accel_m_s2, imu.gyro_rad_s
-            else:
-                self._reject("imu")
+        accel, gyro = self._imu(frame)
         # wheel odometry first (with the previous pitch rate): it gives the axle's
         # acceleration, which the pitch filter removes from the accelerometer's tilt
         w = frame.wheels

@@ -41,6 +41,7 @@ OPERATOR_ROUTES = {
     ("POST", "/api/run/stop"),
     ("POST", "/api/estop/reset"),
     ("POST", "/api/sim/stand-up"),
+    ("POST", "/api/run/catch"),
     ("POST", "/api/drive"),
     ("PUT", "/api/config"),
     ("POST", "/api/config/rollback"),
