@@ -9,14 +9,26 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Any
 
 import pytest
 from runtime_testkit import escooter_config, wait_until
 
-from core.messages import SimTruth, SupervisorState, SupervisorStatus
+from core.control.pipeline import PipelineOutput
+from core.messages import (
+    ControllerInternals,
+    DriveCommand,
+    ImuSample,
+    LeanSteerEstimate,
+    SimTruth,
+    SteeringCommand,
+    SupervisorState,
+    SupervisorStatus,
+)
 from core.runtime.api import Refused
 from core.runtime.loop import SteppedClock
 from core.runtime.runtime import Runtime
+from core.runtime.supervisor import Supervisor
 from core.sim.drivers import build_sim_drivers, world_of
 
 S = SupervisorState
@@ -117,3 +129,75 @@ def test_the_simulated_catch_holds_the_scooter_upright(tmp_path: Path) -> None:
     truth = world.truth()
     assert not truth.fallen and truth.roll_rad == 0.0
     assert truth.speed_m_s < 2.0  # rolling resistance slows it while held
+
+
+# --------------------------------------------------------------------------- the supervisor alone
+
+
+def _sup_running() -> Supervisor:
+    sup = Supervisor(escooter_config(), roles=("imu",))
+    sup.boot(0.0)
+    _cycle(sup, 0.01)
+    sup.start(0.01, 2.5)
+    return sup
+
+
+def _out(t: float, *, at_catch: bool = False, standstill: bool = False, speed: float = 2.0) -> PipelineOutput:
+    est = LeanSteerEstimate(t_s=t, x_m=0.0, y_m=0.0, yaw_rad=0.0, roll_rad=0.0, roll_rate_rad_s=0.0,
+                            steer_rad=0.0, speed_m_s=speed, covariance_diag=(0.1,) * 7)
+    return PipelineOutput(SteeringCommand(t_s=t, steer_rate_rad_s=0.0, enabled=True),
+                          DriveCommand(t_s=t, mode="current", value=0.0), None, est,
+                          ControllerInternals(t_s=t, controller="test"), standstill, at_catch)
+
+
+def _cycle(sup: Supervisor, t: float, **out: Any) -> None:
+    imu = ImuSample(t_s=t, gyro_rad_s=(0.0, 0.0, 0.0), accel_m_s2=(0.0, 0.0, 9.81))
+    sup.check_readings(t, {"imu": imu}, {})
+    sup.check_cycle(t, 0)
+    sup.check_output(t, _out(t, **out))
+
+
+def test_supervisor_waits_for_the_catch_without_the_stop_timeout() -> None:
+    sup = _sup_running()
+    sup.stop(1.0)
+    assert sup.mode == "stop" and not sup.awaiting_catch
+    with pytest.raises(Refused, match="not holding the catch speed"):
+        sup.catch(1.0)
+    _cycle(sup, 1.01)
+    assert not sup.awaiting_catch  # still braking toward the catch speed
+    _cycle(sup, 2.0, at_catch=True)
+    assert sup.awaiting_catch and sup.status(2.0).awaiting_catch and sup.state == S.STOPPING
+    t = 2.0
+    while t < 300.0:  # far past v_max / decel + 3 s: no stop timeout while waiting
+        t += 1.0
+        _cycle(sup, t, at_catch=True)
+    assert sup.state == S.STOPPING and sup.awaiting_catch
+    sup.catch(t, "op")
+    assert sup.mode == "catch" and not sup.awaiting_catch and sup.actuators_wanted
+    _cycle(sup, t + 0.01)
+    assert sup.state == S.STOPPING  # centring
+    _cycle(sup, t + 0.02, standstill=True)
+    assert sup.state == S.READY and "steering centred" in sup.reason and not sup.actuators_wanted
+
+
+def test_supervisor_cuts_when_the_steering_does_not_centre() -> None:
+    sup = _sup_running()
+    sup.stop(1.0)
+    _cycle(sup, 1.5, at_catch=True)
+    sup.catch(1.5)
+    _cycle(sup, 3.0)
+    assert sup.state == S.STOPPING
+    _cycle(sup, 1.5 + 3.1)
+    assert sup.state == S.ESTOP and sup.stop_category == 0 and "did not centre" in sup.reason
+
+
+def test_supervisor_estop_wins_while_waiting_and_clears_the_catch() -> None:
+    sup = _sup_running()
+    sup.stop(1.0)
+    _cycle(sup, 1.5, at_catch=True)
+    assert sup.awaiting_catch
+    sup.estop("button", "test")
+    assert sup.service_estop(1.6)
+    assert sup.state == S.ESTOP and sup.mode == "estop" and not sup.awaiting_catch
+    with pytest.raises(Refused):
+        sup.catch(1.7)
