@@ -6,7 +6,8 @@ supervisor's checks of the readings and of the cycle, the estimator and controll
 of the cycle the way the loop's own process does it (``PipeOutbox``: each message encoded
 to JSON once, the cycle's batch pickled into one frame and written; here to /dev/null).
 The baseline is a bare ``filterpy.kalman.KalmanFilter`` predict + update of the same size,
-timed in the same run, so the ratio holds on a loaded machine. Goal: ratio <= 2.5 for both
+timed in the same run, interleaved with the step, in CPU time (best of 5), so the ratio
+holds on a loaded machine. Goal: ratio <= 2.5 for both
 vehicles (issue 11). The pipeline alone is printed too.
 """
 
@@ -45,14 +46,18 @@ REPEAT = 5
 
 
 def _best_us(fn: Callable[[], object], n: int, repeat: int = REPEAT) -> float:
-    """The smallest mean time per call (µs) of ``repeat`` runs of n calls (others' load only adds)."""
+    """The smallest mean CPU time per call (µs) of ``repeat`` runs of n calls.
+
+    This process's CPU time, not the wall clock: on a machine shared with other work the
+    wall clock counts the time the scheduler gave to others (others' load only adds).
+    """
     fn()
     best = float("inf")
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         for _ in range(n):
             fn()
-        best = min(best, (time.perf_counter() - t0) / n)
+        best = min(best, (time.process_time() - t0) / n)
     return best * 1e6
 
 
@@ -164,7 +169,7 @@ def bench_steps(n: int = 2000) -> None:
         # interleaved, so that a change of load hits the baseline and the step alike
         bare = whole = alone = float("inf")
         bare_step = bare_kf_step(dim_x, dim_z)
-        for _ in range(3):
+        for _ in range(REPEAT):
             bare = min(bare, _best_us(bare_step, n, 1))
             alone = min(alone, _best_us(cycle.pipeline_only, n, 1))
             whole = min(whole, _best_us(cycle.whole, n, 1))

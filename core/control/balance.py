@@ -38,9 +38,12 @@ Num = TypeVar("Num", float, FloatArray)
 """A float, or an array of many vehicles: what goes in comes out."""
 
 
+_SCALARS = (float, int)
+
+
 def clip(value: Any, lo: Any, hi: Any) -> Any:
     """np.clip, in Python floats for a float (NaN passes through as in numpy)."""
-    if isinstance(value, float) and isinstance(lo, float | int) and isinstance(hi, float | int):
+    if type(value) is float and type(lo) in _SCALARS and type(hi) in _SCALARS:
         return lo if value < lo else hi if value > hi else value
     return np.clip(value, lo, hi)
 

@@ -123,7 +123,11 @@ CENTRED_RAD = math.radians(1.0)
 
 
 def _finite(*values: float) -> bool:
-    return all(math.isfinite(v) for v in values)
+    # a loop, not all(genexpr): this runs on every reading of every cycle
+    for v in values:  # noqa: SIM110
+        if not math.isfinite(v):
+            return False
+    return True
 
 
 # --------------------------------------------------------------------------- shared

@@ -44,10 +44,14 @@ def checked_vector(name: str, value: object, size: int) -> FloatArray:
 
 def checked_floats(name: str, value: object, size: int) -> tuple[float, ...]:
     """``checked_vector`` as a tuple of Python floats; a tuple of floats passes without numpy."""
-    if type(value) is tuple and len(value) == size and all(type(v) is float for v in value):
-        if not all(math.isfinite(v) for v in value):
-            raise MeasurementError(f"{name}: not finite: {list(value)}")
-        return value
+    if type(value) is tuple and len(value) == size:
+        for v in value:
+            if type(v) is not float:
+                break
+            if not math.isfinite(v):
+                raise MeasurementError(f"{name}: not finite: {list(value)}")
+        else:
+            return value
     return tuple(float(v) for v in checked_vector(name, value, size))
 
 
