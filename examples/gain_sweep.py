@@ -4,8 +4,9 @@ It takes control (heartbeats on the control websocket), starts a run, and for ea
 of ``--field`` (a dotted path of a live-tunable field, default ``control.balance.kp``)
 replaces the config with that value (``PUT /api/config``: a new config version each),
 lets it settle, then records the roll angle from the telemetry websocket and prints its
-RMS and peak. At the end it stops the run, rolls the config back to what it was, and
-gives control back. If the supervisor stops the run (an e-stop, a fall) the sweep ends
+RMS and peak. At the end it stops the run (an e-scooter's stop waits at the catch speed
+until the operator confirms the catch in the panel), rolls the config back to what it
+was, and gives control back. If the supervisor stops the run (an e-stop, a fall) the sweep ends
 there and says why. Needs the operator token (``--token`` or
 ``$SCOOTERDECK_OPERATOR_TOKEN``). Example::
 
@@ -62,6 +63,17 @@ class Heartbeat(threading.Thread):
             if ack.get("of") == "heartbeat" and ack.get("ok"):
                 self.state, self.reason = ack["state"], ack["reason"]
             time.sleep(self.interval_s)
+
+
+def wait_for_the_catch(beat: Heartbeat, timeout_s: float = 120.0) -> None:
+    """Keep control while the stop runs: an e-scooter's stop holds its catch speed until the
+    operator catches it and confirms (the panel's prompt, or ``POST /api/run/catch``)."""
+    time.sleep(2 * beat.interval_s)  # the heartbeat's ack reports the stop
+    if beat.state == "STOPPING":
+        print("stopping: catch the scooter when the panel asks, and confirm the catch")
+    deadline = time.monotonic() + timeout_s
+    while beat.state == "STOPPING" and time.monotonic() < deadline:
+        time.sleep(0.1)
 
 
 def roll_stats(url: str, token: str, seconds: float) -> tuple[float, float, int]:
@@ -134,6 +146,7 @@ def main(argv: list[str] | None = None) -> int:
         finally:
             if beat.state == "RUNNING":
                 http.post("/api/run/stop", json={"reason": "gain sweep done"})
+                wait_for_the_catch(beat)
             if start_version is not None:
                 http.post("/api/config/rollback", json={"version": start_version})
             beat.running = False
