@@ -62,7 +62,7 @@ from core.config import (
     config_to_data,
     parse_config,
 )
-from core.control.pipeline import PipelineMode
+from core.control.pipeline import PipelineMode, PipelineOverrides
 from core.control.pipelines import make_pipeline
 from core.control.trajectory import make_trajectory, path_errors
 from core.messages import ControllerInternals, OperatorCommand, SimTruth, SupervisorEvent
@@ -338,8 +338,7 @@ def run_closed_loop(
     drivers = build_sim_drivers(config, seed=seed, scenario=scenario)
     pipeline = make_pipeline(config)
     if pitch_ref_deg is not None:
-        # seam with helper "perf": becomes pipeline.set_overrides(PipelineOverrides(pitch_ref_rad=...))
-        pipeline.pitch_ref_override_rad = math.radians(pitch_ref_deg)  # type: ignore[attr-defined]
+        pipeline.set_overrides(PipelineOverrides(pitch_ref_rad=math.radians(pitch_ref_deg)))
     period = config.tasks.control_period_s
     n_steps = max(1, round(duration_s / period))
     script = start_script(config, speed_m_s=speed, follow_trajectory=follow_trajectory and lean, turn=turn)

@@ -500,6 +500,8 @@ class ControlLoop:
                 self._start_calibration(t_s, float(req.args["duration_s"]))
             elif req.kind == "stand_up":
                 self._stand_up(t_s, req.args.get("source", "operator"))
+            elif req.kind == "catch":
+                self._catch(t_s, req.args.get("source", "operator"))
             elif req.kind == "shutdown":
                 self.request_stop()
             elif req.kind == "status":
@@ -522,6 +524,13 @@ class ControlLoop:
             raise Refused(f"the vehicle is {state.value}: stand it up only when it is not moving")
         stand_up()
         self.supervisor.note(t_s, "simulated vehicle stood up at rest", source)
+
+    def _catch(self, t_s: float, source: str) -> None:
+        """The operator caught the vehicle in a stop (``Supervisor.catch``); a simulated one is held upright."""
+        self.supervisor.catch(t_s, source)
+        catch = getattr(self.drivers.extra.get("world"), "catch", None)
+        if callable(catch):
+            catch()
 
     def _start(self, t_s: float, speed: float | None, trajectory: str | None) -> None:
         cfg = self.config
@@ -569,13 +578,10 @@ class ControlLoop:
             changed = non_live_changes(self.config, config)
             if changed:
                 raise Refused("only live-tunable fields may change while moving: " + ", ".join(changed[:10]))
-            update = getattr(self.pipeline, "apply_config", None)
-            if update is None:
-                raise Refused("this pipeline cannot change its parameters while moving; stop first")
             try:
-                update(config)
+                self.pipeline.apply_config(config)
             except ValueError as exc:
-                raise Refused(f"the controller cannot take these values: {exc}") from None
+                raise Refused(f"the pipeline cannot take this config while moving: {exc}") from None
             self.config = config
             self.supervisor.config = config
             return
@@ -597,12 +603,10 @@ class ControlLoop:
             except Exception as exc:
                 raise Refused(f"the drivers cannot be built from this config: {_describe(exc)}") from None
         if new_pipeline is None:
-            update = getattr(self.pipeline, "apply_config", None)
-            if update is not None:
-                try:
-                    update(config)
-                except ValueError as exc:
-                    raise Refused(f"the controller cannot take these values: {exc}") from None
+            try:
+                self.pipeline.apply_config(config)
+            except ValueError as exc:
+                raise Refused(f"the controller cannot take these values: {exc}") from None
         # 2. swap the drivers: the old ones free their devices, the new ones open
         if new_drivers is not None:
             old_drivers = self.drivers
