@@ -175,15 +175,7 @@ async def logout(response: Response) -> OkResponse:
 
 
 def _control_status(snap: ControlSnapshot) -> ControlStatus:
-    return ControlStatus(
-        holder=snap.holder,
-        since=snap.since,
-        held_for_s=snap.held_for_s,
-        heartbeat_age_s=snap.heartbeat_age_s,
-        heartbeat_timeout_s=snap.heartbeat_timeout_s,
-        link=snap.link,  # type: ignore[arg-type]
-        dropped_drive_commands=snap.dropped_drive_commands,
-    )
+    return snap
 
 
 @router.get("/status", response_model=StatusResponse, responses=_errors(401), tags=["status"])
@@ -191,15 +183,7 @@ def status(ctx: Ctx, _: Viewer) -> StatusResponse:
     """Supervisor state and reason, vehicle, drivers, run, loop timing, control, calibration."""
     st = ctx.runtime.status()
     return StatusResponse(
-        state=st.state,
-        reason=st.reason,
-        vehicle=st.vehicle,
-        vehicle_kind=st.vehicle_kind,
-        drivers=dict(st.drivers),
-        run_id=st.run_id,
-        loop=st.loop,
-        calibration_present=st.calibration_present,
-        config_version=st.config_version,
+        **dict(st),
         control=_control_status(ctx.control.snapshot()),
         calibration=ctx.runtime.gyro_calibration(),
         server_time_s=time.monotonic(),

@@ -40,7 +40,10 @@ from server.auth import (
     install_log_redaction,
     load_tokens,
 )
+from server.checks import router as checks_router
 from server.control import ControlManager
+from server.reference import RunFrameTracker
+from server.reference import router as reference_router
 from server.settings import ServerSettings, is_loopback
 from server.web import WebMount
 from server.web import mount as mount_web
@@ -182,6 +185,8 @@ def create_app(runtime: ServedRuntime, store: ConfigStore, settings: ServerSetti
     )
 
     web: WebMount | None = None
+    # The run's frame for the served reference path (GET /api/trajectory/reference).
+    run_frame = RunFrameTracker().attach(runtime.bus)
 
     @asynccontextmanager
     async def lifespan(_: FastAPI) -> AsyncIterator[None]:
@@ -190,6 +195,7 @@ def create_app(runtime: ServedRuntime, store: ConfigStore, settings: ServerSetti
             yield
         finally:
             control.stop()
+            run_frame.close()
             if web is not None:
                 web.close()
 
@@ -217,6 +223,9 @@ def create_app(runtime: ServedRuntime, store: ConfigStore, settings: ServerSetti
     app.state.token_warnings = warnings
     app.include_router(api_router)
     app.include_router(ws_router)
+    app.state.run_frame = run_frame
+    app.include_router(reference_router)
+    app.include_router(checks_router)
     # The browser panel and the 3D view (issue 8) on the same port.
     web = mount_web(app, runtime, start_scene=settings.start_scene)
     app.state.web = web

@@ -28,7 +28,9 @@ from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
-from typing import Any
+from typing import Any, Literal
+
+from pydantic.dataclasses import dataclass as pydantic_dataclass
 
 from core.messages import OperatorCommand, SupervisorState
 from core.runtime.api import Refused, RuntimeApi
@@ -73,14 +75,16 @@ class DriveVerdict:
     late_s: float = 0.0
 
 
-@dataclass(frozen=True)
+@pydantic_dataclass(frozen=True)
 class ControlSnapshot:
+    """Who holds control and how fresh its link is (also the GET /api/control response)."""
+
     holder: str | None
     since: str | None
     held_for_s: float | None
     heartbeat_age_s: float | None
     heartbeat_timeout_s: float
-    link: str | None  # "websocket", "rest" or None
+    link: Literal["websocket", "rest"] | None
     dropped_drive_commands: int
 
 

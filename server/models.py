@@ -13,8 +13,10 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from core.config import FieldChange, ScooterdeckConfig
 from core.config_store import VersionInfo
-from core.messages import LoopStats, SupervisorEvent, SupervisorState
-from core.runtime.api import CalibrationProgress, RunInfo
+from core.messages import SupervisorEvent, SupervisorState
+from core.runtime.api import CalibrationProgress, RunInfo, RuntimeStatus
+from core.runtime.start_checks import StartCheck
+from server.control import ControlSnapshot
 
 
 class RequestBody(BaseModel):
@@ -81,14 +83,8 @@ class LeaseResponse(ResponseBody):
     heartbeat_interval_s: float = Field(description="Suggested heartbeat period (a quarter of the timeout)")
 
 
-class ControlStatus(ResponseBody):
-    holder: str | None
-    since: str | None
-    held_for_s: float | None
-    heartbeat_age_s: float | None
-    heartbeat_timeout_s: float
-    link: Literal["websocket", "rest"] | None
-    dropped_drive_commands: int
+#: What GET /api/control answers: the control manager's own snapshot (one definition).
+ControlStatus = ControlSnapshot
 
 
 class HeartbeatResponse(ResponseBody):
@@ -100,20 +96,23 @@ class HeartbeatResponse(ResponseBody):
 # --------------------------------------------------------------------------- status
 
 
-class StatusResponse(ResponseBody):
-    state: SupervisorState
-    reason: str
-    vehicle: str
-    vehicle_kind: str
-    drivers: dict[str, str]
-    run_id: str | None
-    loop: LoopStats | None
-    calibration_present: bool
-    config_version: int | None
+class StatusResponse(RuntimeStatus):
+    """The runtime's status (``RuntimeStatus``, every field) plus what the server adds."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
     control: ControlStatus
     calibration: CalibrationProgress
     server_time_s: float = Field(description="The server's monotonic clock (s)")
     loop_time_s: float = Field(description="The loop clock (s) at the same instant: message t_s are on it")
+
+
+class StartChecksResponse(ResponseBody):
+    """GET /api/run/checks: the pre-start checklist; Start is refused unless ``ready``."""
+
+    ready: bool
+    checks: list[StartCheck]
+    problems: list[str] = Field(description="The supervisor's start problems, as Start would refuse them")
 
 
 class EventsResponse(ResponseBody):
@@ -229,6 +228,8 @@ __all__ = [
     "RunStartRequest",
     "RunStopRequest",
     "SessionResponse",
+    "StartCheck",
+    "StartChecksResponse",
     "StateResponse",
     "StatusResponse",
     "VersionDocument",

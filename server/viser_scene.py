@@ -39,7 +39,6 @@ from core.config import (
     LeanSteerVehicle,
     ScooterdeckConfig,
     SegwayVehicle,
-    TrajectoryConfig,
 )
 from core.messages import (
     ControllerInternals,
@@ -49,6 +48,7 @@ from core.messages import (
     SupervisorStatus,
 )
 from core.runtime.bus import Subscription, TopicBus
+from server.reference import FramePose, RunFrameTracker, served_reference
 
 log = logging.getLogger(__name__)
 
@@ -197,26 +197,6 @@ def geometry_of(config: ScooterdeckConfig) -> Geometry:
         handlebar_height_m=bar,
         deck=v.kind == "escooter",
     )
-
-
-def reference_points(trajectory: TrajectoryConfig, samples: int = 400) -> np.ndarray:
-    """The reference path on the ground (east, north) in m, shape (N, 2).
-
-    Conventions as the panel's map: every shape starts at the origin heading east; the
-    circle turns left about (0, R).
-    """
-    shape = trajectory.shape
-    if shape.kind == "line":
-        h = math.radians(shape.heading_deg)
-        return np.array([[0.0, 0.0], [shape.length_m * math.cos(h), shape.length_m * math.sin(h)]])
-    if shape.kind == "circle":
-        a = np.linspace(-math.pi / 2, 3 * math.pi / 2, samples)
-        r = shape.radius_m
-        return np.stack([r * np.cos(a), r + r * np.sin(a)], axis=1)
-    if shape.kind == "ascending_sine":
-        x = np.linspace(0.0, shape.length_m, samples)
-        return np.stack([x, shape.amplitude_m * np.sin(2 * math.pi * x / shape.wavelength_m)], axis=1)
-    return np.asarray(shape.points, dtype=float)
 
 
 def polyline_segments(points_xy: np.ndarray, z_m: float) -> np.ndarray:
@@ -474,6 +454,8 @@ class ViserScene:
         self._followed: tuple[float, float] | None = None
         self._aimed: tuple[float, float] | None = None
         self._placed: set[int] = set()
+        #: The run's frame in the simulator's world: the ghost (truth) is drawn in the run's frame.
+        self.run_frame = RunFrameTracker()
         self.server.scene.set_up_direction("+z")
         with contextlib.suppress(Exception):
             self.server.gui.configure_theme(dark_mode=False, show_logo=False)
@@ -487,12 +469,14 @@ class ViserScene:
             return
         self._stop.clear()
         self._sub = self.bus.subscribe(TOPICS, rate_hz=self.rate_hz)
+        self.run_frame.attach(self.bus)
         self._thread = threading.Thread(target=self._run, name="viser-scene", daemon=True)
         self._thread.start()
 
     def close(self) -> None:
         """Stop the thread, unsubscribe and stop viser's server."""
         self._stop.set()
+        self.run_frame.close()
         if self._sub is not None:
             self._sub.close()
         if self._thread is not None:
@@ -514,7 +498,8 @@ class ViserScene:
                 if model is not None:
                     model.remove()
             geometry = geometry_of(config)
-            ref = reference_points(config.trajectory)
+            # The controller's own path, as GET /api/trajectory/reference serves it.
+            ref = np.asarray(served_reference(config, None).points, dtype=float).reshape(-1, 2)
             lo = ref.min(axis=0) if len(ref) else np.zeros(2)
             hi = ref.max(axis=0) if len(ref) else np.zeros(2)
             size = float(max(hi[0] - lo[0], hi[1] - lo[1], 10.0)) + 10.0
@@ -594,7 +579,13 @@ class ViserScene:
                     self._follow(est.x_m, est.y_m)
                 truth = self._latest.get("/sim/truth")
                 if isinstance(truth, SimTruth):
+                    _, frame = self.run_frame.snapshot()
+                    truth = in_run_frame(truth, frame)
                     self._pose(ghost, truth)
+                    if truth.fallen:
+                        # The estimate may still read upright (or have diverged): the
+                        # simulator knows the vehicle lies on the ground, so draw it so.
+                        self._lay_down(vehicle, truth)
                 self._update_label(est)
             self.updates += 1
 
@@ -624,6 +615,21 @@ class ViserScene:
         else:
             model.roll_wheels((distance, distance))
 
+    def _lay_down(self, model: VehicleModel, truth: SimTruth) -> None:
+        """Pose ``model`` lying on its side (lean-steer) or its face (segway) where the truth is."""
+        tilt = truth.roll_rad if isinstance(model.geometry, LeanSteerGeometry) else truth.pitch_rad
+        side = 1.0 if tilt >= 0 else -1.0
+        est = self._latest.get("/estimate")
+        x, y, yaw = truth.x_m, truth.y_m, truth.yaw_rad
+        if isinstance(est, LeanSteerEstimate | SegwayEstimate) and all(
+            math.isfinite(v) for v in (est.x_m, est.y_m, est.yaw_rad)
+        ):
+            x, y, yaw = est.x_m, est.y_m, est.yaw_rad
+        if isinstance(model.geometry, LeanSteerGeometry):
+            model.pose(x, y, yaw, roll_rad=side * math.pi / 2, steer_rad=truth.steer_rad)
+        else:
+            model.pose(x, y, yaw, pitch_rad=side * math.pi / 2)
+
     def _follow(self, x: float, y: float) -> None:
         """Start new browsers at the vehicle; when following, keep the connected ones on it
         with whatever offset their users orbited to."""
@@ -644,9 +650,17 @@ class ViserScene:
                 if cid not in self._placed:
                     self._place(cid, client, x, y)
                 elif self.follow.value and (dx or dy):
-                    # Moving the position moves look_at with it: the orbit offset is kept.
-                    p = client.camera.position
-                    client.camera.position = (float(p[0]) + dx, float(p[1]) + dy, float(p[2]))
+                    # Aim at the vehicle itself with the user's orbit offset. Adding each step
+                    # to the camera's last report (which lags behind at speed) let the camera
+                    # fall behind until the vehicle left the frame.
+                    look = np.asarray(client.camera.look_at, dtype=float)
+                    offset = np.asarray(client.camera.position, dtype=float) - look
+                    target = (x, y, float(look[2]))
+                    with client.atomic():
+                        client.camera.position = (
+                            x + float(offset[0]), y + float(offset[1]), float(look[2] + offset[2])
+                        )
+                        client.camera.look_at = target
             except Exception:  # a browser whose camera has not reported yet, or that just left
                 log.debug("camera update for client %s skipped", cid, exc_info=True)
 
@@ -706,6 +720,19 @@ class ViserScene:
         text = "  ·  ".join(parts)
         if text and text != self._label.text:
             self._label.text = text
+
+
+def in_run_frame(truth: SimTruth, frame: FramePose | None) -> SimTruth:
+    """The truth in the run's frame (that of the estimate and the path); as is when unknown."""
+    if frame is None:
+        return truth
+    dx, dy = truth.x_m - frame.x_m, truth.y_m - frame.y_m
+    c, s = math.cos(frame.yaw_rad), math.sin(frame.yaw_rad)
+    return truth.model_copy(update={
+        "x_m": c * dx + s * dy,
+        "y_m": -s * dx + c * dy,
+        "yaw_rad": math.remainder(truth.yaw_rad - frame.yaw_rad, 2 * math.pi),
+    })
 
 
 def scene_for_runtime(runtime: Any, *, port: int = 0) -> ViserScene | None:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Protocol
+from typing import Literal, Protocol
 
 from pydantic import BaseModel, ConfigDict
 
@@ -34,10 +34,15 @@ class CalibrationResult(BaseModel):
     duration_s: float
 
 
+CalibrationState = Literal["idle", "running", "done", "rejected"]
+
+
 class CalibrationProgress(BaseModel):
+    """Progress of the gyro calibration job (GET /api/calibration/gyro; the /calibration topic adds t_s)."""
+
     model_config = ConfigDict(frozen=True)
 
-    state: str  # "idle", "running", "done", "rejected"
+    state: CalibrationState
     progress: float  # 0..1
     reason: str | None = None
     result: CalibrationResult | None = None

@@ -490,6 +490,11 @@ class ControlLoop:
                 self.request_stop()
             elif req.kind == "status":
                 pass
+            elif req.kind == "start_problems":
+                # The pre-start checklist (GET /api/run/checks): what start would refuse now.
+                v = self.config.trajectory.reference_speed_m_s
+                req.ok(sup.start_problems(t_s, v, self._faulted()))
+                return
             else:
                 raise Refused(f"unknown request {req.kind!r}")
         except Refused as exc:

@@ -649,6 +649,10 @@ class Runtime:
     def reset_estop(self, source: str) -> None:
         self._request("reset", {"source": source})
 
+    def start_problems(self) -> list[str]:
+        """Every reason a Start at the configured speed would be refused now (empty: it would not)."""
+        return [str(p) for p in self._request("start_problems")]
+
     def stand_up(self, source: str) -> None:
         """Simulation only: put the vehicle back upright at rest (Refused on hardware or in motion)."""
         self._request("stand_up", {"source": source})

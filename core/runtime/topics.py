@@ -47,7 +47,7 @@ from core.messages import (
     WheelsReading,
 )
 from core.runtime import foxglove
-from core.runtime.api import CalibrationResult
+from core.runtime.api import CalibrationProgress
 
 # --------------------------------------------------------------------------- runtime-only models
 
@@ -70,14 +70,10 @@ class DriverStates(Message):
     drivers: dict[str, str]
 
 
-class CalibrationStatus(Message):
-    """Progress of the gyro calibration job (topic /calibration)."""
+class CalibrationStatus(Message, CalibrationProgress):
+    """Progress of the gyro calibration job (topic /calibration): CalibrationProgress at a time."""
 
     t_s: float
-    state: Literal["idle", "running", "done", "rejected"]
-    progress: float
-    reason: str | None = None
-    result: CalibrationResult | None = None
 
 
 # --------------------------------------------------------------------------- registry

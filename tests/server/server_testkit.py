@@ -89,6 +89,14 @@ class FakeRuntime:
     def events(self, limit: int = 100) -> Sequence[SupervisorEvent]:
         return self._events[-limit:]
 
+    def start_problems(self) -> list[str]:
+        """What start_run below would refuse now (the real runtime asks its supervisor)."""
+        with self._lock:
+            problems = [] if self.state == SupervisorState.READY else [f"cannot start from {self.state}"]
+            if self.operator is None:
+                problems.append("no operator holds control")
+            return problems
+
     def start_run(self, speed_m_s: float | None = None, trajectory: str | None = None) -> None:
         with self._lock:
             if self.state != SupervisorState.READY:

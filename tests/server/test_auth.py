@@ -32,6 +32,8 @@ VIEWER_ROUTES = {
     ("GET", "/api/logs"),
     ("GET", "/api/logs/{name}"),
     ("GET", "/api/logs/{name}/csv"),
+    ("GET", "/api/run/checks"),
+    ("GET", "/api/trajectory/reference"),
 }
 OPERATOR_ROUTES = {
     ("POST", "/api/control/acquire"),

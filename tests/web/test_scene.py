@@ -13,6 +13,7 @@ import pytest
 from core.config import ScooterdeckConfig, load_config
 from core.messages import LeanSteerEstimate, SegwayEstimate, SimTruth
 from core.runtime.bus import TopicBus
+from server.reference import reference_points
 from server.viser_scene import (
     LeanSteerGeometry,
     SegwayGeometry,
@@ -22,7 +23,6 @@ from server.viser_scene import (
     quat_axis,
     quat_between,
     quat_rotate,
-    reference_points,
 )
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
@@ -70,12 +70,24 @@ def test_quat_between_takes_one_direction_onto_another() -> None:
 
 
 def test_reference_paths_start_at_the_origin_heading_east() -> None:
-    circle = reference_points(config("escooter.yaml").trajectory)
+    circle = np.asarray(reference_points(config("escooter.yaml")))
     assert circle[0] == pytest.approx([0.0, 0.0], abs=1e-9)
     assert circle[1][0] > 0 and abs(circle[1][1]) < circle[1][0]  # leaving eastwards
     assert np.hypot(circle[:, 0], circle[:, 1] - 5.0) == pytest.approx(np.full(len(circle), 5.0))
-    line = reference_points(config("segway.yaml").trajectory)
-    assert line.tolist() == [[0.0, 0.0], [50.0, 0.0]]
+    line = reference_points(config("segway.yaml"))
+    assert [list(p) for p in line] == [[0.0, 0.0], [50.0, 0.0]]
+
+
+def test_scene_draws_the_served_reference() -> None:
+    cfg = config("bicycle-red.yaml")  # the ascending sine
+    scene = ViserScene(TopicBus(), lambda: cfg, port=0)
+    try:
+        segments = np.asarray(scene._reference_handle.points)
+        served = np.asarray(reference_points(cfg))
+        assert segments[:, 0, :2] == pytest.approx(served[:-1])
+        assert segments[-1, 1, :2] == pytest.approx(served[-1])
+    finally:
+        scene.close()
 
 
 @pytest.fixture
@@ -145,5 +157,84 @@ def test_segway_pitches_its_body() -> None:
         assert tuple(body.wxyz) == pytest.approx(quat_axis((0.0, 1.0, 0.0), 0.2))
         # pitch positive leans forward: the body's top moves to +x
         assert quat_rotate(tuple(body.wxyz), (0.0, 0.0, 1.0))[0] > 0  # type: ignore[arg-type]
+    finally:
+        scene.close()
+
+
+def test_a_fallen_vehicle_lies_on_the_ground() -> None:
+    bus = TopicBus()
+    cfg = config("escooter.yaml")
+    scene = ViserScene(bus, lambda: cfg, port=0)
+    try:
+        # the estimate still reads upright; the simulator says it fell to the right
+        scene._latest["/estimate"] = estimate(1.0, 2.0)
+        scene._latest["/sim/truth"] = SimTruth(t_s=1.0, x_m=2.0, y_m=0.0, yaw_rad=0.0, roll_rad=1.4, fallen=True)
+        scene.apply()
+        vehicle = scene._vehicle
+        assert vehicle is not None
+        up = quat_rotate(tuple(vehicle.frame.wxyz), (0.0, 0.0, 1.0))  # type: ignore[arg-type]
+        assert up[2] == pytest.approx(0.0, abs=1e-9) and up[1] < -0.99  # on its right side
+        scene._latest["/sim/truth"] = SimTruth(t_s=1.1, x_m=2.0, y_m=0.0, yaw_rad=0.0, roll_rad=0.0)
+        scene.apply()
+        up = quat_rotate(tuple(vehicle.frame.wxyz), (0.0, 0.0, 1.0))  # type: ignore[arg-type]
+        assert up[2] == pytest.approx(1.0)
+    finally:
+        scene.close()
+
+
+class FakeCamera:
+    """A browser's camera whose reports lag three updates behind what the server set."""
+
+    LAG = 3
+
+    def __init__(self) -> None:
+        self._pos = [(-2.0, -2.0, 1.5)] * (self.LAG + 1)
+        self._look = [(0.0, 0.0, 0.5)] * (self.LAG + 1)
+        self.up_direction = (0.0, 0.0, 1.0)
+
+    @property
+    def position(self) -> tuple[float, ...]:
+        return self._pos[-1 - self.LAG]
+
+    @position.setter
+    def position(self, v: tuple[float, ...]) -> None:
+        self._pos.append(tuple(v))
+
+    @property
+    def look_at(self) -> tuple[float, ...]:
+        return self._look[-1 - self.LAG]
+
+    @look_at.setter
+    def look_at(self, v: tuple[float, ...]) -> None:
+        self._look.append(tuple(v))
+
+    def latest(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        return self._pos[-1], self._look[-1]
+
+
+class FakeClient:
+    def __init__(self) -> None:
+        self.camera = FakeCamera()
+
+    def atomic(self) -> object:
+        import contextlib
+
+        return contextlib.nullcontext()
+
+
+def test_follow_aims_at_the_vehicle_with_the_users_orbit(monkeypatch: pytest.MonkeyPatch) -> None:
+    scene = ViserScene(TopicBus(), lambda: config("escooter.yaml"), port=0)
+    try:
+        client = FakeClient()
+        monkeypatch.setattr(scene.server, "get_clients", lambda: {7: client})
+        scene._placed.add(7)
+        scene._followed = (0.0, 0.0)
+        # at 8 m/s the camera's report lags: it is still where it was while the vehicle moved on
+        for i in range(1, 30):
+            scene._next_follow_s = 0.0
+            scene._follow(0.8 * i, 0.0)
+        position, look_at = client.camera.latest()
+        assert look_at == pytest.approx((0.8 * 29, 0.0, 0.5))  # on the vehicle, not behind it
+        assert np.subtract(position, look_at) == pytest.approx((-2.0, -2.0, 1.0))
     finally:
         scene.close()
