@@ -109,6 +109,7 @@ class RunFrameTracker:
         self._lock = threading.Lock()
         self._pending: _Reset | None = _Reset(t_s=-math.inf)
         self._truth: SimTruth | None = None
+        self._anchor_at: float | None = None  # the origin fix's time, until a truth at or after it
         self.origin: RunOrigin | None = None
         self.truth_frame: FramePose | None = None
         self._tap: Tap | None = None
@@ -119,6 +120,10 @@ class RunFrameTracker:
         with self._lock:
             if topic == "/sim/truth" and isinstance(message, SimTruth):
                 self._truth = message
+                if self._anchor_at is not None and message.t_s >= self._anchor_at:
+                    # the first truth at or after the origin fix (they may arrive in either order)
+                    self._anchor_at = None
+                    self.truth_frame = FramePose(x_m=message.x_m, y_m=message.y_m, yaw_rad=0.0)
             elif topic == "/supervisor/events" and isinstance(message, SupervisorEvent):
                 if message.state == SupervisorState.RUNNING and message.previous != SupervisorState.RUNNING:
                     self._pending = _Reset(t_s=message.t_s)
@@ -126,8 +131,7 @@ class RunFrameTracker:
                 if self._pending is not None and message.has_fix and message.t_s >= self._pending.t_s:
                     self._pending = None
                     self.origin = RunOrigin(t_s=message.t_s, lat_deg=message.lat_deg, lon_deg=message.lon_deg)
-                    truth = self._truth
-                    self.truth_frame = None if truth is None else FramePose(x_m=truth.x_m, y_m=truth.y_m, yaw_rad=0.0)
+                    self._anchor_at = message.t_s
             elif (
                 topic == "/estimate"
                 and isinstance(message, SegwayEstimate)

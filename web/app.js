@@ -4,11 +4,19 @@
 
 import { api, ApiError, detailText, Socket, storedToken, takeTokenFromUrl, wsUrl } from "./lib/api.js";
 import { ConfigEditor, diffTable, el, livePaths } from "./lib/config_editor.js";
+import { SUPERVISOR_STATES, TOPIC_OF_MODEL, TOPICS } from "./lib/generated/messages.js";
+import { Alarms } from "./lib/alarms.js";
+import { stopCause, stripFigures } from "./lib/status.js";
 
 const $ = (id) => document.getElementById(id);
 
-const STATES = ["IDLE", "CALIBRATING", "READY", "RUNNING", "STOPPING", "ESTOP", "FAULT"];
-const DRAW_PERIOD_MS = 1000 / 30;
+// Plots redraw at 10 Hz and the strip at 5 Hz: enough to read, light on the laptop.
+const DRAW_PERIOD_MS = 100;
+const STRIP_PERIOD_MS = 200;
+const CHECKS_PERIOD_MS = 500;
+const TELEMETRY_RATE_HZ = 20;
+/** Messages that clear themselves (a refusal, "E-stop sent") once this old. */
+const TRANSIENT_MS = 8000;
 const DRIVE_PERIOD_MS = 50;
 const HEARTBEAT_PERIOD_MS = 100;
 
@@ -24,7 +32,12 @@ const S = {
   config: null,
   schema: null,
   isSegway: false,
-  samples: { estimate: null, internals: null, loop: null, truth: null },
+  samples: { estimate: null, internals: null, loop: null, truth: null, drive: null, health: null, gnss: null, supervisor: null },
+  checks: null,
+  runT0: null,
+  reference: null,
+  alarms: null,
+  awaitingCatch: false,
   dirty: false,
   telemetryAt: null,
   telemetryFrames: 0,
@@ -52,11 +65,16 @@ function showError(text) {
   box.hidden = !text;
 }
 
-function say(id, text, ok = false) {
+const sayTimers = new Map();
+
+/** Show a message; refusals and notes expire after TRANSIENT_MS (they stop being true). */
+function say(id, text, ok = false, sticky = false) {
   const e = $(id);
   e.textContent = text ?? "";
   e.classList.toggle("ok", !!ok && !!text);
   e.classList.toggle("bad", !ok && !!text);
+  clearTimeout(sayTimers.get(id));
+  if (text && !sticky) sayTimers.set(id, setTimeout(() => { if (e.textContent === text) say(id, ""); }, TRANSIENT_MS));
 }
 
 function errText(err) {
@@ -111,14 +129,36 @@ function setState(state, reason, source) {
   const previous = S.state;
   S.state = name;
   const banner = $("banner");
-  banner.dataset.state = STATES.includes(name) ? name : "UNKNOWN";
+  banner.dataset.state = SUPERVISOR_STATES.includes(name) ? name : "UNKNOWN";
   $("vehicle-state").textContent = name;
-  if ((name === "ESTOP" || name === "FAULT" || name === "STOPPING") && reason) {
-    S.lastStop = reason;
-  }
-  if (reason && previous !== name && ["ESTOP", "FAULT", "STOPPING"].includes(name)) S.lastStop = reason;
-  $("stop-reason").textContent = S.lastStop ?? "–";
+  if (previous !== name) onStateChange(previous, name, reason ?? "");
+  if (!S.events.length && reason && ["ESTOP", "FAULT", "STOPPING"].includes(name)) S.lastStop = reason;
+  showCause();
   updateButtons();
+}
+
+/** The banner's first cause of the stop and the chain after it (seam: supervisor first_cause). */
+function showCause() {
+  const c = stopCause(S.samples.supervisor, S.events);
+  if (c) S.lastStop = c.cause;
+  $("stop-reason").textContent = S.lastStop ?? "–";
+  const chain = $("stop-chain");
+  const steps = c?.chain ?? [];
+  chain.hidden = !steps.length;
+  chain.textContent = steps.length ? `then: ${steps.slice(0, 4).join(" → ")}${steps.length > 4 ? " …" : ""}` : "";
+}
+
+/** Sounds and the run clock on every supervisor transition. */
+function onStateChange(previous, name, reason) {
+  if (name === "RUNNING" && previous !== "UNKNOWN") {
+    // The estimator's origin moves to the first fix of the run: the path and truth follow.
+    S.map?.clearPath();
+    loadReference();
+    setTimeout(loadReference, 1000);
+  }
+  if (previous === "UNKNOWN") return; // the page just opened: no news
+  if (name === "ESTOP") S.alarms?.play(/link|heartbeat/i.test(reason) ? "link" : "estop");
+  else if (name === "FAULT") S.alarms?.play("fault");
 }
 
 function applyStatus(st) {
@@ -126,11 +166,8 @@ function applyStatus(st) {
   // "Stand up" exists only for a simulated vehicle (the server refuses it on hardware).
   const drivers = Object.values(st.drivers ?? {});
   $("stand-up").hidden = !(drivers.length && drivers.every((d) => String(d).startsWith("sim")));
-  const reason = st.reason ?? st.last_stop_reason ?? "";
-  if (st.last_stop_reason) S.lastStop = st.last_stop_reason;
+  const reason = st.reason ?? "";
   setState(st.state, reason, "status");
-  if (["ESTOP", "FAULT"].includes(String(st.state)) && reason) S.lastStop = reason;
-  $("stop-reason").textContent = S.lastStop ?? "–";
   $("vehicle-name").textContent = st.vehicle ?? "–";
   const holder = controlHolder(st);
   $("control-holder").textContent = holder ?? "nobody";
@@ -170,6 +207,11 @@ function updateButtons() {
   // refusal is shown, so a viewer sees why instead of a dead button.
   $("take-control").disabled = S.haveControl;
   $("release-control").disabled = !S.haveControl;
+  // Start only when every start check passes (the supervisor still decides on the press).
+  const ready = !!S.checks?.ready && S.state === "READY";
+  $("start-run").disabled = !ready;
+  $("seg-stand").disabled = !ready;
+  $("start-run").title = ready ? "Start the run" : `Blocked: ${(S.checks?.problems ?? ["start checks not known yet"]).join("; ")}`;
 }
 
 function updateLink() {
@@ -179,7 +221,7 @@ function updateLink() {
   let quality;
   if (S.haveControl) {
     const age = S.ackAt == null ? Infinity : now - S.ackAt;
-    const limitMs = (S.config?.safety?.heartbeat_timeout_s ?? 0.5) * 1000;
+    const limitMs = heartbeatTimeoutMs();
     quality = age < limitMs / 3 ? "good" : age < limitMs ? "poor" : "lost";
     text = Number.isFinite(age) ? `heartbeat ${Math.round(age)} ms ago${S.rtt != null ? `, rtt ${S.rtt.toFixed(0)} ms` : ""}` : "heartbeat: no answer";
   } else {
@@ -190,6 +232,22 @@ function updateLink() {
   node.textContent = text;
   node.dataset.quality = quality;
   $("banner").classList.toggle("stale", quality === "lost");
+  // Before the watchdog trips: a warning once the heartbeat is older than half its timeout.
+  const warn = $("link-warning");
+  if (S.haveControl) {
+    const age = S.ackAt == null ? Infinity : now - S.ackAt;
+    const limitMs = heartbeatTimeoutMs();
+    const late = age > limitMs / 2 && ["RUNNING", "READY", "STOPPING"].includes(S.state);
+    if (late && warn.hidden) S.linkWarnedAt = now;
+    warn.hidden = !late;
+    warn.textContent = late ? `LINK WEAK: heartbeat ${Number.isFinite(age) ? Math.round(age) : "–"} ms old, the vehicle stops at ${Math.round(limitMs)} ms` : "";
+  } else {
+    warn.hidden = true;
+  }
+}
+
+function heartbeatTimeoutMs() {
+  return (S.status?.control?.heartbeat_timeout_s ?? S.config?.safety?.heartbeat_timeout_s ?? 0.5) * 1000;
 }
 
 async function pollStatus() {
@@ -216,10 +274,11 @@ function addEvent(ev) {
   S.events.push(ev);
   S.events.sort((x, y) => (x.t_s ?? 0) - (y.t_s ?? 0));
   while (S.events.length > 500) S.events.shift();
-  if (["ESTOP", "FAULT", "STOPPING"].includes(ev.state) && ev.reason && ev === S.events[S.events.length - 1]) {
-    S.lastStop = ev.reason;
-    $("stop-reason").textContent = ev.reason;
+  if (ev.state === "RUNNING" && ev.previous !== "RUNNING" && ev === S.events[S.events.length - 1]) {
+    S.runT0 = ev.t_s;
+    S.plots?.startRun(ev.t_s);
   }
+  showCause();
   // Newest first.
   $("events-table").tBodies[0].replaceChildren(...[...S.events].reverse().map((e) => el("tr", { class: `event-${e.state}` },
     el("td", { class: "num", text: e.t_s == null ? "–" : Number(e.t_s).toFixed(2) }),
@@ -238,15 +297,15 @@ async function loadEvents() {
 
 // ------------------------------------------------------------------ telemetry
 
-/** The topics of core/runtime/topics.py that the panel shows, by what they carry. */
-const TOPIC_KINDS = {
-  "/estimate": "estimate",
-  "/controller": "internals",
-  "/loop": "loop",
-  "/sim/truth": "truth",
-  "/supervisor/events": "event",
-  "/supervisor/state": "status",
+/** What the panel shows, by the message model (topic names from the generated registry). */
+const KIND_OF_MODEL = {
+  LeanSteerEstimate: "estimate", SegwayEstimate: "estimate", ControllerInternals: "internals",
+  LoopStats: "loop", SimTruth: "truth", SupervisorEvent: "event", SupervisorStatus: "status",
+  DriveReading: "drive", DriveHealth: "health", GnssFix: "gnss",
 };
+const TOPIC_KINDS = Object.fromEntries(Object.entries(KIND_OF_MODEL)
+  .filter(([model]) => TOPIC_OF_MODEL[model] && TOPICS[TOPIC_OF_MODEL[model]])
+  .map(([model, kind]) => [TOPIC_OF_MODEL[model], kind]));
 
 function classify(topic) {
   return TOPIC_KINDS[topic] ?? null;
@@ -273,17 +332,26 @@ function onTelemetry(frame) {
     case "internals": S.samples.internals = msg; break;
     case "loop": S.samples.loop = msg; break;
     case "truth": S.samples.truth = msg; break;
+    case "drive": S.samples.drive = msg; break;
+    case "health": S.samples.health = msg; break;
+    case "gnss": S.samples.gnss = msg; S.map?.setFix(msg); break;
     case "event":
       addEvent(msg);
       setState(msg.state, msg.reason, msg.source);
       break;
-    case "status": setState(msg.state, msg.reason, "telemetry"); break;
+    case "status":
+      S.samples.supervisor = msg;
+      setCatch(!!msg.awaiting_catch);
+      setState(msg.state, msg.reason, "telemetry");
+      break;
     default: break;
   }
 }
 
 function openTelemetry() {
-  S.telemetry = new Socket("/ws/telemetry?rate_hz=30", {
+  // Only the topics the panel draws: every topic at full thinning cost the laptop a core.
+  const topics = Object.keys(TOPIC_KINDS).join(",");
+  S.telemetry = new Socket(`/ws/telemetry?topics=${encodeURIComponent(topics)}&rate_hz=${TELEMETRY_RATE_HZ}`, {
     name: "telemetry",
     onMessage: onTelemetry,
     onOpen: loadEvents, // transitions missed while the socket was down
@@ -292,10 +360,12 @@ function openTelemetry() {
 
 function drawLoop() {
   let last = 0;
+  let lastStrip = 0;
   const frame = (now) => {
     if (now - last >= DRAW_PERIOD_MS) {
       last = now;
-      if (S.dirty) {
+      const driveShown = !$("view-drive").hidden;
+      if (S.dirty && driveShown) {
         S.dirty = false;
         S.plots?.draw();
         S.map?.draw();
@@ -303,9 +373,103 @@ function drawLoop() {
       }
       updateLink();
     }
+    if (now - lastStrip >= STRIP_PERIOD_MS) {
+      lastStrip = now;
+      renderStrip();
+    }
     requestAnimationFrame(frame);
   };
   requestAnimationFrame(frame);
+}
+
+// ------------------------------------------------------------------ status strip
+
+function renderStrip() {
+  const now = performance.now();
+  const stats = S.linkStats ?? {};
+  const figures = stripFigures({
+    ...S.samples,
+    status: S.samples.supervisor ?? S.status,
+    setpoint: S.state === "RUNNING" ? Number($("speed-setpoint").value) : null,
+    link: {
+      holding: S.haveControl,
+      ageMs: S.ackAt == null ? Infinity : now - S.ackAt,
+      rttMs: S.rtt,
+      dropped: S.status?.control?.dropped_drive_commands ?? stats.dropped ?? 0,
+      timeoutMs: heartbeatTimeoutMs(),
+      telemetryAgeMs: S.telemetryAt == null ? null : now - S.telemetryAt,
+    },
+  }, S.config, S.isSegway);
+  const strip = $("strip");
+  if (strip.children.length !== figures.length || strip.querySelector(".strip-empty")) {
+    strip.replaceChildren(...figures.map((f) => el("div", { class: "fig", "data-fig": f.id },
+      el("span", { class: "fig-label" }), el("span", { class: "fig-value" }), el("span", { class: "fig-word" }))));
+  }
+  figures.forEach((f, i) => {
+    const cell = strip.children[i];
+    cell.dataset.fig = f.id;
+    cell.dataset.level = f.level;
+    cell.title = f.title;
+    const [label, value, word] = cell.children;
+    if (label.textContent !== f.label) label.textContent = f.label;
+    if (value.textContent !== f.value) value.textContent = f.value;
+    if (word.textContent !== f.word) word.textContent = f.word;
+  });
+}
+
+// ------------------------------------------------------------------ start checks
+
+async function pollChecks() {
+  try {
+    S.checks = await api.checks();
+  } catch (err) {
+    S.checks = { ready: false, checks: [], problems: [`start checks unavailable: ${errText(err)}`] };
+  }
+  const list = $("checklist");
+  const items = S.checks.checks ?? [];
+  list.replaceChildren(...items.map((c) => el("li", { class: `check-${c.state}`, "data-check": c.id, "data-state": c.state },
+    el("span", { class: "check-word", text: c.state === "pass" ? "PASS" : c.state === "fail" ? "FAIL" : "NOT CHECKED" }),
+    el("span", { class: "check-label", text: c.label }),
+    c.state === "pass" ? null : el("span", { class: "check-why", text: c.why }))));
+  if (!items.length) list.replaceChildren(el("li", { class: "check-fail", text: S.checks.problems.join("; ") }));
+  const failed = items.filter((c) => c.state === "fail").length;
+  $("checks-summary").textContent = S.checks.ready ? "all checks pass: ready to start" : `${failed || "?"} blocking`;
+  $("checks-summary").dataset.ready = String(!!S.checks.ready);
+  updateButtons();
+}
+
+function checksLoop() {
+  const tick = async () => {
+    // While running there is nothing to start: poll slowly.
+    await pollChecks();
+    setTimeout(tick, S.state === "RUNNING" ? 2000 : CHECKS_PERIOD_MS);
+  };
+  tick();
+}
+
+// ------------------------------------------------------------------ catch the scooter
+
+let catchTimer = null;
+
+function setCatch(on) {
+  if (on === S.awaitingCatch) return;
+  S.awaitingCatch = on;
+  $("catch-prompt").hidden = !on;
+  clearInterval(catchTimer);
+  if (on) {
+    S.alarms?.play("catch");
+    catchTimer = setInterval(() => S.alarms?.play("catch"), 2500);
+  }
+}
+
+// ------------------------------------------------------------------ reference path
+
+async function loadReference() {
+  try {
+    S.reference = await api.reference();
+    S.map?.setReference(S.reference);
+    S.dirty = true;
+  } catch { /* the map keeps the previous path */ }
 }
 
 // ------------------------------------------------------------------ control ownership
@@ -492,7 +656,8 @@ async function startRun() {
   const raw = $("run-speed").value.trim();
   const speed = raw === "" ? null : Number(raw);
   if (speed != null && !Number.isFinite(speed)) { say("refusal", "speed: not a number"); return; }
-  if (speed != null) $("speed-setpoint").value = String(speed);
+  // The segway's set-point is the speed of Forward/Backward: a run at standstill keeps it.
+  if (speed != null && !S.isSegway) $("speed-setpoint").value = String(speed);
   S.map?.clearPath();
   await act($("start-run"), () => {
     if (!S.lease) throw new ApiError(409, "take control first: only the control holder may start");
@@ -511,6 +676,14 @@ function bindRun() {
     if (out !== undefined) say("refusal", "");
     pollStatus();
   });
+  $("catch-confirm").addEventListener("click", async () => {
+    await act($("catch-confirm"), () => api.confirmCatch());
+    pollStatus();
+  });
+  $("mute").addEventListener("click", () => {
+    S.alarms.setMuted(!S.alarms.muted);
+    showMute();
+  });
   $("stand-up").addEventListener("click", async () => {
     const out = await act($("stand-up"), () => api.standUp());
     if (out !== undefined) say("refusal", "");
@@ -520,9 +693,31 @@ function bindRun() {
   // fresh status, and drops every held drive input.
   document.addEventListener("scooterdeck:estop", (e) => {
     neutral();
+    S.alarms?.play("estop");
+    // "E-stop sent" is true for a while; the banner says the rest.
+    setTimeout(() => { const r = $("estop-result"); if (r.textContent === "E-stop sent") r.textContent = ""; }, TRANSIENT_MS);
     S.worker?.postMessage({ cmd: "estop", reason: `browser e-stop (${e.detail?.source ?? "panel"})` });
     setTimeout(pollStatus, 50);
   });
+}
+
+/** The keyboard and gamepad bindings of this vehicle, shown beside the driving buttons. */
+function showBindings() {
+  const rows = S.isSegway
+    ? [["Space", "E-STOP (everywhere but text fields)"], ["↑ / W (hold)", "forward at the set-point"],
+       ["↓ / S (hold)", "backward at the set-point"], ["← → / A D (hold)", "turn"],
+       ["Gamepad left stick", "forward/backward and turn"], ["Gamepad B", "E-STOP"]]
+    : [["Space", "E-STOP (everywhere but text fields)"], ["← → / A D (hold)", "lean left / right"],
+       ["↑ / W", "set-point +0.5 m/s"], ["↓ / S", "set-point −0.5 m/s"],
+       ["Gamepad left stick", "lean left / right"], ["Gamepad B", "E-STOP"]];
+  $("bindings").tBodies[0].replaceChildren(...rows.map(([k, what]) => el("tr", {},
+    el("th", { scope: "row", text: k }), el("td", { text: what }))));
+}
+
+function showMute() {
+  const m = S.alarms?.muted;
+  $("mute").textContent = m ? "Sound off" : "Sound on";
+  $("mute").setAttribute("aria-pressed", String(!!m));
 }
 
 // ------------------------------------------------------------------ config editor
@@ -542,6 +737,7 @@ async function loadConfig() {
   $("config-version").textContent = version != null ? `version ${version}` : "";
   $("segway-ops").hidden = !S.isSegway;
   $("lean-ops").hidden = S.isSegway;
+  showBindings();
   if ($("run-speed").value === "" && document_?.trajectory) {
     const ref = Number(document_.trajectory.reference_speed_m_s ?? 0);
     $("run-speed").value = String(ref);
@@ -549,6 +745,7 @@ async function loadConfig() {
     // "Forward" and "Backward" (S0 drives at walking pace).
     $("speed-setpoint").value = String(S.isSegway && ref === 0 ? 0.5 : ref);
   }
+  if (S.map) loadReference(); // a new trajectory is a new reference path
   const accel = document_?.calibration?.accel ?? {};
   for (const k of ["offset_x_m_s2", "offset_y_m_s2", "offset_z_m_s2"]) {
     const input = $("accel-form").elements[k];
@@ -761,8 +958,15 @@ function fmtBytes(n) {
 async function refreshLogs() {
   let list;
   try { list = await api.logs(); } catch (err) { say("logs-message", errText(err)); return; }
-  const runs = list?.logs ?? [];
-  const tbody = $("logs-table").tBodies[0];
+  const all = list?.logs ?? [];
+  // Runs (a file from a Start) apart from what the console recorded while standing.
+  const runs = all.filter((r) => r.kind !== "idle");
+  const idle = all.filter((r) => r.kind === "idle");
+  fillLogs($("logs-table").tBodies[0], runs, "No runs yet.");
+  fillLogs($("idle-table").tBodies[0], idle, "No idle recordings.");
+}
+
+function fillLogs(tbody, runs, empty) {
   tbody.replaceChildren();
   for (const r of runs) {
     // The recording in progress downloads once it has ended (the server answers 409 before).
@@ -771,7 +975,7 @@ async function refreshLogs() {
       ? el("span", { class: "hint", text: "downloads when the recording ends" })
       : el("a", { href: api.logUrl(r.name), download: `${base}.mcap`, text: "MCAP" });
     const csv = r.active ? null : el("a", { href: api.csvUrl(r.name), download: `${base}.csv`, text: "CSV" });
-    const del = el("button", { type: "button", text: "Delete", class: "danger" });
+    const del = el("button", { type: "button", text: "Delete", class: "quiet" });
     del.disabled = !!r.active;
     del.title = r.active ? "the active recording cannot be deleted" : "";
     del.addEventListener("click", async () => {
@@ -786,7 +990,7 @@ async function refreshLogs() {
       el("td", { text: r.vehicle ?? "" }),
       el("td", {}, mcap, " ", csv, csv ? " " : null, del)));
   }
-  if (!runs.length) tbody.append(el("tr", {}, el("td", { colspan: "6", text: "No recordings yet." })));
+  if (!runs.length) tbody.append(el("tr", {}, el("td", { colspan: "6", text: empty })));
 }
 
 // ------------------------------------------------------------------ 3D view
@@ -831,7 +1035,9 @@ function loadScene() {
 
 async function main() {
   takeTokenFromUrl();
+  S.alarms = new Alarms();
   bindRun();
+  showMute();
   bindDriving();
   bindConfig();
   bindCalibration();
@@ -846,16 +1052,17 @@ async function main() {
   try { await loadConfig(); } catch (err) { showError(`Config unavailable: ${errText(err)}. The e-stop still works.`); }
 
   try {
-    const { Plots, PathMap, referencePoints } = await import("./lib/plots.js");
-    S.plots = new Plots($("plots"), $("plot-select"), S.isSegway);
+    const { Plots, PathMap } = await import("./lib/plots.js");
+    S.plots = new Plots($("plots"), $("plot-select"), S.isSegway, $("plots-pause"));
     S.map = new PathMap($("map"));
-    S.map.setReference(referencePoints(S.config?.trajectory));
+    await loadReference();
     S.map.draw();
   } catch (err) {
     showError(`Plots unavailable (uPlot did not load: ${err.message}). The e-stop still works.`);
   }
 
   openTelemetry();
+  checksLoop();
   drawLoop();
   setInterval(driveTick, DRIVE_PERIOD_MS);
   setInterval(pollStatus, 1000);

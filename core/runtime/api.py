@@ -60,6 +60,8 @@ class RunInfo(BaseModel):
     vehicle: str | None
     recovered: bool
     active: bool
+    #: "run": the file of one run (from its Start); "idle": recorded between runs; None while recording.
+    kind: Literal["run", "idle"] | None = None
 
 
 class RuntimeStatus(BaseModel):

@@ -43,7 +43,7 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, Literal
 
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
@@ -296,6 +296,9 @@ def _remove_quietly(path: Path) -> None:
 # --------------------------------------------------------------------------- listing and quota
 
 
+#: Metadata record that marks a run's own file (``{"kind": "run"}``); files without it are idle.
+SEGMENT_METADATA = "scooterdeck.segment"
+
 _info_cache: dict[Path, tuple[tuple[int, float], RunInfo]] = {}
 
 
@@ -310,6 +313,7 @@ def read_run_info(path: Path, active: bool = False) -> RunInfo:
     duration: float | None = None
     vehicle: str | None = None
     recovered = False
+    kind: Literal["run", "idle"] | None = None
     if not active and has_footer(path):
         try:
             with path.open("rb") as f:
@@ -324,6 +328,9 @@ def read_run_info(path: Path, active: bool = False) -> RunInfo:
                         vehicle = meta.metadata.get("vehicle") or vehicle
                     elif meta.name == "scooterdeck.recovery":
                         recovered = True
+                    elif meta.name == SEGMENT_METADATA:
+                        kind = "run" if meta.metadata.get("kind") == "run" else "idle"
+                kind = kind or "idle"
         except (McapError, OSError, struct.error, ValueError):
             pass
     info = RunInfo(
@@ -334,6 +341,7 @@ def read_run_info(path: Path, active: bool = False) -> RunInfo:
         vehicle=vehicle,
         recovered=recovered,
         active=active,
+        kind=kind,
     )
     if not active:
         _info_cache[path] = (key, info)
@@ -609,6 +617,8 @@ class Recorder:
                 self._rotate()  # the run's own file starts with its transition to RUNNING
                 if self.path is not None:
                     self.run_paths.append(self.path)
+                if self._writer is not None:  # so a listing tells runs from idle recordings
+                    self._writer.add_metadata(SEGMENT_METADATA, {"kind": "run"})
             if self._writer is not None:
                 self._add(self._writer, env)
             if edge == "end":

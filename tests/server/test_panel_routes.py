@@ -53,8 +53,9 @@ def event(t: float, previous: SupervisorState, state: SupervisorState) -> Superv
 
 def test_run_frame_follows_the_estimators_origin_at_each_start() -> None:
     tracker = RunFrameTracker()
-    tracker.feed("/sim/truth", SimTruth(t_s=0.0, x_m=0.0, y_m=0.0, yaw_rad=0.0))
-    tracker.feed("/gnss", fix(0.1))
+    tracker.feed("/gnss", fix(0.1))  # at boot the first fix may come before any truth
+    assert tracker.truth_frame is None
+    tracker.feed("/sim/truth", SimTruth(t_s=0.1, x_m=0.0, y_m=0.0, yaw_rad=0.0))
     assert tracker.truth_frame is not None and (tracker.truth_frame.x_m, tracker.truth_frame.y_m) == (0.0, 0.0)
     # the vehicle drove 15 m; a new run starts there: its frame moves with it
     tracker.feed("/sim/truth", SimTruth(t_s=30.0, x_m=12.0, y_m=9.0, yaw_rad=1.0))
@@ -62,6 +63,7 @@ def test_run_frame_follows_the_estimators_origin_at_each_start() -> None:
     assert tracker.truth_frame.x_m == 0.0
     tracker.feed("/supervisor/events", event(30.05, S.READY, S.RUNNING))
     tracker.feed("/gnss", fix(30.1))
+    tracker.feed("/sim/truth", SimTruth(t_s=30.1, x_m=12.0, y_m=9.0, yaw_rad=1.0))
     origin, frame = tracker.snapshot()
     assert origin is not None and origin.t_s == 30.1
     assert frame is not None and (frame.x_m, frame.y_m) == (12.0, 9.0)

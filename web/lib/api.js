@@ -105,6 +105,9 @@ export const api = {
   stop: (reason = "operator stop (panel)") => request("POST", "/api/run/stop", { reason }),
   reset: () => request("POST", "/api/estop/reset"),
   standUp: () => request("POST", "/api/sim/stand-up"),
+  checks: () => request("GET", "/api/run/checks", undefined, { timeoutMs: 3000 }),
+  confirmCatch: () => request("POST", "/api/run/catch"),
+  reference: () => request("GET", "/api/trajectory/reference"),
   drive: (cmd) => request("POST", "/api/drive", cmd, { timeoutMs: 1000 }),
 
   config: () => request("GET", "/api/config"),

@@ -485,6 +485,7 @@ export const TOPIC_OF_MODEL = Object.freeze(Object.fromEntries(
  * @property {(string|null)} vehicle
  * @property {boolean} recovered
  * @property {boolean} active
+ * @property {(("run"|"idle")|null)=} kind
  */
 
 /**
