@@ -184,13 +184,13 @@ class Console:
 TEST_HEARTBEAT_TIMEOUT_S = 2.0
 
 
-def _test_config(directory: Path) -> Path:
-    """The shipped e-scooter config with the roomier heartbeat timeout."""
+def _test_config(directory: Path, source: str = "escooter.yaml") -> Path:
+    """A shipped config (the e-scooter's by default) with the roomier heartbeat timeout."""
     import yaml
 
-    data = yaml.safe_load((REPO / "configs" / "escooter.yaml").read_text(encoding="utf-8"))
+    data = yaml.safe_load((REPO / "configs" / source).read_text(encoding="utf-8"))
     data.setdefault("safety", {})["heartbeat_timeout_s"] = TEST_HEARTBEAT_TIMEOUT_S
-    path = directory / "escooter-web-test.yaml"
+    path = directory / f"{Path(source).stem}-web-test.yaml"
     path.write_text(yaml.safe_dump(data, sort_keys=False), encoding="utf-8")
     return path
 
@@ -211,10 +211,20 @@ def _serve_command(port: int, data_dir: Path, config: Path) -> list[str]:
 @pytest.fixture(scope="module")
 def console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Console]:
     """The real server process, simulated drivers, fresh data directory, known tokens."""
+    yield from _console(tmp_path_factory, "escooter.yaml")
+
+
+@pytest.fixture(scope="module")
+def segway_console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Console]:
+    """As ``console``, with the simulated segway."""
+    yield from _console(tmp_path_factory, "segway.yaml")
+
+
+def _console(tmp_path_factory: pytest.TempPathFactory, source: str) -> Iterator[Console]:
     con = Console(
         port=free_port(),
         data_dir=tmp_path_factory.mktemp("console-data"),
-        config=_test_config(tmp_path_factory.mktemp("console-config")),
+        config=_test_config(tmp_path_factory.mktemp("console-config"), source),
     )
     try:
         con.start()

@@ -37,11 +37,13 @@ def hand_written_js() -> list[Path]:
 
 
 def test_nothing_is_hand_copied_into_web() -> None:
-    states = "|".join(s.value for s in SupervisorState)
+    states = {s.value for s in SupervisorState}
     for path in hand_written_js():
         text = path.read_text(encoding="utf-8")
-        # a literal list of supervisor states, e.g. ["IDLE", "CALIBRATING", ...]
-        assert not re.search(rf'\[\s*"({states})"\s*,\s*"({states})"', text), f"{path.name} lists supervisor states"
+        # a copy of the list of supervisor states (a few named in a condition are no copy)
+        for literal in re.findall(r"\[([^\[\]]*)\]", text):
+            named = set(re.findall(r'"([A-Z]+)"', literal)) & states
+            assert len(named) < len(states) - 1, f"{path.name} lists the supervisor states: [{literal}]"
         # a topic table: two topic names as object keys
         assert not re.search(r'"/[a-z/_]+"\s*:\s*"[a-z]+",\s*\n?\s*"/[a-z/_]+"\s*:', text), f"{path.name} maps topics"
         # a trajectory formula (the served reference path is drawn instead)

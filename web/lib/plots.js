@@ -117,8 +117,8 @@ class TimePlot {
         },
         axes: [
           { stroke: "#000", grid: { stroke: "#ccc" }, values: tickValues, size: 30 },
-          { stroke: "#000", grid: { stroke: "#ccc" }, size: AXIS_SIZE, values: tickValues },
-          ...(hasRate ? [{ scale: "rate", side: 1, stroke: COLOURS[1], grid: { show: false }, size: AXIS_SIZE, values: tickValues }] : []),
+          { stroke: "#000", grid: { stroke: "#ccc" }, size: AXIS_SIZE, values: tickValues, space: 18 },
+          ...(hasRate ? [{ scale: "rate", side: 1, stroke: COLOURS[1], grid: { show: false }, size: AXIS_SIZE, values: tickValues, space: 18 }] : []),
         ],
         series: [
           { label: "t" },
