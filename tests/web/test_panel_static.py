@@ -182,6 +182,7 @@ def test_segway_gets_the_papers_operations(page: Any, static_console: Any, artif
     assert page.get_by_test_id("plot-pitch").count() == 1 and page.get_by_test_id("plot-roll").count() == 0
     speed = page.get_by_test_id("cmd-speed")
     forward = page.get_by_role("button", name="Forward", exact=True)
+    forward.scroll_into_view_if_needed()  # the driving buttons sit below the map and plots
     box = forward.bounding_box()
     assert box is not None
     page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
