@@ -709,7 +709,7 @@ class ViserScene:
             parts.append(str(status.state))
         if isinstance(est, LeanSteerEstimate):
             parts.append(
-                f"{est.speed_m_s:.1f} m/s  roll {math.degrees(est.roll_rad):+.1f}°  "
+                f"{round(est.speed_m_s, 1) + 0.0:.1f} m/s  roll {math.degrees(est.roll_rad):+.1f}°  "
                 f"steer {math.degrees(est.steer_rad):+.1f}°"
             )
         elif isinstance(est, SegwayEstimate):

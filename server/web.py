@@ -205,6 +205,10 @@ def mount(
                     await ws.close()
 
     app.add_api_websocket_route("/viser/ws", relay)
+    # viser's page opened on its own (/viser/) connects to its own path: the same relay,
+    # behind the same login cookie.
+    app.add_api_websocket_route("/viser", relay)
+    app.add_api_websocket_route("/viser/", relay)
 
     return state
 

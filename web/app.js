@@ -368,7 +368,9 @@ function drawLoop() {
       if (S.dirty && driveShown) {
         S.dirty = false;
         S.plots?.draw();
-        S.map?.draw();
+        // The map moves slowly on its scale: 5 Hz is enough.
+        S.mapTick = !S.mapTick;
+        if (S.mapTick) S.map?.draw();
         if (S.plots?.firstDrawAt != null && S.firstPlotAt == null) S.firstPlotAt = S.plots.firstDrawAt;
       }
       updateLink();
@@ -425,6 +427,9 @@ async function pollChecks() {
   } catch (err) {
     S.checks = { ready: false, checks: [], problems: [`start checks unavailable: ${errText(err)}`] };
   }
+  const key = JSON.stringify(S.checks);
+  if (key === S.checksKey) { updateButtons(); return; } // unchanged: no DOM work
+  S.checksKey = key;
   const list = $("checklist");
   const items = S.checks.checks ?? [];
   list.replaceChildren(...items.map((c) => el("li", { class: `check-${c.state}`, "data-check": c.id, "data-state": c.state },

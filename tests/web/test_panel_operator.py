@@ -313,3 +313,25 @@ def test_logs_keep_runs_apart_and_delete_asks_first(desk: Any, console: Any, art
     with console.api() as c:
         assert name in {r["name"] for r in c.get("/api/logs").json()["logs"]}  # dismissed: kept
     desk.screenshot(path=str(artifacts / "operator-logs.png"), full_page=True)
+
+
+def test_viser_opens_on_its_own_with_the_same_login(browser: Any, console: Any) -> None:
+    """Issue 14 item 7: /viser/ alone used to loop "Connecting…" (403 on its websocket)."""
+    with console.api() as c:
+        before = c.get("/viser/status").json()["relays_total"]
+    context = browser.new_context(viewport={"width": 800, "height": 600})
+    page = context.new_page()
+    refused: list[str] = []
+    page.on("websocket", lambda ws: ws.on("close", lambda _: refused.append(ws.url)))
+    try:
+        page.goto(f"{console.base_url}/viser/?token={console.viewer_token}")
+        deadline = time.monotonic() + 30
+        while True:
+            with console.api() as c:
+                st = c.get("/viser/status").json()
+            if st["relays_total"] > before and st["clients"] >= 1:
+                break
+            assert time.monotonic() < deadline, (st, refused)
+            time.sleep(0.5)
+    finally:
+        context.close()
