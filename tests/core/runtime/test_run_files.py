@@ -11,6 +11,7 @@ from mcap.reader import make_reader
 from core.config import load_config
 from core.messages import SupervisorState
 from core.runtime.api import Refused
+from core.runtime.recorder import list_runs
 from core.runtime.runtime import Runtime
 from core.sim.drivers import build_sim_drivers
 
@@ -70,3 +71,7 @@ def test_each_run_has_its_own_complete_file(tmp_path: Path) -> None:
         assert (events[-1]["previous"], events[-1]["state"]) == ("STOPPING", "READY")
     for path in every:
         _events(path)  # every file of the session is complete
+    # the listing tells each run's file from the idle stretches around them
+    kinds = {r.name: r.kind for r in list_runs(tmp_path)}
+    assert {kinds[p.stem] for p in runs} == {"run"}
+    assert {kinds[p.stem] for p in every if p not in runs} == {"idle"}
