@@ -220,9 +220,9 @@ def test_panel_cpu_with_plots_running(desk: Any, console: Any) -> None:
         return {m["name"]: m["value"] for m in cdp.send("Performance.getMetrics")["metrics"]}
 
     time.sleep(1.0)
-    a, wall0 = metrics(), time.monotonic()
+    a, wall0, procs0 = metrics(), time.monotonic(), browser_cpu_s()
     time.sleep(10.0)
-    b, wall1 = metrics(), time.monotonic()
+    b, wall1, procs1 = metrics(), time.monotonic(), browser_cpu_s()
     wall = wall1 - wall0
     task = (b["TaskDuration"] - a["TaskDuration"]) / wall
     script = (b["ScriptDuration"] - a["ScriptDuration"]) / wall
@@ -231,7 +231,41 @@ def test_panel_cpu_with_plots_running(desk: Any, console: Any) -> None:
     print(f"\n[cpu] panel main thread, plots running, 3D closed, state {state(desk)}: "
           f"{100 * task:.1f} % of one core (script {100 * script:.1f} %, layout+style {100 * layout:.1f} %) "
           f"over {wall:.1f} s; goal < 15 %; {frames} telemetry messages so far")
+    print(f"[cpu] every chromium process of this test (browser, GPU, renderer, link worker): "
+          f"{100 * (procs1 - procs0) / wall:.1f} % of one core")
     assert task > 0  # the page did run
+
+
+def browser_cpu_s() -> float:
+    """CPU seconds (user + system) of every chromium process under this test process."""
+    import os
+
+    tick = os.sysconf("SC_CLK_TCK")
+    parent: dict[int, int] = {}
+    cpu: dict[int, float] = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+            comm_end = stat.rindex(")")
+            fields = stat[comm_end + 2:].split()
+            name = stat[stat.index("(") + 1:comm_end]
+        except (OSError, ValueError):
+            continue
+        pid = int(entry.name)
+        parent[pid] = int(fields[1])
+        if "chrom" in name:
+            cpu[pid] = (int(fields[11]) + int(fields[12])) / tick
+
+    def under_us(pid: int) -> bool:
+        while pid > 1:
+            if pid == os.getpid():
+                return True
+            pid = parent.get(pid, 1)
+        return False
+
+    return sum(v for pid, v in cpu.items() if under_us(pid))
 
 
 # --------------------------------------------------------------------------- link warning
