@@ -237,7 +237,7 @@ function updateLink() {
   if (S.haveControl) {
     const age = S.ackAt == null ? Infinity : now - S.ackAt;
     const limitMs = heartbeatTimeoutMs();
-    const late = age > limitMs / 2 && ["RUNNING", "READY", "STOPPING"].includes(S.state);
+    const late = age > limitMs / 2;
     if (late && warn.hidden) S.linkWarnedAt = now;
     warn.hidden = !late;
     warn.textContent = late ? `LINK WEAK: heartbeat ${Number.isFinite(age) ? Math.round(age) : "–"} ms old, the vehicle stops at ${Math.round(limitMs)} ms` : "";

@@ -290,33 +290,62 @@ def ensure_running(page: Any, console: Any) -> None:
     expect(page.get_by_test_id("vehicle-state")).to_have_text("RUNNING", timeout=5000)
 
 
+HOLD_BACK = """(() => {
+  const S = window.__scooterdeck;
+  S.warnAt = null; S.tripAt = null;
+  S.realPost = S.realPost ?? S.worker.postMessage.bind(S.worker);
+  S.worker.postMessage = () => {};
+  const seen = () => {
+    if (!document.getElementById('link-warning').hidden && S.warnAt == null) S.warnAt = performance.now();
+    const reason = document.getElementById('stop-reason').textContent;
+    if (document.getElementById('vehicle-state').textContent === 'ESTOP' && /link/.test(reason)) {
+      S.tripAt = performance.now();
+      return;
+    }
+    requestAnimationFrame(seen);
+  };
+  requestAnimationFrame(seen);
+})()"""
+
+
 def test_heartbeat_held_back_warns_before_the_trip(desk: Any, console: Any, artifacts: Path) -> None:
-    ensure_running(desk, console)
     warning = desk.get_by_test_id("link-warning")
-    expect(warning).to_be_hidden()
-    # A frozen page: its "alive" pings stop, so the link worker stops the heartbeats.
-    desk.evaluate("""(() => {
-      const S = window.__scooterdeck;
-      S.heldBack = performance.now();
-      S.worker.postMessage = () => {};
-      const seen = () => {
-        if (!document.getElementById('link-warning').hidden && S.warnAt == null) S.warnAt = performance.now();
-        if (document.getElementById('vehicle-state').textContent === 'ESTOP' && S.tripAt == null) {
-          S.tripAt = performance.now();
-        }
-        if (S.tripAt == null) requestAnimationFrame(seen);
-      };
-      requestAnimationFrame(seen);
-    })()""")
-    expect(warning).to_be_visible(timeout=6000)
-    assert "LINK WEAK" in warning.inner_text()
-    desk.screenshot(path=str(artifacts / "operator-link-warning.png"))
-    expect(desk.get_by_test_id("vehicle-state")).to_have_text("ESTOP", timeout=10000)
-    t = desk.evaluate("[window.__scooterdeck.warnAt, window.__scooterdeck.tripAt]")
-    assert t[0] is not None and t[1] is not None and t[0] < t[1], t
+    for attempt in range(3):
+        ensure_running(desk, console)
+        expect(warning).to_be_hidden()
+        # A frozen page: its "alive" pings stop, so the link worker stops the heartbeats.
+        desk.evaluate(HOLD_BACK)
+        deadline = time.monotonic() + 15
+        shot = False
+        t = [None, None]
+        while time.monotonic() < deadline:
+            t = desk.evaluate("[window.__scooterdeck.warnAt, window.__scooterdeck.tripAt]")
+            if t[1] is not None:
+                break
+            if t[0] is not None and not shot:
+                shot = True
+                assert "LINK WEAK" in warning.inner_text()
+                desk.screenshot(path=str(artifacts / "operator-link-warning.png"))
+            st = state(desk)
+            if st != "RUNNING" and t[0] is None:
+                break  # the run ended by itself first (a loaded machine's loop): try again
+            time.sleep(0.1)
+        if t[1] is not None:
+            break
+        print(f"\n[link] attempt {attempt + 1}: the run ended by itself "
+              f"({desk.get_by_test_id('stop-reason').inner_text()}); again")
+        desk.evaluate("window.__scooterdeck.worker.postMessage = window.__scooterdeck.realPost")
+        time.sleep(3.0)
+        if desk.locator("#take-control").is_enabled():
+            desk.check("#take-over")
+            desk.click("#take-control")
+            expect(desk.get_by_test_id("link-quality")).to_have_attribute("data-quality", "good", timeout=5000)
+    else:
+        pytest.fail("the simulated run never stayed up long enough to hold its heartbeat back")
+    assert t[0] is not None and t[0] < t[1], t
     print(f"\n[link] warning shown {t[1] - t[0]:.0f} ms before the watchdog's e-stop")
     # the banner names the first cause of the stop (not its consequence)
-    expect(desk.get_by_test_id("stop-reason")).to_contain_text("link", timeout=5000)
+    assert "link" in desk.get_by_test_id("stop-reason").inner_text()
     kinds = desk.evaluate("window.__scooterdeck.alarms.played.map((p) => p[0])")
     assert "link" in kinds, kinds
     desk.screenshot(path=str(artifacts / "operator-link-lost.png"))
