@@ -75,7 +75,8 @@ export function stripFigures(k, config, isSegway) {
   }
   const state = k.status?.state ?? "UNKNOWN";
   const mode = k.internals?.controller ?? config?.control?.active ?? "–";
-  out.push(fig("mode", "Mode", mode, state === "FAULT" || state === "ESTOP" ? "bad" : "ok", state));
+  const modeLevel = state === "FAULT" || state === "ESTOP" ? "bad" : state === "UNKNOWN" ? "none" : "ok";
+  out.push(fig("mode", "Mode", mode, modeLevel, state));
 
   // Battery: /drive/health when the topic exists, else the drive reading.
   const h = k.health ?? null;
