@@ -32,7 +32,7 @@ from core.messages import (
     SupervisorEvent,
     SupervisorState,
 )
-from core.runtime.bus import Tap, TopicBus
+from core.runtime.bus import Envelope, Tap, TopicBus
 from server.auth import Principal
 from server.auth import viewer as viewer_dependency
 
@@ -113,6 +113,7 @@ class RunFrameTracker:
         self.origin: RunOrigin | None = None
         self.truth_frame: FramePose | None = None
         self._tap: Tap | None = None
+        self._truth_env: Envelope | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
 
@@ -156,10 +157,25 @@ class RunFrameTracker:
         return self
 
     def drain(self) -> None:
+        """Feed what the tap holds, decoding only what can matter now.
+
+        /estimate and /sim/truth come at the control rate as JSON from the loop process:
+        decoding each would cost the server a share of a core, so only the newest truth is
+        kept undecoded and the rest is decoded only while a reset waits for its anchor.
+        """
         tap = self._tap
         if tap is None:
             return
         for env in tap.drain():
+            if env.topic == "/sim/truth":
+                if self._anchor_at is None and self._pending is None:
+                    self._truth_env = env
+                    continue
+            elif env.topic in ("/estimate", "/gnss") and self._pending is None:
+                continue
+            if self._truth_env is not None and env.topic != "/sim/truth":
+                self.feed(self._truth_env.topic, self._truth_env.message)
+                self._truth_env = None
             self.feed(env.topic, env.message)
 
     def _run(self, period_s: float) -> None:

@@ -119,3 +119,27 @@ def test_supervisor_wording_lands_in_its_check(problem: str, check: str) -> None
     states = {c.id: c.state for c in start_checks([problem])}
     assert states[check] == "fail"
     assert sum(s == "fail" for s in states.values()) == 1
+
+
+def test_tracker_on_a_bus_decodes_the_anchor_it_needs() -> None:
+    from core.runtime.bus import TopicBus
+
+    bus = TopicBus()
+    tracker = RunFrameTracker().attach(bus, period_s=3600.0)  # drained by snapshot() here
+    try:
+        for i in range(50):  # steady state before any start: truths pass by undecoded
+            bus.publish("/sim/truth", SimTruth(t_s=0.01 * i, x_m=0.1 * i, y_m=0.0, yaw_rad=0.0))
+        bus.publish("/gnss", fix(0.5))
+        bus.publish("/sim/truth", SimTruth(t_s=0.5, x_m=4.0, y_m=2.0, yaw_rad=0.0))
+        origin, frame = tracker.snapshot()
+        assert origin is not None and origin.t_s == 0.5
+        assert frame is not None and (frame.x_m, frame.y_m) == (4.0, 2.0)
+        bus.publish("/sim/truth", SimTruth(t_s=9.0, x_m=7.0, y_m=3.0, yaw_rad=0.0))
+        bus.publish("/supervisor/events", event(9.0, S.READY, S.RUNNING))
+        bus.publish("/sim/truth", SimTruth(t_s=9.05, x_m=7.0, y_m=3.0, yaw_rad=0.0))
+        bus.publish("/gnss", fix(9.1))
+        bus.publish("/sim/truth", SimTruth(t_s=9.1, x_m=7.1, y_m=3.0, yaw_rad=0.0))
+        _, frame = tracker.snapshot()
+        assert frame is not None and (frame.x_m, frame.y_m) == (7.1, 3.0)
+    finally:
+        tracker.close()
