@@ -47,7 +47,7 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, Literal
 
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
@@ -300,6 +300,9 @@ def _remove_quietly(path: Path) -> None:
 # --------------------------------------------------------------------------- listing and quota
 
 
+#: Metadata record that marks a run's own file (``{"kind": "run"}``); files without it are idle.
+SEGMENT_METADATA = "scooterdeck.segment"
+
 _info_cache: dict[Path, tuple[tuple[int, float], RunInfo]] = {}
 
 
@@ -314,6 +317,7 @@ def read_run_info(path: Path, active: bool = False) -> RunInfo:
     duration: float | None = None
     vehicle: str | None = None
     recovered = False
+    kind: Literal["run", "idle"] | None = None
     if not active and has_footer(path):
         try:
             with path.open("rb") as f:
@@ -328,6 +332,9 @@ def read_run_info(path: Path, active: bool = False) -> RunInfo:
                         vehicle = meta.metadata.get("vehicle") or vehicle
                     elif meta.name == "scooterdeck.recovery":
                         recovered = True
+                    elif meta.name == SEGMENT_METADATA:
+                        kind = "run" if meta.metadata.get("kind") == "run" else "idle"
+                kind = kind or "idle"
         except (McapError, OSError, struct.error, ValueError):
             pass
     info = RunInfo(
@@ -338,6 +345,7 @@ def read_run_info(path: Path, active: bool = False) -> RunInfo:
         vehicle=vehicle,
         recovered=recovered,
         active=active,
+        kind=kind,
     )
     if not active:
         _info_cache[path] = (key, info)
@@ -632,6 +640,8 @@ class Recorder:
                     self._rotate()  # the run's own file starts with its transition to RUNNING
                 if self._writer is not None and self.path is not None and self.path not in self.run_paths:
                     self.run_paths.append(self.path)
+                if self._writer is not None:  # so a listing tells runs from idle recordings
+                    self._writer.add_metadata(SEGMENT_METADATA, {"kind": "run"})
             if self._writer is not None:
                 self._add(self._writer, env)
             if edge == "end" and self.per_run_files and self._writer is not None:
