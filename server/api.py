@@ -70,7 +70,7 @@ from server.models import (
     StatusResponse,
     VersionDocument,
 )
-from server.settings import ServerSettings
+from server.settings import COOKIE_NAME, ServerSettings
 
 #: The e-stop reads at most this much of its body: a stop request is never refused for its size.
 ESTOP_BODY_BYTES = 4096
@@ -165,8 +165,9 @@ async def session(ctx: Ctx, principal: Viewer) -> SessionResponse:
 
 
 @router.post("/auth/logout", response_model=OkResponse, tags=["session"])
-async def logout(response: Response) -> OkResponse:
-    """Forget the browser's login cookie (needs no token)."""
+async def logout(request: Request, response: Response) -> OkResponse:
+    """End the browser's session (a copy of its cookie stops working) and forget the cookie."""
+    request.app.state.sessions.revoke(request.cookies.get(COOKIE_NAME))
     response.headers["set-cookie"] = logout_cookie()
     return OkResponse()
 
@@ -239,6 +240,8 @@ def acquire(ctx: Ctx, principal: Operator, request: Request, body: AcquireReques
         since=lease.acquired_at,
         heartbeat_timeout_s=timeout,
         heartbeat_interval_s=timeout / 4,
+        took_over_from=lease.took_over_from,
+        took_over_running=lease.took_over_running,
     )
 
 
@@ -311,26 +314,62 @@ def _clean_reason(value: Any) -> str | None:
     return text[:200] or None
 
 
-@router.post(
-    "/estop",
-    response_model=EstopResponse,
-    responses=_errors(401),
-    tags=["motion"],
-    openapi_extra={
-        "requestBody": {
-            "required": False,
-            "description": (
-                'Optional: {"reason": "..."} (at most 200 characters are kept). Any other body, '
-                "however malformed or large, is ignored and the e-stop latches anyway."
-            ),
-            "content": {"application/json": {"schema": {}}},
-        }
-    },
-)
+ESTOP_OPENAPI: dict[str, Any] = {
+    "requestBody": {
+        "required": False,
+        "description": (
+            'Optional: {"reason": "..."} (at most 200 characters are kept). The e-stop latches '
+            "before the body is read; any other body, however malformed, nested or large, is "
+            "ignored and the e-stop holds anyway."
+        ),
+        "content": {"application/json": {"schema": {}}},
+    }
+}
+#: Longest the e-stop waits for the head of its body after it has latched (s).
+ESTOP_BODY_WAIT_S = 1.0
+DEFAULT_ESTOP_REASON = "remote e-stop"
+
+
+def estop_reason(head: bytes) -> tuple[str | None, str | None]:
+    """The reason in an e-stop body (or None) and a note when the body was ignored; never raises."""
+    if not head.strip():
+        return None, None
+    try:
+        data = json.loads(head) if len(head) <= ESTOP_BODY_BYTES else None
+    except (ValueError, RecursionError):  # deep nesting raises RecursionError, not ValueError
+        data = None
+    reason = _clean_reason(data.get("reason")) if isinstance(data, dict) else None
+    if reason is None:
+        return None, 'body ignored (expected {"reason": string}); stopped anyway'
+    return reason, None
+
+
+async def read_head(request: Request, limit: int, timeout_s: float) -> bytes:
+    """At most about ``limit`` bytes of the body, within ``timeout_s``; whatever came on failure."""
+    head = bytearray()
+
+    async def read() -> None:
+        with contextlib.suppress(ClientDisconnect):
+            async for chunk in request.stream():
+                head.extend(chunk)
+                if len(head) > limit:
+                    return
+
+    with contextlib.suppress(TimeoutError, Exception):
+        await asyncio.wait_for(read(), timeout_s)
+    return bytes(head)
+
+
+@router.post("/estop", response_model=EstopResponse, responses=_errors(401), tags=["motion"],
+             openapi_extra=ESTOP_OPENAPI)
+@router.post("/estop/", response_model=EstopResponse, responses=_errors(401), tags=["motion"],
+             include_in_schema=False)
 async def estop(ctx: Ctx, request: Request) -> EstopResponse:
     """Latch an e-stop. Needs no token unless ``safety.estop_requires_token`` (then any valid token).
 
-    Never refused for its body: an unreadable body still stops, with the default reason.
+    Latches first, from the request's head alone; only then reads (at most 4 KiB, at most a
+    second) and parses the body, whose ``reason`` the supervisor records with the stop.
+    Never refused for its body.
     """
     principal = principal_of(request)
     if ctx.runtime.config.safety.estop_requires_token and principal is None:
@@ -339,28 +378,25 @@ async def estop(ctx: Ctx, request: Request) -> EstopResponse:
             detail="invalid or missing token (safety.estop_requires_token is set)",
             headers={"WWW-Authenticate": "Bearer"},
         )
-    head = b""
-    with contextlib.suppress(ClientDisconnect):
-        async for chunk in request.stream():
-            head += chunk
-            if len(head) > ESTOP_BODY_BYTES:
-                break
-    reason, note = None, None
-    if head.strip():
-        try:
-            data = json.loads(head) if len(head) <= ESTOP_BODY_BYTES else None
-        except ValueError:
-            data = None
-        reason = _clean_reason(data.get("reason")) if isinstance(data, dict) else None
-        if reason is None:
-            note = 'body ignored (expected {"reason": string}); stopped anyway'
-    ctx.runtime.estop(reason or "remote e-stop", f"estop:{client_label(request, principal)}")
-    # The loop latches it at its next cycle: answer with the latched state, not the one
-    # before it (a script reading "IDLE" back would think the stop was lost). Bounded wait.
-    deadline = time.monotonic() + min(0.25, max(0.05, 5 * ctx.runtime.config.tasks.control_period_s))
+    source = f"estop:{client_label(request, principal)}"
+    requested = time.monotonic()
+    ctx.runtime.estop(DEFAULT_ESTOP_REASON, source)
+    reason, note = estop_reason(await read_head(request, ESTOP_BODY_BYTES, ESTOP_BODY_WAIT_S))
+    if reason is not None:
+        ctx.runtime.estop(reason, source)  # latched already: the supervisor keeps it as a note
+    return await latched_state(ctx, requested, note)
+
+
+async def latched_state(ctx: ServerContext, requested_mono: float, note: str | None) -> EstopResponse:
+    """The state once the loop has latched the e-stop (bounded wait), for the e-stop's answer.
+
+    A script reading "IDLE" back would think the stop was lost, so the answer waits (a few
+    control periods at most) for the latched state.
+    """
+    deadline = requested_mono + min(0.25, max(0.05, 5 * ctx.runtime.config.tasks.control_period_s))
     st = ctx.runtime.status()
     while st.state != SupervisorState.ESTOP and time.monotonic() < deadline:
-        await asyncio.sleep(0.002)
+        await asyncio.sleep(0.001)
         st = ctx.runtime.status()
     return EstopResponse(state=st.state, reason=st.reason, note=note)
 

@@ -35,12 +35,14 @@ from server.auth import (
     OPERATOR_ENV,
     VIEWER_ENV,
     LoginMiddleware,
+    SessionStore,
     TokenSet,
     TokenSource,
     install_log_redaction,
     load_tokens,
 )
 from server.control import ControlManager
+from server.guard import AuthFirst, guarded_h11
 from server.settings import ServerSettings, is_loopback
 from server.web import WebMount
 from server.web import mount as mount_web
@@ -49,7 +51,7 @@ from server.ws import router as ws_router
 log = logging.getLogger(__name__)
 
 #: Paths whose body the size limit does not guard (they read only what they need).
-BODY_LIMIT_EXEMPT = frozenset({"/api/estop"})
+BODY_LIMIT_EXEMPT = frozenset({"/api/estop", "/api/estop/"})
 
 
 # --------------------------------------------------------------------------- guards
@@ -213,6 +215,8 @@ def create_app(runtime: ServedRuntime, store: ConfigStore, settings: ServerSetti
     app.add_exception_handler(RequestValidationError, validation_error)
     app.state.ctx = ctx
     app.state.tokens = tokens
+    sessions = SessionStore()
+    app.state.sessions = sessions
     app.state.token_source = source
     app.state.token_warnings = warnings
     app.include_router(api_router)
@@ -220,8 +224,14 @@ def create_app(runtime: ServedRuntime, store: ConfigStore, settings: ServerSetti
     # The browser panel and the 3D view (issue 8) on the same port.
     web = mount_web(app, runtime, start_scene=settings.start_scene)
     app.state.web = web
-    app.add_middleware(LoginMiddleware, tokens_of=lambda: tokens)
+    app.add_middleware(LoginMiddleware, tokens_of=lambda: tokens, sessions_of=lambda: sessions)
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
+    app.add_middleware(
+        AuthFirst,
+        tokens_of=lambda: tokens,
+        sessions_of=lambda: sessions,
+        unauthenticated_max_bytes=settings.unauthenticated_max_body_bytes,
+    )
     app.add_middleware(SecurityHeaders)
     install_log_redaction()
     return app
@@ -291,6 +301,9 @@ def serve(
     version, seeded = seed_store(store, config_path, out)
     if not seeded:
         print(f"config: version {version} from {settings.config_dir} ({config_path} is only the seed)", file=out)
+    fd_note = raise_file_limit()
+    if fd_note:
+        print(fd_note, file=out)
     runtime = (runtime_factory or default_runtime)(store, settings)
     try:
         app = create_app(runtime, store, settings)
@@ -305,6 +318,9 @@ def serve(
             "lifespan": "on",
             "log_level": "info",
             "timeout_graceful_shutdown": 3,
+            # h11 with bounded request heads (httptools bounds neither their size nor their time).
+            "http": guarded_h11(settings.header_timeout_s),
+            "h11_max_incomplete_event_size": settings.max_header_bytes,
         }
         options.update(uvicorn_options or {})
         server = uvicorn.Server(uvicorn.Config(app, **options))
@@ -319,6 +335,26 @@ def serve(
             stop = getattr(runtime, "stop", None)
             if callable(stop):
                 stop()
+
+
+def raise_file_limit(wanted: int = 65536) -> str | None:
+    """Raise this process's open-file limit toward ``wanted`` (idle sockets must not starve the
+    recorder of descriptors); a line for the terminal when it stays low, else None."""
+    try:
+        import resource
+    except ImportError:  # pragma: no cover - not on Linux
+        return None
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    target = wanted if hard == resource.RLIM_INFINITY else min(wanted, hard)
+    if soft != resource.RLIM_INFINITY and soft < target:
+        try:
+            resource.setrlimit(resource.RLIMIT_NOFILE, (target, hard))
+            soft = target
+        except (OSError, ValueError):
+            pass
+    if soft != resource.RLIM_INFINITY and soft < 4096:
+        return f"WARNING: the open-file limit is {soft}: many idle connections can exhaust it (ulimit -n)"
+    return None
 
 
 def default_runtime(store: ConfigStore, settings: ServerSettings) -> ServedRuntime:

@@ -3,9 +3,11 @@
 Two secrets, one per role, come from ``SCOOTERDECK_OPERATOR_TOKEN`` /
 ``SCOOTERDECK_VIEWER_TOKEN`` or are generated on first start into ``tokens.json`` in the
 data directory (mode 0600). A script sends ``Authorization: Bearer TOKEN``; a browser
-opens the start-up URL ``/?token=...`` once, which sets an HttpOnly, SameSite=Strict
-cookie and redirects to the same page without the token. Websockets authenticate by that
-cookie or by a first ``{"type": "auth", "token": ...}`` message.
+opens the start-up URL ``/?token=...`` once, which starts a *session* and sets an
+HttpOnly, SameSite=Strict cookie holding the session's id (never the token), then
+redirects to the same page (on this site only) without the token. Logout revokes the
+session, so a copied cookie stops working. Websockets authenticate by that cookie or by
+a first ``{"type": "auth", "token": ...}`` message.
 
 A missing or wrong token is 401; a right token with too small a role is 403. Tokens are
 compared in constant time (``hmac.compare_digest``) and never written to a log: the
@@ -21,12 +23,15 @@ import logging
 import os
 import re
 import secrets
+import threading
+import time
+from collections import OrderedDict
 from collections.abc import Awaitable, Callable, Mapping
 from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
 from typing import Any
-from urllib.parse import parse_qsl, urlencode, urlsplit
+from urllib.parse import parse_qsl, quote, urlencode, urlsplit
 
 from fastapi import HTTPException, Request
 from starlette.types import ASGIApp, Receive, Scope, Send
@@ -79,6 +84,53 @@ class TokenSource:
 
     operator: str
     viewer: str
+
+
+class SessionStore:
+    """Browser sessions: a random id per login, mapped to its role; revoked on logout.
+
+    At most ``max_sessions`` live at once (the oldest is dropped first), each for at most
+    ``max_age_s``. Safe to call from any thread.
+    """
+
+    def __init__(self, max_sessions: int = 256, max_age_s: float = 7 * 24 * 3600.0) -> None:
+        self.max_sessions = max_sessions
+        self.max_age_s = max_age_s
+        self._lock = threading.Lock()
+        self._sessions: OrderedDict[str, tuple[Role, float]] = OrderedDict()
+
+    def create(self, role: Role) -> str:
+        sid = secrets.token_urlsafe(32)
+        with self._lock:
+            self._sessions[sid] = (role, time.monotonic())
+            while len(self._sessions) > self.max_sessions:
+                self._sessions.popitem(last=False)
+        return sid
+
+    def identify(self, sid: str | None) -> Role | None:
+        """The role of a live session, or None (unknown, revoked or expired)."""
+        if not sid or len(sid) > MAX_TOKEN_CHARS:
+            return None
+        with self._lock:
+            entry = self._sessions.get(sid)
+            if entry is None:
+                return None
+            role, created = entry
+            if time.monotonic() - created > self.max_age_s:
+                del self._sessions[sid]
+                return None
+            return role
+
+    def revoke(self, sid: str | None) -> bool:
+        """End a session; True if it was live."""
+        if not sid:
+            return False
+        with self._lock:
+            return self._sessions.pop(sid, None) is not None
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._sessions)
 
 
 def _new_token() -> str:
@@ -178,15 +230,36 @@ def same_origin(origin: str | None, host: str | None) -> bool:
     return bool(host) and parts.netloc.lower() == (host or "").lower()
 
 
-def principal_of(request: Request) -> Principal | None:
-    """Who sent ``request`` (Bearer header first, then the cookie), or None."""
-    tokens: TokenSet = request.app.state.tokens
-    header = request.headers.get("authorization")
-    if header is not None:
-        role = tokens.identify(bearer_token(header))
+def principal_from_headers(
+    tokens: TokenSet, sessions: SessionStore, authorization: str | None, session_id: str | None
+) -> Principal | None:
+    """Who sent a request with these headers (Bearer header first, then the session cookie)."""
+    if authorization is not None:
+        role = tokens.identify(bearer_token(authorization))
         return Principal(role, "bearer") if role else None
-    role = tokens.identify(request.cookies.get(COOKIE_NAME))
+    role = sessions.identify(session_id)
     return Principal(role, "cookie") if role else None
+
+
+def cookie_value(cookie_header: str | None, name: str = COOKIE_NAME) -> str | None:
+    """One cookie's value from a raw ``Cookie`` header (for the guards in front of the app)."""
+    if not cookie_header:
+        return None
+    for part in cookie_header.split(";"):
+        key, sep, value = part.strip().partition("=")
+        if sep and key == name:
+            return value.strip()
+    return None
+
+
+def principal_of(request: Request) -> Principal | None:
+    """Who sent ``request`` (Bearer header first, then the session cookie), or None."""
+    return principal_from_headers(
+        request.app.state.tokens,
+        request.app.state.sessions,
+        request.headers.get("authorization"),
+        request.cookies.get(COOKIE_NAME),
+    )
 
 
 def _unauthorized(detail: str) -> HTTPException:
@@ -238,16 +311,29 @@ async def operator(request: Request) -> Principal:
 # --------------------------------------------------------------------------- login URL
 
 
+def same_site_location(path: str, query: str) -> str:
+    """A redirect target on this site: ``//host/...`` or ``/\\host`` never leaves it."""
+    local = quote("/" + path.lstrip("/\\"), safe="/-._~!$&'()*+,;=:@")
+    return local + (f"?{query}" if query else "")
+
+
 class LoginMiddleware:
-    """``GET /any/page?token=...``: set the cookie and redirect to the page without the token.
+    """``GET /any/page?token=...``: start a session, set its cookie and redirect to the page.
 
     Only for pages (not ``/api`` or ``/ws``), so a token never sits in an API URL. A wrong
-    token gets 401 and no cookie.
+    token gets 401 and no cookie. The redirect stays on this site whatever the path.
     """
 
-    def __init__(self, app: ASGIApp, tokens_of: Callable[[], TokenSet]) -> None:
+    def __init__(
+        self,
+        app: ASGIApp,
+        tokens_of: Callable[[], TokenSet],
+        sessions_of: Callable[[], SessionStore] | None = None,
+    ) -> None:
         self.app = app
         self.tokens_of = tokens_of
+        fallback = SessionStore()
+        self.sessions_of = sessions_of or (lambda: fallback)
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http" or scope["method"] not in ("GET", "HEAD"):
@@ -267,9 +353,10 @@ class LoginMiddleware:
         if role is None:
             await _send_simple(send, 401, b'{"detail":"invalid token"}', [(b"content-type", b"application/json")])
             return
+        sid = self.sessions_of().create(role)
         rest = urlencode([(k, v) for k, v in pairs if k != "token"])
-        location = path + (f"?{rest}" if rest else "")
-        cookie = f"{COOKIE_NAME}={token}; HttpOnly; SameSite=Strict; Path=/"
+        location = same_site_location(path, rest)
+        cookie = f"{COOKIE_NAME}={sid}; HttpOnly; SameSite=Strict; Path=/"
         await _send_simple(
             send,
             303,
@@ -306,13 +393,14 @@ async def authenticate_websocket(
     receive_text: Callable[[], Awaitable[str]],
     origin: str | None,
     host: str | None,
+    sessions: SessionStore | None = None,
 ) -> tuple[Principal | None, str]:
-    """A websocket's principal from its cookie, else from its first message.
+    """A websocket's principal from its session cookie, else from its first message.
 
     Returns the principal (None when refused) and the reason for a refusal. A cookie from
     a page of another origin is refused (cross-site websocket hijacking).
     """
-    role = tokens.identify(cookies.get(COOKIE_NAME))
+    role = sessions.identify(cookies.get(COOKIE_NAME)) if sessions is not None else None
     if role is not None:
         if not same_origin(origin, host):
             return None, "cross-origin websocket refused"

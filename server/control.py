@@ -3,7 +3,9 @@
 An operator acquires control and gets a *lease* (a secret id). Only the lease holder may
 start a run, drive, and send heartbeats that count. A second operator gets a conflict
 unless it asks to take over; then the previous holder's lease is revoked and, if it has a
-control websocket attached, it is told at once.
+control websocket attached, it is told at once; the new holder's answer names whom it
+took over from and whether a run was going on, and the supervisor records the take-over
+as an event that every panel sees.
 
 The heartbeat watchdog runs on its own thread, not on the asyncio event loop, so a busy
 or stuck server cannot starve it: while the supervisor is RUNNING, if the holder's newest
@@ -11,8 +13,12 @@ heartbeat is older than ``safety.heartbeat_timeout_s`` (or nobody holds control)
 latches an e-stop with the reason ``"operator link lost"``. Heartbeats are also passed on
 to the runtime (``RuntimeApi.heartbeat``) so its supervisor can watch them too.
 
-Drive commands carry the client's sequence number and its monotonic time ``t_s``. A
-command whose sequence number is not above the last one, whose time went backwards, or
+Drive commands carry the client's sequence number and its monotonic time ``t_s``.
+Sequence numbers are bounded per lease: at most ``MAX_SEQ``, and at most
+``MAX_SEQ_STEP`` above the last one (``MAX_T_STEP_S`` for the time); a command beyond
+either bound is refused with a clear error and changes nothing, so no single command
+can lock a lease out of driving. A command whose sequence number is not above the last
+one, whose time went backwards, or
 that arrives later than ``drive_max_age_s`` beyond the least delay seen on this lease
 (clock offsets cancel out) is dropped. A command arriving on a connection that has been
 superseded by a reconnect is dropped too, so nothing queued before a reconnect runs after it.
@@ -39,6 +45,11 @@ LINK_LOST_REASON = "operator link lost"
 WATCHDOG_SOURCE = "server:heartbeat-watchdog"
 #: States in which a lost operator link latches the e-stop (as the supervisor's own monitor).
 WATCHED_STATES = frozenset({SupervisorState.RUNNING, SupervisorState.STOPPING})
+#: Highest sequence number a drive command may carry, and the largest step between two.
+MAX_SEQ = 2**32 - 1
+MAX_SEQ_STEP = 2**20
+#: Largest step of a drive command's client time ``t_s`` over the previous one (s).
+MAX_T_STEP_S = 3600.0
 
 Notify = Callable[[dict[str, Any]], None]
 
@@ -64,6 +75,8 @@ class Lease:
     min_offset_s: float | None = None
     connection: int | None = None  # the control websocket attached to this lease
     dropped: int = 0
+    took_over_from: str | None = None  # the holder this lease took control from
+    took_over_running: bool = False  # whether a run was going on at the take-over
 
 
 @dataclass(frozen=True)
@@ -98,6 +111,20 @@ class WatchdogTrip:
     mono: float
     heartbeat_age_s: float
     timeout_s: float
+
+
+def seq_problem(lease: Lease, seq: int, t_s: float) -> str | None:
+    """Why a drive command's ``seq``/``t_s`` is beyond this lease's bounds, or None."""
+    if not 0 <= seq <= MAX_SEQ:
+        return f"seq {seq} outside 0..{MAX_SEQ}"
+    if lease.last_seq is not None and seq > lease.last_seq + MAX_SEQ_STEP:
+        return (
+            f"seq {seq} jumps more than {MAX_SEQ_STEP} above the last one ({lease.last_seq}); "
+            "count up from it"
+        )
+    if lease.last_t_s is not None and t_s > lease.last_t_s + MAX_T_STEP_S:
+        return f"t_s {t_s:g} jumps more than {MAX_T_STEP_S:g} s ahead of the last one ({lease.last_t_s:g})"
+    return None
 
 
 @dataclass
@@ -147,15 +174,19 @@ class ControlManager:
                     "send take_over to take it",
                 )
             now = self.clock()
+            running = current is not None and self.runtime.status().state in WATCHED_STATES
             lease = Lease(
                 lease_id=secrets.token_urlsafe(24),
                 holder=holder,
                 acquired_mono=now,
                 acquired_at=datetime.now(UTC).isoformat(timespec="seconds"),
                 last_heartbeat_mono=now,
+                took_over_from=None if current is None else current.holder,
+                took_over_running=running,
             )
             if current is not None:
-                self._revoke(current, f"control was taken over by {holder!r}", new_holder=holder)
+                during = " during a run" if running else ""
+                self._revoke(current, f"control was taken over by {holder!r}{during}", new_holder=holder)
             self._lease = lease
             self.runtime.set_operator(holder)
             self.runtime.heartbeat()
@@ -298,6 +329,9 @@ class ControlManager:
         with self._lock:
             lease = self._check(lease_id)
             self._same_link(lease, connection)
+            problem = seq_problem(lease, seq, t_s)
+            if problem is not None:
+                raise ControlError(422, problem)
             if lease.last_seq is not None and seq <= lease.last_seq:
                 lease.dropped += 1
                 return DriveVerdict(False, f"out of order: seq {seq} is not above {lease.last_seq}")

@@ -15,6 +15,7 @@ from core.config import FieldChange, ScooterdeckConfig
 from core.config_store import VersionInfo
 from core.messages import LoopStats, SupervisorEvent, SupervisorState
 from core.runtime.api import CalibrationProgress, RunInfo
+from server.control import MAX_SEQ, MAX_SEQ_STEP
 
 
 class RequestBody(BaseModel):
@@ -79,6 +80,8 @@ class LeaseResponse(ResponseBody):
     since: str
     heartbeat_timeout_s: float
     heartbeat_interval_s: float = Field(description="Suggested heartbeat period (a quarter of the timeout)")
+    took_over_from: str | None = Field(None, description="The holder this take-over took control from")
+    took_over_running: bool = Field(False, description="Whether a run was going on at the take-over")
 
 
 class ControlStatus(ResponseBody):
@@ -144,7 +147,9 @@ class EstopResponse(StateResponse):
 
 class DriveRequest(RequestBody):
     lease: LeaseId
-    seq: int = Field(ge=0, le=2**53, description="Strictly increasing per lease")
+    seq: int = Field(
+        ge=0, le=MAX_SEQ, description=f"Strictly increasing per lease, at most {MAX_SEQ_STEP} above the last one"
+    )
     t_s: float = Field(ge=0, le=1e12, description="The client's monotonic clock when sent (s)")
     speed_m_s: float = Field(0.0, ge=-15, le=15, description="Speed set-point (negative: segway backward)")
     turn: float = Field(0.0, ge=-1, le=1, description="-1 full left .. 1 full right")

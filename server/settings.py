@@ -6,7 +6,7 @@ import ipaddress
 from dataclasses import dataclass
 from pathlib import Path
 
-#: Name of the HttpOnly, SameSite=Strict cookie that logs a browser in (its value is the token).
+#: Name of the HttpOnly, SameSite=Strict cookie that logs a browser in (its value is a session id).
 COOKIE_NAME = "scooterdeck_token"
 
 
@@ -23,6 +23,12 @@ class ServerSettings:
     port: int = 8000
     #: Largest accepted request body (bytes); a table trajectory of 100 000 points is ~3 MB.
     max_body_bytes: int = 4 * 1024 * 1024
+    #: Largest body a request without a valid token may carry (bytes; the e-stop reads only its head).
+    unauthenticated_max_body_bytes: int = 4096
+    #: Largest request head (request line + headers, bytes); bigger ones get 400 and a close.
+    max_header_bytes: int = 32 * 1024
+    #: Seconds a client has to send a whole request head, from connecting or from the previous answer.
+    header_timeout_s: float = 10.0
     #: Largest accepted websocket message (bytes).
     max_ws_message_bytes: int = 64 * 1024
     #: Seconds a websocket without the cookie has to send its ``auth`` message.

@@ -72,14 +72,14 @@ class WebMount:
 
 
 def _viewer_allowed(app: FastAPI, cookies: dict[str, str], origin: str | None, host: str | None) -> bool:
-    """A cookie of any valid role, from a page of this origin (as the other websockets)."""
+    """A session cookie of any role, from a page of this origin (as the other websockets)."""
     from server.auth import same_origin
     from server.settings import COOKIE_NAME
 
-    tokens = getattr(app.state, "tokens", None)
-    if tokens is None:
+    sessions = getattr(app.state, "sessions", None)
+    if sessions is None:
         return False
-    return tokens.identify(cookies.get(COOKIE_NAME)) is not None and same_origin(origin, host)
+    return sessions.identify(cookies.get(COOKIE_NAME)) is not None and same_origin(origin, host)
 
 
 def mount(

@@ -48,6 +48,7 @@ import asyncio
 import contextlib
 import json
 import logging
+import re
 import time
 from collections.abc import Callable
 from typing import Annotated, Any, Literal
@@ -60,10 +61,13 @@ from core.runtime.bus import Envelope, TopicBus
 from core.runtime.topics import TOPIC_BY_NAME
 from server.api import ServerContext, loop_command, speed_problem
 from server.auth import Principal, Role, authenticate_websocket
-from server.control import ControlError
+from server.control import MAX_SEQ, ControlError
 
 log = logging.getLogger(__name__)
 
+#: An unparseable frame that names the e-stop type is taken as an e-stop (first characters only).
+ESTOP_IN_TEXT = re.compile(r'"type"\s*:\s*"estop"')
+ESTOP_SNIFF_CHARS = 4096
 CLOSE_UNAUTHORIZED = 4401
 CLOSE_FORBIDDEN = 4403
 CLOSE_INVALID = 4422
@@ -106,14 +110,14 @@ class ReleaseMsg(_Msg):
 
 class HeartbeatMsg(_Msg):
     type: Literal["heartbeat"]
-    seq: int | None = Field(None, ge=0, le=2**53)
+    seq: int | None = Field(None, ge=0, le=MAX_SEQ)
     t_s: float | None = Field(None, ge=0, le=1e12)
     lease: str | None = Field(None, min_length=8, max_length=128)
 
 
 class DriveMsg(_Msg):
     type: Literal["drive"]
-    seq: int = Field(ge=0, le=2**53)
+    seq: int = Field(ge=0, le=MAX_SEQ)
     t_s: float = Field(ge=0, le=1e12)
     speed_m_s: float = Field(0.0, ge=-15, le=15)
     turn: float = Field(0.0, ge=-1, le=1)
@@ -186,7 +190,10 @@ class Link:
             return None, f"message too large (over {self.max_bytes} bytes)"
         try:
             data = json.loads(text)
-        except ValueError:
+        except (ValueError, RecursionError):  # deep nesting raises RecursionError
+            if ESTOP_IN_TEXT.search(text[:ESTOP_SNIFF_CHARS]):
+                # An e-stop is never lost to its form: unreadable, it still stops.
+                return {"type": "estop", "reason": None}, None
             return None, "not valid JSON"
         if not isinstance(data, dict):
             return None, "a message must be a JSON object with a 'type'"
@@ -206,7 +213,8 @@ async def _login(link: Link, ctx: ServerContext) -> Principal | None:
 
     try:
         principal, reason = await authenticate_websocket(
-            ws.cookies, ctx.tokens, first_text, ws.headers.get("origin"), ws.headers.get("host")
+            ws.cookies, ctx.tokens, first_text, ws.headers.get("origin"), ws.headers.get("host"),
+            ws.app.state.sessions,
         )
     except TimeoutError:
         principal, reason = None, "no auth message in time"
@@ -410,8 +418,12 @@ class ControlSession:
     def estop(self, data: dict[str, Any]) -> dict[str, Any]:
         reason = _clean_reason(data.get("reason"))
         self.ctx.runtime.estop(reason or "remote e-stop", f"estop:ws {self.label}")
-        st = self.ctx.runtime.status()
-        extra: dict[str, Any] = {"state": st.state.value, "reason": st.reason}
+        extra: dict[str, Any] = {}
+        try:
+            st = self.ctx.runtime.status()
+            extra.update(state=st.state.value, reason=st.reason)
+        except Exception as exc:  # the stop is latched; the answer says what it could not read
+            extra.update(state=None, reason=f"status unavailable: {type(exc).__name__}")
         if set(data) - {"type", "id", "reason", "seq", "t_s"} or (reason is None and "reason" in data):
             extra["note"] = "fields ignored; stopped anyway"
         return self.ack("estop", data, **extra)
@@ -435,6 +447,7 @@ class ControlSession:
                 return self.ack(
                     "acquire", msg, lease=lease.lease_id, holder=lease.holder,
                     heartbeat_timeout_s=timeout, heartbeat_interval_s=timeout / 4,
+                    took_over_from=lease.took_over_from, took_over_running=lease.took_over_running,
                 )
             if isinstance(msg, AttachMsg):
                 lease = control.attach(msg.lease, self.connection)
@@ -518,7 +531,15 @@ async def control_ws(ws: WebSocket) -> None:
             except ValidationError as exc:
                 await link.error(_validation_text(exc), _echo(data))
                 continue
-            await link.send(session.handle(msg))
+            except (RecursionError, ValueError, TypeError) as exc:
+                await link.error(f"malformed message: {type(exc).__name__}", _echo(data))
+                continue
+            try:
+                reply = session.handle(msg)
+            except Exception as exc:  # never lose the connection (and its e-stop) to one message
+                log.exception("control message %s failed", kind)
+                reply = session.refusal(str(kind), msg, 500, f"internal error: {type(exc).__name__}")
+            await link.send(reply)
     except (WebSocketDisconnect, TimeoutError, RuntimeError, ConnectionError):
         pass
     finally:

@@ -8,8 +8,12 @@ in the host): the loop process has one thread, so nothing shares its interpreter
 
 - e-stop: the host writes the reason as one short line to a non-blocking pipe (a write
   of at most ``PIPE_BUF`` bytes is atomic and never blocks) and then sets a flag in
-  shared memory; the loop reads the flag at the start of every control cycle and, when
-  it is set, clears it and reads the reasons. No lock anywhere.
+  shared memory (a hint for observers). The pipe itself is the latch: the loop polls it
+  at the start of every control cycle, and its wait between cycles wakes as soon as the
+  pipe turns readable (``wake_fd``), so the stop goes out at once instead of at the next
+  period. A write can only fail when the pipe is full (then it is readable anyway) or
+  when the loop is gone. End of file on it means the host closed or lost its end: that
+  latches an e-stop once, and the pipe is no longer waited on. No lock anywhere.
 - heartbeat: the host writes the loop-clock time of the newest heartbeat into shared
   memory; the loop reads it every cycle.
 - requests: pickled over a duplex pipe; the loop polls it without blocking once per
@@ -30,6 +34,7 @@ import mmap
 import os
 import pickle
 import queue
+import select
 import struct
 import time
 from collections.abc import Sequence
@@ -99,17 +104,66 @@ class BusOutbox:
         pass
 
 
+class WakingEstopLatch(LocalEstopLatch):
+    """The in-process latch that also wakes the loop's wait: one byte on a pipe per request."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.wake_r, self._wake_w = os.pipe()
+        os.set_blocking(self.wake_r, False)
+        os.set_blocking(self._wake_w, False)
+
+    def request(self, reason: str, source: str) -> None:
+        super().request(reason, source)  # the flag first: a woken loop finds the request
+        with contextlib.suppress(OSError):  # full: the loop is awake already
+            os.write(self._wake_w, b"!")
+
+    def pending(self) -> bool:
+        if self._flag:
+            return True
+        _read_all(self.wake_r)  # a byte left by a request already drained: no wake-up loops
+        return self._flag
+
+    def drain(self) -> list[tuple[str, str]]:
+        out = super().drain()
+        _read_all(self.wake_r)
+        return out
+
+    def close(self) -> None:
+        for fd in (self.wake_r, self._wake_w):
+            with contextlib.suppress(OSError):
+                os.close(fd)
+
+
+def _read_all(fd: int) -> bytes:
+    """Everything readable on a non-blocking ``fd`` now (b"" at end of file or when empty)."""
+    data = b""
+    while True:
+        try:
+            chunk = os.read(fd, 65536)
+        except (BlockingIOError, OSError):
+            return data
+        if not chunk:
+            return data
+        data += chunk
+
+
 class LocalLink:
     """Requests through a queue, the lock-free latch, and a heartbeat slot, all in-process."""
 
     def __init__(self) -> None:
-        self._latch = LocalEstopLatch()
+        self._latch = WakingEstopLatch()
         self._queue: queue.SimpleQueue[Request] = queue.SimpleQueue()
         self.heartbeat: float | None = None
 
     @property
-    def latch(self) -> LocalEstopLatch:
+    def latch(self) -> WakingEstopLatch:
         return self._latch
+
+    @property
+    def wake_fd(self) -> int | None:
+        """Readable when an e-stop was requested: the loop's wait between cycles wakes on it."""
+        return self._latch.wake_r
 
     def put(self, request: Request) -> None:
         self._queue.put(request)
@@ -133,7 +187,12 @@ class LocalLink:
 
 
 class SharedEstopLatch:
-    """The e-stop latch across processes: a line on a non-blocking pipe, then a shared flag."""
+    """The e-stop latch across processes: a line on a non-blocking pipe (then a shared flag).
+
+    The reader's ``pending()`` polls the pipe, not the flag: the line is written before
+    the flag, so a reader woken by the line never misses it, and never takes a late flag
+    for a second request.
+    """
 
     def __init__(self, shm: Any, fd: int, *, reader: bool) -> None:
         self._shm = shm
@@ -141,28 +200,45 @@ class SharedEstopLatch:
         self._reader = reader
         os.set_blocking(fd, False)
         self.last_request_mono = 0.0
+        self.closed = False  # the reader saw end of file: the host's end is gone
+        self._poll: select.poll | None = None
+        if reader:
+            self._poll = select.poll()
+            self._poll.register(fd, select.POLLIN)
 
     def request(self, reason: str, source: str) -> None:
         self.last_request_mono = time.perf_counter()
         line = json.dumps([reason[:1000], source[:200]]).encode()[: PIPE_BUF - 1] + b"\n"
-        with contextlib.suppress(OSError):  # full or closed: the flag still latches
+        with contextlib.suppress(OSError):  # full (readable anyway) or closed (loop gone)
             os.write(self._fd, line)
         self._shm[SHM_ESTOP] = 1.0
 
+    @property
+    def wake_fd(self) -> int | None:
+        """The pipe to wait on between cycles; None once it reached end of file."""
+        return None if self.closed else self._fd
+
     def pending(self) -> bool:
-        return bool(self._shm[SHM_ESTOP])
+        if self.closed:
+            return False
+        if self._poll is None:
+            return bool(self._shm[SHM_ESTOP])
+        return bool(self._poll.poll(0))
 
     def drain(self) -> list[tuple[str, str]]:
         self._shm[SHM_ESTOP] = 0.0
         data = b""
+        eof = False
         while True:
             try:
                 chunk = os.read(self._fd, 65536)
             except BlockingIOError:
                 break
             except OSError:
+                eof = True
                 break
             if not chunk:
+                eof = True
                 break
             data += chunk
         out: list[tuple[str, str]] = []
@@ -170,9 +246,15 @@ class SharedEstopLatch:
             try:
                 reason, source = json.loads(line)
                 out.append((str(reason), str(source)))
-            except (ValueError, TypeError):
+            except (ValueError, TypeError, RecursionError):
                 out.append(("e-stop", "estop"))
-        return out or [("e-stop (reason not received)", "estop")]
+        if eof and not self.closed:
+            self.closed = True
+            if self._poll is not None:
+                with contextlib.suppress(KeyError, ValueError):
+                    self._poll.unregister(self._fd)
+            out.append(("the runtime host closed the e-stop pipe", "runtime"))
+        return out
 
 
 class ChildLink:
@@ -188,6 +270,11 @@ class ChildLink:
     @property
     def latch(self) -> SharedEstopLatch:
         return self._latch
+
+    @property
+    def wake_fd(self) -> int | None:
+        """The e-stop pipe: the loop's wait between cycles wakes when it turns readable."""
+        return self._latch.wake_fd
 
     def send(self, message: Any) -> None:
         try:

@@ -31,13 +31,14 @@ from __future__ import annotations
 
 import contextlib
 import math
+import select
 import statistics
 import time
 import traceback
 from array import array
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Protocol, runtime_checkable
 
 from pydantic import BaseModel
 
@@ -71,6 +72,25 @@ class Clock(Protocol):
     def sleep_until(self, t_s: float) -> None: ...
 
 
+@runtime_checkable
+class WakeableClock(Protocol):
+    """A real-time clock whose wait can be cut short by a file descriptor turning readable."""
+
+    def sleep_until_or_wake(self, t_s: float, wake_fd: int) -> bool:
+        """Sleep until ``t_s``; True if ``wake_fd`` turned readable first (returns at once)."""
+        ...
+
+
+def _wait_readable(fd: int, timeout_s: float) -> bool:
+    """True if ``fd`` is readable within ``timeout_s`` (EINTR is retried by Python)."""
+    try:
+        ready, _, _ = select.select([fd], [], [], max(0.0, timeout_s))
+    except (OSError, ValueError):  # a closed descriptor: no wake-ups from it
+        time.sleep(max(0.0, timeout_s))
+        return False
+    return bool(ready)
+
+
 class MonotonicClock:
     """Real time: ``time.monotonic()`` minus the start (shared by processes on one host)."""
 
@@ -86,6 +106,14 @@ class MonotonicClock:
             if remaining <= 0:
                 return
             time.sleep(remaining)
+
+    def sleep_until_or_wake(self, t_s: float, wake_fd: int) -> bool:
+        while True:
+            remaining = t_s - (time.monotonic() - self.t0_mono)
+            if remaining <= 0:
+                return False
+            if _wait_readable(wake_fd, remaining):
+                return True
 
 
 class ScaledClock:
@@ -106,6 +134,14 @@ class ScaledClock:
             if remaining <= 0:
                 return
             time.sleep(remaining)
+
+    def sleep_until_or_wake(self, t_s: float, wake_fd: int) -> bool:
+        while True:
+            remaining = (t_s - self.now()) / self.rate
+            if remaining <= 0:
+                return False
+            if _wait_readable(wake_fd, remaining):
+                return True
 
 
 class SteppedClock:
@@ -154,6 +190,39 @@ class Link(Protocol):
     def requests(self) -> Sequence[Request]: ...
     def heartbeat_t_s(self) -> float | None: ...
     def host_alive(self) -> bool: ...
+
+
+@runtime_checkable
+class WakingLink(Protocol):
+    """A link with a descriptor that turns readable on an e-stop request (None: none now)."""
+
+    @property
+    def wake_fd(self) -> int | None: ...
+
+
+def cycle_waiter(clock: Clock, link: Link) -> Callable[[float], bool]:
+    """The loop's wait for its next deadline: ``wait(t_s)`` is True if an e-stop cut it short.
+
+    On a real-time clock with a waking link it waits on the e-stop descriptor with a
+    timeout to the deadline, so a stop goes out as soon as its request reaches the loop's
+    process; other clocks (stepped, virtual) just sleep to the deadline.
+    """
+    if not (isinstance(link, WakingLink) and isinstance(clock, WakeableClock)):
+        def sleep(t_s: float) -> bool:
+            clock.sleep_until(t_s)
+            return False
+
+        return sleep
+    waking, wakeable = link, clock
+
+    def wait(t_s: float) -> bool:
+        fd = waking.wake_fd
+        if fd is None:
+            clock.sleep_until(t_s)
+            return False
+        return wakeable.sleep_until_or_wake(t_s, fd)
+
+    return wait
 
 
 class Outbox(Protocol):
@@ -807,6 +876,7 @@ class ControlLoop:
         start = clock.now()
         end = math.inf if duration_s is None else start + duration_s
         due = {"imu": start, "gnss": start, "control": start, "telemetry": start + tasks.telemetry_period_s}
+        wait = cycle_waiter(clock, self.link)
         while True:
             period = {
                 "imu": self.config.tasks.imu_period_s,
@@ -826,8 +896,10 @@ class ControlLoop:
                     self._cut(clock.now())
                     break
             t_due = min(due.values())
-            clock.sleep_until(t_due)
+            woken = wait(t_due)
             now = clock.now()
+            if woken and self.link.latch.pending():
+                due["control"] = min(due["control"], now)  # act on the e-stop now, not next period
             for name in ("imu", "gnss", "control", "telemetry"):
                 if due[name] > now + DUE_EPS_S:
                     continue

@@ -189,6 +189,7 @@ class Supervisor:
         self._operator: str | None = None
         self._heartbeat_t_s: float | None = None
         self._hw_estop_pressed = False
+        self._estop_request_t_s: float | None = None  # loop time of the newest drained e-stop request
         self._warned: set[str] = set()
         self._calibration_return: SupervisorState | None = None
         self.last_estimate: LeanSteerEstimate | SegwayEstimate | None = None
@@ -300,8 +301,16 @@ class Supervisor:
         requests = self.latch.drain()
         if not requests:
             return False
+        self._estop_request_t_s = t_s
+        was_latched = self.state == S.ESTOP
         reason, source = requests[0]
-        return self.trip(t_s, Trip(S.ESTOP, 1, reason or "e-stop", source or "estop"))
+        latched = self.trip(t_s, Trip(S.ESTOP, 1, reason or "e-stop", source or "estop"))
+        if was_latched:
+            # Requests that come after the latch (another button, or the reason a REST e-stop
+            # reads from its body after latching) are kept as notes: no operator's words lost.
+            for again_reason, again_source in requests[:8]:
+                self.note(t_s, f"e-stop requested again: {again_reason or 'e-stop'}", again_source or "estop")
+        return latched
 
     # ------------------------------------------------------------------ requests (loop thread)
     def config_changed(self, t_s: float, config: ScooterdeckConfig) -> None:
@@ -404,6 +413,8 @@ class Supervisor:
         problems = []
         if self.latch.pending():
             problems.append("an e-stop was requested again")
+        if self._estop_request_t_s == t_s:
+            problems.append("an e-stop was requested in this very cycle")
         if self._hw_estop_pressed:
             problems.append("hardware e-stop is still pressed")
         if self._braking:
@@ -434,6 +445,9 @@ class Supervisor:
         previous = self._operator
         self._operator = holder
         self._heartbeat_t_s = t_s if holder is not None else None
+        if previous is not None and holder is not None:  # a take-over (a release sets None first)
+            during = " during the run" if self.state in (S.RUNNING, S.STOPPING) else ""
+            self.note(t_s, f"control taken over by {holder} from {previous}{during}", "operator")
         if holder is None and previous is not None and self.state == S.RUNNING and self.require_operator:
             self.trip(t_s, Trip(S.STOPPING, 2, f"operator {previous} released control", "operator"))
 

@@ -206,6 +206,14 @@ class Served:
     def viewer(self) -> dict[str, str]:
         return {"Authorization": f"Bearer {VIEWER}"}
 
+    def login(self, token: str = OPERATOR) -> str:
+        """Open the start-up URL: the client's cookie jar then holds the session id, returned."""
+        r = self.client.get(f"/?token={token}", follow_redirects=False)
+        assert r.status_code == 303, r.text
+        sid = r.headers["set-cookie"].split(";", 1)[0].split("=", 1)[1]
+        assert sid and sid != token
+        return sid
+
     def acquire(self, name: str = "tester", take_over: bool = False) -> str:
         r = self.client.post("/api/control/acquire", json={"client_name": name, "take_over": take_over},
                              headers=self.op())

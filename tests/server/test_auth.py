@@ -133,11 +133,15 @@ def test_login_url_sets_a_strict_httponly_cookie_and_redirects(served: Served) -
     assert r.status_code == 303
     assert r.headers["location"] == "/?tab=drive"  # the token leaves the address bar
     cookie = r.headers["set-cookie"]
-    assert cookie.startswith(f"{COOKIE_NAME}={OPERATOR};")
+    assert cookie.startswith(f"{COOKIE_NAME}=") and OPERATOR not in cookie  # a session id, not the token
     assert "HttpOnly" in cookie and "SameSite=Strict" in cookie and "Path=/" in cookie
-    # the cookie now authenticates REST calls (as operator)
-    served.client.cookies.set(COOKIE_NAME, OPERATOR)
+    # the cookie (kept by the client) now authenticates REST calls (as operator)
     assert served.client.get("/api/auth/whoami").json()["role"] == "operator"
+
+
+def test_the_raw_token_is_not_a_cookie(served: Served) -> None:
+    served.client.cookies.set(COOKIE_NAME, OPERATOR)
+    assert served.client.get("/api/auth/whoami").status_code == 401
 
 
 def test_login_with_a_wrong_token_sets_no_cookie(served: Served) -> None:
@@ -147,9 +151,7 @@ def test_login_with_a_wrong_token_sets_no_cookie(served: Served) -> None:
 
 
 def test_login_with_the_viewer_token_gives_a_viewer(served: Served) -> None:
-    r = served.client.get(f"/?token={VIEWER}", follow_redirects=False)
-    assert r.status_code == 303
-    served.client.cookies.set(COOKIE_NAME, VIEWER)
+    served.login(VIEWER)
     assert served.client.get("/api/auth/whoami").json()["role"] == "viewer"
     assert served.client.post("/api/run/stop", json={}).status_code == 403
 
@@ -160,7 +162,7 @@ def test_tokens_in_api_urls_are_not_logins(served: Served) -> None:
 
 
 def test_cookie_from_another_origin_cannot_command(served: Served) -> None:
-    served.client.cookies.set(COOKIE_NAME, OPERATOR)
+    served.login()
     evil = {"Origin": "http://127.0.0.1:9999"}
     r = served.client.post("/api/control/acquire", json={"client_name": "x"}, headers=evil)
     assert r.status_code == 403 and "cross-origin" in r.json()["detail"]

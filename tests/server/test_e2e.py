@@ -165,14 +165,16 @@ def test_serve_end_to_end(server: Server, data_dir: Path) -> None:
     login = httpx.get(url, follow_redirects=False)
     assert login.status_code == 303 and login.headers["location"] == "/"
     assert "HttpOnly" in login.headers["set-cookie"] and "SameSite=Strict" in login.headers["set-cookie"]
-    http = httpx.Client(base_url=server.base, cookies={COOKIE_NAME: token}, timeout=10)
+    session = login.headers["set-cookie"].split(";", 1)[0].split("=", 1)[1]
+    assert session != token  # the cookie holds a session id, never the token
+    http = httpx.Client(base_url=server.base, cookies={COOKIE_NAME: session}, timeout=10)
     assert "<html" in http.get("/").text.lower()
     assert http.get("/api/auth/whoami").json()["role"] == "operator"
     assert httpx.get(f"{server.base}/api/status").status_code == 401
     assert wait_state(http, "IDLE", "READY") == "IDLE"  # the shipped config has no gyro calibration yet
 
     # telemetry, authenticated by the cookie
-    cookie = {"Cookie": f"{COOKIE_NAME}={token}"}
+    cookie = {"Cookie": f"{COOKIE_NAME}={session}"}
     with connect(f"ws://127.0.0.1:{server.port}/ws/telemetry?topics=/supervisor/state,/estimate&rate_hz=20",
                  additional_headers=cookie) as tele:
         assert json.loads(tele.recv(timeout=5))["role"] == "operator"

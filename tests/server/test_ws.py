@@ -12,7 +12,6 @@ from server_testkit import OPERATOR, VIEWER, Served
 from starlette.websockets import WebSocketDisconnect
 
 from core.messages import SupervisorState, SupervisorStatus
-from server.settings import COOKIE_NAME
 
 GARBAGE_TEXT = ["", "not json", "{", "[1,2,3]", "42", '"string"', "null", '{"no_type": 1}', '{"type": 7}',
                 '{"type": "unknown"}', '{"type": "drive"}', '{"type": "drive", "seq": "1", "t_s": 0}',
@@ -69,7 +68,7 @@ def test_binary_first_message_is_refused(served: Served, path: str) -> None:
 
 
 def test_cookie_login_and_cross_origin_refusal(served: Served) -> None:
-    served.client.cookies.set(COOKIE_NAME, OPERATOR)
+    served.login()
     with served.client.websocket_connect("/ws/control") as ws:
         assert ws.receive_json()["role"] == "operator"
     headers = {"origin": "http://evil.example:8000"}
