@@ -15,7 +15,8 @@ to the runtime (``RuntimeApi.heartbeat``) so its supervisor can watch them too.
 
 Drive commands carry the client's sequence number and its monotonic time ``t_s``.
 Sequence numbers are bounded per lease: at most ``MAX_SEQ``, and at most
-``MAX_SEQ_STEP`` above the last one (``MAX_T_STEP_S`` for the time); a command beyond
+``MAX_SEQ_STEP`` above the last one (a new lease counts from 0; ``MAX_T_STEP_S`` for
+the time); a command beyond
 either bound is refused with a clear error and changes nothing, so no single command
 can lock a lease out of driving. A command whose sequence number is not above the last
 one, whose time went backwards, or
@@ -117,11 +118,10 @@ def seq_problem(lease: Lease, seq: int, t_s: float) -> str | None:
     """Why a drive command's ``seq``/``t_s`` is beyond this lease's bounds, or None."""
     if not 0 <= seq <= MAX_SEQ:
         return f"seq {seq} outside 0..{MAX_SEQ}"
-    if lease.last_seq is not None and seq > lease.last_seq + MAX_SEQ_STEP:
-        return (
-            f"seq {seq} jumps more than {MAX_SEQ_STEP} above the last one ({lease.last_seq}); "
-            "count up from it"
-        )
+    last = -1 if lease.last_seq is None else lease.last_seq  # a new lease counts from 0
+    if seq > last + MAX_SEQ_STEP:
+        shown = "a new lease starts at 0" if lease.last_seq is None else f"the last one was {last}"
+        return f"seq {seq} jumps more than {MAX_SEQ_STEP} ahead ({shown}); count up by one"
     if lease.last_t_s is not None and t_s > lease.last_t_s + MAX_T_STEP_S:
         return f"t_s {t_s:g} jumps more than {MAX_T_STEP_S:g} s ahead of the last one ({lease.last_t_s:g})"
     return None

@@ -21,9 +21,11 @@ roll positive leaning right, steer positive left, yaw counter-clockwise from eas
 from __future__ import annotations
 
 import contextlib
+import hmac
 import io
 import logging
 import math
+import secrets
 import threading
 import time
 from collections.abc import Callable, Iterable
@@ -32,6 +34,7 @@ from typing import Any
 
 import numpy as np
 import viser
+import viser._messages as viser_messages
 from pydantic import BaseModel
 
 from core.config import (
@@ -55,6 +58,8 @@ log = logging.getLogger(__name__)
 Quat = tuple[float, float, float, float]
 Vec = tuple[float, float, float]
 
+#: The handshake header that carries the relay's per-start secret to viser's own port.
+RELAY_SECRET_HEADER = "X-Scooterdeck-Relay"
 TOPICS = ("/estimate", "/sim/truth", "/controller", "/supervisor/state")
 TRAIL_MAX_POINTS = 4000
 TRAIL_MIN_STEP_M = 0.05
@@ -451,6 +456,11 @@ class ViserScene:
         with contextlib.redirect_stdout(io.StringIO()):
             self.server = viser.ViserServer(host=host, port=port, label="scooterdeck", verbose=False)
         self.port: int = int(self.server.get_port())
+        #: Per-start secret: a websocket to viser's own port without it is closed at once, so
+        #: only the console's authenticated relay (which sends it) reaches the scene.
+        self.relay_secret = secrets.token_urlsafe(32)
+        self.refused_clients = 0
+        self._lock_down()
         self.updates = 0
         self._stop = threading.Event()
         self._lock = threading.Lock()
@@ -476,9 +486,36 @@ class ViserScene:
         self._placed: set[int] = set()
         self.server.scene.set_up_direction("+z")
         with contextlib.suppress(Exception):
-            self.server.gui.configure_theme(dark_mode=False, show_logo=False)
+            self.server.gui.configure_theme(dark_mode=False, show_logo=False, show_share_button=False)
         self.follow = self.server.gui.add_checkbox("Follow vehicle", initial_value=True)
         self._build(config_of())
+
+    # -- access ----------------------------------------------------------------------
+    def _lock_down(self) -> None:
+        """No public share tunnel, and no client on viser's port without the relay's secret.
+
+        viser registers handlers that open a public tunnel (``ShareUrlRequest``) for any
+        client; they are unregistered here (the relay also drops those messages). Each new
+        connection's handshake headers are checked for the secret before viser sends it
+        anything; without it the connection is closed (4401).
+        """
+        infra = self.server._websock_server
+        for message_cls in (viser_messages.ShareUrlRequest, viser_messages.ShareUrlDisconnect):
+            with contextlib.suppress(AssertionError, KeyError, ValueError):
+                infra.unregister_handler(message_cls)
+        expected = self.relay_secret.encode()
+
+        async def check_secret(client: Any) -> None:
+            connection = infra._live_connections.get(client.client_id)
+            if connection is None:
+                return  # gone already
+            request = connection.request
+            given = "" if request is None else request.headers.get(RELAY_SECRET_HEADER, "")
+            if not hmac.compare_digest(given.encode(), expected):
+                self.refused_clients += 1
+                await connection.close(4401, "connect through the console's relay")
+
+        infra.on_client_connect(check_secret)
 
     # -- lifecycle -------------------------------------------------------------------
     def start(self) -> None:

@@ -10,8 +10,11 @@
   port serves everything and viser's own port never has to be reachable from the WiFi;
 - ``/viser/status``: whether the 3D server runs and how many browsers it has.
 
-The relay authenticates by the login cookie (viewer or operator) like the other
-websockets; viser's own port listens on 127.0.0.1 only.
+The relay authenticates by the login session cookie (viewer or operator) like the other
+websockets. viser's own port listens on 127.0.0.1 only and closes any websocket that does
+not carry the scene's per-start secret, which only the relay sends: the scene is ours
+alone. The relay drops viser's ``ShareUrl*`` messages (a public tunnel to the scene), and
+the scene has no Share button and no handlers for them.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import viser
 import websockets
 from fastapi import FastAPI, Request, WebSocket
@@ -31,7 +35,7 @@ from fastapi.staticfiles import StaticFiles
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 from websockets.asyncio.client import ClientConnection
 
-from server.viser_scene import ViserScene, scene_for_runtime
+from server.viser_scene import RELAY_SECRET_HEADER, ViserScene, scene_for_runtime
 
 log = logging.getLogger(__name__)
 
@@ -184,6 +188,7 @@ def mount(
             upstream = await websockets.asyncio.client.connect(
                 f"ws://127.0.0.1:{sc.port}/",
                 subprotocols=[websockets.Subprotocol(p) for p in offered] or None,
+                additional_headers={RELAY_SECRET_HEADER: sc.relay_secret},
                 max_size=VISER_MAX_MESSAGE_BYTES,
                 compression=None,
                 open_timeout=5,
@@ -209,6 +214,22 @@ def mount(
     return state
 
 
+#: Browser-to-viser messages the relay never passes on (they open a public share tunnel).
+DROPPED_UPSTREAM = frozenset({"ShareUrlRequest", "ShareUrlDisconnect"})
+
+
+def relayed_upstream(frame: bytes) -> bool:
+    """Whether a browser's frame goes on to viser: not ``ShareUrl*``, and a viser message at all."""
+    try:
+        message = msgspec.msgpack.decode(frame)
+    except (msgspec.DecodeError, RecursionError, ValueError):
+        return False
+    if not isinstance(message, dict):
+        return False
+    kind = message.get("type")
+    return isinstance(kind, str) and kind not in DROPPED_UPSTREAM
+
+
 async def _pipe(ws: WebSocket, upstream: ClientConnection) -> None:
     """Copy frames both ways until either side closes."""
 
@@ -225,7 +246,8 @@ async def _pipe(ws: WebSocket, upstream: ClientConnection) -> None:
             if msg["type"] == "websocket.disconnect":
                 return
             if msg.get("bytes") is not None:
-                await upstream.send(msg["bytes"])
+                if relayed_upstream(msg["bytes"]):
+                    await upstream.send(msg["bytes"])
             elif msg.get("text") is not None:
                 await upstream.send(msg["text"])
 

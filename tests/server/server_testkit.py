@@ -21,7 +21,7 @@ from core.messages import LoopStats, OperatorCommand, SupervisorEvent, Superviso
 from core.runtime.api import CalibrationProgress, CalibrationResult, Refused, RunInfo, RuntimeStatus
 from core.runtime.bus import TopicBus
 from server.app import create_app
-from server.settings import ServerSettings
+from server.settings import COOKIE_NAME, ServerSettings
 
 REPO = Path(__file__).resolve().parents[2]
 OPERATOR = "operator-token-for-tests-0123456789"
@@ -212,6 +212,9 @@ class Served:
         assert r.status_code == 303, r.text
         sid = r.headers["set-cookie"].split(";", 1)[0].split("=", 1)[1]
         assert sid and sid != token
+        # for every host the test client uses (its websockets go to "testserver")
+        self.client.cookies.clear()
+        self.client.cookies.set(COOKIE_NAME, sid)
         return sid
 
     def acquire(self, name: str = "tester", take_over: bool = False) -> str:
@@ -229,6 +232,7 @@ def make_served(tmp_path: Path, config: ScooterdeckConfig, **settings: object) -
     store = ConfigStore(data / "config")
     info = store.save(config, author="test", source="fixture")
     runtime = FakeRuntime(config, data / "runs", info.version)
-    s = ServerSettings(data_dir=data, operator_token=OPERATOR, viewer_token=VIEWER, start_scene=False, **settings)  # type: ignore[arg-type]
+    settings = {"start_scene": False, **settings}
+    s = ServerSettings(data_dir=data, operator_token=OPERATOR, viewer_token=VIEWER, **settings)  # type: ignore[arg-type]
     app = create_app(runtime, store, s)
     return TestClient(app, base_url="http://127.0.0.1:8000"), runtime, store, s
