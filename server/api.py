@@ -360,10 +360,14 @@ async def read_head(request: Request, limit: int, timeout_s: float) -> bytes:
     return bytes(head)
 
 
-@router.post("/estop", response_model=EstopResponse, responses=_errors(401), tags=["motion"],
-             openapi_extra=ESTOP_OPENAPI)
-@router.post("/estop/", response_model=EstopResponse, responses=_errors(401), tags=["motion"],
-             include_in_schema=False)
+#: The e-stop routes alone: in the main app, and on the optional dedicated e-stop listener.
+estop_router = APIRouter(prefix="/api")
+
+
+@estop_router.post("/estop", response_model=EstopResponse, responses=_errors(401), tags=["motion"],
+                   openapi_extra=ESTOP_OPENAPI)
+@estop_router.post("/estop/", response_model=EstopResponse, responses=_errors(401), tags=["motion"],
+                   include_in_schema=False)
 async def estop(ctx: Ctx, request: Request) -> EstopResponse:
     """Latch an e-stop. Needs no token unless ``safety.estop_requires_token`` (then any valid token).
 
@@ -790,4 +794,4 @@ def delete_log(ctx: Ctx, _: Operator, name: LogName) -> DeletedResponse:
     return DeletedResponse(deleted=name)
 
 
-__all__ = ["ESTOP_BODY_BYTES", "Role", "ServerContext", "router"]
+__all__ = ["ESTOP_BODY_BYTES", "Role", "ServerContext", "estop_router", "router"]

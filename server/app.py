@@ -29,7 +29,7 @@ from fastapi.responses import JSONResponse
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from core.config_store import ConfigStore
-from server.api import SERVER_VERSION, ServedRuntime, ServerContext
+from server.api import SERVER_VERSION, ServedRuntime, ServerContext, estop_router
 from server.api import router as api_router
 from server.auth import (
     OPERATOR_ENV,
@@ -220,6 +220,7 @@ def create_app(runtime: ServedRuntime, store: ConfigStore, settings: ServerSetti
     app.state.token_source = source
     app.state.token_warnings = warnings
     app.include_router(api_router)
+    app.include_router(estop_router)
     app.include_router(ws_router)
     # The browser panel and the 3D view (issue 8) on the same port.
     web = mount_web(app, runtime, start_scene=settings.start_scene)
@@ -290,13 +291,14 @@ def serve(
     runtime_factory: RuntimeFactory | None = None,
     out: TextIO = sys.stdout,
     uvicorn_options: dict[str, Any] | None = None,
+    estop_port: int | None = None,
 ) -> int:
     """Run the server until interrupted; returns the exit code."""
     import uvicorn
 
     data_dir = data_dir.resolve()
     data_dir.mkdir(parents=True, exist_ok=True)
-    settings = ServerSettings(data_dir=data_dir, host=host, port=port)
+    settings = ServerSettings(data_dir=data_dir, host=host, port=port, estop_port=estop_port)
     store = ConfigStore(settings.config_dir)
     version, seeded = seed_store(store, config_path, out)
     if not seeded:
@@ -325,6 +327,12 @@ def serve(
         options.update(uvicorn_options or {})
         server = uvicorn.Server(uvicorn.Config(app, **options))
         install_log_redaction()  # again: uvicorn has just configured its loggers
+        if settings.estop_port is not None:
+            from server.estop_listener import EstopListener
+
+            listener = EstopListener(app, settings, host, settings.estop_port)
+            print(f"e-stop listener (its own thread): POST http://{host}:{listener.start()}/api/estop",
+                  file=out, flush=True)
         web: WebMount = app.state.web
         if web.viser_port is not None:
             print(f"3D view: relayed at /viser/ (viser itself on 127.0.0.1:{web.viser_port})", file=out)

@@ -26,6 +26,10 @@ def _port(text: str) -> int:
     return value
 
 
+def _any_port(text: str) -> int:
+    return 0 if text.strip() == "0" else _port(text)
+
+
 def register(subparsers: Any) -> None:
     parser = subparsers.add_parser(
         "serve",
@@ -45,6 +49,9 @@ def register(subparsers: Any) -> None:
     parser.add_argument("--port", type=_port, default=DEFAULT_PORT, help=f"TCP port (default {DEFAULT_PORT})")
     parser.add_argument("--data-dir", type=Path, default=DEFAULT_DATA_DIR,
                         help=f"config store, tokens and recordings (default ./{DEFAULT_DATA_DIR}; created)")
+    parser.add_argument("--estop-port", type=_any_port, default=None,
+                        help="also answer POST /api/estop on this port, from its own thread and event loop "
+                             "(0: any free port; default: none)")
     parser.set_defaults(handler=run_serve)
 
 
@@ -56,7 +63,7 @@ def run_serve(args: argparse.Namespace) -> int:
     try:
         from server.app import serve
 
-        return serve(args.config, args.host, args.port, args.data_dir)
+        return serve(args.config, args.host, args.port, args.data_dir, estop_port=args.estop_port)
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

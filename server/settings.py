@@ -29,6 +29,8 @@ class ServerSettings:
     max_header_bytes: int = 32 * 1024
     #: Seconds a client has to send a whole request head, from connecting or from the previous answer.
     header_timeout_s: float = 10.0
+    #: Port of the dedicated e-stop listener (its own thread; None: none, 0: any free port).
+    estop_port: int | None = None
     #: Largest accepted websocket message (bytes).
     max_ws_message_bytes: int = 64 * 1024
     #: Seconds a websocket without the cookie has to send its ``auth`` message.

@@ -314,6 +314,9 @@ function drawLoop() {
 
 function onWorker(m) {
   switch (m.kind) {
+    case "ping": // the control worker asks whether this page still runs (timers may be throttled)
+      S.worker?.postMessage({ cmd: "alive" });
+      break;
     case "link":
       S.controlAttached = !!m.attached;
       break;

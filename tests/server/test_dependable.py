@@ -336,3 +336,20 @@ def test_the_authenticated_relay_still_reaches_the_scene(tmp_path: Path, escoote
         with client.websocket_connect("/viser/ws", subprotocols=[f"viser-v{viser.__version__}"]) as ws:
             assert len(ws.receive_bytes()) > 0  # the scene, through the relay's secret
         assert client.app.state.web.scene.refused_clients == 0  # type: ignore[attr-defined]
+
+
+def test_the_dedicated_estop_listener_stops_and_serves_nothing_else(served: Served) -> None:
+    import httpx
+
+    from server.estop_listener import EstopListener
+
+    listener = EstopListener(served.client.app, served.settings, "127.0.0.1", 0)  # type: ignore[arg-type]
+    port = listener.start()
+    try:
+        base = f"http://127.0.0.1:{port}"
+        assert httpx.get(f"{base}/api/status", headers=served.op(), timeout=5).status_code == 404
+        r = httpx.post(f"{base}/api/estop", content=DEEP, timeout=5)
+        assert r.status_code == 200 and r.json()["state"] == "ESTOP"
+        assert served.runtime.state == S.ESTOP
+    finally:
+        listener.stop()

@@ -1,17 +1,26 @@
 // The operator link on its own thread: the control websocket, heartbeats and drive commands.
 //
 // A dedicated worker keeps the heartbeat steady while the page's main thread is busy (the
-// 3D view drawing in software, a long plot redraw). It is still a dead man's switch for the
-// page: the page pings "alive" every 100 ms and the worker stops sending heartbeats when the
-// page has been silent for UI_STALL_MS, so a hung or closed page lets the server's watchdog
-// stop the vehicle ("operator link lost").
+// 3D view drawing in software, a long plot redraw): its timer, socket and sends never wait
+// for the page. It is still a dead man's switch for the page: the worker stops sending
+// heartbeats when the page has been silent for UI_STALL_MS, so a hung or closed page lets
+// the server's watchdog stop the vehicle ("operator link lost").
+//
+// How the page shows it is alive does not depend on the page's timers: browsers throttle
+// the timers of a hidden or occluded page (to once a second, and later to once a minute),
+// which made a healthy page look hung. So the worker asks: every PING_MS it posts
+// {kind: "ping"} and the page answers {cmd: "alive"} from its message handler, which runs
+// as soon as the main thread is free (message tasks are not throttled). The page's own
+// periodic "alive" (its drive tick) counts too.
 //
 // Page -> worker: {cmd: "start", lease, intervalMs, wsUrl, token}, {cmd: "alive"},
 //   {cmd: "drive", speed_m_s, turn, follow_trajectory}, {cmd: "estop", reason}, {cmd: "stop"}.
-// Worker -> page: {kind: "link", open, attached}, {kind: "heartbeat", ok, rttMs, state, reason},
+// Worker -> page: {kind: "ping"} (answer {cmd: "alive"}), {kind: "link", open, attached},
+//   {kind: "heartbeat", ok, rttMs, state, reason},
 //   {kind: "lost", reason}, {kind: "refused", of, detail}, {kind: "message", msg}.
 
 const UI_STALL_MS = 1500;
+const PING_MS = 250;
 
 let lease = null;
 let intervalMs = 100;
@@ -20,6 +29,7 @@ let token = null;
 let ws = null;
 let attached = false;
 let timer = null;
+let pinger = null;
 let retryMs = 250;
 let stopped = true;
 let lastAlive = 0;
@@ -150,7 +160,9 @@ function drive(cmd) {
 function stop() {
   stopped = true;
   clearInterval(timer);
+  clearInterval(pinger);
   timer = null;
+  pinger = null;
   const sock = ws;
   ws = null;
   attached = false;
@@ -172,6 +184,7 @@ self.onmessage = (ev) => {
       hbSeq = 0;
       driveSeq = 0;
       timer = setInterval(heartbeat, intervalMs);
+      pinger = setInterval(() => post("ping"), PING_MS);
       heartbeat();
       connect();
       break;
