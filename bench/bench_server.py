@@ -11,14 +11,23 @@ data directory whose config already holds a gyro calibration (so it starts READY
   mapped to this process's clock through ``/api/status`` (``server_time_s`` and
   ``loop_time_s``; one ``CLOCK_MONOTONIC`` on one host). Trials from READY (fast to
   repeat) and a few from RUNNING, idle and under load: 20 telemetry clients at 50 Hz and
-  50 REST requests/s from a second process, with the recording running.
+  50 REST requests/s from a second process, with the recording running. Goal under load:
+  p99 <= 1 control period + 1 ms (the loop's wait wakes on the e-stop).
+- **Under attack**: 4 clients without a token sending 4 MB bodies in a loop and 2000 idle
+  sockets held open (reopened when the server's head timeout closes them), from a third
+  process. Goal: p99 within the idle figure + 5 ms.
+- **Where the REST e-stop is answered**: the main event loop (which also sends the
+  telemetry) and the dedicated e-stop listener (``serve --estop-port``: its own thread,
+  event loop and port), side by side in every condition.
 - **Heartbeat loss**: the holder stops beating during a run; time from its last heartbeat
   to the e-stop, against ``safety.heartbeat_timeout_s``.
 - **Telemetry**: delivery latency (publish on the loop clock to receipt) p50/p99 over the
   20 clients, and the loop's lateness with and without them (from ``/loop``).
 
 ``SCOOTERDECK_BENCH_TRIALS`` sets the e-stop trials per kind and condition (default 1000
-idle, a fifth of that under load, whose trials take longer).
+idle, a fifth of that under load and attack, whose trials take longer); each condition
+also has a time budget. Loopback only; the load and the attack are bounded in count and
+time (40 s each).
 """
 
 from __future__ import annotations
@@ -49,6 +58,9 @@ VIEWER = "bench-viewer-token-0123456789abcdef"
 LOAD_CLIENTS = 20
 LOAD_RATE_HZ = 50.0
 LOAD_REST_PER_S = 50.0
+ATTACK_UPLOADERS = 4
+ATTACK_BODY_BYTES = 4 * 1024 * 1024
+ATTACK_IDLE_SOCKETS = 2000
 TELEMETRY_TOPIC = "/estimate"
 
 
@@ -88,9 +100,12 @@ class ServerProcess:
     def __init__(self, data_dir: Path) -> None:
         self.port = free_port()
         self.base = f"http://127.0.0.1:{self.port}"
+        self.estop_port = free_port()
+        self.estop_base = f"http://127.0.0.1:{self.estop_port}"
         env = {**os.environ, "SCOOTERDECK_OPERATOR_TOKEN": TOKEN, "SCOOTERDECK_VIEWER_TOKEN": VIEWER}
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "core.cli", "serve", "--port", str(self.port), "--data-dir", str(data_dir)],
+            [sys.executable, "-m", "core.cli", "serve", "--port", str(self.port), "--data-dir", str(data_dir),
+             "--estop-port", str(self.estop_port)],
             cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
         )
         deadline = time.monotonic() + 120
@@ -119,9 +134,10 @@ class ServerProcess:
 class Probe:
     """One operator: REST, the control websocket (heartbeats on a thread) and an event stream."""
 
-    def __init__(self, base: str) -> None:
+    def __init__(self, base: str, estop_base: str | None = None) -> None:
         self.base = base
         self.http = httpx.Client(base_url=base, headers={"Authorization": f"Bearer {TOKEN}"}, timeout=10)
+        self.estop_http = httpx.Client(base_url=estop_base or base, timeout=10)
         ws_base = base.replace("http://", "ws://")
         self.events: queue.Queue[dict[str, Any]] = queue.Queue()
         self.tele = connect(f"{ws_base}/ws/telemetry?topics=/supervisor/events,/loop&rate_hz=100")
@@ -241,6 +257,11 @@ class Probe:
     def estop_rest(self) -> float:
         t = time.monotonic()
         self.http.post("/api/estop", json={"reason": "bench"})
+        return t
+
+    def estop_listener(self) -> float:
+        t = time.monotonic()
+        self.estop_http.post("/api/estop", json={"reason": "bench"})
         return t
 
     def estop_ws(self) -> float:
@@ -382,6 +403,75 @@ def _load_main(base: str, seconds: float, offset: float) -> None:
                       "rest": result["rest"], "seconds": seconds}), flush=True)
 
 
+# --------------------------------------------------------------------------- the attack (its own process)
+
+
+def _idle_pool(port: int, n: int, t_end: float, counts: dict[str, int]) -> None:
+    """Hold ``n`` idle sockets open until ``t_end``, reopening those the server closes."""
+    socks: list[socket.socket | None] = [None] * n
+    while time.monotonic() < t_end:
+        for i, s in enumerate(socks):
+            if s is not None:
+                try:
+                    if s.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT) == b"":
+                        s.close()
+                        s = None
+                except BlockingIOError:
+                    continue  # open and silent: as wanted
+                except OSError:
+                    s.close()
+                    s = None
+            if s is None:
+                try:
+                    socks[i] = socket.create_connection(("127.0.0.1", port), timeout=2)
+                    counts["opened"] += 1
+                except OSError:
+                    socks[i] = None
+                    counts["failed"] += 1
+        counts["open"] = sum(1 for s in socks if s is not None)
+        time.sleep(0.2)
+    for s in socks:
+        if s is not None:
+            s.close()
+
+
+async def _attack(port: int, seconds: float) -> dict[str, int]:
+    t_end = time.monotonic() + seconds
+    counts = {"bodies": 0, "answered_401": 0, "cut": 0, "opened": 0, "failed": 0, "open": 0}
+    pool = threading.Thread(target=_idle_pool, args=(port, ATTACK_IDLE_SOCKETS, t_end, counts), daemon=True)
+    pool.start()
+    body = b'{"lease": "' + b"x" * ATTACK_BODY_BYTES + b'", "seq": 1, "t_s": 1}'
+    head = (b"POST /api/drive HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
+            b"Content-Length: " + str(len(body)).encode() + b"\r\n\r\n")
+
+    async def uploader() -> None:
+        # Sends the whole body regardless of the answer, as the attack did; counts what came back.
+        while time.monotonic() < t_end:
+            writer = None
+            try:
+                reader, writer = await asyncio.open_connection("127.0.0.1", port)
+                writer.write(head + body)
+                counts["bodies"] += 1
+                with contextlib.suppress(OSError):
+                    await asyncio.wait_for(writer.drain(), 10)
+                answer = await asyncio.wait_for(reader.read(64), 10)
+                counts["answered_401" if answer.startswith(b"HTTP/1.1 401") else "cut"] += 1
+            except (OSError, TimeoutError):
+                counts["cut"] += 1  # closed by the server before it had read the body
+                await asyncio.sleep(0.01)
+            finally:
+                if writer is not None:
+                    writer.close()
+
+    await asyncio.gather(*(uploader() for _ in range(ATTACK_UPLOADERS)))
+    pool.join(5)
+    return counts
+
+
+def _attack_main(port: int, seconds: float) -> None:
+    print(json.dumps(asyncio.run(_attack(port, seconds))), flush=True)
+
+
 # --------------------------------------------------------------------------- main
 
 
@@ -397,18 +487,19 @@ def main() -> None:
         server = ServerProcess(data)
         print(f"e-scooter server up on 127.0.0.1:{server.port} in {time.monotonic() - t0:.1f} s "
               "(loop in its own process, simulated drivers, recording)")
-        probe = Probe(server.base)
+        probe = Probe(server.base, server.estop_base)
         try:
             cfg = probe.http.get("/api/config").json()
             period = cfg["tasks"]["control_period_s"]
-            goal = 2 * period + 0.001
+            goal = period + 0.001
             status = probe.http.get("/api/status").json()
             compute = (status.get("loop") or {}).get("compute_p99_s", float("nan"))
-            print(f"control period {period * 1000:.1f} ms; goal: e-stop p99 < 2 periods + 1 ms = {goal * 1000:.1f} ms;"
+            print(f"control period {period * 1000:.1f} ms; goal: e-stop p99 <= 1 period + 1 ms = {goal * 1000:.1f} ms;"
                   f" cycle compute p99 {compute * 1000:.2f} ms (the stop command is written within it)")
             idle_loop = loop_lateness(probe, 5.0)
             rows.append(("e-scooter idle, REST", estop_trials(probe, probe.estop_rest, trials, False, 150)))
             rows.append(("e-scooter idle, websocket", estop_trials(probe, probe.estop_ws, trials, False, 150)))
+            rows.append(("e-scooter idle, listener", estop_trials(probe, probe.estop_listener, trials, False, 150)))
             load_seconds = 40.0
             load = subprocess.Popen(
                 [sys.executable, "-m", "bench.bench_server", "--load", server.base, str(load_seconds),
@@ -417,10 +508,24 @@ def main() -> None:
             )
             time.sleep(3.0)
             load_loop = loop_lateness(probe, 5.0)
-            rows.append(("e-scooter load, REST", estop_trials(probe, probe.estop_rest, load_trials, False, 12)))
-            rows.append(("e-scooter load, websocket", estop_trials(probe, probe.estop_ws, load_trials, False, 12)))
+            rows.append(("e-scooter load, REST", estop_trials(probe, probe.estop_rest, load_trials, False, 10)))
+            rows.append(("e-scooter load, websocket", estop_trials(probe, probe.estop_ws, load_trials, False, 10)))
+            rows.append(("e-scooter load, listener", estop_trials(probe, probe.estop_listener, load_trials, False, 10)))
             out, _ = load.communicate(timeout=load_seconds + 60)
             tele = json.loads(out.strip().splitlines()[-1])
+            # ---- under attack: anonymous 4 MB bodies and 2000 idle sockets (a third process)
+            attack_seconds = 40.0
+            attack = subprocess.Popen(
+                [sys.executable, "-m", "bench.bench_server", "--attack", str(server.port), str(attack_seconds)],
+                cwd=REPO, stdout=subprocess.PIPE, text=True,
+            )
+            time.sleep(5.0)  # the idle sockets open, the uploads run
+            rows.append(("e-scooter attack, REST", estop_trials(probe, probe.estop_rest, load_trials, False, 10)))
+            rows.append(("e-scooter attack, websocket", estop_trials(probe, probe.estop_ws, load_trials, False, 10)))
+            rows.append(("e-scooter attack, listener",
+                         estop_trials(probe, probe.estop_listener, load_trials, False, 10)))
+            attack_out, _ = attack.communicate(timeout=attack_seconds + 60)
+            attacked = json.loads(attack_out.strip().splitlines()[-1])
         finally:
             probe.close()
             server.stop()
@@ -433,7 +538,7 @@ def main() -> None:
             data = Path(tmp) / f"segway-{round_}"
             seed_calibrated(data, "segway.yaml")
             server = ServerProcess(data)
-            probe = Probe(server.base)
+            probe = Probe(server.base, server.estop_base)
             try:
                 seg_cfg = probe.http.get("/api/config").json()
                 seg_period = seg_cfg["tasks"]["control_period_s"]
@@ -453,16 +558,27 @@ def main() -> None:
                 break
 
     print("\ne-stop latency, client send -> the control cycle that latches it (loopback)")
-    print(f"  {'condition':28} {'trials':>6} {'p50':>10} {'p99':>10} {'max':>10}  p99 < goal")
-    seg_goal = 2 * seg_period + 0.001
+    print(f"  {'condition':28} {'trials':>6} {'p50':>10} {'p99':>10} {'max':>10}  p99 <= goal")
+    seg_goal = seg_period + 0.001
+    idle_p99 = {kind: pct(v, 99) for name, v in rows if name.startswith("e-scooter idle")
+                for kind in [name.split(", ")[1]]}
     for name, values in [*rows, *running]:
-        goal = seg_goal if name.startswith("segway") else 2 * period + 0.001
+        goal = seg_goal if name.startswith("segway") else period + 0.001
+        if name.startswith("e-scooter attack"):
+            goal = idle_p99.get(name.split(", ")[1], float("nan")) + 0.005
         if not values:
             print(f"  {name:28} {0:6d}  (no trial: the vehicle could not be started)")
             continue
         p99 = pct(values, 99)
         print(f"  {name:28} {len(values):6d} {ms(pct(values, 50))} {ms(p99)} {ms(max(values) if values else 0)}"
-              f"  {'yes' if p99 < goal else 'NO'}")
+              f"  {'yes' if p99 <= goal else 'NO'} ({ms(goal).strip()}; p99/goal {p99 / goal:.2f})")
+    print("  (goals: idle and load 1 period + 1 ms; attack: the same kind's idle p99 + 5 ms. 'listener' is the "
+          "REST e-stop on the dedicated listener, its own thread and event loop)")
+    print(f"  (attack: {ATTACK_UPLOADERS} anonymous uploaders sent {attacked['bodies']} bodies of "
+          f"{ATTACK_BODY_BYTES >> 20} MB: {attacked['answered_401']} got their 401, {attacked['cut']} connections "
+          "the server closed without reading the body; "
+          f"{attacked['open']} of {ATTACK_IDLE_SOCKETS} idle sockets open at the end, {attacked['opened']} opened "
+          f"in all (the server's head timeout closes idle ones), {attacked['failed']} connects failed)")
     print(f"  (e-scooter trials from READY: {trials} asked per kind idle, {load_trials} under load, within a "
           "time budget (the counts show what fitted); each needs an e-stop reset. Segway trials from RUNNING, goal "
           f"{seg_goal * 1000:.1f} ms at its {seg_period * 1000:.0f} ms period: a start, a stop to standstill and a "
@@ -492,5 +608,7 @@ def main() -> None:
 if __name__ == "__main__":
     if len(sys.argv) == 5 and sys.argv[1] == "--load":
         _load_main(sys.argv[2], float(sys.argv[3]), float(sys.argv[4]))
+    elif len(sys.argv) == 4 and sys.argv[1] == "--attack":
+        _attack_main(int(sys.argv[2]), float(sys.argv[3]))
     else:
         main()

@@ -1,9 +1,12 @@
 """The operator server: ``create_app`` wires the REST routes, websockets and guards around a runtime.
 
 The app talks to the vehicle only through ``RuntimeApi`` (plus the runtime's topic bus
-for telemetry). Around the routes sit three guards: security headers, a request body
-limit (413; the e-stop is exempt and reads only the head of its body) and the Jupyter-style
-login (``/?token=...`` -> cookie -> redirect). The heartbeat watchdog thread runs for as
+for telemetry). Around the routes sit four guards: security headers; authentication
+before any body is read (``server.guard.AuthFirst``: 401 from the headers, small bodies
+for anonymous requests); a request body limit (413; the e-stop is exempt and reads only
+the head of its body) and the Jupyter-style login (``/?token=...`` -> session cookie ->
+redirect on this site). ``serve`` runs uvicorn with h11 and bounded request heads
+(``server.guard.guarded_h11``). The heartbeat watchdog thread runs for as
 long as the app is being served (its lifespan).
 
 ``serve`` is what ``scooterdeck serve`` runs: config store in the data directory (seeded
