@@ -304,12 +304,16 @@ class Supervisor:
         self._estop_request_t_s = t_s
         was_latched = self.state == S.ESTOP
         reason, source = requests[0]
+        # Requests drained together latch once; their other reasons (e.g. the one a REST
+        # e-stop reads from its body after it latched) go into the reason, not lost.
+        others = list(dict.fromkeys(r for r, _ in requests[1:9] if r and r != reason))
+        if others:
+            reason = f"{reason or 'e-stop'} ({'; '.join(others)})"
         latched = self.trip(t_s, Trip(S.ESTOP, 1, reason or "e-stop", source or "estop"))
         if was_latched:
             # Requests that come after the latch (another button, or the reason a REST e-stop
             # reads from its body after latching) are kept as notes: no operator's words lost.
-            for again_reason, again_source in requests[:8]:
-                self.note(t_s, f"e-stop requested again: {again_reason or 'e-stop'}", again_source or "estop")
+            self.note(t_s, f"e-stop requested again: {reason or 'e-stop'}", source or "estop")
         return latched
 
     # ------------------------------------------------------------------ requests (loop thread)

@@ -3,7 +3,8 @@
 Every operation gets schema-valid and schema-violating requests (a bounded number per
 operation and a time budget), with the operator token, then with none and the viewer's.
 Besides "no 5xx", each answer must use a documented status code and content type and
-match its documented schema, so the OpenAPI document really describes every route. Once
+match its documented schema, so the OpenAPI document really describes every route, and
+come within ``REQUEST_TIMEOUT_S`` (a time-out is a failure; pytest-timeout ends a hang). Once
 against the fake runtime (more examples, fast), once against the real runtime with
 simulated drivers (fewer: its config changes rebuild drivers and pipeline).
 """
@@ -36,6 +37,8 @@ from core.runtime.runtime import Runtime
 from server.app import create_app
 from server.settings import ServerSettings
 
+#: An answer slower than this counts as a failure (the outside attack found 10-30 s hangs).
+REQUEST_TIMEOUT_S = 10.0
 CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance, response_schema_conformance]
 AUTH = {
     "operator": {"Authorization": f"Bearer {OPERATOR}"},
@@ -61,10 +64,15 @@ def fuzz(app: Any, examples: int, roles: tuple[str, ...], budget_s: float) -> tu
         def run(case: Any) -> None:
             nonlocal calls
             calls += 1
+            t0 = time.monotonic()
             try:
                 case.call_and_validate(headers=headers, checks=CHECKS)
             except BaseException as exc:  # collect them all, report at the end
                 failures.append(f"{op.label} [{mode.value}]: {str(exc)[:400]}")
+            took = time.monotonic() - t0
+            if took > REQUEST_TIMEOUT_S:  # a time-out is a failure, as a 5xx is
+                failures.append(f"{op.label} [{mode.value}]: time-out, the answer took {took:.1f} s "
+                                f"(limit {REQUEST_TIMEOUT_S:g} s)")
 
         return run
 
