@@ -20,7 +20,9 @@ the recorder's own thread at that period, so a chunk's compression never lands i
 control cycle. Only this loop calls driver ``read()``/``write()``. Every request from
 other threads (start, stop, reset, drive, config, calibration) reaches it through a
 ``Link`` and is handled at the start of a control cycle; an e-stop reaches it through the
-lock-free latch, checked first in every control cycle, before commands are computed.
+lock-free latch, checked first in every control cycle, before commands are computed. The
+wait between cycles wakes on an e-stop request (``cycle_waiter``): a control cycle then
+runs at once instead of at the next deadline.
 
 Time: the loop's clock (``Clock``) gives seconds since the runtime started. The real
 clock is ``time.monotonic``; tests use ``SteppedClock`` (virtual time, runs as fast as
@@ -82,13 +84,25 @@ class WakeableClock(Protocol):
 
 
 def _wait_readable(fd: int, timeout_s: float) -> bool:
-    """True if ``fd`` is readable within ``timeout_s`` (EINTR is retried by Python)."""
+    """True if ``fd`` is readable within ``timeout_s`` (EINTR is retried by Python).
+
+    ``select`` for its microsecond timeout (a 1 kHz loop cannot wait in whole
+    milliseconds); ``poll`` for a descriptor number beyond ``select``'s limit.
+    """
+    timeout_s = max(0.0, timeout_s)
     try:
-        ready, _, _ = select.select([fd], [], [], max(0.0, timeout_s))
-    except (OSError, ValueError):  # a closed descriptor: no wake-ups from it
-        time.sleep(max(0.0, timeout_s))
-        return False
-    return bool(ready)
+        ready, _, _ = select.select([fd], [], [], timeout_s)
+        return bool(ready)
+    except ValueError:  # fd >= FD_SETSIZE
+        poller = select.poll()
+        poller.register(fd, select.POLLIN)
+        events = poller.poll(math.ceil(timeout_s * 1000.0))
+        if not any(mask & select.POLLNVAL for _, mask in events):
+            return bool(events)
+    except OSError:
+        pass
+    time.sleep(timeout_s)  # a closed descriptor: no wake-ups from it
+    return False
 
 
 class MonotonicClock:
