@@ -1,9 +1,12 @@
 """The operator server: ``create_app`` wires the REST routes, websockets and guards around a runtime.
 
 The app talks to the vehicle only through ``RuntimeApi`` (plus the runtime's topic bus
-for telemetry). Around the routes sit three guards: security headers, a request body
-limit (413; the e-stop is exempt and reads only the head of its body) and the Jupyter-style
-login (``/?token=...`` -> cookie -> redirect). The heartbeat watchdog thread runs for as
+for telemetry). Around the routes sit four guards: security headers; authentication
+before any body is read (``server.guard.AuthFirst``: 401 from the headers, small bodies
+for anonymous requests); a request body limit (413; the e-stop is exempt and reads only
+the head of its body) and the Jupyter-style login (``/?token=...`` -> session cookie ->
+redirect on this site). ``serve`` runs uvicorn with h11 and bounded request heads
+(``server.guard.guarded_h11``). The heartbeat watchdog thread runs for as
 long as the app is being served (its lifespan).
 
 ``serve`` is what ``scooterdeck serve`` runs: config store in the data directory (seeded
@@ -29,12 +32,13 @@ from fastapi.responses import JSONResponse
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from core.config_store import ConfigStore
-from server.api import SERVER_VERSION, ServedRuntime, ServerContext
+from server.api import SERVER_VERSION, ServedRuntime, ServerContext, estop_router
 from server.api import router as api_router
 from server.auth import (
     OPERATOR_ENV,
     VIEWER_ENV,
     LoginMiddleware,
+    SessionStore,
     TokenSet,
     TokenSource,
     install_log_redaction,
@@ -42,6 +46,7 @@ from server.auth import (
 )
 from server.checks import router as checks_router
 from server.control import ControlManager
+from server.guard import AuthFirst, guarded_h11
 from server.reference import RunFrameTracker
 from server.reference import router as reference_router
 from server.settings import ServerSettings, is_loopback
@@ -52,7 +57,7 @@ from server.ws import router as ws_router
 log = logging.getLogger(__name__)
 
 #: Paths whose body the size limit does not guard (they read only what they need).
-BODY_LIMIT_EXEMPT = frozenset({"/api/estop"})
+BODY_LIMIT_EXEMPT = frozenset({"/api/estop", "/api/estop/"})
 
 
 # --------------------------------------------------------------------------- guards
@@ -219,9 +224,12 @@ def create_app(runtime: ServedRuntime, store: ConfigStore, settings: ServerSetti
     app.add_exception_handler(RequestValidationError, validation_error)
     app.state.ctx = ctx
     app.state.tokens = tokens
+    sessions = SessionStore()
+    app.state.sessions = sessions
     app.state.token_source = source
     app.state.token_warnings = warnings
     app.include_router(api_router)
+    app.include_router(estop_router)
     app.include_router(ws_router)
     app.state.run_frame = run_frame
     app.include_router(reference_router)
@@ -229,8 +237,14 @@ def create_app(runtime: ServedRuntime, store: ConfigStore, settings: ServerSetti
     # The browser panel and the 3D view (issue 8) on the same port.
     web = mount_web(app, runtime, start_scene=settings.start_scene)
     app.state.web = web
-    app.add_middleware(LoginMiddleware, tokens_of=lambda: tokens)
+    app.add_middleware(LoginMiddleware, tokens_of=lambda: tokens, sessions_of=lambda: sessions)
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
+    app.add_middleware(
+        AuthFirst,
+        tokens_of=lambda: tokens,
+        sessions_of=lambda: sessions,
+        unauthenticated_max_bytes=settings.unauthenticated_max_body_bytes,
+    )
     app.add_middleware(SecurityHeaders)
     install_log_redaction()
     return app
@@ -305,6 +319,7 @@ def serve(
     realtime_priority: bool = True,
     foxglove_port: int | None = None,
     foxglove_allow_remote: bool = False,
+    estop_port: int | None = None,
 ) -> int:
     """Run the server until interrupted; returns the exit code.
 
@@ -325,11 +340,15 @@ def serve(
         return 2
     data_dir = data_dir.resolve()
     data_dir.mkdir(parents=True, exist_ok=True)
-    settings = ServerSettings(data_dir=data_dir, host=host, port=port, realtime_priority=realtime_priority)
+    settings = ServerSettings(data_dir=data_dir, host=host, port=port, realtime_priority=realtime_priority,
+                              estop_port=estop_port)
     store = ConfigStore(settings.config_dir)
     version, seeded = seed_store(store, config_path, out)
     if not seeded:
         print(f"config: version {version} from {settings.config_dir} ({config_path} is only the seed)", file=out)
+    fd_note = raise_file_limit()
+    if fd_note:
+        print(fd_note, file=out)
     runtime = (runtime_factory or default_runtime)(store, settings)
     live = None
     try:
@@ -355,10 +374,19 @@ def serve(
             "lifespan": "on",
             "log_level": "info",
             "timeout_graceful_shutdown": 3,
+            # h11 with bounded request heads (httptools bounds neither their size nor their time).
+            "http": guarded_h11(settings.header_timeout_s),
+            "h11_max_incomplete_event_size": settings.max_header_bytes,
         }
         options.update(uvicorn_options or {})
         server = uvicorn.Server(uvicorn.Config(app, **options))
         install_log_redaction()  # again: uvicorn has just configured its loggers
+        if settings.estop_port is not None:
+            from server.estop_listener import EstopListener
+
+            listener = EstopListener(app, settings, host, settings.estop_port)
+            print(f"e-stop listener (its own thread): POST http://{host}:{listener.start()}/api/estop",
+                  file=out, flush=True)
         web: WebMount = app.state.web
         if web.viser_port is not None:
             print(f"3D view: relayed at /viser/ (viser itself on 127.0.0.1:{web.viser_port})", file=out)
@@ -372,6 +400,26 @@ def serve(
             stop = getattr(runtime, "stop", None)
             if callable(stop):
                 stop()
+
+
+def raise_file_limit(wanted: int = 65536) -> str | None:
+    """Raise this process's open-file limit toward ``wanted`` (idle sockets must not starve the
+    recorder of descriptors); a line for the terminal when it stays low, else None."""
+    try:
+        import resource
+    except ImportError:  # pragma: no cover - not on Linux
+        return None
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    target = wanted if hard == resource.RLIM_INFINITY else min(wanted, hard)
+    if soft != resource.RLIM_INFINITY and soft < target:
+        try:
+            resource.setrlimit(resource.RLIMIT_NOFILE, (target, hard))
+            soft = target
+        except (OSError, ValueError):
+            pass
+    if soft != resource.RLIM_INFINITY and soft < 4096:
+        return f"WARNING: the open-file limit is {soft}: many idle connections can exhaust it (ulimit -n)"
+    return None
 
 
 def default_runtime(store: ConfigStore, settings: ServerSettings) -> ServedRuntime:

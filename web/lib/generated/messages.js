@@ -411,6 +411,8 @@ export const TOPIC_OF_MODEL = Object.freeze(Object.fromEntries(
  * @property {string} since
  * @property {number} heartbeat_timeout_s
  * @property {number} heartbeat_interval_s Suggested heartbeat period (a quarter of the timeout)
+ * @property {(string|null)=} took_over_from The holder this take-over took control from
+ * @property {boolean=} took_over_running Whether a run was going on at the take-over
  */
 
 /**
