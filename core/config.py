@@ -337,19 +337,38 @@ class AscendingSineTrajectory(Frozen):
 
 
 class TableTrajectory(Frozen):
+    """A path given point by point: held here (``points``) or in a trajectorymat CSV (``file``).
+
+    ``file`` names a LabVIEW trajectorymat CSV (X m, Y m, Psi rad, Vref m/s per row, as
+    Autobike's ``Startup_labview_v2.m`` writes it; read by ``core.autobike.trajectory_file``),
+    absolute or relative to the working directory. Exactly one of the two is given.
+    """
+
     kind: Literal["table"]
-    points: tuple[tuple[float, float], ...] = Field(
+    points: tuple[tuple[float, float], ...] | None = Field(
+        None,
         min_length=2,
         max_length=100000,
         description="X, Y points in metres (local east, north)",
         json_schema_extra={"unit": "m"},
     )
+    file: str | None = Field(
+        None, min_length=1, max_length=4096, description="A trajectorymat CSV (X, Y, Psi, Vref per row)"
+    )
+
+    @model_validator(mode="after")
+    def _one_source(self) -> TableTrajectory:
+        if (self.points is None) == (self.file is None):
+            raise ValueError("give exactly one of points or file")
+        return self
 
     @field_validator("points")
     @classmethod
     def _distinct_points(
-        cls, points: tuple[tuple[float, float], ...]
-    ) -> tuple[tuple[float, float], ...]:
+        cls, points: tuple[tuple[float, float], ...] | None
+    ) -> tuple[tuple[float, float], ...] | None:
+        if points is None:
+            return None
         # A closed path may end where it began; any other repeat is a typing error and would
         # give a zero-length segment with no heading.
         body = points[:-1] if len(points) > 2 and points[0] == points[-1] else points
@@ -399,6 +418,44 @@ class AccelCalibration(Provenance):
 
 class EncoderCalibration(Provenance):
     zero_counts: int = num(0, unit="counts", ge=-10_000_000, le=10_000_000)
+
+
+# --------------------------------------------------------------------------- sensor mapping
+# (logs) How this vehicle's sensors read, so that nothing is hard-coded per vehicle. The real
+# drivers, the simulated drivers, the Autobike log importer and the replay all apply these.
+# The encoder zero and the accelerometer bias live in ``calibration`` (they are measured).
+
+ImuAxis = Literal["+x", "-x", "+y", "-y", "+z", "-z"]
+
+
+class SensorMapping(Frozen):
+    """Signs and scales between what the sensors report and the body frame (x fwd, y left, z up)."""
+
+    steering_encoder_sign: Literal[1, -1] = Field(
+        1, description="+1: encoder counts grow steering LEFT (our convention); -1: they grow right"
+    )
+    imu_axes: tuple[ImuAxis, ImuAxis, ImuAxis] = Field(
+        ("+x", "+y", "+z"), description="Sensor axis (with sign) read as body x, y and z"
+    )
+    wheel_speed_scale: float = num(
+        1.0,
+        unit="1",
+        gt=0.05,
+        le=20,
+        description="Wheel speed (rad/s at r_wheel_m) per rad/s the drive reports (VESC, 'Speed VESC')",
+    )
+
+    @field_validator("imu_axes")
+    @classmethod
+    def _permutation(cls, axes: tuple[str, str, str]) -> tuple[str, str, str]:
+        if sorted(a[1] for a in axes) != ["x", "y", "z"]:
+            raise ValueError(f"imu_axes {list(axes)} must use each of x, y, z once")
+        return axes
+
+    def imu_axis_map(self) -> tuple[tuple[int, float], tuple[int, float], tuple[int, float]]:
+        """For body x, y, z: (sensor axis index, sign), as the IMU drivers take it."""
+        out = [("xyz".index(a[1]), 1.0 if a[0] == "+" else -1.0) for a in self.imu_axes]
+        return out[0], out[1], out[2]
 
 
 class CalibrationConfig(Frozen):
@@ -584,6 +641,7 @@ class ScooterdeckConfig(Frozen):
     safety: SafetyConfig = SafetyConfig()
     drivers: DriversConfig
     simulation: SimulationConfig = SimulationConfig()
+    sensors: SensorMapping = SensorMapping()  # (logs) sensor signs and scales
 
     @property
     def is_lean_steer(self) -> bool:

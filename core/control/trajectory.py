@@ -12,7 +12,8 @@ starts at the origin, where the simulated vehicle starts:
 - ``ascending_sine``: along +X, Y = A (s / length) sin(2 pi s / wavelength): a sine whose
   amplitude grows from 0 to A over the length (our reading of the name: the path starts
   tangent to the X axis), sampled every ``spacing_m``; the last segment extends beyond the end;
-- ``table``: the given points as a polyline, first and last segments extended.
+- ``table``: the given points (or a trajectorymat CSV's X, Y: ``core.autobike.trajectory_file``)
+  as a polyline, first and last segments extended.
 
 ``path_errors`` gives, for positions and headings (floats or arrays of N vehicles), the
 closest point's arc length, the signed lateral error (positive when the vehicle is LEFT of
@@ -91,6 +92,11 @@ def make_trajectory(shape: TrajectoryShape, spacing_m: float = 0.1) -> Trajector
         y = shape.amplitude_m * (s / shape.length_m) * np.sin(2 * np.pi * s / shape.wavelength_m)
         return _polyline("ascending_sine", np.column_stack([s, y]))
     if isinstance(shape, TableTrajectory):
+        if shape.file is not None:
+            from core.autobike.trajectory_file import read_trajectory_csv
+
+            return _polyline("table", np.asarray(read_trajectory_csv(shape.file).points, dtype=np.float64))
+        assert shape.points is not None
         return _polyline("table", np.asarray(shape.points, dtype=np.float64))
     raise TypeError(f"unknown trajectory shape {shape!r}")
 

@@ -1,0 +1,1 @@
+"""Project Autobike's files made first-class: LabVIEW configuration, data logs, trajectories, replay."""
