@@ -37,6 +37,31 @@ trajectory:
 safety:
   max_roll_deg: 30.0
   steer_stop_limit_deg: 35.0
+calibration:
+  # From the red bike's LabVIEW configuration.xml of 2 June 2023 (Autobike sessions
+  # red-bike-2023-06-02-*: "Accelerometer Bias" Y 0.5797, labelled m/s but m/s^2, typed in
+  # by hand). Our IMU drivers subtract it from the sensor's reading, as LabVIEW's IMU read
+  # does before it logs. The gyro bias is measured each day (that day's configuration.xml
+  # holds -0.0045, -0.0147, -0.0991 rad/s); our gyro calibration measures it before a run.
+  accel: {offset_y_m_s2: 0.5797, method: manual, obtained_at: "2023-06-02"}
+sensors:
+  # How the red bike's sensors read, from its two logs of 2 June 2023 (data3.csv, data10.csv):
+  # - steering encoder: +1, counts grow steering LEFT. While moving, the gyro's yaw rate
+  #   follows +v * delta_log / b (correlation +0.93 and +0.96, magnitude ratio 1.01 and
+  #   0.99), so the encoder already counts in our sense; the on-board delta correlates
+  #   +0.9999 with it. (The e-scooter's counts the other way: -1 in escooter.yaml.)
+  steering_encoder_sign: 1
+  # - IMU axes: x forward, y left, z up as mounted: the logged roll and yaw rates and the
+  #   lateral acceleration agree in sign with the kinematics above and with the on-board
+  #   estimate's roll (standing still its roll equals asin(a_y / g) within 0.1 deg).
+  imu_axes: ["+x", "+y", "+z"]
+  # - wheel speed: LabVIEW's own speed is "Speed VESC" x 0.35 m ("Wheel radius" of its
+  #   configuration, and the on-board velocity divided by Speed VESC is 0.3500 on every
+  #   moving row of data10), so the wheel turns 0.35 / 0.311 = 1.125 rad/s per logged rad/s
+  #   at our r_wheel_m = 0.311. GNSS agrees within 5 % in data10 (0.366 m per logged rad);
+  #   data3's column disagrees (0.51 m, correlation 0.16 with GNSS speed), which the
+  #   importer reports as a warning for that log.
+  wheel_speed_scale: 1.125
 drivers:
   imu: {kind: sim}
   gnss: {kind: sim}

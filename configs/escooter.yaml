@@ -65,6 +65,15 @@ safety:
   max_loop_overruns: 10        # older Autobike Python stack: abort after 10 overruns
   max_speed_m_s: 6.0
   estop_requires_token: false
+sensors:
+  # From Autobike's e-scooter logs of 1 June (autobike-logs/escooter-test-session-01-06-*):
+  # the gyro's yaw rate follows -v * delta_log / b (correlation below -0.5, magnitude ratio
+  # 0.5..2), so this scooter's encoder counts grow steering RIGHT: sign -1. The IMU reads
+  # in body axes (a_y holds -h phi_ddot and +v psi_dot with an x-forward, y-left, z-up
+  # IMU's signs), and Speed VESC is the wheel's rad/s (scale 1).
+  steering_encoder_sign: -1
+  imu_axes: ["+x", "+y", "+z"]
+  wheel_speed_scale: 1.0
 drivers:
   imu: {kind: sim}
   gnss: {kind: sim}

@@ -15,6 +15,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "core.sim_cli",
     "core.devices_cli",
     "core.run_cli",
+    "core.autobike_cli",  # (logs) import autobike, replay
     "server.cli",
 )
 

@@ -1,4 +1,4 @@
-"""``scooterdeck config validate|schema|diff``: check, describe and compare config files."""
+"""``scooterdeck config validate|schema|diff`` (and ``import-labview``, core.autobike_cli): check, describe and compare config files."""
 
 from __future__ import annotations
 
@@ -27,6 +27,10 @@ def register(sub: Any) -> None:
     diff.add_argument("b", metavar="B")
     diff.add_argument("--json", action="store_true", help="machine-readable output")
     diff.set_defaults(handler=_diff)
+
+    from core.autobike_cli import register_config_import  # (logs) config import-labview
+
+    register_config_import(csub)
 
 
 def _validate(args: argparse.Namespace) -> int:

@@ -5,11 +5,12 @@ One row per logging period (10 ms), a header naming each column. What the column
 
 - ``Lat GPS (deg)``, ``Long GPS (deg)``: the receiver's latitude and longitude, in RADIANS
   despite the header; 0 before the first fix; a new fix is a changed value (GNSS at 10 Hz).
-- ``Accelerometer Y (rad/s^2)``: lateral specific force in m/s^2 (the header's unit is wrong),
-  as the sensor reads it: the configured accelerometer bias is NOT removed in the log.
-- ``Gyroscope X (rad/s)``, ``Gyroscope Z (rad/s)``: roll and yaw rate with the gyro bias
-  already removed by LabVIEW (the logged rates average ~0 standing still although the
-  configuration lists a Z bias near 0.1 rad/s).
+- ``Accelerometer Y (rad/s^2)``: lateral specific force in m/s^2 (the header's unit is wrong).
+- ``Gyroscope X (rad/s)``, ``Gyroscope Z (rad/s)``: roll and yaw rate.
+  LabVIEW's IMU read removes the configuration's biases before it logs: standing still the
+  red bike's logged yaw rate averages 0.001 and 0.009 rad/s although its configuration.xml
+  lists a Z bias of -0.099 rad/s. So the IMU columns are calibrated values already, like
+  our ``ImuSample``, and the importer does not remove ``calibration`` a second time.
 - ``Steering Angle encoder(rad)``: the encoder angle at the steering axis, in the encoder's
   own sense (which way is positive differs between vehicles: ``sensors.steering_encoder_sign``).
 - ``Speed VESC (rad/s)``: what the drive's VESC reports (``sensors.wheel_speed_scale`` turns
@@ -22,7 +23,7 @@ One row per logging period (10 ms), a header naming each column. What the column
 last row, rows that do not parse, repeated rows, time that jumps back (a reset), gaps
 (missing rows), a dead wheel-speed column. Input that is not such a log at all raises
 ``AutobikeFileError``. ``sensor_messages`` applies the vehicle's sensor mapping and
-calibration (``config.sensors``, ``config.calibration``) to give the messages our drivers
+encoder zero (``config.sensors``, ``config.calibration.steering_encoder``) to give the messages our drivers
 would have produced; the importer and the replay both use it, nothing else maps columns.
 """
 
@@ -289,8 +290,8 @@ def sensor_messages(log: DataLog, config: ScooterdeckConfig) -> Iterator[LogSamp
 
     IMU: the logged (a_y, omega_x, omega_z) fill the sensor's y, x and z; the missing
     channels are a level vehicle's (a_x 0, a_z g, omega_y 0). ``sensors.imu_axes`` maps
-    them onto the body axes, then the accelerometer bias of ``calibration.accel`` is
-    removed (the gyro bias is not: LabVIEW removed it before logging). Steering: the
+    them onto the body axes; no bias is removed (LabVIEW removed it before logging, see
+    the module docstring). Steering: the
     encoder angle times ``sensors.steering_encoder_sign``, ``calibration.steering_encoder``
     zero applied in counts of ``motors.steering``. Drive: ``Speed VESC`` times
     ``sensors.wheel_speed_scale``, or GNSS speed / r_wheel when the column is dead.
@@ -300,7 +301,6 @@ def sensor_messages(log: DataLog, config: ScooterdeckConfig) -> Iterator[LogSamp
         raise ValueError(f"{config.name!r} is a {vehicle.kind}: Autobike logs are of lean-steer vehicles")
     sensors, cal = config.sensors, config.calibration
     axes = sensors.imu_axis_map()
-    accel_off = (cal.accel.offset_x_m_s2, cal.accel.offset_y_m_s2, cal.accel.offset_z_m_s2)
     steer_cfg = config.motors.steering
     rad_per_count = steer_cfg.rad_per_count if steer_cfg is not None else 1e-4
     zero = cal.steering_encoder.zero_counts
@@ -322,7 +322,7 @@ def sensor_messages(log: DataLog, config: ScooterdeckConfig) -> Iterator[LogSamp
         t = float(log.t_s[k])
         sensor_accel = (0.0, float(c[COL_AY][k]), STANDARD_GRAVITY)
         sensor_gyro = (float(c[COL_GX][k]), 0.0, float(c[COL_GZ][k]))
-        accel = tuple(s * sensor_accel[i] - accel_off[j] for j, (i, s) in enumerate(axes))
+        accel = tuple(s * sensor_accel[i] for i, s in axes)
         gyro = tuple(s * sensor_gyro[i] for i, s in axes)
         imu = ImuSample(t_s=t, gyro_rad_s=(gyro[0], gyro[1], gyro[2]), accel_m_s2=(accel[0], accel[1], accel[2]))
         counts = round(sign * float(c[COL_STEER][k]) / rad_per_count) + zero

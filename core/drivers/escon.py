@@ -11,8 +11,9 @@ goes through sysfs GPIO (``gpio_sysfs_root`` + ``enable_gpio_line``, the global 
 steer rate (rad/s, clamped to +-max_steer_rate_rad_s)
   -> motor rpm = rate x gearbox_ratio x pulley_ratio x 60 / (2 pi)
   -> duty = mid + rpm / max_motor_speed_rpm x (max_duty - min_duty) / 2, clamped.
-Angle (rad, positive left) = (counts - zero) x rad_per_count, with the zero from
-``calibration.steering_encoder.zero_counts`` or the latest ``zero_encoder()``.
+Angle (rad, positive left) = sign x (counts - zero) x rad_per_count, with the zero from
+``calibration.steering_encoder.zero_counts`` or the latest ``zero_encoder()`` and the sign
+from ``sensors.steering_encoder_sign`` (-1 where the counts grow steering right).
 Beyond +-max_steer_angle_deg the driver refuses to steer further out (rate 0 that way).
 """
 
@@ -40,6 +41,7 @@ class EsconSteering(BaseDriver):
         *,
         role: Role = "steering",
         export_timeout_s: float = 0.5,
+        encoder_sign: int = 1,
     ) -> None:
         super().__init__(role, settings.kind)
         self.settings = settings
@@ -50,6 +52,9 @@ class EsconSteering(BaseDriver):
         self.counter = CounterCount(Path(settings.counter_path))
         self.zero_counts = encoder.zero_counts
         self.rad_per_count = motor.rad_per_count
+        if encoder_sign not in (1, -1):
+            raise ValueError("encoder_sign must be 1 or -1")
+        self.encoder_sign = encoder_sign
         self.max_angle_rad = math.radians(motor.max_steer_angle_deg)
         self._last_angle_rad: float | None = None
         self.last_duty: float | None = None
@@ -76,7 +81,7 @@ class EsconSteering(BaseDriver):
         return round(duty * self.settings.pwm_period_ns)
 
     def angle_for(self, counts: int) -> float:
-        return (counts - self.zero_counts) * self.rad_per_count
+        return self.encoder_sign * (counts - self.zero_counts) * self.rad_per_count
 
     # -- lifecycle ---------------------------------------------------------------------
     def _open(self) -> None:

@@ -42,7 +42,7 @@ def build_real_driver(config: ScooterdeckConfig, role: Role) -> Driver:
     if role == "imu" and isinstance(settings, Lsm9ds1Driver):
         from core.drivers.lsm9ds1 import Lsm9ds1Imu
 
-        return Lsm9ds1Imu(settings, config.calibration)
+        return Lsm9ds1Imu(settings, config.calibration, axes=config.sensors.imu_axis_map())
     if role == "gnss" and isinstance(settings, ZedF9pDriver):
         from core.drivers.zedf9p import ZedF9pGnss
 
@@ -52,13 +52,16 @@ def build_real_driver(config: ScooterdeckConfig, role: Role) -> Driver:
 
         if motors.steering is None:
             raise DriverError(role, settings.kind, "motors.steering is required by the escon driver")
-        return EsconSteering(settings, motors.steering, config.calibration.steering_encoder)
+        return EsconSteering(
+            settings, motors.steering, config.calibration.steering_encoder,
+            encoder_sign=config.sensors.steering_encoder_sign,
+        )
     if role == "drive" and isinstance(settings, VescDriver):
         from core.drivers.vesc import VescDriveMotor
 
         if motors.drive is None:
             raise DriverError(role, settings.kind, "motors.drive is required by the vesc driver")
-        return VescDriveMotor(settings, motors.drive)
+        return VescDriveMotor(settings, motors.drive, wheel_speed_scale=config.sensors.wheel_speed_scale)
     if role == "wheels" and isinstance(settings, VescPairDriver):
         from core.drivers.vesc import VescPairWheelMotors
 

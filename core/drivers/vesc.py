@@ -283,6 +283,7 @@ class VescDriveMotor(_VescBase):
         serial_factory: SerialFactory | None = None,
         open_timeout_s: float = 0.5,
         max_missed_replies: int = 3,
+        wheel_speed_scale: float = 1.0,
     ) -> None:
         super().__init__(
             role,
@@ -300,6 +301,7 @@ class VescDriveMotor(_VescBase):
         self._endpoints = [self._endpoint]
         self._erpm_per_rad_s = erpm_per_wheel_rad_s(motor.motor_poles, motor.gear_ratio)
         self.max_erpm = motor.max_wheel_speed_rad_s * self._erpm_per_rad_s
+        self.wheel_speed_scale = wheel_speed_scale  # (logs) sensors.wheel_speed_scale
         self.last_sent: Command | None = None
 
     def read(self, t_s: float) -> DriveReading | None:
@@ -311,7 +313,7 @@ class VescDriveMotor(_VescBase):
         return DriveReading(
             t_s=t_s,
             erpm=v.erpm,
-            wheel_speed_rad_s=v.erpm / self._erpm_per_rad_s,
+            wheel_speed_rad_s=v.erpm / self._erpm_per_rad_s * self.wheel_speed_scale,
             motor_current_a=v.motor_current_a,
             input_voltage_v=v.input_voltage_v,
             fault_code=v.fault_code,

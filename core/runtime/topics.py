@@ -157,6 +157,15 @@ TOPICS: tuple[Topic, ...] = (
     _t("/calibration", CalibrationStatus, "event", "Gyro calibration progress", thinning_hz=None),
     # simulation ground truth (never reaches the estimator)
     _t("/sim/truth", SimTruth, "control", "Simulator ground truth"),
+    # (logs) imported and replayed runs: what the vehicle's own computer estimated and
+    # commanded, and, in a replay, what the replayed recording held, beside ours
+    _t("/onboard/estimate", LeanSteerEstimate, "control", "On-board (LabVIEW) state estimate of an imported log"),
+    _t("/onboard/controller", ControllerInternals, "control", "On-board (LabVIEW) controller of an imported log"),
+    _t("/recorded/estimate", (LeanSteerEstimate, SegwayEstimate), "control", "The replayed recording's estimate"),
+    _t("/recorded/controller", ControllerInternals, "control", "The replayed recording's controller internals"),
+    _t("/recorded/cmd/steering", SteeringCommand, "control", "The replayed recording's steering command"),
+    _t("/recorded/cmd/drive", DriveCommand, "control", "The replayed recording's drive command"),
+    _t("/recorded/cmd/wheels", WheelsCommand, "control", "The replayed recording's wheel torques"),
     # Foxglove's well-known views
     _t("/tf", foxglove.FrameTransform, "control", "Vehicle pose world -> base_link (and truth)"),
     _t("/gnss/fix", foxglove.LocationFix, "gnss", "GNSS fix for Foxglove's map", thinning_hz=None),

@@ -188,13 +188,20 @@ class SimImu(_SimSensor):
         self._rng = _rng(world.seed, 1)
         self._noise = noise
         self._scale = scale
-        self._bias = [float(b) for b in self._rng.standard_normal(3) * noise.gyro_bias_rad_s * scale]
-        self._accel_offset = [
-            float(b) for b in self._rng.standard_normal(3) * noise.accel_offset_m_s2 * scale
-        ]
         cal = config.calibration
         self._cal_bias = (cal.gyro.bias_x_rad_s, cal.gyro.bias_y_rad_s, cal.gyro.bias_z_rad_s)
         self._cal_offset = (cal.accel.offset_x_m_s2, cal.accel.offset_y_m_s2, cal.accel.offset_z_m_s2)
+        # (logs) the simulated sensor has the bias its calibration says (that is what a
+        # calibration is), plus a per-seed residual; zero calibration keeps the old model
+        self._bias = [
+            c + float(b) for c, b in zip(self._cal_bias, self._rng.standard_normal(3) * noise.gyro_bias_rad_s * scale,
+                                         strict=True)
+        ]
+        self._accel_offset = [
+            c + float(b)
+            for c, b in zip(self._cal_offset, self._rng.standard_normal(3) * noise.accel_offset_m_s2 * scale,
+                            strict=True)
+        ]
         self._sampler = world.add_sampler(IMU_ODR_HZ)
         self._last_tick = -1
         self._last_t = 0.0
@@ -389,13 +396,14 @@ class SimSteering(_Polled):
         self.rad_per_count = plant.steering_cfg.rad_per_count
         self._zero = world.config.calibration.steering_encoder.zero_counts
         self._mount = world.scenario.steering_encoder_offset_counts
+        self._sign = world.config.sensors.steering_encoder_sign  # (logs) the encoder's counting sense
         self._stuck: SteeringReading | None = None
 
     def _describe(self) -> str:
         return f"simulated ESCON speed mode, encoder {self.rad_per_count:.3e} rad/count"
 
     def raw_counts(self) -> int:
-        return round(self.plant.x[5] / self.rad_per_count) + self._mount
+        return self._sign * round(self.plant.x[5] / self.rad_per_count) + self._mount
 
     def read(self, t_s: float) -> SteeringReading | None:
         new, fault = self._poll(t_s)
@@ -404,9 +412,9 @@ class SimSteering(_Polled):
         counts = self.raw_counts()
         t = t_s
         if fault is not None and fault.kind == "spike" and self._spike_now(fault):
-            counts += round(fault.magnitude / self.rad_per_count)
+            counts += self._sign * round(fault.magnitude / self.rad_per_count)
         reading = SteeringReading(
-            t_s=t, counts=counts, angle_rad=(counts - self._zero) * self.rad_per_count
+            t_s=t, counts=counts, angle_rad=self._sign * (counts - self._zero) * self.rad_per_count
         )
         if fault is None or fault.kind == "spike":
             self._stuck = reading
@@ -457,7 +465,8 @@ class SimDrive(_Polled):
         if fault is not None and fault.kind == "spike" and self._spike_now(fault):
             wheel += fault.magnitude
         per = plant.erpm_per_wheel_rad_s
-        erpm = float(round(wheel * per))
+        scale = self.world.config.sensors.wheel_speed_scale  # (logs) what the drive reports per wheel rad/s
+        erpm = float(round(wheel / scale * per))
         current = plant.current_a
         volts = (
             DRIVE_BATTERY_V
@@ -465,7 +474,7 @@ class SimDrive(_Polled):
             + self._noise.battery_voltage_v * self.world.noise_scale * float(self._rng.standard_normal())
         )
         reading = DriveReading(
-            t_s=t, erpm=erpm, wheel_speed_rad_s=erpm / per, motor_current_a=round(current, 2),
+            t_s=t, erpm=erpm, wheel_speed_rad_s=erpm / per * scale, motor_current_a=round(current, 2),
             input_voltage_v=round(volts, 1), fault_code=0,
         )
         if fault is None or fault.kind == "spike":

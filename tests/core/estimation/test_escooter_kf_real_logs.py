@@ -1,17 +1,17 @@
 """The lean-steer EKF on the real e-scooter logs (Autobike test session of 1 June), via ``shared_reference``.
 
-Each log's raw sensor columns are replayed through ``escooter_kf_step`` and the roll is
-compared with the on-board ``State Estimate Roll``. Column units (REFERENCE.md sec. 2):
-``Lat/Long GPS (deg)`` hold radians (0 before the first fix; a new fix is a changed value),
-``Speed VESC (rad/s)`` is the front wheel in rad/s, ``Accelerometer Y`` is m/s^2. The
-Steerrate column is zero in these runs, so the steer-rate input is the encoder's difference.
+Each log is imported by the product (``core.autobike.log_import``: its reader and the
+scooter's sensor mapping in ``configs/escooter.yaml``) and replayed through the control
+cycle (``core.autobike.replay``); our roll is compared with the on-board ``State Estimate
+Roll``. Column units (REFERENCE.md sec. 2): ``Lat/Long GPS (deg)`` hold radians,
+``Speed VESC (rad/s)`` is the front wheel in rad/s (dead in data2: the importer falls back
+to GNSS speed), ``Accelerometer Y`` is m/s^2.
 
 Axes, from the data itself (asserted below, not assumed): the gyro's z rate follows
--v_gps delta_log / b (correlation < -0.5, matching magnitude), so the encoder counts
-positive to the RIGHT of the IMU's z; and a_y holds -h phi_ddot (from gyro x) and +v psi_dot
-(from gyro z) with the signs of an x-forward, y-left, z-up IMU. So our delta = -delta_log
-and the IMU columns are taken as they are (the mirror image of this choice gives the same
-roll comparison).
+-v_gps delta_log / b (correlation < -0.5, matching magnitude), so the scooter's encoder
+counts positive to the RIGHT of the IMU's z: ``sensors.steering_encoder_sign: -1``; and
+a_y holds -h phi_ddot (from gyro x) and +v psi_dot (from gyro z) with the signs of an
+x-forward, y-left, z-up IMU, so ``imu_axes`` is the identity.
 
 Why the two filters differ: the on-board filter is a fixed-gain filter linearized at one
 design speed (the reference ``autobike-kalman`` matrices: A_d, C, K). Wherever the bar is
@@ -28,7 +28,6 @@ fitted to the logs, explains the difference: what is left is about 1 deg. The bo
 
 from __future__ import annotations
 
-import csv
 import math
 from pathlib import Path
 
@@ -36,25 +35,15 @@ import numpy as np
 import pytest
 from scipy.signal import butter, filtfilt
 
-from core.config import load_config
-from core.estimation.escooter_kf import (
-    IPHI,
-    EscooterKfParams,
-    EscooterMeasurements,
-    escooter_kf_init,
-    escooter_kf_step,
-)
+from core.autobike.data_log import COL_GPS_V, COL_GZ, COL_STEER, read_data_log
+from core.autobike.log_import import import_autobike
+from core.autobike.mcap_io import read_run
+from core.autobike.replay import replay_run
+from core.config import ScooterdeckConfig, load_config
+from core.messages import LeanSteerEstimate
 
 LOGS = [f"escooter-test-session-01-06-data{i}.csv" for i in (2, 3, 4, 5)]
 MOVING = LOGS[:3]  # data5 stands on a support with the wheel spinning
-
-
-def _read(path: Path) -> dict[str, np.ndarray]:
-    with path.open(newline="") as f:
-        rows = list(csv.reader(f))
-    head = rows[0]
-    data = np.array([[float(v) if v not in ("", "-0") else 0.0 for v in r] for r in rows[1:]])
-    return {name: data[:, i] for i, name in enumerate(head)}
 
 
 def _matrices(ref: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -66,77 +55,59 @@ def _matrices(ref: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.array(rows[0:7]), np.array(rows[8:15]), np.array(rows[23:30])
 
 
-def replay(log: dict[str, np.ndarray], params: EscooterKfParams) -> np.ndarray:
-    """Our roll (rad) for every row of a log."""
-    t = log["Time (ms)"] / 1000.0
-    st = escooter_kf_init(params)
-    out = np.empty(len(t))
-    last_fix: tuple[float, float] | None = None
-    prev_delta: float | None = None
-    for k in range(len(t)):
-        dt = 0.01 if k == 0 else max(1e-3, float(t[k] - t[k - 1]))
-        delta = -float(log["Steering Angle encoder(rad)"][k])
-        rate = 0.0 if prev_delta is None else (delta - prev_delta) / dt
-        prev_delta = delta
-        lat, lon = float(log["Lat GPS (deg)"][k]), float(log["Long GPS (deg)"][k])
-        fix = None
-        if lat != 0.0 and (lat, lon) != last_fix:
-            last_fix = (lat, lon)
-            fix = (math.degrees(lat), math.degrees(lon))
-        meas = EscooterMeasurements(
-            gnss_lat_lon_deg=fix,
-            accel_m_s2=(0.0, float(log["Accelerometer Y (rad/s^2)"][k]), 9.81),
-            gyro_rad_s=(float(log["Gyroscope X (rad/s)"][k]), 0.0, float(log["Gyroscope Z (rad/s)"][k])),
-            steer_rad=delta,
-            wheel_speed_rad_s=float(log["Speed VESC (rad/s)"][k]),
-        )
-        st = escooter_kf_step(st, meas, rate, dt, params)
-        out[k] = st.x[IPHI]
-    return out
-
-
 @pytest.fixture(scope="module")
-def params(configs_dir: Path) -> EscooterKfParams:
-    return EscooterKfParams.from_config(load_config(configs_dir / "escooter.yaml"))
+def config(configs_dir: Path) -> ScooterdeckConfig:
+    return load_config(configs_dir / "escooter.yaml")
 
 
 @pytest.mark.reference
 @pytest.mark.parametrize("name", MOVING)
 def test_axes_from_the_kinematics(shared_reference: Path, name: str) -> None:
-    log = _read(shared_reference / "autobike-logs" / name)
-    v = log["GPS velocity (m/s)"]
+    log = read_data_log(shared_reference / "autobike-logs" / name)
+    v = log.col(COL_GPS_V)
     moving = v > 0.5
-    gz = log["Gyroscope Z (rad/s)"][moving]
-    kin = (v * log["Steering Angle encoder(rad)"])[moving] / 0.88
+    gz = log.col(COL_GZ)[moving]
+    kin = (v * log.col(COL_STEER))[moving] / 0.88
     assert np.corrcoef(gz, kin)[0, 1] < -0.5
     assert 0.5 < np.std(gz) / np.std(kin) < 2.0
 
 
 @pytest.mark.reference
 @pytest.mark.parametrize("name", LOGS)
-def test_roll_against_the_onboard_estimate(shared_reference: Path, params: EscooterKfParams, name: str) -> None:
-    log = _read(shared_reference / "autobike-logs" / name)
-    ours = replay(log, params)
-    onboard = log["State Estimate Roll (rad)"]
-    diff = ours - onboard
+def test_roll_against_the_onboard_estimate(
+    shared_reference: Path, config: ScooterdeckConfig, name: str, tmp_path: Path
+) -> None:
+    imported = import_autobike(shared_reference / "autobike-logs" / name, config, tmp_path / "run.mcap")
+    run = read_run(tmp_path / "run.mcap")
+    result = replay_run(run, config)
+    # our estimate (one per control cycle) at the time of every row with an on-board estimate
+    mine = [m for m in result.estimates if isinstance(m, LeanSteerEstimate)]
+    onboard = [m for m in run.topic("/onboard/estimate") if isinstance(m, LeanSteerEstimate)]
+    assert len(onboard) == imported.rows  # the on-board estimate is finite on every row of these logs
+    t_on = np.array([m.t_s for m in onboard])
+    ours = np.interp(t_on, [m.t_s for m in mine], [m.roll_rad for m in mine])
+    diff = ours - np.array([m.roll_rad for m in onboard])
+    steer_log = read_data_log(shared_reference / "autobike-logs" / name).col(COL_STEER)
     # the on-board filter's steady-turn artifact, from the reference matrices only
     A, C, K = _matrices(shared_reference)
     k_turn = A[4, 5] / A[4, 3]
     eig = np.linalg.eigvals((np.eye(7) - K @ C) @ A).real
     lam = float(max(e for e in eig if e < 0.999))
     art = np.empty(len(diff))
-    a = 0.0
-    for i, d in enumerate(log["Steering Angle encoder(rad)"]):
-        a = lam * a + (1.0 - lam) * (-k_turn * d)
-        art[i] = a
+    acc = 0.0
+    for i, d in enumerate(steer_log):
+        acc = lam * acc + (1.0 - lam) * (-k_turn * d)
+        art[i] = acc
     b, a_ = butter(2, 0.3 / 50.0, "high")
     band = filtfilt(b, a_, diff)
     rms = lambda s: math.degrees(float(np.sqrt(np.mean(np.square(s)))))  # noqa: E731
     print(
         f"\n{name}: RMS(ours - on-board roll) = {rms(diff):.2f} deg; above 0.3 Hz {rms(band):.2f} deg; "
-        f"minus the on-board steady-turn artifact {rms(diff + art):.2f} deg (artifact RMS {rms(art):.2f} deg, "
-        f"on-board roll RMS {rms(onboard):.2f} deg)"
+        f"minus the on-board steady-turn artifact {rms(diff + art):.2f} deg (artifact RMS {rms(art):.2f} deg); "
+        f"replay: {result.metrics.as_json()}"
     )
     assert rms(band) < 1.0
     assert rms(diff + art) < 2.0
     assert rms(diff) < rms(art) + 2.0
+    # the replay's own figure is the same comparison
+    assert result.metrics.roll_rms_deg == pytest.approx(rms(diff), abs=0.3)
