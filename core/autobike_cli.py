@@ -132,8 +132,9 @@ def _import_autobike(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(result.as_json(), indent=2))
     else:
+        per_topic = ", ".join(f"{k} {v}" for k, v in sorted(result.counts.items()))
         print(f"{args.out}: {result.rows} rows, {result.duration_s:.2f} s, "
-              f"{sum(result.counts.values())} messages ({', '.join(f'{k} {v}' for k, v in sorted(result.counts.items()))})")
+              f"{sum(result.counts.values())} messages ({per_topic})")
         for w in result.warnings:
             print(f"  warning: {w}")
     return 0

@@ -1,4 +1,4 @@
-"""``scooterdeck config validate|schema|diff`` (and ``import-labview``, core.autobike_cli): check, describe and compare config files."""
+"""``scooterdeck config validate|schema|diff|import-labview``: check, describe, compare and import configs."""
 
 from __future__ import annotations
 

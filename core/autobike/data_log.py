@@ -310,10 +310,11 @@ def sensor_messages(log: DataLog, config: ScooterdeckConfig) -> Iterator[LogSamp
     erpm_per = (drive_cfg.motor_poles / 2) * drive_cfg.gear_ratio * 60 / (2 * math.pi) if drive_cfg else 1.0
     c = log.columns
     has_gnss = log.has(COL_LAT) and log.has(COL_LON)
-    lat_deg = lon_deg = None
+    lat_deg: FloatArray | None = None
+    lon_deg: FloatArray | None = None
     if has_gnss:
-        f = (lambda a: np.degrees(a)) if log.gnss_in_radians else (lambda a: a)
-        lat_deg, lon_deg = f(c[COL_LAT]), f(c[COL_LON])
+        to_deg = 180.0 / math.pi if log.gnss_in_radians else 1.0
+        lat_deg, lon_deg = c[COL_LAT] * to_deg, c[COL_LON] * to_deg
     gps_v = c.get(COL_GPS_V)
     onboard_cols = {k: c.get(v) for k, v in ONBOARD.items()}
     last_fix: tuple[float, float] | None = None

@@ -125,7 +125,7 @@ def find_log_files(path: Path) -> LogFolder:
         raise AutobikeFileError(str(p), ["no such file or folder"])
     csvs = sorted(f for f in p.iterdir() if f.is_file() and f.suffix.lower() == ".csv" and _looks_like_data(f))
     if not csvs:
-        raise AutobikeFileError(str(p), ["no Autobike data CSV in the folder (a header with Time (ms), Gyroscope X ...)"])
+        raise AutobikeFileError(str(p), ["no Autobike data CSV in the folder (a header with Time (ms), ...)"])
     if len(csvs) > 1:
         names = ", ".join(f.name for f in csvs)
         raise AutobikeFileError(str(p), [f"{len(csvs)} data CSVs in the folder ({names}): import one of them"])

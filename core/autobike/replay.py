@@ -278,7 +278,7 @@ def compare(ours: Sequence[BaseModel], recorded: Sequence[BaseModel], period_s: 
         roll_rms_above_0_3_hz_deg=band,
         steer_angle_correlation=corr,
         duration_s=float(t_ours[-1] - t_ours[0]) if len(t_ours) > 1 else 0.0,
-        samples=int(len(t_ours)),
+        samples=len(t_ours),
         compared_with=compared_with,
     )
 
@@ -311,7 +311,7 @@ def replay_run(run: RunFile, config: ScooterdeckConfig | None = None, out: Path 
     metrics = compare(ours, recorded_estimates, cfg.tasks.control_period_s, compared_with)
     counts: dict[str, int] = {}
     if out is not None:
-        kept = [(RENAMED.get(t, t), m) for t, m in run.messages if t in RENAMED or t in KEPT and t != "/log"]
+        kept = [(RENAMED.get(t, t), m) for t, m in run.messages if t in RENAMED or (t in KEPT and t != "/log")]
         merged = sorted(
             collected + kept,
             key=lambda tm: float(getattr(tm[1], "t_s", 0.0)) if hasattr(tm[1], "t_s") else
