@@ -28,7 +28,12 @@ def register(sub: Any) -> None:
         "--controller", choices=(*LEAN_STEER_CONTROLLERS, *SEGWAY_CONTROLLERS), help="default: control.active"
     )
     sim.add_argument("--speed", type=float, metavar="V", help="m/s (default: trajectory.reference_speed_m_s; segway 0)")
-    sim.add_argument("--trajectory", choices=("line", "circle", "ascending_sine"), help="default: the configured one")
+    traj = sim.add_mutually_exclusive_group()
+    traj.add_argument("--trajectory", choices=("line", "circle", "ascending_sine"), help="default: the configured one")
+    traj.add_argument(  # (logs) LabVIEW's trajectorymat CSV
+        "--trajectory-file", type=Path, metavar="FILE.csv",
+        help="a trajectorymat CSV (X m, Y m, Psi rad, Vref m/s per row); its Vref unless --speed",
+    )
     start = sim.add_mutually_exclusive_group()
     start.add_argument("--initial-roll-deg", type=float, metavar="A", help="lean-steer: initial roll (deg)")
     start.add_argument("--initial-pitch-deg", type=float, metavar="A", help="segway: initial pitch (deg)")
@@ -106,9 +111,29 @@ def _sim(args: argparse.Namespace) -> int:
     if lean and args.initial_pitch_deg is not None:
         print("error: --initial-pitch-deg is for the segway; use --initial-roll-deg", file=sys.stderr)
         return 2
-    if not lean and (args.initial_roll_deg is not None or args.trajectory is not None):
+    if not lean and (args.initial_roll_deg is not None or args.trajectory is not None
+                     or args.trajectory_file is not None):
         print("error: --initial-roll-deg and --trajectory are for lean-steer vehicles", file=sys.stderr)
         return 2
+    if args.trajectory_file is not None:
+        from core.autobike.errors import AutobikeFileError
+        from core.autobike.trajectory_file import read_trajectory_csv
+
+        try:
+            table = read_trajectory_csv(args.trajectory_file)
+        except AutobikeFileError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        for warning in table.warnings:
+            print(f"warning: {args.trajectory_file}: {warning}", file=sys.stderr)
+        if args.speed is None:
+            args.speed = table.reference_speed_m_s  # Vref (the file's rows all carry the same)
+        shape = {"kind": "table", "file": str(args.trajectory_file.resolve())}
+        try:
+            config = with_overrides(config, updates={"trajectory.shape": shape})
+        except (ConfigError, ValueError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
     if args.out is not None and not recording_available():
         print("error: recording is not available: core.runtime.recorder is missing", file=sys.stderr)
         return 2

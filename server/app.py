@@ -40,6 +40,7 @@ from server.auth import (
     install_log_redaction,
     load_tokens,
 )
+from server.autobike_api import router as autobike_router
 from server.control import ControlManager
 from server.settings import ServerSettings, is_loopback
 from server.web import WebMount
@@ -216,6 +217,7 @@ def create_app(runtime: ServedRuntime, store: ConfigStore, settings: ServerSetti
     app.state.token_source = source
     app.state.token_warnings = warnings
     app.include_router(api_router)
+    app.include_router(autobike_router)  # (logs) LabVIEW import, trajectory files, past runs, player
     app.include_router(ws_router)
     # The browser panel and the 3D view (issue 8) on the same port.
     web = mount_web(app, runtime, start_scene=settings.start_scene)

@@ -161,9 +161,9 @@ def read_run(path: Path, topics: Iterable[str] | None = None) -> RunFile:
             reader = make_reader(f)
             messages: list[tuple[str, BaseModel]] = []
             for schema, channel, message in reader.iter_messages(topics=None if wanted is None else list(wanted)):
-                if schema is None or not schema.name.startswith("scooterdeck."):
+                if schema is None or not schema.name.startswith(("scooterdeck.", "foxglove.")):
                     continue
-                model = MODEL_BY_NAME.get(schema.name.removeprefix("scooterdeck."))
+                model = MODEL_BY_NAME.get(schema.name.split(".", 1)[1])
                 if model is None:
                     continue
                 messages.append((channel.topic, model.model_validate_json(message.data)))

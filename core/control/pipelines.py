@@ -88,6 +88,7 @@ from core.models.segway import SegwayParams
 
 STANDSTILL_SPEED_M_S = 0.1
 """Below this estimated speed, with the reference at zero, a stop has reached standstill."""
+START_RADIUS_M = 2.0  # (logs) a vehicle this near the path's start follows it from its first segment
 DEFAULT_SPEED_PI = SpeedPI(kp=8.0, ki=2.0, integral_limit_a=15.0)
 """Used when the config has no ``control.speed_pi`` (ours, the e-scooter's values)."""
 DEFAULT_PATH_LQR = PathLQR(q_lateral=1.0, q_heading=1.0, r=1.0)
@@ -161,6 +162,11 @@ class LeanSteerPipeline:
     def reset(self) -> None:
         self.state = _LeanSteerState(kf=escooter_kf_init(self.kf_params))
         self.rejected = {}
+
+    def _near_start(self, x_m: float, y_m: float) -> bool:
+        """Within START_RADIUS_M of the path's first point."""
+        x0, y0, _ = self.trajectory.start
+        return math.hypot(x_m - x0, y_m - y0) <= START_RADIUS_M
 
     # -- measurements ---------------------------------------------------------------
     def _reject(self, role: str) -> None:
@@ -247,6 +253,10 @@ class LeanSteerPipeline:
         lateral = heading_err = 0.0
         follow = self.controller == "path" or (command.follow_trajectory and mode == "run")
         if follow:
+            if st.path_index is None and self._near_start(float(x[IX]), float(x[IY])):
+                # (logs) a path that passes its start again (a rosette) is followed from its
+                # first segment, not from whichever pass through the start is nearest
+                st.path_index = 0
             errs = path_errors(self.trajectory, float(x[IX]), float(x[IY]), yaw, st.path_index)
             st.path_index = int(errs.index)
             lateral, heading_err = float(errs.lateral_m), float(errs.heading_rad)

@@ -1,0 +1,86 @@
+"""Replay through the one cycle: our own recording reproduced exactly; the red bike's logs once mapped."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from core.autobike.log_import import import_autobike
+from core.autobike.mcap_io import read_run
+from core.autobike.replay import replay_file, replay_run
+from core.cli import main
+from core.closedloop import run_closed_loop
+from core.config import config_to_data, load_config, parse_config
+from core.messages import LeanSteerEstimate
+
+BIKE = ["red-bike-2023-06-02-105059", "red-bike-2023-06-02-115810"]
+
+
+def test_replaying_our_own_recording_reproduces_its_estimate(configs_dir: Path, tmp_path: Path) -> None:
+    config = load_config(configs_dir / "escooter.yaml")
+    rec = tmp_path / "sim.mcap"
+    run_closed_loop(config, duration_s=4.0, record=rec)
+    original = read_run(rec)
+    recorded = [m for m in original.topic("/estimate") if isinstance(m, LeanSteerEstimate)]
+    assert len(recorded) > 300
+    result = replay_file(rec, None, tmp_path / "replay.mcap")
+    ours = [m for m in result.estimates if isinstance(m, LeanSteerEstimate)]
+    by_t = {m.t_s: m for m in ours}
+    compared = 0
+    for m in recorded:
+        mine = by_t[m.t_s]  # the same cycle times
+        a, b = mine.model_dump(), m.model_dump()
+        assert np.allclose(a.pop("covariance_diag"), b.pop("covariance_diag"), rtol=1e-9, atol=1e-12)
+        assert a == pytest.approx(b, abs=1e-9, rel=1e-9)
+        compared += 1
+    assert compared == len(recorded)
+    assert result.metrics.roll_rms_deg is not None and result.metrics.roll_rms_deg < 1e-7
+    replayed = read_run(tmp_path / "replay.mcap")
+    assert replayed.topic("/recorded/estimate") and replayed.topic("/estimate") and replayed.topic("/cmd/steering")
+    assert replayed.metadata["scooterdeck.run"]["source"] == "replay"
+
+
+@pytest.mark.reference
+@pytest.mark.parametrize("session", BIKE)
+def test_the_red_bike_replayed_once_mapped(shared_reference: Path, configs_dir: Path, tmp_path: Path,
+                                          capsys: pytest.CaptureFixture[str], session: str) -> None:
+    """Bounds: above 0.3 Hz both filters follow the same gyro (< 0.5 deg RMS; measured 0.14-0.16);
+    the steering correlates with the on-board estimate (> 0.9) once the encoder sign is the
+    bike's (+1), and turns negative with the e-scooter's sign (-1): the mapping decides it.
+    The whole-band RMS is printed: it holds the slow offset of the on-board filter (a
+    fixed-gain filter at one design speed, like the scooter's; see the report)."""
+    config = load_config(configs_dir / "bicycle-red.yaml")
+    imported = tmp_path / "bike.mcap"
+    import_autobike(shared_reference / "autobike-sessions" / session, config, imported)
+    out = tmp_path / "replay.mcap"
+    assert main(["replay", str(imported), "--config", str(configs_dir / "bicycle-red.yaml"), "--out", str(out),
+                 "--json"]) == 0
+    m = json.loads(capsys.readouterr().out)
+    print(f"\n{session}: {m}")
+    assert m["samples"] > 1000 and m["compared_with"] == "/onboard/estimate"
+    assert m["roll_rms_above_0_3_hz_deg"] < 0.5
+    assert m["steer_angle_correlation"] > 0.9
+    assert m["roll_rms_deg"] < 10.0
+    # with the scooter's encoder sign the same log correlates negatively
+    data = config_to_data(config)
+    data["sensors"]["steering_encoder_sign"] = -1
+    flipped = parse_config(data)
+    import_autobike(shared_reference / "autobike-sessions" / session, flipped, tmp_path / "flipped.mcap")
+    wrong = replay_run(read_run(tmp_path / "flipped.mcap"), flipped)
+    # (not a clean mirror: with the wrong sign the estimate fights the gyro's yaw rate)
+    assert wrong.metrics.steer_angle_correlation is not None and wrong.metrics.steer_angle_correlation < 0.0
+
+
+@pytest.mark.reference
+def test_replay_of_a_file_that_is_not_a_run(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "x.mcap"
+    bad.write_bytes(b"not an mcap at all")
+    out = tmp_path / "r.mcap"
+    assert main(["replay", str(bad), "--out", str(out)]) == 2
+    assert "not a readable run file" in capsys.readouterr().err
+    assert not out.exists()
+    assert math.isfinite(float(np.float64(1.0)))
