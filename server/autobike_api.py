@@ -351,17 +351,21 @@ def _import(ctx: ServerContext, raw: bytes, filename: str) -> ImportResponse:
     try:
         if raw[:4] == b"PK\x03\x04":
             folder = unpack_zip(raw, tmp / "unpacked", filename)
+            source = folder
+            label = folder.name if folder.name != "unpacked" else filename
         else:
             folder = tmp / "unpacked"
             folder.mkdir()
-            (folder / (safe_stem(filename, "data") + ".csv")).write_bytes(raw)
-        name = f"autobike-{safe_stem(folder.name if folder.name != 'unpacked' else filename, 'log')}-{content_id(raw)}"
+            source = folder / (safe_stem(filename, "data") + ".csv")
+            source.write_bytes(raw)
+            label = filename
+        name = f"autobike-{safe_stem(label, 'log')}-{content_id(raw)}"
         out = runs_dir / f"{name}.mcap"
         if out.exists():
             raise HTTPException(409, detail=f"this file is already imported as {name!r}")
         staged = tmp / f"{name}.mcap"
         with _JOB:
-            result = import_autobike(folder, ctx.runtime.config, staged)
+            result = import_autobike(source, ctx.runtime.config, staged)
         runs_dir.mkdir(parents=True, exist_ok=True)
         staged.replace(out)
     finally:
@@ -387,8 +391,8 @@ async def import_run(
     raw = await _read(request)
     try:
         return await run_in_threadpool(_import, ctx, raw, filename)
-    except AutobikeFileError as exc:
-        raise _file_error(exc) from None
+    except AutobikeFileError as exc:  # named after the upload: the server's own paths stay private
+        raise _file_error(AutobikeFileError(safe_stem(filename, "upload"), exc.problems)) from None
     except ValueError as exc:
         raise HTTPException(422, detail=[{"loc": ["body"], "msg": str(exc), "type": "file"}]) from None
 

@@ -7,7 +7,7 @@ the last stop's reason (the supervisor's last transition to STOPPING, ESTOP or F
 imported log's last ERROR line), the largest |roll| and the distance travelled (the
 estimate's positions; an imported log's on-board estimate). ``RunView`` holds one run in
 memory, indexed by topic and time, for a player: ``series`` (a field over time, thinned
-to a number of points), ``frame`` (the newest message of each topic at a time: the state
+to a number of points; ``name.i`` is a vector's element), ``frame`` (the newest message of each topic at a time: the state
 the map, the 3D view and the plots show at the scrub position) and ``track`` (the path).
 Times are seconds on the run's loop clock (``t_s``).
 """
@@ -58,6 +58,17 @@ def _t(message: BaseModel, epoch_ns: int) -> float:
     return 0.0
 
 
+def _field(message: BaseModel, name: str) -> Any:
+    """A field of a message; ``name.i`` is element i of a vector field (``gyro_rad_s.2``)."""
+    base, _, index = name.partition(".")
+    value = getattr(message, base, None)
+    if index:
+        if not index.isdigit() or not isinstance(value, tuple) or int(index) >= len(value):
+            return None
+        return value[int(index)]
+    return value
+
+
 class RunView:
     """One run in memory, each topic's messages in time order (see the module docstring)."""
 
@@ -72,7 +83,8 @@ class RunView:
             pairs = sorted(((_t(m, run.epoch_ns), i) for i, m in enumerate(messages)))
             self.by_topic[topic] = [messages[i] for _, i in pairs]
             self.times[topic] = [t for t, _ in pairs]
-        all_t = [t for ts in self.times.values() for t in ts]
+        # the span of the data (log lines may lie before it: LabVIEW's "Run started")
+        all_t = [t for topic, ts in self.times.items() if topic != "/log" for t in ts]
         self.t_start = min(all_t) if all_t else 0.0
         self.t_end = max(all_t) if all_t else 0.0
 
@@ -103,12 +115,12 @@ class RunView:
         picked = range(lo, hi, step)
         sample = messages[lo] if n else None
         for f in fields:
-            if sample is not None and not isinstance(getattr(sample, f, None), int | float):
-                raise KeyError(f"{topic} has no numeric field {f!r}")
+            if sample is not None and not isinstance(_field(sample, f), int | float):
+                raise KeyError(f"{topic} has no numeric field {f!r} (a vector's element is 'name.0')")
         return {
             "topic": topic,
             "t_s": [times[i] for i in picked],
-            "fields": {f: [float(getattr(messages[i], f)) for i in picked] for f in fields},
+            "fields": {f: [float(_field(messages[i], f)) for i in picked] for f in fields},
             "stride": step,
         }
 

@@ -56,7 +56,7 @@ def test_the_scooter_csv_with_its_dead_wheel_speed(shared_reference: Path, confi
     assert any("gap" in w for w in result.warnings)  # a 170 ms gap in this log
     run = read_run(tmp_path / "s.mcap")
     drive = run.topic("/drive")
-    assert max(getattr(m, "wheel_speed_rad_s") for m in drive) * 0.1079 == pytest.approx(1.389, abs=0.01)
+    assert max(m.wheel_speed_rad_s for m in drive) * 0.1079 == pytest.approx(1.389, abs=0.01)
     # the scooter's encoder counts the other way (sign -1)
     steer = [m for m in run.topic("/steering") if isinstance(m, SteeringReading)]
     onboard = [m for m in run.topic("/onboard/estimate") if isinstance(m, LeanSteerEstimate)]
