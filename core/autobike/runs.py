@@ -7,8 +7,9 @@ the last stop's reason (the supervisor's last transition to STOPPING, ESTOP or F
 imported log's last ERROR line), the largest |roll| and the distance travelled (the
 estimate's positions; an imported log's on-board estimate). ``RunView`` holds one run in
 memory, indexed by topic and time, for a player: ``series`` (a field over time, thinned
-to a number of points; ``name.i`` is a vector's element), ``frame`` (the newest message of each topic at a time: the state
-the map, the 3D view and the plots show at the scrub position) and ``track`` (the path).
+to a number of points; ``name.i`` is a vector's element), ``frame`` (the newest message
+of each topic at a time: the state the map, the 3D view and the plots show at the scrub
+position) and ``track`` (the path).
 Times are seconds on the run's loop clock (``t_s``).
 """
 

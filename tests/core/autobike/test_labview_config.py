@@ -80,7 +80,7 @@ def test_an_out_of_range_value_is_a_config_error(configs_dir: Path) -> None:
     from core.config import ConfigError
 
     values = {"lr": 5.0}  # vehicle.lr_m allows up to 3 m
-    with pytest.raises(ConfigError, match="vehicle.lr_m"):
+    with pytest.raises(ConfigError, match=r"vehicle\.lr_m"):
         import_labview(values, load_config(configs_dir / "bicycle-red.yaml"))
     with pytest.raises(AutobikeFileError):
         parse_labview_xml("<LVData></LVData>")

@@ -1,4 +1,4 @@
-"""trajectorymat CSVs: the AstaZero files read, bad rows named, the config's table from a file, sim --trajectory-file."""
+"""trajectorymat CSVs: the AstaZero files, bad rows named, the config's table from a file, sim --trajectory-file."""
 
 from __future__ import annotations
 
@@ -86,7 +86,9 @@ def test_the_config_table_holds_points_or_names_a_file(configs_dir: Path, tmp_pa
         parse_config(data)
 
 
-def test_sim_refuses_a_bad_file_with_exit_2(configs_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_sim_refuses_a_bad_file_with_exit_2(
+    configs_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     bad = tmp_path / "bad.csv"
     bad.write_text("0,0,0,2\nnot,a,row,here\n")
     out = tmp_path / "run.mcap"
