@@ -38,12 +38,14 @@ safety:
   max_roll_deg: 30.0
   steer_stop_limit_deg: 35.0
 calibration:
-  # From the red bike's LabVIEW configuration.xml of 2 June 2023 (Autobike sessions
-  # red-bike-2023-06-02-*: "Accelerometer Bias" Y 0.5797, labelled m/s but m/s^2, typed in
-  # by hand). Our IMU drivers subtract it from the sensor's reading, as LabVIEW's IMU read
-  # does before it logs. The gyro bias is measured each day (that day's configuration.xml
-  # holds -0.0045, -0.0147, -0.0991 rad/s); our gyro calibration measures it before a run.
-  accel: {offset_y_m_s2: 0.5797, method: manual, obtained_at: "2023-06-02"}
+  # The real red bike's IMU (configuration.xml of 2 June 2023, Autobike sessions
+  # red-bike-2023-06-02-*): accelerometer bias Y 0.5797 (labelled m/s, it is m/s^2, typed
+  # in by hand) and that day's gyro bias -0.0045, -0.0147, -0.0991 rad/s. LabVIEW removes
+  # both before it logs, so the importer and the replay use the logged values as they are.
+  # This config drives the SIMULATED bike, whose simulated IMU has offsets of its own: its
+  # calibration stays 0 here. A hardware config for the red bike carries them:
+  # `scooterdeck config import-labview configuration.xml --base this --out red-hw.yaml`.
+  accel: {method: none}
 sensors:
   # How the red bike's sensors read, from its two logs of 2 June 2023 (data3.csv, data10.csv):
   # - steering encoder: +1, counts grow steering LEFT. While moving, the gyro's yaw rate

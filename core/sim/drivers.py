@@ -188,20 +188,13 @@ class SimImu(_SimSensor):
         self._rng = _rng(world.seed, 1)
         self._noise = noise
         self._scale = scale
+        self._bias = [float(b) for b in self._rng.standard_normal(3) * noise.gyro_bias_rad_s * scale]
+        self._accel_offset = [
+            float(b) for b in self._rng.standard_normal(3) * noise.accel_offset_m_s2 * scale
+        ]
         cal = config.calibration
         self._cal_bias = (cal.gyro.bias_x_rad_s, cal.gyro.bias_y_rad_s, cal.gyro.bias_z_rad_s)
         self._cal_offset = (cal.accel.offset_x_m_s2, cal.accel.offset_y_m_s2, cal.accel.offset_z_m_s2)
-        # (logs) the simulated sensor has the bias its calibration says (that is what a
-        # calibration is), plus a per-seed residual; zero calibration keeps the old model
-        self._bias = [
-            c + float(b) for c, b in zip(self._cal_bias, self._rng.standard_normal(3) * noise.gyro_bias_rad_s * scale,
-                                         strict=True)
-        ]
-        self._accel_offset = [
-            c + float(b)
-            for c, b in zip(self._cal_offset, self._rng.standard_normal(3) * noise.accel_offset_m_s2 * scale,
-                            strict=True)
-        ]
         self._sampler = world.add_sampler(IMU_ODR_HZ)
         self._last_tick = -1
         self._last_t = 0.0
