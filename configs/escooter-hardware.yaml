@@ -69,6 +69,10 @@ safety:
   max_loop_overruns: 10        # older Autobike Python stack: abort after 10 overruns
   max_speed_m_s: 6.0
   estop_requires_token: false
+sensors:                       # as configs/escooter.yaml (the same scooter's encoder counts right)
+  steering_encoder_sign: -1
+  imu_axes: ["+x", "+y", "+z"]
+  wheel_speed_scale: 1.0
 drivers:
   imu:                         # Pmod NAV (LSM9DS1), used over SPI in S1 (appendix B)
     kind: lsm9ds1

@@ -41,7 +41,7 @@ def test_hardware_configs_keep_the_vehicle_of_the_simulated_ones() -> None:
         ("segway.yaml", "segway-hardware.yaml"),
     ):
         sim, hw = load_config(REPO / "configs" / sim_name), load_config(REPO / "configs" / hw_name)
-        for section in ("vehicle", "motors", "control", "tasks", "trajectory", "calibration", "safety"):
+        for section in ("vehicle", "motors", "control", "tasks", "trajectory", "calibration", "safety", "sensors"):
             assert getattr(sim, section) == getattr(hw, section), (hw_name, section)
         assert all(kind != "sim" for _, kind in configured_roles(hw))
 
@@ -103,3 +103,19 @@ def test_real_simulator_fills_sim_roles() -> None:
     drivers = build_drivers(config, seed=3)
     assert isinstance(drivers.drive, VescDriveMotor)
     assert drivers.imu.kind == "sim" and drivers.truth is not None
+
+
+def test_the_real_drivers_take_the_sensor_mapping() -> None:
+    """(logs) config.sensors reaches the ESCON encoder (sign), the LSM9DS1 (axes), the VESC (scale)."""
+    from core.config import config_to_data, parse_config
+
+    data = config_to_data(load_config(REPO / "configs/escooter-hardware.yaml"))
+    data["sensors"] = {"steering_encoder_sign": -1, "imu_axes": ["-y", "+x", "+z"], "wheel_speed_scale": 1.5}
+    drivers = build_drivers(parse_config(data))
+    assert isinstance(drivers.steering, EsconSteering) and isinstance(drivers.imu, Lsm9ds1Imu)
+    assert isinstance(drivers.drive, VescDriveMotor)
+    steer = drivers.steering
+    assert steer.angle_for(steer.zero_counts + 100) == pytest.approx(-100 * steer.rad_per_count)
+    assert drivers.imu.axes == ((1, -1.0), (0, 1.0), (2, 1.0))
+    assert drivers.imu._to_body((10, 20, 30), 1.0, (0.0, 0.0, 0.0)) == (-20.0, 10.0, 30.0)
+    assert drivers.drive.wheel_speed_scale == 1.5

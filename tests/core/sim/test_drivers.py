@@ -194,8 +194,9 @@ def test_steering_encoder_counts_and_speed_mode_motor(escooter: ScooterdeckConfi
     assert drivers.truth.truth(0.2).steer_rad == pytest.approx(expected, rel=1e-3)
     reading = steering.read(0.2)
     assert reading is not None
-    assert reading.counts == round(expected / rpc)
-    assert reading.angle_rad == pytest.approx(reading.counts * rpc, rel=1e-12)
+    sign = escooter.sensors.steering_encoder_sign  # (logs) the scooter's encoder counts to the right
+    assert reading.counts == sign * round(expected / rpc)
+    assert reading.angle_rad == pytest.approx(sign * reading.counts * rpc, rel=1e-12)
     # Asked for 10 rad/s, it turns at most 3 rad/s, and stops at the end stop (1.5 x 30°).
     steering.write(SteeringCommand(t_s=0.2, steer_rate_rad_s=10.0, enabled=True))
     before = drivers.truth.truth(0.2).steer_rad
