@@ -19,7 +19,8 @@ def _with(config: ScooterdeckConfig, **sensors: object) -> ScooterdeckConfig:
 
 
 def _readings(config: ScooterdeckConfig) -> tuple[SteeringReading, DriveReading]:
-    drivers = build_sim_drivers(config, seed=3, scenario=Scenario(initial_speed_m_s=3.0, initial_steer_deg=5.0, held=True))
+    scenario = Scenario(initial_speed_m_s=3.0, initial_steer_deg=5.0, held=True)
+    drivers = build_sim_drivers(config, seed=3, scenario=scenario)
     for d in drivers.all():
         d.open()
     assert drivers.steering is not None and drivers.drive is not None
