@@ -32,6 +32,17 @@ VIEWER_ROUTES = {
     ("GET", "/api/logs"),
     ("GET", "/api/logs/{name}"),
     ("GET", "/api/logs/{name}/csv"),
+    # (logs) trajectory files and past runs
+    ("GET", "/api/trajectories"),
+    ("GET", "/api/trajectories/{tid}"),
+    ("GET", "/api/runs"),
+    ("GET", "/api/runs/{name}/player"),
+    ("GET", "/api/runs/{name}/series"),
+    ("GET", "/api/runs/{name}/frame"),
+    ("GET", "/api/runs/{name}/track"),
+}
+NEEDS_A_RUN = {("GET", f"/api/runs/{{name}}/{p}") for p in ("player", "series", "frame", "track")} | {
+    ("GET", "/api/trajectories/{tid}")
 }
 OPERATOR_ROUTES = {
     ("POST", "/api/control/acquire"),
@@ -48,8 +59,15 @@ OPERATOR_ROUTES = {
     ("POST", "/api/calibration/gyro/accept"),
     ("PUT", "/api/calibration/accel"),
     ("DELETE", "/api/logs/{name}"),
+    # (logs) LabVIEW import, trajectory files, run import and replay
+    ("POST", "/api/config/import-labview"),
+    ("POST", "/api/config/import-labview/{import_id}/save"),
+    ("POST", "/api/trajectories"),
+    ("POST", "/api/trajectories/{tid}/select"),
+    ("POST", "/api/runs/import"),
+    ("POST", "/api/runs/{name}/replay"),
 }
-SAMPLE_PATH = {"{n}": "1", "{name}": "run-001"}
+SAMPLE_PATH = {"{n}": "1", "{name}": "run-001", "{tid}": "0123456789abcdef", "{import_id}": "0123456789abcdef"}
 
 
 def concrete(path: str) -> str:
@@ -109,7 +127,7 @@ def test_viewer_on_operator_route_is_403_and_changes_nothing(served: Served, met
 
 
 @pytest.mark.parametrize(("method", "path"), sorted(VIEWER_ROUTES - {("GET", "/api/logs/{name}"),
-                                                                      ("GET", "/api/logs/{name}/csv")}))
+                                                                      ("GET", "/api/logs/{name}/csv")} - NEEDS_A_RUN))
 def test_viewer_reads(served: Served, method: str, path: str) -> None:
     r = served.client.request(method, concrete(path), headers=served.viewer())
     assert r.status_code == 200, r.text

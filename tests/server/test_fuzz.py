@@ -91,7 +91,8 @@ def operation_count(app: Any) -> int:
 def test_fuzz_the_api_on_the_fake_runtime(tmp_path: Path, escooter: ScooterdeckConfig) -> None:
     client, _, _, _ = make_served(tmp_path, escooter)
     with client:
-        calls, covered, failures = fuzz(client.app, examples=8, roles=("operator", "none", "viewer"), budget_s=25)
+        # (logs) the budget grew with the operations: 29 -> 43 (Autobike routes), 25 s -> 40 s
+        calls, covered, failures = fuzz(client.app, examples=8, roles=("operator", "none", "viewer"), budget_s=40)
         assert failures == []
         assert len(covered) == operation_count(client.app)  # every operation, as operator at least
     assert calls > 300
@@ -109,7 +110,7 @@ def test_fuzz_the_api_on_the_real_runtime(tmp_path: Path) -> None:
     try:
         runtime.wait_for_state([SupervisorState.IDLE, SupervisorState.READY], timeout_s=30)
         app = create_app(runtime, store, settings_)
-        calls, covered, failures = fuzz(app, examples=3, roles=("operator",), budget_s=60)
+        calls, covered, failures = fuzz(app, examples=3, roles=("operator",), budget_s=90)  # (logs) 43 operations
         assert failures == []
         assert len(covered) == operation_count(app)
     finally:
