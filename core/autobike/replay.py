@@ -15,8 +15,8 @@ The replay's MCAP has everything the cycle published (``/imu`` ... ``/estimate``
 ``/controller`` and ``/cmd/*`` as ``/recorded/...``. ``ReplayMetrics`` compares our
 estimate with the recorded one (the on-board one of an imported log):
 
-- ``roll_rms_deg``: RMS of our roll minus the recorded roll (deg), on our cycle times, the
-  recorded roll interpolated linearly onto them;
+- ``roll_rms_deg``: RMS of our roll minus the recorded roll (deg), on our cycle times that
+  have a recorded estimate within 1.5 periods, the recorded roll interpolated onto them;
 - ``roll_rms_above_0_3_hz_deg``: the same after a 2nd-order Butterworth high-pass at 0.3 Hz
   (zero-phase), the band where both filters follow the same gyro;
 - ``steer_angle_correlation``: Pearson correlation of our steer estimate with the recorded one;
@@ -258,7 +258,10 @@ def compare(ours: Sequence[BaseModel], recorded: Sequence[BaseModel], period_s: 
         return ReplayMetrics(None, None, None, duration, len(mine), None)
     t_ours = np.array([m.t_s for m in lean])
     t_rec = np.array([m.t_s for m in rec])
-    inside = (t_ours >= t_rec[0]) & (t_ours <= t_rec[-1])
+    # only where a recorded estimate is near (an on-board estimate may be NaN for a stretch)
+    j = np.clip(np.searchsorted(t_rec, t_ours), 1, len(t_rec) - 1)
+    nearest = np.minimum(np.abs(t_rec[j] - t_ours), np.abs(t_rec[j - 1] - t_ours))
+    inside = (t_ours >= t_rec[0]) & (t_ours <= t_rec[-1]) & (nearest <= 1.5 * period_s)
     t_ours = t_ours[inside]
     roll = np.array([m.roll_rad for m in lean])[inside]
     steer = np.array([m.steer_rad for m in lean])[inside]
