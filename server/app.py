@@ -44,6 +44,7 @@ from server.auth import (
     install_log_redaction,
     load_tokens,
 )
+from server.autobike_api import router as autobike_router
 from server.checks import router as checks_router
 from server.control import ControlManager
 from server.guard import AuthFirst, guarded_h11
@@ -230,6 +231,7 @@ def create_app(runtime: ServedRuntime, store: ConfigStore, settings: ServerSetti
     app.state.token_warnings = warnings
     app.include_router(api_router)
     app.include_router(estop_router)
+    app.include_router(autobike_router)  # (logs) LabVIEW import, trajectory files, past runs, player
     app.include_router(ws_router)
     app.state.run_frame = run_frame
     app.include_router(reference_router)

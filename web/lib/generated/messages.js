@@ -207,6 +207,70 @@ export const TOPICS = Object.freeze({
     "recorded": true,
     "description": "Simulator ground truth"
   },
+  "/onboard/estimate": {
+    "models": [
+      "LeanSteerEstimate"
+    ],
+    "rate": "control",
+    "keep": "latest",
+    "recorded": true,
+    "description": "On-board (LabVIEW) state estimate of an imported log"
+  },
+  "/onboard/controller": {
+    "models": [
+      "ControllerInternals"
+    ],
+    "rate": "control",
+    "keep": "latest",
+    "recorded": true,
+    "description": "On-board (LabVIEW) controller of an imported log"
+  },
+  "/recorded/estimate": {
+    "models": [
+      "LeanSteerEstimate",
+      "SegwayEstimate"
+    ],
+    "rate": "control",
+    "keep": "latest",
+    "recorded": true,
+    "description": "The replayed recording's estimate"
+  },
+  "/recorded/controller": {
+    "models": [
+      "ControllerInternals"
+    ],
+    "rate": "control",
+    "keep": "latest",
+    "recorded": true,
+    "description": "The replayed recording's controller internals"
+  },
+  "/recorded/cmd/steering": {
+    "models": [
+      "SteeringCommand"
+    ],
+    "rate": "control",
+    "keep": "latest",
+    "recorded": true,
+    "description": "The replayed recording's steering command"
+  },
+  "/recorded/cmd/drive": {
+    "models": [
+      "DriveCommand"
+    ],
+    "rate": "control",
+    "keep": "latest",
+    "recorded": true,
+    "description": "The replayed recording's drive command"
+  },
+  "/recorded/cmd/wheels": {
+    "models": [
+      "WheelsCommand"
+    ],
+    "rate": "control",
+    "keep": "latest",
+    "recorded": true,
+    "description": "The replayed recording's wheel torques"
+  },
   "/tf": {
     "models": [
       "FrameTransform"
