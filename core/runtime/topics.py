@@ -47,7 +47,7 @@ from core.messages import (
     WheelsReading,
 )
 from core.runtime import foxglove
-from core.runtime.api import CalibrationResult
+from core.runtime.api import CalibrationProgress
 
 # --------------------------------------------------------------------------- runtime-only models
 
@@ -70,14 +70,10 @@ class DriverStates(Message):
     drivers: dict[str, str]
 
 
-class CalibrationStatus(Message):
-    """Progress of the gyro calibration job (topic /calibration)."""
+class CalibrationStatus(Message, CalibrationProgress):
+    """Progress of the gyro calibration job (topic /calibration): CalibrationProgress at a time."""
 
     t_s: float
-    state: Literal["idle", "running", "done", "rejected"]
-    progress: float
-    reason: str | None = None
-    result: CalibrationResult | None = None
 
 
 # --------------------------------------------------------------------------- registry
@@ -157,6 +153,15 @@ TOPICS: tuple[Topic, ...] = (
     _t("/calibration", CalibrationStatus, "event", "Gyro calibration progress", thinning_hz=None),
     # simulation ground truth (never reaches the estimator)
     _t("/sim/truth", SimTruth, "control", "Simulator ground truth"),
+    # (logs) imported and replayed runs: what the vehicle's own computer estimated and
+    # commanded, and, in a replay, what the replayed recording held, beside ours
+    _t("/onboard/estimate", LeanSteerEstimate, "control", "On-board (LabVIEW) state estimate of an imported log"),
+    _t("/onboard/controller", ControllerInternals, "control", "On-board (LabVIEW) controller of an imported log"),
+    _t("/recorded/estimate", (LeanSteerEstimate, SegwayEstimate), "control", "The replayed recording's estimate"),
+    _t("/recorded/controller", ControllerInternals, "control", "The replayed recording's controller internals"),
+    _t("/recorded/cmd/steering", SteeringCommand, "control", "The replayed recording's steering command"),
+    _t("/recorded/cmd/drive", DriveCommand, "control", "The replayed recording's drive command"),
+    _t("/recorded/cmd/wheels", WheelsCommand, "control", "The replayed recording's wheel torques"),
     # Foxglove's well-known views
     _t("/tf", foxglove.FrameTransform, "control", "Vehicle pose world -> base_link (and truth)"),
     _t("/gnss/fix", foxglove.LocationFix, "gnss", "GNSS fix for Foxglove's map", thinning_hz=None),
