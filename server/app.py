@@ -42,6 +42,7 @@ from server.auth import (
 )
 from server.checks import router as checks_router
 from server.control import ControlManager
+from server.playback import router as playback_router
 from server.reference import RunFrameTracker
 from server.reference import router as reference_router
 from server.settings import ServerSettings, is_loopback
@@ -226,6 +227,7 @@ def create_app(runtime: ServedRuntime, store: ConfigStore, settings: ServerSetti
     app.state.run_frame = run_frame
     app.include_router(reference_router)
     app.include_router(checks_router)
+    app.include_router(playback_router)  # (logsweb) the player's vehicle in the 3D view, the upload limit
     # The browser panel and the 3D view (issue 8) on the same port.
     web = mount_web(app, runtime, start_scene=settings.start_scene)
     app.state.web = web

@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 import viser
-from pydantic import BaseModel
+from pydantic import BaseModel, ConfigDict, Field
 
 from core.config import (
     BenchmarkBicycleVehicle,
@@ -45,6 +45,7 @@ from core.messages import (
     LeanSteerEstimate,
     SegwayEstimate,
     SimTruth,
+    SupervisorState,
     SupervisorStatus,
 )
 from core.runtime.bus import Subscription, TopicBus
@@ -70,6 +71,27 @@ FORK_COLOUR = (90, 90, 90)
 COM_COLOUR = (230, 120, 0)
 GHOST_COLOUR = (120, 120, 120)
 GHOST_OPACITY = 0.25
+PLAYBACK_COLOUR = (200, 90, 0)
+PLAYBACK_PATH_COLOUR = (230, 140, 40)
+
+
+class PlaybackPose(BaseModel):
+    """Where the player puts its vehicle in the 3D view: a recorded estimate at the scrub time.
+
+    Run frame (m, rad) as the estimate: x east, y north, yaw from east; roll positive
+    leaning right, steer positive left, segway pitch positive forward.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    run: str = Field(min_length=1, max_length=200, description="The run being played (shown as the label)")
+    t_s: float = Field(allow_inf_nan=False, description="Time into the run (s)")
+    x_m: float = Field(allow_inf_nan=False, ge=-1e6, le=1e6)
+    y_m: float = Field(allow_inf_nan=False, ge=-1e6, le=1e6)
+    yaw_rad: float = Field(allow_inf_nan=False, ge=-1e3, le=1e3)
+    roll_rad: float = Field(0.0, allow_inf_nan=False, ge=-10, le=10)
+    pitch_rad: float = Field(0.0, allow_inf_nan=False, ge=-10, le=10)
+    steer_rad: float = Field(0.0, allow_inf_nan=False, ge=-10, le=10)
 
 
 # --------------------------------------------------------------------------- rotations (wxyz)
@@ -220,11 +242,14 @@ class VehicleModel:
         geometry: Geometry,
         *,
         ghost: bool = False,
+        tint: tuple[int, int, int] | None = None,
     ) -> None:
         self.scene = scene
         self.root = root
         self.geometry = geometry
         self.ghost = ghost
+        #: One colour for every part (the player's vehicle), drawn solid.
+        self.tint = tint
         self.wheel_angle_rad = [0.0, 0.0]
         self._handles: list[Any] = []
         self.frame = self._keep(scene.add_frame(root, show_axes=False, visible=not ghost))
@@ -242,6 +267,8 @@ class VehicleModel:
         return handle
 
     def _colour(self, rgb: tuple[int, int, int]) -> tuple[int, int, int]:
+        if self.tint is not None:
+            return self.tint
         return GHOST_COLOUR if self.ghost else rgb
 
     def _opacity(self) -> float | None:
@@ -456,6 +483,9 @@ class ViserScene:
         self._placed: set[int] = set()
         #: The run's frame in the simulator's world: the ghost (truth) is drawn in the run's frame.
         self.run_frame = RunFrameTracker()
+        self._playback: VehicleModel | None = None
+        self._playback_path: Any = None
+        self.playback_pose: PlaybackPose | None = None
         self.server.scene.set_up_direction("+z")
         with contextlib.suppress(Exception):
             self.server.gui.configure_theme(dark_mode=False, show_logo=False)
@@ -528,6 +558,7 @@ class ViserScene:
             top = geometry.handlebar_height_m + 0.35
             self._label = scene.add_label("/vehicle/label", text=config.name, position=(0.0, 0.0, top))
             self._last.clear()
+            self._drop_playback()  # built for the old vehicle; the player sends its pose again
 
     def _aim_initial_camera(self, x: float, y: float) -> None:
         """Where a newly connected browser's camera starts (and "Reset View" returns): behind,
@@ -576,7 +607,7 @@ class ViserScene:
                 if isinstance(est, LeanSteerEstimate | SegwayEstimate):
                     self._pose(vehicle, est)
                     self._extend_trail(est.x_m, est.y_m)
-                    self._follow(est.x_m, est.y_m)
+                    self._follow(*(self._playback_xy() or (est.x_m, est.y_m)))
                 truth = self._latest.get("/sim/truth")
                 if isinstance(truth, SimTruth):
                     _, frame = self.run_frame.snapshot()
@@ -587,6 +618,9 @@ class ViserScene:
                         # simulator knows the vehicle lies on the ground, so draw it so.
                         self._lay_down(vehicle, truth)
                 self._update_label(est)
+                status = self._latest.get("/supervisor/state")
+                if isinstance(status, SupervisorStatus) and status.state == SupervisorState.RUNNING:
+                    self._drop_playback()  # a live run owns the view
             self.updates += 1
 
     def _pose(self, model: VehicleModel, m: LeanSteerEstimate | SegwayEstimate | SimTruth) -> None:
@@ -720,6 +754,53 @@ class ViserScene:
         text = "  ·  ".join(parts)
         if text and text != self._label.text:
             self._label.text = text
+
+    # -- the player's vehicle (web/lib/player.js through PUT /api/scene/playback) -------
+    def show_playback(self, pose: PlaybackPose, path_xy: list[tuple[float, float]] | None = None) -> None:
+        """Draw the player's vehicle (one colour, beside the live one) at ``pose``; the camera
+        follows it while it is shown. ``path_xy`` (run frame, m) replaces the played path."""
+        with self._lock:
+            if self._config is None:
+                return
+            scene = self.server.scene
+            if self._playback is None:
+                self._playback = VehicleModel(scene, "/playback", geometry_of(self._config), tint=PLAYBACK_COLOUR)
+            if path_xy is not None:
+                if self._playback_path is not None:
+                    with contextlib.suppress(Exception):
+                        self._playback_path.remove()
+                self._playback_path = scene.add_line_segments(
+                    "/playback_path", polyline_segments(np.asarray(path_xy, dtype=float).reshape(-1, 2), 0.03),
+                    colors=PLAYBACK_PATH_COLOUR, thickness=0.05,
+                )
+            with self.server.atomic():
+                lean = isinstance(self._playback.geometry, LeanSteerGeometry)
+                self._playback.pose(
+                    pose.x_m, pose.y_m, pose.yaw_rad,
+                    roll_rad=max(-math.pi / 2, min(math.pi / 2, pose.roll_rad)) if lean else 0.0,
+                    pitch_rad=0.0 if lean else max(-math.pi / 2, min(math.pi / 2, pose.pitch_rad)),
+                    steer_rad=pose.steer_rad,
+                )
+            self.playback_pose = pose
+
+    def hide_playback(self) -> None:
+        """Remove the player's vehicle and path; the camera follows the live vehicle again."""
+        with self._lock:
+            self._drop_playback()
+
+    def _drop_playback(self) -> None:
+        if self._playback is not None:
+            self._playback.remove()
+            self._playback = None
+        if self._playback_path is not None:
+            with contextlib.suppress(Exception):
+                self._playback_path.remove()
+            self._playback_path = None
+        self.playback_pose = None
+
+    def _playback_xy(self) -> tuple[float, float] | None:
+        pose = self.playback_pose
+        return None if pose is None else (pose.x_m, pose.y_m)
 
 
 def in_run_frame(truth: SimTruth, frame: FramePose | None) -> SimTruth:

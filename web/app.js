@@ -113,7 +113,8 @@ function showView(name) {
     else a.removeAttribute("aria-current");
   }
   if (view === "scene") loadScene();
-  if (view === "logs") refreshLogs();
+  if (view === "logs") { refreshLogs(); requestAnimationFrame(() => S.player?.resize()); }
+  if (view === "trajectory") S.trajectoryFiles?.refresh();
   if (view === "config") refreshVersions();
   // uPlot sizes itself from its container, which has no size while its view is hidden.
   if (view === "drive") requestAnimationFrame(() => { S.plots?.plots.forEach((p) => p.resize()); S.map?.resize(); });
@@ -964,6 +965,7 @@ async function refreshLogs() {
   const idle = all.filter((r) => r.kind === "idle");
   fillLogs($("logs-table").tBodies[0], runs, "No runs yet.");
   fillLogs($("idle-table").tBodies[0], idle, "No idle recordings.");
+  await S.runsView?.decorate($("logs-table"));
 }
 
 function fillLogs(tbody, runs, empty) {
@@ -991,6 +993,26 @@ function fillLogs(tbody, runs, empty) {
       el("td", {}, mcap, " ", csv, csv ? " " : null, del)));
   }
   if (!runs.length) tbody.append(el("tr", {}, el("td", { colspan: "6", text: empty })));
+}
+
+// ------------------------------------------------------------------ files and past runs
+// The run player, the runs' outcomes and the uploads (trajectory CSV, Autobike log, LabVIEW
+// configuration.xml) live in lib/player.js, lib/runs.js and lib/uploads.js; loaded like the
+// plots, so that a failure there leaves the rest of the panel (and the e-stop) working.
+
+async function loadFiles() {
+  const [{ Player }, { RunsView }, { TrajectoryFiles, LogImport, LabviewImport }] = await Promise.all([
+    import("./lib/player.js"), import("./lib/runs.js"), import("./lib/uploads.js"),
+  ]);
+  const sayLogs = (text, ok) => say("logs-message", text, ok);
+  S.player = new Player($("player"), { say: sayLogs, canShow3d: () => S.state !== "RUNNING" });
+  S.runsView = new RunsView({ player: S.player, say: sayLogs, refresh: refreshLogs });
+  S.logImport = new LogImport($("log-import"), { onImported: refreshLogs });
+  S.trajectoryFiles = new TrajectoryFiles($("trajectory-files"), { onSelected: () => loadConfig() });
+  S.labview = new LabviewImport($("labview-import"), {
+    live: () => live,
+    onSaved: async () => { await loadConfig(); await refreshVersions(); },
+  });
 }
 
 // ------------------------------------------------------------------ 3D view
@@ -1059,6 +1081,14 @@ async function main() {
     S.map.draw();
   } catch (err) {
     showError(`Plots unavailable (uPlot did not load: ${err.message}). The e-stop still works.`);
+  }
+
+  try {
+    await loadFiles();
+    if (location.hash === "#logs") refreshLogs();
+    if (location.hash === "#trajectory") S.trajectoryFiles.refresh();
+  } catch (err) {
+    showError(`Player and uploads unavailable (${err.message}). The e-stop still works.`);
   }
 
   openTelemetry();

@@ -438,3 +438,6 @@ export class PathMap {
     this.container.dataset.points = String(this.points);
   }
 }
+
+// For the run player (lib/player.js): the same tick labels, axis room and colours.
+export { tickValues, AXIS_SIZE, COLOURS };

@@ -1,0 +1,72 @@
+// The server's routes for files and past runs (server/autobike_api.py, server/playback.py)
+// as the panel uses them: uploads of trajectory CSVs, Autobike logs and LabVIEW
+// configuration.xml, the runs with their outcome, and the player's data. JSON calls go
+// through lib/api.js; uploads send the file's bytes as the request body.
+
+import { ApiError, request, storedToken } from "./api.js";
+
+const q = (params) => Object.entries(params)
+  .filter(([, v]) => v != null && v !== "")
+  .map(([k, v]) => `${encodeURIComponent(k)}=${encodeURIComponent(v)}`)
+  .join("&");
+
+const enc = encodeURIComponent;
+
+/**
+ * POST a file's bytes as the body (the server reads raw bodies, no multipart); resolves to
+ * the parsed JSON answer, rejects with ApiError (the server's `detail` kept).
+ */
+export async function upload(path, file, { contentType = "application/octet-stream", timeoutMs = 120000 } = {}) {
+  const ctrl = new AbortController();
+  const timer = setTimeout(() => ctrl.abort(), timeoutMs);
+  const headers = { "Content-Type": contentType };
+  const token = storedToken();
+  if (token) headers.Authorization = `Bearer ${token}`;
+  let res;
+  try {
+    res = await fetch(path, { method: "POST", headers, body: file, credentials: "same-origin", cache: "no-store", signal: ctrl.signal });
+  } catch (err) {
+    throw new ApiError(0, `network: ${err.name === "AbortError" ? "timed out" : err.message}`);
+  } finally {
+    clearTimeout(timer);
+  }
+  const text = await res.text();
+  let data = null;
+  if (text) {
+    try { data = JSON.parse(text); } catch { data = text; }
+  }
+  if (!res.ok) throw new ApiError(res.status, data && typeof data === "object" && "detail" in data ? data.detail : data);
+  return data;
+}
+
+export const filesApi = {
+  uploadLimit: () => request("GET", "/api/uploads/limit"),
+
+  // trajectory files (LabVIEW's trajectorymat CSV)
+  uploadTrajectory: (file) => upload(`/api/trajectories?${q({ name: file.name })}`, file, { contentType: "text/csv" }),
+  trajectories: () => request("GET", "/api/trajectories"),
+  trajectory: (id) => request("GET", `/api/trajectories/${enc(id)}`),
+  selectTrajectory: (id) => request("POST", `/api/trajectories/${enc(id)}/select`),
+
+  // LabVIEW configuration.xml over the current config
+  previewLabview: (file) => upload("/api/config/import-labview", file, { contentType: "application/xml" }),
+  saveLabview: (importId) => request("POST", `/api/config/import-labview/${enc(importId)}/save`),
+
+  // past runs
+  runs: () => request("GET", "/api/runs", undefined, { timeoutMs: 30000 }),
+  importLog: (file) => upload(`/api/runs/import?${q({ filename: file.name })}`, file, {
+    contentType: /\.zip$/i.test(file.name) ? "application/zip" : "text/csv",
+  }),
+  replay: (name) => request("POST", `/api/runs/${enc(name)}/replay`, undefined, { timeoutMs: 120000 }),
+  player: (name) => request("GET", `/api/runs/${enc(name)}/player`, undefined, { timeoutMs: 30000 }),
+  series: (name, topic, fields, maxPoints = 2000) =>
+    request("GET", `/api/runs/${enc(name)}/series?${q({ topic, fields: fields.join(","), max_points: maxPoints })}`, undefined, { timeoutMs: 30000 }),
+  frame: (name, t_s, topics = null) =>
+    request("GET", `/api/runs/${enc(name)}/frame?${q({ t_s, topics: topics?.join(",") })}`),
+  track: (name, maxPoints = 2000) => request("GET", `/api/runs/${enc(name)}/track?${q({ max_points: maxPoints })}`),
+
+  // the player's vehicle in the 3D view
+  scenePlayback: () => request("GET", "/api/scene/playback"),
+  showPlayback: (pose, path = null) => request("PUT", "/api/scene/playback", path ? { pose, path } : { pose }),
+  hidePlayback: () => request("DELETE", "/api/scene/playback"),
+};
