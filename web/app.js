@@ -961,8 +961,10 @@ async function refreshLogs() {
   try { list = await api.logs(); } catch (err) { say("logs-message", errText(err)); return; }
   const all = list?.logs ?? [];
   // Runs (a file from a Start) apart from what the console recorded while standing.
-  const runs = all.filter((r) => r.kind !== "idle");
-  const idle = all.filter((r) => r.kind === "idle");
+  await S.runsView?.load(); // outcomes; imported and replayed runs are runs (lib/runs.js)
+  const isIdle = (r) => r.kind === "idle" && !S.runsView?.isRun(r.name);
+  const runs = all.filter((r) => !isIdle(r));
+  const idle = all.filter(isIdle);
   fillLogs($("logs-table").tBodies[0], runs, "No runs yet.");
   fillLogs($("idle-table").tBodies[0], idle, "No idle recordings.");
   await S.runsView?.decorate($("logs-table"));

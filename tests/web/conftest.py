@@ -52,7 +52,8 @@ CHROMIUM_FLAGS = [
 ]
 OPERATOR_TOKEN = "web-test-operator-token-0123456789"
 VIEWER_TOKEN = "web-test-viewer-token-0123456789"
-START_TIMEOUT_S = 30.0
+#: Generous: with other work on this 2-core machine `serve` has taken 55 s to answer.
+START_TIMEOUT_S = 120.0
 
 
 def free_port() -> int:

@@ -46,11 +46,12 @@ export const filesApi = {
   uploadTrajectory: (file) => upload(`/api/trajectories?${q({ name: file.name })}`, file, { contentType: "text/csv" }),
   trajectories: () => request("GET", "/api/trajectories"),
   trajectory: (id) => request("GET", `/api/trajectories/${enc(id)}`),
-  selectTrajectory: (id) => request("POST", `/api/trajectories/${enc(id)}/select`),
+  // Saving a config version applies it to the runtime (a new vehicle reopens the drivers): slow.
+  selectTrajectory: (id) => request("POST", `/api/trajectories/${enc(id)}/select`, undefined, { timeoutMs: 60000 }),
 
   // LabVIEW configuration.xml over the current config
   previewLabview: (file) => upload("/api/config/import-labview", file, { contentType: "application/xml" }),
-  saveLabview: (importId) => request("POST", `/api/config/import-labview/${enc(importId)}/save`),
+  saveLabview: (importId) => request("POST", `/api/config/import-labview/${enc(importId)}/save`, undefined, { timeoutMs: 60000 }),
 
   // past runs
   runs: () => request("GET", "/api/runs", undefined, { timeoutMs: 30000 }),

@@ -249,6 +249,7 @@ export class Player {
     const { top, height } = u.bbox;
     const ctx = u.ctx;
     ctx.save();
+    ctx.setLineDash([]);
     ctx.strokeStyle = "#c00000";
     ctx.lineWidth = 2 * (window.devicePixelRatio || 1);
     ctx.beginPath();
@@ -309,14 +310,17 @@ export class Player {
     this.frameTimer = setTimeout(async () => {
       this.frameTimer = null;
       const name = this.name;
+      const t = this.t;
+      const ask = (this.frameAsked = (this.frameAsked ?? 0) + 1);
       try {
-        const f = await filesApi.frame(name, this.index.t_start_s + this.t, ["/supervisor/state", "/supervisor/events", "/log"]);
-        if (name !== this.name) return;
+        const f = await filesApi.frame(name, this.index.t_start_s + t, ["/supervisor/state", "/supervisor/events", "/log"]);
+        if (name !== this.name || ask !== this.frameAsked) return; // a newer scrub asked since
         const st = f.messages?.["/supervisor/state"] ?? f.messages?.["/supervisor/events"];
         const log = f.messages?.["/log"];
         this.stateLine.textContent = st
-          ? `at ${fmt(this.t, 1)} s: ${st.state}${st.reason ? ` · ${st.reason}` : ""}`
-          : log ? `at ${fmt(this.t, 1)} s: log “${log.message}”` : `at ${fmt(this.t, 1)} s: no supervisor state recorded`;
+          ? `at ${fmt(t, 1)} s: ${st.state}${st.reason ? ` · ${st.reason}` : ""}`
+          : log ? `at ${fmt(t, 1)} s: log “${log.message}”` : `at ${fmt(t, 1)} s: no supervisor state recorded`;
+        if (t !== this.t) this.scheduleFrame(); // the timeline moved while this was asked
       } catch (err) {
         this.stateLine.textContent = `state unavailable: ${detailText(err.detail ?? err.message)}`;
       }

@@ -22,14 +22,32 @@ export class RunsView {
     this.outcomes = new Map();
   }
 
+  /** Fetch every run's outcome (GET /api/runs); false when the server cannot say. */
+  async load() {
+    try {
+      this.answer = await filesApi.runs();
+    } catch (err) {
+      this.answer = null;
+      this.say(`Run outcomes unavailable: ${problemLines(err).join(": ")}`);
+      return false;
+    }
+    this.outcomes = new Map((this.answer.runs ?? []).map((r) => [r.name, r]));
+    return true;
+  }
+
+  /**
+   * An imported or replayed run is a run, whatever the recorder's listing says: its file
+   * was not written by a Start, so the listing's "run"/"idle" mark does not apply to it.
+   */
+  isRun(name) {
+    const kind = this.outcomes.get(name)?.kind;
+    return kind === "imported" || kind === "replayed";
+  }
+
   /** Add the outcome columns and the player's buttons to the runs' table (rows by data-name). */
   async decorate(table) {
-    let answer;
-    try { answer = await filesApi.runs(); } catch (err) {
-      this.say(`Run outcomes unavailable: ${problemLines(err).join(": ")}`);
-      return;
-    }
-    this.outcomes = new Map((answer.runs ?? []).map((r) => [r.name, r]));
+    const answer = this.answer;
+    if (!answer) return;
     const head = table.tHead?.rows?.[0];
     if (head && !head.querySelector("[data-outcome]")) {
       const last = head.lastElementChild;

@@ -35,13 +35,19 @@ export async function sizeProblem(file) {
   return null;
 }
 
+/** Whether the server answered (a refusal changes nothing; a lost request may have). */
+export function answered(err) {
+  return !(err instanceof ApiError) || err.status !== 0;
+}
+
 /** The server's refusal as lines: each problem (row or field named) on its own line. */
 export function problemLines(err) {
   if (err instanceof ApiError) {
     const d = err.detail;
     const head = err.status === 413 ? "Too large (HTTP 413)" : err.status === 409 ? "Refused (HTTP 409)"
       : err.status === 422 ? "The file was refused (HTTP 422)" : err.status === 401 ? "Not logged in (HTTP 401)"
-        : err.status === 403 ? "Not allowed for your role (HTTP 403)" : `HTTP ${err.status}`;
+        : err.status === 403 ? "Not allowed for your role (HTTP 403)" : err.status === 0 ? "No answer"
+          : `HTTP ${err.status}`;
     const items = Array.isArray(d) ? d.map((p) => (p && typeof p === "object" ? (p.path ? `${p.path}: ${p.msg}` : p.msg ?? detailText(p)) : String(p)))
       : [detailText(d)].filter(Boolean);
     return [head, ...items];
@@ -49,15 +55,26 @@ export function problemLines(err) {
   return [String(err?.message ?? err)];
 }
 
-function showProblems(box, lines) {
+/** The box while a file is checked or sent (set before any await: a click sees it at once). */
+function showBusy(box, text) {
+  box.replaceChildren(el("span", { text }));
+  box.className = "upload-result";
+  box.dataset.busy = "true";
+  box.hidden = false;
+}
+
+function showProblems(box, lines, answered = true) {
+  box.dataset.busy = "false";
   box.replaceChildren(el("strong", { text: lines[0] }),
     ...(lines.length > 1 ? [el("ul", {}, ...lines.slice(1).map((l) => el("li", { text: l })))] : []),
-    el("p", { class: "hint", text: "Nothing was stored or changed." }));
+    el("p", { class: "hint", text: answered ? "Nothing was stored or changed."
+      : "The server did not answer: it may still have done it. Check the list (or the config's version history) before trying again." }));
   box.className = "upload-result bad";
   box.hidden = false;
 }
 
 function showOk(box, ...children) {
+  box.dataset.busy = "false";
   box.replaceChildren(...children);
   box.className = "upload-result ok";
   box.hidden = false;
@@ -108,6 +125,7 @@ export class TrajectoryFiles {
 
   async upload() {
     const file = this.input.files?.[0];
+    showBusy(this.result, `Checking ${file?.name ?? ""}…`);
     const problem = await sizeProblem(file);
     if (problem) { showProblems(this.result, [problem]); return; }
     this.send.disabled = true;
@@ -118,7 +136,7 @@ export class TrajectoryFiles {
       this.preview(t);
       await this.refresh();
     } catch (err) {
-      showProblems(this.result, problemLines(err));
+      showProblems(this.result, problemLines(err), answered(err));
     } finally {
       this.send.disabled = false;
     }
@@ -147,6 +165,7 @@ export class TrajectoryFiles {
 
   async select() {
     if (!this.current) return;
+    showBusy(this.result, `Selecting ${this.current.name}…`);
     this.selectBtn.disabled = true;
     try {
       const out = await filesApi.selectTrajectory(this.current.id);
@@ -155,7 +174,7 @@ export class TrajectoryFiles {
       this.preview(await filesApi.trajectory(this.current.id));
       await this.refresh();
     } catch (err) {
-      showProblems(this.result, problemLines(err));
+      showProblems(this.result, problemLines(err), answered(err));
       this.selectBtn.disabled = false;
     }
   }
@@ -209,10 +228,10 @@ export class LogImport {
 
   async upload() {
     const file = this.input.files?.[0];
+    showBusy(this.result, `Importing ${file?.name ?? ""}…`);
     const problem = await sizeProblem(file);
     if (problem) { showProblems(this.result, [problem]); return; }
     this.send.disabled = true;
-    showOk(this.result, el("span", { text: `Importing ${file.name}…` }));
     try {
       const r = await filesApi.importLog(file);
       showOk(this.result,
@@ -221,7 +240,7 @@ export class LogImport {
       this.root.dataset.imported = r.run;
       await this.onImported(r);
     } catch (err) {
-      showProblems(this.result, problemLines(err));
+      showProblems(this.result, problemLines(err), answered(err));
     } finally {
       this.send.disabled = false;
     }
@@ -254,6 +273,7 @@ export class LabviewImport {
 
   async upload() {
     const file = this.input.files?.[0];
+    showBusy(this.result, `Checking ${file?.name ?? ""}…`);
     const problem = await sizeProblem(file);
     this.save.disabled = true;
     this.preview = null;
@@ -271,13 +291,13 @@ export class LabviewImport {
           el("td", { text: x.path }), el("td", { class: "num", text: `${x.value} ${x.unit}` }), el("td", { text: x.note ?? "" })))));
       const notPlaced = el("ul", {}, ...p.not_placed.map((n) => el("li", { text: `${n.labview} = ${n.labview_value}: ${n.reason}` })));
       this.report.replaceChildren(
-        el("h3", { text: "Changes" }), diffTable(p.changes, this.live()),
+        el("h3", { text: "Changes" }), el("div", { class: "table-wrap" }, diffTable(p.changes, this.live())),
         ...(p.contradictions?.length ? [el("h3", { text: "Contradictions" }), el("ul", { "data-testid": "labview-contradictions" }, ...p.contradictions.map((c) => el("li", { text: c })))] : []),
         el("details", {}, el("summary", { text: `Where each field went (${p.placed.length})` }), el("div", { class: "table-wrap" }, placed)),
         el("details", {}, el("summary", { text: `Not placed (${p.not_placed.length})` }), notPlaced));
       this.save.disabled = false;
     } catch (err) {
-      showProblems(this.result, problemLines(err));
+      showProblems(this.result, problemLines(err), answered(err));
     } finally {
       this.send.disabled = false;
     }
@@ -285,6 +305,7 @@ export class LabviewImport {
 
   async commit() {
     if (!this.preview) return;
+    showBusy(this.result, "Saving…");
     this.save.disabled = true;
     try {
       const out = await filesApi.saveLabview(this.preview.import_id);
@@ -293,7 +314,7 @@ export class LabviewImport {
       this.report.replaceChildren();
       await this.onSaved(out);
     } catch (err) {
-      showProblems(this.result, problemLines(err));
+      showProblems(this.result, problemLines(err), answered(err));
       this.save.disabled = false;
     }
   }
