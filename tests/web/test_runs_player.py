@@ -77,9 +77,10 @@ def snapshot(console: Any) -> dict[str, Any]:
         version = c.get("/api/status").json()["config_version"]
         trajectories = [t["id"] for t in c.get("/api/trajectories").json()["trajectories"]]
         runs = sorted(r["name"] for r in c.get("/api/runs").json()["runs"])
+    # every file but the console's own recordings (which grow while it runs)
     files = sorted(
         str(p.relative_to(console.data_dir)) for p in console.data_dir.rglob("*")
-        if p.is_file() and "idle" not in p.name and p.suffix != ".mcap" or (p.suffix == ".mcap" and "autobike" in p.name)
+        if p.is_file() and (p.suffix != ".mcap" or "autobike" in p.name or "replay" in p.name)
     )
     return {"version": version, "trajectories": trajectories, "runs": runs, "files": files}
 
@@ -103,7 +104,8 @@ def test_bad_trajectory_files_are_refused_naming_the_row(desk: Any, console: Any
         ("three-columns.csv", "".join(f"{i},{i},0\n" for i in range(5)).encode(), ["row 1", "3 columns, expected 4"]),
         ("header.csv", ("X,Y,Psi,Vref\n" + ROWS).encode(), ["row 1", "not numbers", "no header"]),
         ("binary.csv", bytes(range(256)) * 64, ["not a text file"]),
-        ("huge.csv", b"1.0,2.0,0.0,2.5\n" * (limit(console) // 16 + 1), ["over the console's upload limit", "nothing was sent"]),
+        ("huge.csv", b"1.0,2.0,0.0,2.5\n" * (limit(console) // 16 + 1),
+         ["over the console's upload limit", "nothing was sent"]),
     ]
     for name, data, expected in cases:
         upload(desk, "trajectory-file", name, data, "text/csv")
@@ -197,7 +199,8 @@ def test_logs_are_imported_and_listed_with_their_outcome(
     folder = shared_reference / RED_BIKE
     packed = zip_of({f"{folder.name}/{p.name}": p.read_bytes() for p in sorted(folder.iterdir())})
     names = []
-    for name, data in ((f"{folder.name}.zip", packed), (Path(SCOOTER_CSV).name, (shared_reference / SCOOTER_CSV).read_bytes())):
+    bare = (shared_reference / SCOOTER_CSV).read_bytes()
+    for name, data in ((f"{folder.name}.zip", packed), (Path(SCOOTER_CSV).name, bare)):
         upload(desk, "log-file", name, data)
         desk.get_by_test_id("log-upload").click()
         text = result_text(desk, "log-result")
@@ -292,10 +295,11 @@ def test_the_player_scrubs_plots_map_and_3d_view(desk: Any, console: Any, artifa
                            timeout=10000)
     pose = scene_pose(console)
     assert pose is not None and pose["run"] == run and pose["t_s"] == pytest.approx(t_click)
-    assert (pose["x_m"], pose["y_m"]) == pytest.approx((player(desk, "map.vehicle[0][0]"), player(desk, "map.vehicle[1][0]")))
+    dot = (player(desk, "map.vehicle[0][0]"), player(desk, "map.vehicle[1][0]"))
+    assert (pose["x_m"], pose["y_m"]) == pytest.approx(dot)
     desk.evaluate(f"window.__scooterdeck.player.seek({0.75 * duration})")
-    desk.wait_for_function(f"Math.abs(Number(document.querySelector('#player').dataset.scene) - {0.75 * duration}) < 1e-6",
-                           timeout=10000)
+    scene_at = "Number(document.querySelector('#player').dataset.scene)"
+    desk.wait_for_function(f"Math.abs({scene_at} - {0.75 * duration}) < 1e-6", timeout=10000)
     assert scene_pose(console)["t_s"] == pytest.approx(0.75 * duration)  # type: ignore[index]
     desk.screenshot(path=str(artifacts / "runs-player.png"), full_page=True)
 
