@@ -238,7 +238,7 @@ function updateLink() {
   if (S.haveControl) {
     const age = S.ackAt == null ? Infinity : now - S.ackAt;
     const limitMs = heartbeatTimeoutMs();
-    const late = age > limitMs / 2 && ["RUNNING", "READY", "STOPPING"].includes(S.state);
+    const late = age > limitMs / 2;
     if (late && warn.hidden) S.linkWarnedAt = now;
     warn.hidden = !late;
     warn.textContent = late ? `LINK WEAK: heartbeat ${Number.isFinite(age) ? Math.round(age) : "–"} ms old, the vehicle stops at ${Math.round(limitMs)} ms` : "";
@@ -369,7 +369,9 @@ function drawLoop() {
       if (S.dirty && driveShown) {
         S.dirty = false;
         S.plots?.draw();
-        S.map?.draw();
+        // The map moves slowly on its scale: 5 Hz is enough.
+        S.mapTick = !S.mapTick;
+        if (S.mapTick) S.map?.draw();
         if (S.plots?.firstDrawAt != null && S.firstPlotAt == null) S.firstPlotAt = S.plots.firstDrawAt;
       }
       updateLink();
@@ -426,6 +428,9 @@ async function pollChecks() {
   } catch (err) {
     S.checks = { ready: false, checks: [], problems: [`start checks unavailable: ${errText(err)}`] };
   }
+  const key = JSON.stringify(S.checks);
+  if (key === S.checksKey) { updateButtons(); return; } // unchanged: no DOM work
+  S.checksKey = key;
   const list = $("checklist");
   const items = S.checks.checks ?? [];
   list.replaceChildren(...items.map((c) => el("li", { class: `check-${c.state}`, "data-check": c.id, "data-state": c.state },

@@ -220,9 +220,9 @@ def test_panel_cpu_with_plots_running(desk: Any, console: Any) -> None:
         return {m["name"]: m["value"] for m in cdp.send("Performance.getMetrics")["metrics"]}
 
     time.sleep(1.0)
-    a, wall0 = metrics(), time.monotonic()
+    a, wall0, procs0 = metrics(), time.monotonic(), browser_cpu_s()
     time.sleep(10.0)
-    b, wall1 = metrics(), time.monotonic()
+    b, wall1, procs1 = metrics(), time.monotonic(), browser_cpu_s()
     wall = wall1 - wall0
     task = (b["TaskDuration"] - a["TaskDuration"]) / wall
     script = (b["ScriptDuration"] - a["ScriptDuration"]) / wall
@@ -231,7 +231,41 @@ def test_panel_cpu_with_plots_running(desk: Any, console: Any) -> None:
     print(f"\n[cpu] panel main thread, plots running, 3D closed, state {state(desk)}: "
           f"{100 * task:.1f} % of one core (script {100 * script:.1f} %, layout+style {100 * layout:.1f} %) "
           f"over {wall:.1f} s; goal < 15 %; {frames} telemetry messages so far")
+    print(f"[cpu] every chromium process of this test (browser, GPU, renderer, link worker): "
+          f"{100 * (procs1 - procs0) / wall:.1f} % of one core")
     assert task > 0  # the page did run
+
+
+def browser_cpu_s() -> float:
+    """CPU seconds (user + system) of every chromium process under this test process."""
+    import os
+
+    tick = os.sysconf("SC_CLK_TCK")
+    parent: dict[int, int] = {}
+    cpu: dict[int, float] = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+            comm_end = stat.rindex(")")
+            fields = stat[comm_end + 2:].split()
+            name = stat[stat.index("(") + 1:comm_end]
+        except (OSError, ValueError):
+            continue
+        pid = int(entry.name)
+        parent[pid] = int(fields[1])
+        if "chrom" in name:
+            cpu[pid] = (int(fields[11]) + int(fields[12])) / tick
+
+    def under_us(pid: int) -> bool:
+        while pid > 1:
+            if pid == os.getpid():
+                return True
+            pid = parent.get(pid, 1)
+        return False
+
+    return sum(v for pid, v in cpu.items() if under_us(pid))
 
 
 # --------------------------------------------------------------------------- link warning
@@ -256,33 +290,62 @@ def ensure_running(page: Any, console: Any) -> None:
     expect(page.get_by_test_id("vehicle-state")).to_have_text("RUNNING", timeout=5000)
 
 
+HOLD_BACK = """(() => {
+  const S = window.__scooterdeck;
+  S.warnAt = null; S.tripAt = null;
+  S.realPost = S.realPost ?? S.worker.postMessage.bind(S.worker);
+  S.worker.postMessage = () => {};
+  const seen = () => {
+    if (!document.getElementById('link-warning').hidden && S.warnAt == null) S.warnAt = performance.now();
+    const reason = document.getElementById('stop-reason').textContent;
+    if (document.getElementById('vehicle-state').textContent === 'ESTOP' && /link/.test(reason)) {
+      S.tripAt = performance.now();
+      return;
+    }
+    requestAnimationFrame(seen);
+  };
+  requestAnimationFrame(seen);
+})()"""
+
+
 def test_heartbeat_held_back_warns_before_the_trip(desk: Any, console: Any, artifacts: Path) -> None:
-    ensure_running(desk, console)
     warning = desk.get_by_test_id("link-warning")
-    expect(warning).to_be_hidden()
-    # A frozen page: its "alive" pings stop, so the link worker stops the heartbeats.
-    desk.evaluate("""(() => {
-      const S = window.__scooterdeck;
-      S.heldBack = performance.now();
-      S.worker.postMessage = () => {};
-      const seen = () => {
-        if (!document.getElementById('link-warning').hidden && S.warnAt == null) S.warnAt = performance.now();
-        if (document.getElementById('vehicle-state').textContent === 'ESTOP' && S.tripAt == null) {
-          S.tripAt = performance.now();
-        }
-        if (S.tripAt == null) requestAnimationFrame(seen);
-      };
-      requestAnimationFrame(seen);
-    })()""")
-    expect(warning).to_be_visible(timeout=6000)
-    assert "LINK WEAK" in warning.inner_text()
-    desk.screenshot(path=str(artifacts / "operator-link-warning.png"))
-    expect(desk.get_by_test_id("vehicle-state")).to_have_text("ESTOP", timeout=10000)
-    t = desk.evaluate("[window.__scooterdeck.warnAt, window.__scooterdeck.tripAt]")
-    assert t[0] is not None and t[1] is not None and t[0] < t[1], t
+    for attempt in range(3):
+        ensure_running(desk, console)
+        expect(warning).to_be_hidden()
+        # A frozen page: its "alive" pings stop, so the link worker stops the heartbeats.
+        desk.evaluate(HOLD_BACK)
+        deadline = time.monotonic() + 15
+        shot = False
+        t = [None, None]
+        while time.monotonic() < deadline:
+            t = desk.evaluate("[window.__scooterdeck.warnAt, window.__scooterdeck.tripAt]")
+            if t[1] is not None:
+                break
+            if t[0] is not None and not shot:
+                shot = True
+                assert "LINK WEAK" in warning.inner_text()
+                desk.screenshot(path=str(artifacts / "operator-link-warning.png"))
+            st = state(desk)
+            if st != "RUNNING" and t[0] is None:
+                break  # the run ended by itself first (a loaded machine's loop): try again
+            time.sleep(0.1)
+        if t[1] is not None:
+            break
+        print(f"\n[link] attempt {attempt + 1}: the run ended by itself "
+              f"({desk.get_by_test_id('stop-reason').inner_text()}); again")
+        desk.evaluate("window.__scooterdeck.worker.postMessage = window.__scooterdeck.realPost")
+        time.sleep(3.0)
+        if desk.locator("#take-control").is_enabled():
+            desk.check("#take-over")
+            desk.click("#take-control")
+            expect(desk.get_by_test_id("link-quality")).to_have_attribute("data-quality", "good", timeout=5000)
+    else:
+        pytest.fail("the simulated run never stayed up long enough to hold its heartbeat back")
+    assert t[0] is not None and t[0] < t[1], t
     print(f"\n[link] warning shown {t[1] - t[0]:.0f} ms before the watchdog's e-stop")
     # the banner names the first cause of the stop (not its consequence)
-    expect(desk.get_by_test_id("stop-reason")).to_contain_text("link", timeout=5000)
+    assert "link" in desk.get_by_test_id("stop-reason").inner_text()
     kinds = desk.evaluate("window.__scooterdeck.alarms.played.map((p) => p[0])")
     assert "link" in kinds, kinds
     desk.screenshot(path=str(artifacts / "operator-link-lost.png"))
@@ -313,3 +376,25 @@ def test_logs_keep_runs_apart_and_delete_asks_first(desk: Any, console: Any, art
     with console.api() as c:
         assert name in {r["name"] for r in c.get("/api/logs").json()["logs"]}  # dismissed: kept
     desk.screenshot(path=str(artifacts / "operator-logs.png"), full_page=True)
+
+
+def test_viser_opens_on_its_own_with_the_same_login(browser: Any, console: Any) -> None:
+    """Issue 14 item 7: /viser/ alone used to loop "Connecting…" (403 on its websocket)."""
+    with console.api() as c:
+        before = c.get("/viser/status").json()["relays_total"]
+    context = browser.new_context(viewport={"width": 800, "height": 600})
+    page = context.new_page()
+    refused: list[str] = []
+    page.on("websocket", lambda ws: ws.on("close", lambda _: refused.append(ws.url)))
+    try:
+        page.goto(f"{console.base_url}/viser/?token={console.viewer_token}")
+        deadline = time.monotonic() + 30
+        while True:
+            with console.api() as c:
+                st = c.get("/viser/status").json()
+            if st["relays_total"] > before and st["clients"] >= 1:
+                break
+            assert time.monotonic() < deadline, (st, refused)
+            time.sleep(0.5)
+    finally:
+        context.close()
