@@ -148,7 +148,7 @@ def test_trajectory_is_previewed_on_the_map_and_selected_for_the_next_run(
     xs = [p[0] for p in served["points"]]
     assert max(xs) - min(xs) == pytest.approx(max(table.x_m) - min(table.x_m), rel=0.02)
     expect(desk.get_by_test_id("trajectory-select")).to_have_text("Selected for the next run")
-    assert "selected" in desk.get_by_test_id("trajectory-table").inner_text()
+    expect(desk.get_by_test_id("trajectory-table")).to_contain_text("(selected)", timeout=10000)
 
 
 # --------------------------------------------------------------------------- log import
@@ -171,21 +171,25 @@ def test_bad_logs_are_refused_and_leave_nothing_behind(
     before = snapshot(console)
     escape = console.data_dir.parent / "evil.csv"
     cases = [
-        ("escape.zip", zip_of({"run/data1.csv": csv[:20000], "../evil.csv": b"pwned"}), ".."),
-        ("truncated.csv", header + b"\n" + csv.split(b"\n")[1][:7], "no data rows"),
-        # (the importer looks for the data CSV by its header: neither of these has one)
-        ("wrong-columns.csv", b"a,b,c\n1,2,3\n4,5,6\n", "no Autobike data CSV"),
-        ("binary.csv", bytes(range(256)) * 64, "no Autobike data CSV"),
-        ("huge.zip", b"PK\x03\x04" + b"\x00" * limit(console), "over the console's upload limit"),
+        ("escape.zip", zip_of({"run/data1.csv": csv[:20000], "../evil.csv": b"pwned"}), ("'..'",)),
+        ("truncated.csv", header + b"\n" + csv.split(b"\n")[1][:7], ("no data rows", "row 2")),
+        ("wrong-columns.csv", b"a,b,c\n1,2,3\n4,5,6\n", ("missing column", "no Autobike data CSV")),
+        ("binary.csv", bytes(range(256)) * 64, ("not a text file", "no Autobike data CSV")),
+        ("huge.zip", b"PK\x03\x04" + b"\x00" * limit(console), ("over the console's upload limit",)),
     ]
     for name, data, expected in cases:
         upload(desk, "log-file", name, data)
         desk.get_by_test_id("log-upload").click()
         text = result_text(desk, "log-result")
-        assert expected in text, (name, text)
+        assert any(words in text for words in expected), (name, text)
         assert "Nothing was stored or changed" in text, text
         if name == "escape.zip":
             desk.screenshot(path=str(artifacts / "runs-log-refused.png"))
+    # a client that sends it anyway is refused by the server, before any route reads it
+    with console.api() as c:
+        huge = b"PK\x03\x04" + b"\x00" * limit(console)
+        r = c.post("/api/runs/import", params={"filename": "huge.zip"}, content=huge)
+    assert r.status_code == 413, r.text
     assert not escape.exists()
     assert snapshot(console) == before
     leftovers = [p for p in console.data_dir.rglob("*") if ".import-" in str(p) or p.suffix == ".partial"]
