@@ -225,7 +225,8 @@ def test_logs_are_imported_and_listed_with_their_outcome(
     # runs apart from idle recordings: no imported run is listed among them
     idle = desk.locator("#idle-table").inner_text()
     assert all(n not in idle for n in names)
-    desk.screenshot(path=str(artifacts / "runs-logs-view.png"), full_page=True)
+    desk.locator("#logs-table").scroll_into_view_if_needed()
+    desk.screenshot(path=str(artifacts / "runs-logs-view.png"))
 
 
 # --------------------------------------------------------------------------- the player
@@ -244,6 +245,51 @@ def scene_pose(console: Any) -> dict[str, Any] | None:
     with console.api() as c:
         pose: dict[str, Any] | None = c.get("/api/scene/playback").json()["pose"]
     return pose
+
+
+def orange_pixels(png: Path, mask: tuple[float, float, float, float] | None) -> int:
+    """Pixels of the played vehicle's orange (server.viser_scene.PLAYBACK_COLOUR, shaded), outside ``mask``."""
+    from PIL import Image
+
+    with Image.open(png) as im:
+        rgb = im.convert("RGB")
+        width = rgb.width
+        count = 0
+        for i, (r, g, b) in enumerate(rgb.getdata()):
+            # the vehicle's r/g stays about 2.2 under shading; its path's orange (230, 140, 40) is 1.6
+            if not (r > 90 and r > 1.9 * g and g > 1.5 * b + 10):
+                continue
+            x, y = i % width, i // width
+            if mask and mask[0] <= x <= mask[0] + mask[2] and mask[1] <= y <= mask[1] + mask[3]:
+                continue
+            count += 1
+        return count
+
+
+def look_at_the_3d_view(desk: Any, console: Any, artifacts: Path) -> None:
+    """A second tab opens the 3D view: the played vehicle is in frame (its camera follows it)."""
+    import contextlib
+
+    page = desk.context.new_page()
+    try:
+        page.goto(console.base_url + "/#scene")
+        expect(page.get_by_test_id("scene-status")).to_contain_text("connected", timeout=30000)
+        frame = page.frame_locator("#scene-frame")
+        canvas = frame.locator("canvas").first
+        expect(canvas).to_be_visible(timeout=30000)
+        time.sleep(4.0)  # the camera is placed on the vehicle a second or so after connecting
+        page.screenshot(path=str(artifacts / "runs-player-3d.png"))
+        shot = artifacts / "runs-player-3d-canvas.png"
+        canvas.screenshot(path=str(shot))
+        box, notice = canvas.bounding_box(), None
+        with contextlib.suppress(Exception):
+            notice = frame.get_by_role("alert").first.bounding_box(timeout=1000)
+        mask = None
+        if box and notice:  # viser's "software WebGL" notice is orange too
+            mask = (notice["x"] - box["x"], notice["y"] - box["y"], notice["width"], notice["height"])
+        assert orange_pixels(shot, mask) >= 8, "no played vehicle in the 3D view (see runs-player-3d-canvas.png)"
+    finally:
+        page.close()
 
 
 def test_the_player_scrubs_plots_map_and_3d_view(desk: Any, console: Any, artifacts: Path) -> None:
@@ -305,7 +351,8 @@ def test_the_player_scrubs_plots_map_and_3d_view(desk: Any, console: Any, artifa
     scene_at = "Number(document.querySelector('#player').dataset.scene)"
     desk.wait_for_function(f"Math.abs({scene_at} - {0.75 * duration}) < 1e-6", timeout=10000)
     assert scene_pose(console)["t_s"] == pytest.approx(0.75 * duration)  # type: ignore[index]
-    desk.screenshot(path=str(artifacts / "runs-player.png"), full_page=True)
+    desk.get_by_test_id("player").screenshot(path=str(artifacts / "runs-player.png"))
+    look_at_the_3d_view(desk, console, artifacts)
 
     # Play runs the clock forward.
     desk.evaluate("window.__scooterdeck.player.seek(0)")
@@ -346,7 +393,7 @@ def test_a_replayed_run_opens_with_the_recorded_trace_beside(desk: Any, console:
     for _ in range(40):
         desk.keyboard.press("ArrowRight")
     assert player(desk, "t") > 0
-    desk.screenshot(path=str(artifacts / "runs-player-replay.png"), full_page=True)
+    desk.get_by_test_id("player").screenshot(path=str(artifacts / "runs-player-replay.png"))
     desk.get_by_test_id("player-close").click()
 
 
@@ -389,3 +436,20 @@ def test_labview_configuration_is_imported_in_the_config_editor(
     assert sorted(ch["path"] for ch in diff) == sorted(paths)
     assert saved["name"]  # still a whole, valid document
     assert desk.errors == []
+
+
+def test_phone_shows_files_and_runs_without_sideways_scroll(browser: Any, console: Any, artifacts: Path) -> None:
+    context = browser.new_context(viewport={"width": 390, "height": 844}, is_mobile=True, has_touch=True)
+    page = context.new_page()
+    try:
+        page.goto(f"{console.base_url}/?token={console.viewer_token}")
+        page.wait_for_function("document.body.dataset.ready === 'true'", timeout=20000)
+        for view in ("logs", "trajectory", "config"):
+            page.goto(f"{console.base_url}/#{view}")
+            page.wait_for_function("document.body.dataset.ready === 'true'", timeout=20000)
+            time.sleep(1.0)
+            width = page.evaluate("document.documentElement.scrollWidth")
+            page.screenshot(path=str(artifacts / f"runs-phone-{view}.png"))
+            assert width <= 390, f"{view}: the page is {width} px wide on a 390 px screen"
+    finally:
+        context.close()
