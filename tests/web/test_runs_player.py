@@ -255,7 +255,7 @@ def orange_pixels(png: Path, mask: tuple[float, float, float, float] | None) -> 
         rgb = im.convert("RGB")
         width = rgb.width
         count = 0
-        for i, (r, g, b) in enumerate(rgb.getdata()):
+        for i, (r, g, b) in enumerate(rgb.get_flattened_data()):
             # the vehicle's r/g stays about 2.2 under shading; its path's orange (230, 140, 40) is 1.6
             if not (r > 90 and r > 1.9 * g and g > 1.5 * b + 10):
                 continue
