@@ -21,7 +21,7 @@ from fastapi import APIRouter, Depends, HTTPException, Request
 from pydantic import BaseModel, ConfigDict, Field
 
 from core.messages import SupervisorState
-from server.api import ServerContext, context
+from server.api import ServerContext, _errors, context
 from server.auth import Principal
 from server.auth import viewer as viewer_dependency
 from server.viser_scene import PlaybackPose, ViserScene
@@ -62,14 +62,16 @@ def _scene(request: Request) -> ViserScene | None:
     return scene if isinstance(scene, ViserScene) else None
 
 
-@router.get("/scene/playback", response_model=PlaybackStatus, tags=["player"])
+@router.get("/scene/playback", response_model=PlaybackStatus, responses=_errors(401), tags=["player"])
 def playback_status(request: Request, _: Viewer) -> PlaybackStatus:
     """Whether the 3D view runs, and the pose the player has put there."""
     scene = _scene(request)
     return PlaybackStatus(available=scene is not None, pose=None if scene is None else scene.playback_pose)
 
 
-@router.put("/scene/playback", response_model=PlaybackStatus, tags=["player"])
+@router.put(
+    "/scene/playback", response_model=PlaybackStatus, responses=_errors(400, 401, 403, 409, 413, 422), tags=["player"]
+)
 def put_playback(ctx: Ctx, request: Request, _: Viewer, body: PlaybackRequest) -> PlaybackStatus:
     """Draw the played run's vehicle at ``pose`` in the 3D view (409 while a run is in progress)."""
     scene = _scene(request)
@@ -81,7 +83,7 @@ def put_playback(ctx: Ctx, request: Request, _: Viewer, body: PlaybackRequest) -
     return PlaybackStatus(available=True, pose=scene.playback_pose)
 
 
-@router.delete("/scene/playback", response_model=PlaybackStatus, tags=["player"])
+@router.delete("/scene/playback", response_model=PlaybackStatus, responses=_errors(401, 403), tags=["player"])
 def delete_playback(request: Request, _: Viewer) -> PlaybackStatus:
     """Remove the played vehicle from the 3D view."""
     scene = _scene(request)
@@ -90,7 +92,7 @@ def delete_playback(request: Request, _: Viewer) -> PlaybackStatus:
     return PlaybackStatus(available=scene is not None, pose=None)
 
 
-@router.get("/uploads/limit", response_model=UploadLimit, tags=["player"])
+@router.get("/uploads/limit", response_model=UploadLimit, responses=_errors(401), tags=["player"])
 def upload_limit(ctx: Ctx, _: Viewer) -> UploadLimit:
     """The largest upload (request body) the server accepts."""
     return UploadLimit(max_bytes=ctx.settings.max_body_bytes)
