@@ -15,6 +15,7 @@ from starlette.concurrency import run_in_threadpool
 
 from core.runtime.api import Refused
 from core.runtime.start_checks import start_checks
+from server.api import _errors
 from server.auth import Principal
 from server.auth import viewer as viewer_dependency
 from server.models import StartChecksResponse
@@ -31,7 +32,7 @@ router = APIRouter(prefix="/api")
 Viewer = Annotated[Principal, Depends(viewer_dependency)]
 
 
-@router.get("/run/checks", response_model=StartChecksResponse, tags=["motion"])
+@router.get("/run/checks", response_model=StartChecksResponse, responses=_errors(401, 501), tags=["motion"])
 async def run_checks(request: Request, _: Viewer) -> StartChecksResponse:
     """Every start check with its state and why; ``ready`` when a Start would pass them all."""
     runtime = request.app.state.ctx.runtime

@@ -42,9 +42,15 @@ VIEWER_ROUTES = {
     ("GET", "/api/runs/{name}/series"),
     ("GET", "/api/runs/{name}/frame"),
     ("GET", "/api/runs/{name}/track"),
+    # (logsweb) the player's vehicle in the 3D view, the upload limit
+    ("GET", "/api/scene/playback"),
+    ("PUT", "/api/scene/playback"),
+    ("DELETE", "/api/scene/playback"),
+    ("GET", "/api/uploads/limit"),
 }
 NEEDS_A_RUN = {("GET", f"/api/runs/{{name}}/{p}") for p in ("player", "series", "frame", "track")} | {
-    ("GET", "/api/trajectories/{tid}")
+    ("GET", "/api/trajectories/{tid}"),
+    ("PUT", "/api/scene/playback"),  # a pose, and a 3D view to show it in
 }
 OPERATOR_ROUTES = {
     ("POST", "/api/control/acquire"),
