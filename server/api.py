@@ -125,6 +125,7 @@ def _errors(*codes: int) -> dict[int | str, dict[str, Any]]:
         413: "Request body too large",
         416: "Range not satisfiable",
         422: "A field is missing, unknown, of the wrong type or out of range",
+        501: "This runtime cannot answer that",
     }
     return {c: {"model": ErrorResponse, "description": text[c]} for c in codes}
 
