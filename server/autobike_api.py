@@ -30,7 +30,7 @@ import shutil
 import tempfile
 import threading
 from collections import OrderedDict
-from pathlib import Path
+from pathlib import Path, PurePath
 from typing import Annotated, Any
 
 from fastapi import APIRouter, HTTPException, Query, Request
@@ -109,8 +109,10 @@ async def _read(request: Request) -> bytes:
 
 
 def _file_error(exc: AutobikeFileError) -> HTTPException:
+    # the file's own name only: where the server unpacked or staged it is none of the client's business
+    source = PurePath(exc.source).name
     return HTTPException(
-        422, detail=[{"loc": ["body"], "msg": p, "type": "file", "source": exc.source} for p in exc.problems]
+        422, detail=[{"loc": ["body"], "msg": p, "type": "file", "source": source} for p in exc.problems]
     )
 
 

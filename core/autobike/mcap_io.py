@@ -25,7 +25,7 @@ from mcap.writer import CompressionType, Writer
 from pydantic import BaseModel, ValidationError
 
 from core.config import ConfigError, ScooterdeckConfig, config_to_data, dump_yaml, parse_config
-from core.runtime.recorder import CHUNK_SIZE_BYTES, LIBRARY, PROFILE
+from core.runtime.recorder import CHUNK_SIZE_BYTES, LIBRARY, PROFILE, SEGMENT_METADATA
 from core.runtime.topics import DERIVED_FROM, MODEL_BY_NAME, TOPIC_BY_NAME, derive, encode, schema_of
 
 
@@ -80,6 +80,7 @@ def write_run(
                     "document": json.dumps(config_to_data(config), separators=(",", ":")),
                 },
             )
+            writer.add_metadata(SEGMENT_METADATA, {"kind": "run"})  # listed as a run, as the recorder marks its runs
             for name, record in (extra_metadata or {}).items():
                 writer.add_metadata(name, record)
             writer.add_attachment(

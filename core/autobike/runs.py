@@ -49,6 +49,10 @@ class RunOutcome:
         return dict(self.__dict__)
 
 
+MAX_TRAVEL_SPEED_M_S = 30.0
+"""Steps of the estimate faster than this (m/s) are frame jumps, not distance (``outcome``)."""
+
+
 def _t(message: BaseModel, epoch_ns: int) -> float:
     t = getattr(message, "t_s", None)
     if t is not None:
@@ -172,7 +176,10 @@ class RunView:
             d = 0.0
             for a, b in itertools.pairwise(est):
                 step = math.hypot(b.x_m - a.x_m, b.y_m - a.y_m)
-                if math.isfinite(step):
+                dt = b.t_s - a.t_s
+                # a jump faster than any vehicle here is the estimate's frame moving (an on-board
+                # filter re-anchoring at its first GNSS fix, a reset), not distance travelled
+                if math.isfinite(step) and (dt > 0 and step / dt <= MAX_TRAVEL_SPEED_M_S):
                     d += step
             distance = d
         return RunOutcome(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import tempfile
 import zipfile
 from pathlib import Path
 
@@ -170,6 +171,8 @@ def test_bad_logs_are_refused_and_leave_nothing(served: Served) -> None:
         assert r.status_code == 422, r.text
         assert message in r.text
         assert str(served.settings.data_dir) not in r.text  # no server paths in the answer
+        assert tempfile.gettempdir() not in r.text  # nor where the upload was staged
+        assert all("/" not in d.get("source", "") for d in r.json()["detail"]), r.text
     r = served.client.post("/api/runs/import", content=b"x" * (5 * 1024 * 1024), headers=served.op())
     assert r.status_code == 413
     assert served.client.post("/api/runs/import", content=b"x", headers=served.viewer()).status_code == 403
