@@ -83,6 +83,7 @@ class RuntimeStatus(BaseModel):
     first_cause: str | None = None
     chain: tuple[str, ...] = ()
     drive_health: DriveHealth | None = None  # newest /drive/health (battery, temperatures, fault)
+    awaiting_catch: bool = False  # a controlled stop holds the catch speed: POST /api/run/catch when caught
 
 
 class RuntimeApi(Protocol):

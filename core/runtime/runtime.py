@@ -663,6 +663,7 @@ class Runtime:
             recording_problem=self.recording_problem(),
             first_cause=sup.first_cause,
             chain=sup.chain,
+            awaiting_catch=sup.awaiting_catch,
             drive_health=health if isinstance(health := self._bus.latest_message("/drive/health"), DriveHealth)
             else None,
         )
@@ -698,7 +699,7 @@ class Runtime:
             if st in wanted:
                 return st
             if time.monotonic() > deadline:
-                raise TimeoutError(f"state {st}, waited for {sorted(wanted)}")
+                raise TimeoutError(f"state {st} ({self._supervisor_status().reason}), waited for {sorted(wanted)}")
             time.sleep(0.002)
 
     # ------------------------------------------------------------------ RuntimeApi: motion

@@ -108,6 +108,11 @@ def test_low_battery_on_the_emulated_vesc_stops_the_run(tmp_path: Path) -> None:
                 assert stop["source"] == "monitor:battery"
                 if st["state"] == "STOPPING":
                     assert st["reason"].startswith("battery:")
+                # a controlled stop of the e-scooter ends in the operator's catch (docs/runtime.md)
+                _wait(lambda: (s := status())["awaiting_catch"] or s["state"] == "READY", 20, "the catch prompt")
+                if status()["state"] == "STOPPING":
+                    r = client.post("/api/run/catch", json={"lease": lease}, headers=OP)
+                    assert r.status_code == 200, r.text
                 rt.wait_for_state(S.READY, timeout_s=20)
                 r = client.post("/api/run/start", json={"lease": lease, "speed_m_s": 1.0}, headers=OP)
                 assert r.status_code == 409, r.text

@@ -658,6 +658,7 @@ export const TOPIC_OF_MODEL = Object.freeze(Object.fromEntries(
  * @property {(string|null)=} first_cause
  * @property {Array<string>=} chain
  * @property {(DriveHealth|null)=} drive_health
+ * @property {boolean=} awaiting_catch
  * @property {ControlSnapshot} control
  * @property {CalibrationProgress} calibration
  * @property {number} server_time_s The server's monotonic clock (s)
