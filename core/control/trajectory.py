@@ -19,6 +19,13 @@ starts at the origin, where the simulated vehicle starts:
 closest point's arc length, the signed lateral error (positive when the vehicle is LEFT of
 the path, as the heading convention makes natural), the heading error psi - psi_path
 wrapped to [-pi, pi], and the path's curvature there (1/m, positive turning left).
+
+A polyline that passes the same place twice (Autobike's rosette runs its petals' straights
+through the centre, crossing and retracing each other) is followed in order: given the
+previous closest segment, the search looks only at segments within ``HINT_WINDOW_M`` of
+arc length of it. Searched over all segments, the closest point at a crossing can be on
+another pass (another petal, or the same line run the other way: a heading error of 90 or
+180 deg), and the tracker then steers for it.
 """
 
 from __future__ import annotations
@@ -39,6 +46,11 @@ from core.config import (
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
+
+HINT_WINDOW_M = 5.0
+"""Arc length (m) either side of the previous closest segment that the next search covers:
+far more than one control period's travel (0.15 m at 15 m/s and 100 Hz), far less than the
+arc between two passes of the rosette through one place (30 m)."""
 
 
 def wrap_angle(a: FloatArray | float) -> FloatArray:
@@ -67,6 +79,8 @@ class Trajectory:
     radius_m: float = 0.0  # circle
     heading_rad: float = 0.0  # line
     curvature: FloatArray | None = None  # per polyline segment (1/m)
+    arc_m: FloatArray | None = None  # polylines: arc length at each point (m)
+    hint_window: int = 0  # polylines: most segments starting within HINT_WINDOW_M of one segment's start
 
     @property
     def start(self) -> tuple[float, float, float]:
@@ -113,7 +127,13 @@ def _polyline(kind: str, pts: FloatArray) -> Trajectory:
         dh = wrap_angle(np.diff(heading))
         vertex_k[1:-1] = dh / (0.5 * (length[:-1] + length[1:]))
     seg_k = 0.5 * (vertex_k[:-1] + vertex_k[1:])
-    return Trajectory(kind=kind, points=pts, start_heading_rad=float(heading[0]), curvature=seg_k)
+    arc = np.concatenate([[0.0], np.cumsum(length)])
+    starts = arc[:-1]
+    reach = np.searchsorted(starts, starts + HINT_WINDOW_M, side="right") - np.arange(len(starts))
+    return Trajectory(
+        kind=kind, points=pts, start_heading_rad=float(heading[0]), curvature=seg_k, arc_m=arc,
+        hint_window=int(reach.max()),
+    )
 
 
 def path_errors(
@@ -122,13 +142,14 @@ def path_errors(
     y_m: FloatArray | float,
     yaw_rad: FloatArray | float,
     hint_index: IntArray | int | None = None,
-    window: int = 200,
+    window: int | None = None,
 ) -> PathErrors:
     """Closest point, lateral and heading error and curvature for vehicles at (x, y, yaw).
 
-    ``hint_index`` (polylines): search only segments within ``window`` of it (the previous
-    closest segment), so a path that crosses itself is followed in order and a long table
-    stays cheap; None searches every segment.
+    ``hint_index`` (polylines): search only near it (the previous closest segment), so a
+    path that crosses itself is followed in order and a long table stays cheap: segments
+    within ``window`` segments of it, or by default within ``HINT_WINDOW_M`` of arc length;
+    None searches every segment.
     """
     if traj.kind in ("circle", "line") and type(x_m) is float and type(y_m) is float and type(yaw_rad) is float:
         return _analytic_errors_scalar(traj, x_m, y_m, yaw_rad)
@@ -194,7 +215,7 @@ def _polyline_errors(
     y: FloatArray,
     yaw: FloatArray,
     hint_index: IntArray | int | None,
-    window: int,
+    window: int | None,
 ) -> PathErrors:
     pts = traj.points
     a = pts[:-1]
@@ -205,12 +226,19 @@ def _polyline_errors(
     px = np.atleast_1d(x).ravel()
     py = np.atleast_1d(y).ravel()
     n = len(px)
+    outside: npt.NDArray[np.bool_] | None = None
     if hint_index is None:
         cand = np.broadcast_to(np.arange(nseg), (n, nseg))
     else:
-        hint = np.broadcast_to(np.atleast_1d(np.asarray(hint_index, dtype=np.int64)).ravel(), (n,))
-        lo = np.clip(hint - window, 0, max(nseg - 2 * window - 1, 0))
-        cand = np.clip(lo[:, None] + np.arange(min(2 * window + 1, nseg))[None, :], 0, nseg - 1)
+        hint = np.clip(np.broadcast_to(np.atleast_1d(np.asarray(hint_index, dtype=np.int64)).ravel(), (n,)), 0, nseg - 1)
+        by_arc = window is None and traj.arc_m is not None
+        w = (traj.hint_window if by_arc else window) or 1
+        lo = np.clip(hint - w, 0, max(nseg - 2 * w - 1, 0))
+        cand = np.clip(lo[:, None] + np.arange(min(2 * w + 1, nseg))[None, :], 0, nseg - 1)
+        if by_arc:
+            assert traj.arc_m is not None
+            starts = traj.arc_m[:-1]
+            outside = np.abs(starts[cand] - starts[hint][:, None]) > HINT_WINDOW_M
     ax = a[cand, 0]
     ay = a[cand, 1]
     dx = d[cand, 0]
@@ -223,6 +251,8 @@ def _polyline_errors(
     qx = ax + t * dx - px[:, None]
     qy = ay + t * dy - py[:, None]
     dist2 = qx * qx + qy * qy
+    if outside is not None:
+        dist2 = np.where(outside, np.inf, dist2)
     best = np.argmin(dist2, axis=1)
     rows = np.arange(n)
     seg = cand[rows, best]
