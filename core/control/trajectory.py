@@ -230,7 +230,8 @@ def _polyline_errors(
     if hint_index is None:
         cand = np.broadcast_to(np.arange(nseg), (n, nseg))
     else:
-        hint = np.clip(np.broadcast_to(np.atleast_1d(np.asarray(hint_index, dtype=np.int64)).ravel(), (n,)), 0, nseg - 1)
+        hint = np.broadcast_to(np.atleast_1d(np.asarray(hint_index, dtype=np.int64)).ravel(), (n,))
+        hint = np.clip(hint, 0, nseg - 1)
         by_arc = window is None and traj.arc_m is not None
         w = (traj.hint_window if by_arc else window) or 1
         lo = np.clip(hint - w, 0, max(nseg - 2 * w - 1, 0))

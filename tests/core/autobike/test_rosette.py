@@ -1,0 +1,109 @@
+"""The red bike on Autobike's AstaZero rosette reference (Reference_trajectory.csv) in sim."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from core.autobike.trajectory_file import read_trajectory_csv
+from core.closedloop import run_closed_loop, with_overrides
+from core.config import TableTrajectory, load_config
+from core.control.trajectory import Trajectory, make_trajectory, path_errors
+
+ROSETTE = Path("autobike-sessions") / "astazero-2024-08-29-rosette-r10" / "Reference_trajectory.csv"
+G = 9.81
+
+
+def _rosette(shared_reference: Path) -> tuple[Path, Trajectory]:
+    path = shared_reference / ROSETTE
+    return path, make_trajectory(TableTrajectory(kind="table", file=str(path)))
+
+
+def _followed(traj: Trajectory, xs: np.ndarray, ys: np.ndarray, yaws: np.ndarray, window: int | None = None):
+    """Index, lateral and heading error along a trajectory of positions, each search hinted by the last."""
+    hint: int | None = 0
+    out = []
+    for x, y, yaw in zip(xs.tolist(), ys.tolist(), yaws.tolist(), strict=True):
+        e = path_errors(traj, x, y, yaw, hint, window)
+        hint = int(e.index)
+        out.append((hint, float(e.lateral_m), float(e.heading_rad)))
+    return np.array(out)
+
+
+@pytest.mark.reference
+def test_the_rosette_is_searched_in_order(shared_reference: Path) -> None:
+    # a vehicle 0.3 m left of the path, driven along it: the search keeps to its own pass
+    _, traj = _rosette(shared_reference)
+    p, d = traj.points, np.diff(traj.points, axis=0)
+    h = np.arctan2(d[:, 1], d[:, 0])
+    mid = p[:-1] + 0.5 * d + 0.3 * np.column_stack([-np.sin(h), np.cos(h)])
+    got = _followed(traj, mid[:, 0], mid[:, 1], h)
+    assert np.all(np.diff(got[:, 0]) >= 0), "the closest segment went back"
+    np.testing.assert_allclose(got[:, 0], np.arange(len(h)))
+    assert np.max(np.abs(got[:, 1] - 0.3)) < 1e-6
+    # the old search (200 segments, 60 m here) jumps to the other passes through the centre
+    old = _followed(traj, mid[:, 0], mid[:, 1], h, window=200)
+    assert np.max(np.abs(old[:, 2])) > 1.0
+
+
+@pytest.mark.reference
+def test_a_petal_in_steady_turn_is_within_the_red_bike_limits(shared_reference: Path, configs_dir: Path) -> None:
+    path, traj = _rosette(shared_reference)
+    table = read_trajectory_csv(path)
+    vref = min(table.vref_m_s)  # 2.6 m/s on the petals (3.0 on the lead-in)
+    assert traj.curvature is not None
+    petal = np.abs(traj.curvature[np.abs(traj.curvature) > 0.1])
+    kappa = float(np.median(petal))
+    assert kappa == pytest.approx(0.204, abs=0.002)  # radius 4.9 m
+    cfg = load_config(configs_dir / "bicycle-red.yaml")
+    v = cfg.vehicle
+    b, lam = v.lr_m + v.lf_m, math.radians(v.lambda_deg)  # type: ignore[union-attr]
+    roll = math.degrees(math.atan(vref**2 * kappa / G))
+    steer = math.degrees(math.atan(b * kappa / math.sin(lam)))
+    rt = cfg.control.roll_tracking
+    assert rt is not None and cfg.motors.steering is not None
+    print(f"petal: kappa {kappa:.4f} 1/m (R {1 / kappa:.2f} m), at Vref {vref} m/s roll {roll:.1f} deg "
+          f"(limit {rt.max_roll_ref_deg}), steer {steer:.1f} deg (limit {cfg.motors.steering.max_steer_angle_deg})")
+    assert roll < rt.max_roll_ref_deg and steer < cfg.motors.steering.max_steer_angle_deg
+    # what is not a steady turn: the curvature steps from 0 to +-kappa where a petal starts,
+    # and the heading turns by 11.4 deg at one point where a petal ends (55 times)
+    d = np.diff(traj.points, axis=0)
+    kinks = np.degrees(np.abs(np.angle(np.exp(1j * np.diff(np.arctan2(d[:, 1], d[:, 0]))))))
+    assert np.sum(kinks > 10.0) == 55 and np.max(kinks) == pytest.approx(11.4, abs=0.05)
+
+
+def _run(shared_reference: Path, configs_dir: Path, speed: float, duration_s: float):
+    path, traj = _rosette(shared_reference)
+    cfg = with_overrides(load_config(configs_dir / "bicycle-red.yaml"),
+                         updates={"trajectory.shape": {"kind": "table", "file": str(path)}}, speed_m_s=speed)
+    result = run_closed_loop(cfg, duration_s=duration_s, speed_m_s=speed)
+    tr = result.trace
+    lat = _followed(traj, tr.array("x_m"), tr.array("y_m"), tr.array("yaw_rad"))[:, 1]
+    return result, traj, float(np.sqrt(np.mean(lat**2)))
+
+
+@pytest.mark.reference
+def test_the_red_bike_follows_the_whole_rosette_at_3_m_s(shared_reference: Path, configs_dir: Path) -> None:
+    _, traj = _rosette(shared_reference)
+    assert traj.arc_m is not None
+    length = float(traj.arc_m[-1])
+    result, _, rms = _run(shared_reference, configs_dir, 3.0, length / 3.0)
+    m = result.metrics
+    print(f"rosette at 3.0 m/s: {length:.0f} m in {m.duration_s:.0f} s, fell {m.fell}, "
+          f"RMS lateral error {rms:.3f} m, max roll {m.max_abs_roll_deg:.1f} deg")
+    assert not m.fell and m.stop_reason is None
+    assert m.duration_s == pytest.approx(length / 3.0, abs=0.05)
+    # bound: a pass lost at the centre costs metres (up to 3 m before the fix); the 55
+    # kinks and 110 curvature steps each cost a transient of a few decimetres
+    assert rms < 0.5
+
+
+@pytest.mark.reference
+@pytest.mark.xfail(strict=True, reason="at Vref 2.6 m/s the red bike falls entering a petal (docs/autobike.md)")
+def test_the_red_bike_follows_the_rosette_at_vref(shared_reference: Path, configs_dir: Path) -> None:
+    result, _, rms = _run(shared_reference, configs_dir, 2.6, 120.0)
+    print(f"rosette at 2.6 m/s: fell {result.metrics.fell} after {result.metrics.duration_s:.1f} s, RMS {rms:.3f} m")
+    assert not result.metrics.fell
