@@ -18,7 +18,9 @@ starts at the origin, where the simulated vehicle starts:
 ``path_errors`` gives, for positions and headings (floats or arrays of N vehicles), the
 closest point's arc length, the signed lateral error (positive when the vehicle is LEFT of
 the path, as the heading convention makes natural), the heading error psi - psi_path
-wrapped to [-pi, pi], and the path's curvature there (1/m, positive turning left).
+wrapped to [-pi, pi], and the path's curvature there (1/m, positive turning left). On a
+polyline psi_path turns linearly along each segment between the vertices' headings (the
+means of the neighbouring segments'), so a sampled curve has a continuous heading.
 
 A polyline that passes the same place twice (Autobike's rosette runs its petals' straights
 through the centre, crossing and retracing each other) is followed in order: given the
@@ -260,7 +262,16 @@ def _polyline_errors(
     sdx, sdy = d[seg, 0], d[seg, 1]
     norm = np.sqrt(seg_len2[seg])
     cross = (sdx * (py - a[seg, 1]) - sdy * (px - a[seg, 0])) / norm
-    path_heading = np.arctan2(sdy, sdx)
+    # the heading turns linearly along each segment, from the mean of its neighbours' at
+    # one vertex to the next: a polyline's own headings step at every vertex (3.5 deg every
+    # 0.3 m on the rosette's petals), a sawtooth in e_psi that the tracker steers with
+    seg_heading = np.arctan2(sdy, sdx)
+    tb = np.clip(t[rows, best], 0.0, 1.0)
+    prev_h = np.arctan2(d[np.maximum(seg - 1, 0), 1], d[np.maximum(seg - 1, 0), 0])
+    next_h = np.arctan2(d[np.minimum(seg + 1, nseg - 1), 1], d[np.minimum(seg + 1, nseg - 1), 0])
+    start_h = seg_heading + 0.5 * wrap_angle(prev_h - seg_heading)
+    end_h = seg_heading + 0.5 * wrap_angle(next_h - seg_heading)
+    path_heading = wrap_angle(start_h + tb * (end_h - start_h))
     curv = traj.curvature[seg] if traj.curvature is not None else np.zeros(n)
     yaw_flat = np.broadcast_to(np.atleast_1d(yaw).ravel(), (n,))
     return PathErrors(

@@ -86,24 +86,19 @@ def _run(shared_reference: Path, configs_dir: Path, speed: float, duration_s: fl
 
 
 @pytest.mark.reference
-def test_the_red_bike_follows_the_whole_rosette_at_3_m_s(shared_reference: Path, configs_dir: Path) -> None:
-    _, traj = _rosette(shared_reference)
+def test_the_red_bike_follows_the_whole_rosette_at_vref(shared_reference: Path, configs_dir: Path) -> None:
+    path, traj = _rosette(shared_reference)
     assert traj.arc_m is not None
     length = float(traj.arc_m[-1])
-    result, _, rms = _run(shared_reference, configs_dir, 3.0, length / 3.0)
+    speed = read_trajectory_csv(path).reference_speed_m_s  # as ``scooterdeck sim --trajectory-file``: 2.6 m/s
+    result, _, rms = _run(shared_reference, configs_dir, speed, length / speed)
     m = result.metrics
-    print(f"rosette at 3.0 m/s: {length:.0f} m in {m.duration_s:.0f} s, fell {m.fell}, "
-          f"RMS lateral error {rms:.3f} m, max roll {m.max_abs_roll_deg:.1f} deg")
+    hits = sum(result.trace.steer_limit_hit)
+    print(f"rosette at {speed:.2f} m/s: {length:.0f} m in {m.duration_s:.0f} s, fell {m.fell}, "
+          f"RMS lateral error {rms:.3f} m, max roll {m.max_abs_roll_deg:.1f} deg, steer limit hit in {hits} cycles")
     assert not m.fell and m.stop_reason is None
-    assert m.duration_s == pytest.approx(length / 3.0, abs=0.05)
-    # bound: a pass lost at the centre costs metres (up to 3 m before the fix); the 55
-    # kinks and 110 curvature steps each cost a transient of a few decimetres
+    assert m.duration_s == pytest.approx(length / speed, abs=0.05)
+    # bound: a pass lost at the centre costs metres (3 m before the in-order search); 0.5 m
+    # is a tenth of the petal's radius and leaves room for the transients at the 55 kinks
+    # and 110 curvature steps, which a zero-error tracker could not follow either
     assert rms < 0.5
-
-
-@pytest.mark.reference
-@pytest.mark.xfail(strict=True, reason="at Vref 2.6 m/s the red bike falls entering a petal (docs/autobike.md)")
-def test_the_red_bike_follows_the_rosette_at_vref(shared_reference: Path, configs_dir: Path) -> None:
-    result, _, rms = _run(shared_reference, configs_dir, 2.6, 120.0)
-    print(f"rosette at 2.6 m/s: fell {result.metrics.fell} after {result.metrics.duration_s:.1f} s, RMS {rms:.3f} m")
-    assert not result.metrics.fell

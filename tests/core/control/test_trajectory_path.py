@@ -114,3 +114,15 @@ def test_feedforward_is_the_steady_turn(params: LeanSteerParams) -> None:
     # left of the path: lean right, toward it
     e_left = path_errors(traj, 0.0, 0.5, 0.0)
     assert float(path_tracking(e_left, phi_ff, 0.0, delta_ff, 2.5, tracker)) > float(phi_ff)
+
+
+def test_a_table_circle_has_a_smooth_heading() -> None:
+    # on a circle sampled every 0.3 m (R 4.9 m: the rosette's petal) the segments' own
+    # headings step 3.5 deg at each vertex; the path heading turns along the segment instead
+    r, step = 4.9, 0.3
+    th = np.arange(0.0, 2 * math.pi, step / r)
+    pts = tuple((r * math.sin(a), r - r * math.cos(a)) for a in th)
+    traj = make_trajectory(TableTrajectory(kind="table", points=pts))
+    a = np.linspace(0.5, 5.5, 997)  # positions on the circle, heading along its tangent
+    e = path_errors(traj, r * np.sin(a), r - r * np.cos(a), a)
+    assert np.max(np.abs(e.heading_rad)) < math.radians(0.2)
