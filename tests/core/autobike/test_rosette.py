@@ -107,7 +107,7 @@ def _at_vref(shared_reference: Path, configs_dir: Path, duration_s: float | None
 
 @pytest.mark.reference
 def test_the_red_bike_follows_the_rosette_at_vref_for_120_s(shared_reference: Path, configs_dir: Path) -> None:
-    # the lead-in and 9 petals (310 m); before the two fixes in core/control/trajectory.py
+    # the lead-in and about 9 petals (312 m); before the two fixes in core/control/trajectory.py
     # the bike fell at 35-60 s entering a petal
     _at_vref(shared_reference, configs_dir, 120.0)
 
