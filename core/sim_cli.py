@@ -2,9 +2,10 @@
 
 ``sim`` runs one closed loop (``core.closedloop.run_closed_loop``: simulated drivers and
 the configured pipeline on a virtual clock) and prints its metrics; ``sweep speed`` and
-``sweep gains`` batch-simulate many scenarios at once (``core.closedloop.sweep`` on
-``core.sim.batch``) as S1 section 4.1 and appendix C did. A progress bar goes to stderr
-when stderr is a terminal and ``--json`` is not given.
+``sweep gains`` run many scenarios (``core.sweep.sweep``) as S1 section 4.1 and appendix C
+did: by default each one a full closed loop like ``sim``, spread over this machine's cores
+or a Dask cluster (``--scheduler``); with ``--ideal`` all at once on the true-state batch.
+A progress bar goes to stderr when stderr is a terminal and ``--json`` is not given.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from core.config import LEAN_STEER_CONTROLLERS, LEAN_STEER_KINDS, SEGWAY_CONTROLLERS, ConfigError, load_config
+from core.sweep import INITIAL_ANGLE_DEG
 
 
 def register(sub: Any) -> None:
@@ -33,30 +35,90 @@ def register(sub: Any) -> None:
     start.add_argument("--initial-pitch-deg", type=float, metavar="A", help="segway: initial pitch (deg)")
     sim.add_argument("--duration", type=float, default=20.0, metavar="S", help="simulated seconds (default 20)")
     sim.add_argument("--seed", type=int, metavar="N", help="default: simulation.seed")
+    sim.add_argument(
+        "--no-follow",
+        dest="follow",
+        action="store_false",
+        help="lean-steer: balance straight on (roll reference 0) instead of following the trajectory",
+    )
     sim.add_argument("--out", type=Path, metavar="RUN.mcap", help="record the run to MCAP")
     sim.add_argument("--json", action="store_true", help="machine-readable output")
     sim.set_defaults(handler=_sim)
 
-    sweep = sub.add_parser("sweep", help="batch sweeps over speed or controller gains (S1 4.1, app. C)")
+    sweep = sub.add_parser(
+        "sweep",
+        help="sweeps over speed or controller gains (S1 4.1, app. C)",
+        description=SWEEP_DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     ssub = sweep.add_subparsers(dest="sweep_command", required=True, metavar="SUBCOMMAND")
-    speed = ssub.add_parser("speed", help="which speeds balance; the minimum stable speed")
+    speed = ssub.add_parser(
+        "speed",
+        help="which speeds balance; the minimum stable speed",
+        description=SWEEP_DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     speed.add_argument("--config", required=True, metavar="FILE")
     speed.add_argument("--from", dest="start", type=float, required=True, metavar="A", help="m/s")
     speed.add_argument("--to", dest="stop", type=float, required=True, metavar="B", help="m/s (included on a step)")
     speed.add_argument("--step", type=float, required=True, metavar="S", help="m/s")
-    speed.add_argument("--duration", type=float, default=20.0, metavar="S", help="simulated seconds (default 20)")
-    speed.add_argument("--json", action="store_true", help="machine-readable output")
+    _sweep_options(speed)
     speed.set_defaults(handler=_sweep_speed)
     gains = ssub.add_parser(
-        "gains", help="a grid of balancing gains at one speed (pd: kp, kd; cascade/path: outer P, inner P)"
+        "gains",
+        help="a grid of balancing gains at one speed (pd: kp, kd; cascade/path: outer P, inner P)",
+        description=SWEEP_DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     gains.add_argument("--config", required=True, metavar="FILE")
     gains.add_argument("--kp", required=True, metavar="LIST", help="comma-separated, e.g. 1,1.3,2")
     gains.add_argument("--kd", required=True, metavar="LIST", help="comma-separated")
     gains.add_argument("--speed", type=float, required=True, metavar="V", help="m/s")
-    gains.add_argument("--duration", type=float, default=20.0, metavar="S", help="simulated seconds (default 20)")
-    gains.add_argument("--json", action="store_true", help="machine-readable output")
+    _sweep_options(gains)
     gains.set_defaults(handler=_sweep_gains)
+
+
+SWEEP_DESCRIPTION = """\
+Each scenario runs twice with the same seed: pushed (starting at a roll, segway: pitch,
+of --push-deg) and, its twin, without the push.
+
+By default every run is the full closed loop, exactly `scooterdeck sim --speed V
+--initial-roll-deg PUSH --seed S`: simulated devices, the estimator in the loop, the
+configured controller following the configured trajectory, the supervisor's limits. Runs
+go to a local process pool (one per core; --workers) or, with --scheduler, to a Dask
+cluster. --ideal runs every scenario at once on the vectorized true-state model instead
+(no sensors, estimator or actuator lag; constant speed), with the same control laws.
+
+  fell    the pushed run reached safety.max_roll_deg (segway: max_pitch_deg), the limit
+          where the supervisor stops a run, or the simulated vehicle fell.
+  stable  neither run fell, and the push died out: the largest |angle difference| between
+          the pushed run and its twin over the last quarter of the run is below half of
+          the largest over the first quarter, or below 0.25 deg.
+
+The minimum stable speed is the lowest speed from which every faster swept speed is
+stable. Speeds above safety.max_speed_m_s are clamped there by the controller.
+"""
+
+
+def _sweep_options(parser: Any) -> None:
+    parser.add_argument("--duration", type=float, default=20.0, metavar="S", help="simulated seconds (default 20)")
+    parser.add_argument(
+        "--push-deg", type=float, default=INITIAL_ANGLE_DEG, metavar="A", help="initial roll/pitch push (default 2)"
+    )
+    parser.add_argument("--seed", type=int, metavar="N", help="sensor seed of every run (default: simulation.seed)")
+    parser.add_argument("--ideal", action="store_true", help="true-state batch instead of the full cycle")
+    parser.add_argument(
+        "--no-follow",
+        dest="follow",
+        action="store_false",
+        help="balance straight on along the trajectory's start (roll reference 0; path always follows)",
+    )
+    where = parser.add_mutually_exclusive_group()
+    where.add_argument(
+        "--scheduler", metavar="ADDRESS", help="run on this Dask scheduler (e.g. tcp://10.0.0.5:8786)"
+    )
+    where.add_argument("--workers", type=int, metavar="N", help="local processes (default: one per core)")
+    parser.add_argument("--json", action="store_true", help="machine-readable output")
 
 
 def _progress_wanted(args: argparse.Namespace) -> bool:
@@ -64,20 +126,27 @@ def _progress_wanted(args: argparse.Namespace) -> bool:
 
 
 class _Progress:
-    """A tqdm bar on stderr over simulated seconds, or nothing."""
+    """A tqdm bar on stderr (simulated seconds, or runs of a sweep), or nothing."""
 
-    def __init__(self, enabled: bool, total_s: float, desc: str) -> None:
+    def __init__(self, enabled: bool, total: float, desc: str, unit: str = "sim s") -> None:
         self.bar: Any = None
         self.done = 0.0
         if enabled:
             from tqdm import tqdm
 
-            self.bar = tqdm(total=round(total_s, 3), desc=desc, unit="sim s", file=sys.stderr, leave=False)
+            self.bar = tqdm(total=round(total, 3), desc=desc, unit=unit, file=sys.stderr, leave=False)
 
     def to(self, t_s: float) -> None:
         if self.bar is not None and t_s - self.done >= 0.1:
             self.bar.update(round(t_s - self.done, 3))
             self.done = t_s
+
+    def of(self, done: float, total: float) -> None:
+        """``core.sweep.Progress``: ``done`` of ``total`` so far."""
+        if self.bar is not None and self.bar.total != round(total, 3):
+            self.bar.total = round(total, 3)
+            self.bar.refresh()
+        self.to(done)
 
     def close(self) -> None:
         if self.bar is not None:
@@ -128,6 +197,7 @@ def _sim(args: argparse.Namespace) -> int:
             initial_roll_deg=args.initial_roll_deg or 0.0,
             initial_pitch_deg=args.initial_pitch_deg or 0.0,
             seed=args.seed,
+            follow_trajectory=args.follow,
             record=args.out,
             progress=progress.to,
         )
@@ -182,19 +252,53 @@ def _config_for_sweep(path: str, lean_only: bool) -> Any:
 
 def _run_sweep(
     args: argparse.Namespace, config: Any, speeds: list[float], kp: list[float] | None, kd: list[float] | None
-) -> list[Any]:
-    from core.closedloop import sweep
+) -> list[Any] | None:
+    from core.sweep import sweep
 
-    progress = _Progress(_progress_wanted(args), args.duration, f"sweep ({len(speeds)} speeds)")
-    hook: Callable[[float], None] = progress.to
+    if args.duration <= 0 or not math.isfinite(args.duration):
+        print("error: --duration must be positive", file=sys.stderr)
+        return None
+    if not math.isfinite(args.push_deg) or abs(args.push_deg) > 20.0:
+        print("error: --push-deg must be a finite angle within +-20 deg", file=sys.stderr)
+        return None
+    if args.workers is not None and args.workers < 1:
+        print("error: --workers must be at least 1", file=sys.stderr)
+        return None
+    scenarios = len(speeds) * (len(kp) if kp else 1) * (len(kd) if kd else 1)
+    if args.ideal:
+        progress = _Progress(_progress_wanted(args), args.duration, f"sweep, ideal ({scenarios} scenarios)")
+    else:
+        progress = _Progress(_progress_wanted(args), 2 * scenarios, f"sweep ({scenarios} scenarios x 2)", "run")
+    hook: Callable[[float, float], None] = progress.of
     try:
-        return sweep(config, speeds, kp=kp, kd=kd, duration_s=args.duration, progress=hook)
+        return sweep(
+            config,
+            speeds,
+            kp=kp,
+            kd=kd,
+            duration_s=args.duration,
+            initial_angle_deg=args.push_deg,
+            ideal=args.ideal,
+            follow=args.follow,
+            seed=args.seed,
+            scheduler=args.scheduler,
+            workers=args.workers,
+            progress=hook,
+        )
+    except (OSError, TimeoutError) as exc:
+        where = f"the Dask scheduler at {args.scheduler}" if args.scheduler else "the local workers"
+        print(f"error: {where}: {exc}", file=sys.stderr)
+        return None
     finally:
         progress.close()
 
 
+def _mode(args: argparse.Namespace) -> str:
+    return "ideal (true-state batch)" if args.ideal else "full cycle"
+
+
 def _sweep_speed(args: argparse.Namespace) -> int:
-    from core.closedloop import min_stable_speed
+    from core.sweep import min_stable_speed
 
     try:
         speeds = speed_range(args.start, args.stop, args.step)
@@ -205,6 +309,8 @@ def _sweep_speed(args: argparse.Namespace) -> int:
     if config is None:
         return 2
     outcomes = _run_sweep(args, config, speeds, None, None)
+    if outcomes is None:
+        return 2
     vmin = min_stable_speed(outcomes)
     if args.json:
         print(
@@ -216,11 +322,13 @@ def _sweep_speed(args: argparse.Namespace) -> int:
             )
         )
     else:
-        print(f"{config.name}: {config.control.active}, {args.duration:g} s per speed")
+        print(f"{config.name}: {config.control.active}, {_mode(args)}, {args.duration:g} s per speed")
         for o in outcomes:
             verdict = "stable" if o.stable else ("fell" if o.fell else "unstable")
             print(f"  {o.speed_m_s:7.3f} m/s  {verdict:9s} max |angle| {o.max_abs_angle_deg:6.2f} deg")
         print(f"minimum stable speed: {'none in range' if vmin is None else f'{vmin:g} m/s'}")
+        if max(speeds) > config.safety.max_speed_m_s:
+            print(f"note: speeds above safety.max_speed_m_s = {config.safety.max_speed_m_s:g} m/s are clamped to it")
     return 0
 
 
@@ -237,6 +345,8 @@ def _sweep_gains(args: argparse.Namespace) -> int:
     if config is None:
         return 2
     outcomes = _run_sweep(args, config, [args.speed], kp, kd)
+    if outcomes is None:
+        return 2
     if args.json:
         print(
             json.dumps(
@@ -248,7 +358,10 @@ def _sweep_gains(args: argparse.Namespace) -> int:
             )
         )
     else:
-        print(f"{config.name}: {config.control.active} at {args.speed:g} m/s (rows kp, columns kd; S stable)")
+        print(
+            f"{config.name}: {config.control.active} at {args.speed:g} m/s, {_mode(args)}"
+            " (rows kp, columns kd; S stable, F fell, u unstable)"
+        )
         print("  kp \\ kd " + "".join(f"{d:>8g}" for d in kd))
         for a in kp:
             row = [o for o in outcomes if o.kp == a]

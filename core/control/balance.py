@@ -16,7 +16,8 @@ by 0 and ``limit_hit`` is reported (the pipeline passes it to the supervisor); a
 toward the centre passes. The rate itself is clipped to the motor's maximum.
 
 Every function works element-wise on floats or on numpy arrays of many vehicles (the
-batch sweeps), and is pure.
+batch sweeps of ``core.sweep --ideal``, where the gains too may be arrays, one per
+vehicle), and is pure.
 """
 
 from __future__ import annotations
@@ -34,10 +35,10 @@ ArrayLike = float | FloatArray
 
 @dataclass(frozen=True, slots=True)
 class PdGains:
-    """Balancing PD gains: kp (1/s), kd (1)."""
+    """Balancing PD gains: kp (1/s), kd (1); floats, or arrays of one gain per vehicle (batch sweeps)."""
 
-    kp_1_s: float
-    kd: float
+    kp_1_s: float | FloatArray
+    kd: float | FloatArray
 
     @classmethod
     def from_config(cls, balance: BalancePD) -> PdGains:

@@ -32,9 +32,11 @@ from core.control.balance import ArrayLike, FloatArray, PdGains
 
 @dataclass(frozen=True, slots=True)
 class CascadeGains:
-    outer_kp_1_s: float
-    inner_kp: float
-    inner_kd: float
+    """Cascade gains; the three gains may be arrays of one per vehicle (batch sweeps)."""
+
+    outer_kp_1_s: float | FloatArray
+    inner_kp: float | FloatArray
+    inner_kd: float | FloatArray
     max_roll_ref_rad: float
 
     @classmethod
