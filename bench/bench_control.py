@@ -1,4 +1,4 @@
-"""Estimator + controller step cost per vehicle, against filterpy's bare KalmanFilter, and a sweep's wall time."""
+"""Estimator + controller step cost per vehicle, against filterpy's bare KalmanFilter (sweeps: bench_sweep)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,6 @@ from pathlib import Path
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
-from core.closedloop import min_stable_speed, sweep, with_overrides
 from core.config import load_config
 from core.control.pipeline import SensorFrame
 from core.control.pipelines import make_pipeline
@@ -102,17 +101,6 @@ def main() -> None:
     print(
         f"   filterpy KalmanFilter predict+update, 3 states x 2 measurements: {bare3:8.1f} us  "
         f"(ratio {us_seg / bare3:.1f})"
-    )
-
-    cfg = with_overrides(scooter, controller="cascade", trajectory="circle")
-    speeds = [round(0.5 + 0.25 * k, 3) for k in range(36)]
-    t0 = time.perf_counter()
-    out = sweep(cfg, speeds, duration_s=20.0)
-    wall = time.perf_counter() - t0
-    vmin = min_stable_speed(out)
-    print(
-        f"speed sweep, 36 speeds x 20 s (batch, cascade on the circle): {wall:.2f} s wall "
-        f"(minimum stable speed {vmin} m/s)"
     )
 
 

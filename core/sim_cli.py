@@ -1,7 +1,8 @@
 """``scooterdeck sim`` and ``scooterdeck sweep speed|gains``: closed-loop runs and the thesis' sweeps.
 
-``sim`` runs one closed loop (``core.closedloop.run_closed_loop``: simulated drivers and
-the configured pipeline on a virtual clock) and prints its metrics; ``sweep speed`` and
+``sim`` runs one closed loop (``core.closedloop.run_closed_loop``: the simulated drivers
+and the configured pipeline on the runtime's own control cycle, supervisor included, on a
+virtual clock) and prints its metrics and the supervisor's stop, if any; ``sweep speed`` and
 ``sweep gains`` run many scenarios (``core.sweep.sweep``) as S1 section 4.1 and appendix C
 did: by default each one a full closed loop like ``sim``, spread over this machine's cores
 or a Dask cluster (``--scheduler``); with ``--ideal`` all at once on the true-state batch.

@@ -277,10 +277,10 @@ def run_tasks(
         from distributed import Client
         from distributed import as_completed as dask_completed
 
-        with Client(scheduler, timeout="30s") as client:
+        with Client(scheduler, timeout="30s") as client:  # type: ignore[no-untyped-call]
             futures = client.map(fn, list(tasks), pure=False)
             index = {f.key: i for i, f in enumerate(futures)}
-            for future in dask_completed(futures):
+            for future in dask_completed(futures):  # type: ignore[no-untyped-call]
                 results[index[future.key]] = future.result()
                 done += 1
                 if progress is not None:

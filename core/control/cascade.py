@@ -34,9 +34,9 @@ from core.control.balance import ArrayLike, FloatArray, PdGains
 class CascadeGains:
     """Cascade gains; the three gains may be arrays of one per vehicle (batch sweeps)."""
 
-    outer_kp_1_s: float | FloatArray
-    inner_kp: float | FloatArray
-    inner_kd: float | FloatArray
+    outer_kp_1_s: ArrayLike
+    inner_kp: ArrayLike
+    inner_kd: ArrayLike
     max_roll_ref_rad: float
 
     @classmethod

@@ -1,4 +1,4 @@
-"""core.closedloop: the offline run's metrics, determinism, overrides, sweeps' bookkeeping."""
+"""core.closedloop: the offline run's metrics, determinism, overrides (sweeps: tests/core/test_sweep.py)."""
 
 from __future__ import annotations
 
@@ -9,11 +9,8 @@ import numpy as np
 import pytest
 
 from core.closedloop import (
-    SweepOutcome,
-    min_stable_speed,
     run_closed_loop,
     settling_and_overshoot,
-    sweep,
     with_overrides,
 )
 from core.config import ConfigError, load_config
@@ -45,6 +42,8 @@ def test_run_is_deterministic_and_reports_the_lean_steer_fields() -> None:
         "settling_time_s",
         "overshoot_deg",
         "duration_s",
+        "stop_state",
+        "stop_reason",
     }
     assert data["max_abs_roll_deg"] >= 3.0 - 1e-6
     assert data["duration_s"] == pytest.approx(2.0)
@@ -55,7 +54,9 @@ def test_run_is_deterministic_and_reports_the_lean_steer_fields() -> None:
 def test_segway_fields_and_a_fall() -> None:
     cfg = load_config(CONFIGS / "segway.yaml")
     r = run_closed_loop(cfg, duration_s=1.0, initial_pitch_deg=5.0)
-    assert set(r.metrics.as_json()) == {"fell", "max_abs_pitch_deg", "settling_time_s", "overshoot_deg", "duration_s"}
+    assert set(r.metrics.as_json()) == {
+        "fell", "max_abs_pitch_deg", "settling_time_s", "overshoot_deg", "duration_s", "stop_state", "stop_reason"
+    }
     # too slow for the scooter to balance: it falls and the run ends there
     slow = run_closed_loop(load_config(CONFIGS / "escooter.yaml"), duration_s=10.0, speed_m_s=0.5, initial_roll_deg=5.0)
     assert slow.metrics.fell and slow.metrics.duration_s < 10.0
@@ -75,18 +76,27 @@ def test_with_overrides_validates() -> None:
         with_overrides(cfg, trajectory="spiral")
 
 
-def test_min_stable_speed_is_where_everything_faster_balances() -> None:
-    def o(v: float, ok: bool) -> SweepOutcome:
-        return SweepOutcome(v, 1.0, 1.0, ok, not ok, None, 0.0, 0.0)
+def test_the_consoles_held_start_runs_through_the_same_cycle() -> None:
+    """Scenario.for_runtime: the e-scooter held upright from rest until 2 m/s, then balanced."""
+    from core.sim import Scenario
 
-    assert min_stable_speed([o(1.0, False), o(1.5, True), o(2.0, False), o(2.5, True), o(3.0, True)]) == 2.5
-    assert min_stable_speed([o(1.0, True), o(2.0, True)]) == 1.0
-    assert min_stable_speed([o(1.0, True), o(2.0, False)]) is None
+    cfg = load_config(CONFIGS / "escooter.yaml")
+    r = run_closed_loop(cfg, duration_s=6.0, scenario=Scenario.for_runtime(cfg), seed=3)
+    v, roll = r.trace.array("speed_m_s"), r.trace.array("roll_rad")
+    assert v[0] == 0.0 and not r.metrics.fell and r.metrics.stop_state is None
+    released = int(np.argmax(v >= 2.0))
+    assert released > 0 and np.all(roll[:released] == 0.0)  # held by hand: no roll at all
+    assert np.max(np.abs(roll[released:])) > 0.0 and abs(v[-1] - 2.5) < 0.3  # let go, balancing at 2.5 m/s
+    assert [e.state for e in r.events][:3] == ["READY", "READY", "RUNNING"]  # boot, the note, the start
 
 
-def test_segway_speed_sweep() -> None:
+def test_mode_at_is_a_request_not_a_forced_mode() -> None:
     cfg = load_config(CONFIGS / "segway.yaml")
-    # The configured outer speed loop (velocity_kp 0.1 rad s/m) reaches 2 m/s in about 8 s.
-    out = sweep(cfg, [0.0, 1.0, 2.0], duration_s=10.0)
-    assert [o.speed_m_s for o in out] == [0.0, 1.0, 2.0]
-    assert all(o.stable and not o.fell for o in out)
+    with pytest.raises(ValueError, match="not a request"):
+        run_closed_loop(cfg, duration_s=1.0, mode_at=lambda t: "run" if t < 0.5 else "hold")
+    with pytest.raises(ValueError, match="only goes on to 'estop'"):
+        run_closed_loop(cfg, duration_s=1.0, mode_at=lambda t: "stop" if 0.2 < t < 0.5 else "run")
+    r = run_closed_loop(cfg, duration_s=3.0, speed_m_s=0.5, mode_at=lambda t: "run" if t < 1.0 else "estop")
+    assert r.metrics.stop_state == "ESTOP" and r.metrics.stop_reason == "mode_at: e-stop"
+    (estop,) = [e for e in r.events if e.state == "ESTOP"]
+    assert estop.t_s == pytest.approx(1.0) and estop.source == "estop:script" and estop.stop_category == 1
