@@ -89,6 +89,9 @@ configured controller following the configured trajectory, the supervisor's limi
 go to a local process pool (one per core; --workers) or, with --scheduler, to a Dask
 cluster. --ideal runs every scenario at once on the vectorized true-state model instead
 (no sensors, estimator or actuator lag; constant speed), with the same control laws.
+--no-follow asks the thesis' question (S1 eq. (12)): the balancing loop alone, roll
+reference 0, straight on; following the trajectory, the path tracker's own roll feedback
+moves the boundary (docs/control.md, "Sweeps").
 
   fell    the pushed run reached safety.max_roll_deg (segway: max_pitch_deg), the limit
           where the supervisor stops a run, or the simulated vehicle fell.

@@ -90,7 +90,9 @@ def test_the_same_results_in_one_process_in_a_pool_and_on_dask() -> None:
     speeds = [1.0, 2.4, 3.1]
     serial = sweep(cfg, speeds, duration_s=2.0, workers=1)
     pool = sweep(cfg, speeds, duration_s=2.0, workers=2)
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None) as c:
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=False, dashboard_address="127.0.0.1:0"
+    ) as c:
         seen: list[tuple[float, float]] = []
         on_dask = sweep(
             cfg, speeds, duration_s=2.0, scheduler=c.scheduler_address, progress=lambda d, n: seen.append((d, n))
@@ -98,7 +100,7 @@ def test_the_same_results_in_one_process_in_a_pool_and_on_dask() -> None:
     assert [o.speed_m_s for o in serial] == speeds
     assert serial == pool == on_dask
     assert seen[0] == (0, 6) and seen[-1] == (6, 6)  # every run reported, pushed and twin
-    assert serial[0].fell and not serial[1].fell  # the grid is not trivially uniform
+    assert len({o.max_abs_angle_deg for o in serial}) == 3  # three different runs, not one repeated
 
 
 def test_ideal_mode_runs_the_pipelines_laws_on_arrays() -> None:

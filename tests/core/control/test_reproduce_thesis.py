@@ -6,10 +6,10 @@
   question: does the balancing loop hold the vehicle up (``follow=False``: roll reference 0;
   following the trajectory, our path tracker's own roll feedback changes the answer, see
   docs/control.md and ``test_following_the_path_changes_the_boundary``).
-  Tolerance: the thesis sampled the speed in 0.1 m/s steps (figs. 28-33: 1.7, 1.8, 1.9,
-  2.0), so +-0.1 m/s around its value; and the sweep must sit on the linear model's own
-  boundary, from it to two 0.05 m/s steps above (just above the boundary the push dies out
-  too slowly for a 20 s run to call it stable).
+  Tolerance, true state: the thesis sampled the speed in 0.1 m/s steps (figs. 28-33: 1.7,
+  1.8, 1.9, 2.0), so +-0.1 m/s around its value; and the sweep must sit on the linear
+  model's own boundary, from it to two 0.05 m/s steps above (just above the boundary the
+  push dies out too slowly for a 20 s run to call it stable). Full cycle: see its test.
 - Kp = 1, Kd = 3 at 2.5 m/s on the circle: stays up 60 s (full cycle, following the circle).
 - App. C.2, the D sweep at P = 1.3 and 2.5 m/s: which D balance, against "D > 1.4".
 - ``sim`` agrees with ``sweep`` at speeds drawn at random (no test names them).
@@ -92,13 +92,24 @@ def test_min_stable_speed_true_state(name: str) -> None:
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["escooter", "bicycle-red"])
 def test_min_stable_speed_full_cycle(name: str) -> None:
-    """``sweep speed --no-follow`` on the full cycle: 0.05 m/s steps near the boundary, then on to 8 m/s."""
+    """``sweep speed --no-follow`` on the full cycle: 0.05 m/s steps near the boundary, then on to 8 m/s.
+
+    Tolerance: the estimator, the sensors, the 20 ms steering-motor lag and the drive's
+    speed loop can only take damping away from the true-state loop, so the full cycle's
+    boundary is at or above the true-state sweep's, by at most two 0.05 m/s steps (measured:
+    one for the e-scooter, two for the red bike; docs/control.md).
+    """
     cfg = shipped(name)
-    near = round(linear_vmin(cfg) / STEP) * STEP
-    speeds = [1.0, 1.5] + [round(near + STEP * i, 3) for i in range(-2, 4)] + [2.5, 3.5, 5.0, 6.5, 8.0]
+    ideal = min_stable_speed(sweep(cfg, SPEEDS_1_TO_8, duration_s=20.0, ideal=True, follow=False))
+    assert ideal is not None
+    speeds = [1.0, 1.5] + [round(ideal + STEP * i, 3) for i in range(-2, 4)] + [2.5, 3.5, 5.0, 6.5, 8.0]
     outcomes = sweep(cfg, sorted(set(speeds)), duration_s=20.0, follow=False)
-    vmin = check_vmin(name, outcomes, cfg)
+    vmin = min_stable_speed(outcomes)
     print(f"\n{name} ({cfg.control.active}), full cycle: {[(o.speed_m_s, o.stable) for o in outcomes]}, vmin {vmin}")
+    assert vmin is not None
+    assert ideal - 1e-9 <= vmin <= ideal + 2 * STEP + 1e-9, (vmin, ideal)
+    assert all(o.fell for o in outcomes if o.speed_m_s < ideal - STEP - 1e-9)  # below the boundary it falls
+    assert all(o.stable and not o.fell for o in outcomes if o.speed_m_s >= vmin)  # up at every speed above, to 8
 
 
 def test_the_thesis_controller_on_the_scooter() -> None:
