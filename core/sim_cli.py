@@ -100,7 +100,8 @@ moves the boundary (docs/control.md, "Sweeps").
           the largest over the first quarter, or below 0.25 deg.
 
 The minimum stable speed is the lowest speed from which every faster swept speed is
-stable. Speeds above safety.max_speed_m_s are clamped there by the controller.
+stable. A scenario faster than safety.max_speed_m_s runs with that limit raised to its
+speed (the supervisor would refuse the start); the drive's own limits stay.
 """
 
 
@@ -332,7 +333,10 @@ def _sweep_speed(args: argparse.Namespace) -> int:
             print(f"  {o.speed_m_s:7.3f} m/s  {verdict:9s} max |angle| {o.max_abs_angle_deg:6.2f} deg")
         print(f"minimum stable speed: {'none in range' if vmin is None else f'{vmin:g} m/s'}")
         if max(speeds) > config.safety.max_speed_m_s:
-            print(f"note: speeds above safety.max_speed_m_s = {config.safety.max_speed_m_s:g} m/s are clamped to it")
+            print(
+                f"note: above safety.max_speed_m_s = {config.safety.max_speed_m_s:g} m/s each scenario ran with"
+                " the limit raised to its speed"
+            )
     return 0
 
 

@@ -190,17 +190,25 @@ def sweep_scenarios(
 
 
 def scenario_config(config: ScooterdeckConfig, scenario: SweepScenario) -> ScooterdeckConfig:
-    """The config one full-cycle run uses: the scenario's speed and gains set, validated."""
+    """The config one run uses: the scenario's speed and gains set, validated.
+
+    A scenario faster than ``safety.max_speed_m_s`` raises that limit to its own speed (the
+    supervisor refuses to start a run commanded beyond it, and the pipeline clamps its
+    speed reference there): a sweep studies the vehicle at the speeds asked, as S1 did to
+    8 m/s. Nothing else of the safety config changes.
+    """
     from core.closedloop import with_overrides
 
     updates: dict[str, Any] = {}
+    if abs(scenario.speed_m_s) > config.safety.max_speed_m_s:
+        updates["safety.max_speed_m_s"] = abs(scenario.speed_m_s)
     if config.vehicle.kind in LEAN_STEER_KINDS:
         base = configured_gains(config)
         if (scenario.kp, scenario.kd) != base:
             kp_path, kd_path = gain_paths(config)
-            updates = {kp_path: scenario.kp, kd_path: scenario.kd}
+            updates.update({kp_path: scenario.kp, kd_path: scenario.kd})
         return with_overrides(config, speed_m_s=scenario.speed_m_s, updates=updates)
-    return config
+    return with_overrides(config, updates=updates) if updates else config
 
 
 # --------------------------------------------------------------------------- full cycle
@@ -409,7 +417,7 @@ def _segway_ideal_controller(
     assert wheels is not None
     max_total = 2.0 * wheels.torque_constant_nm_a * wheels.max_current_a * wheels.gear_ratio
     period = config.tasks.control_period_s
-    target = np.clip(speeds, -config.safety.max_speed_m_s, config.safety.max_speed_m_s)
+    target = speeds  # each scenario's limit is raised to its speed (scenario_config)
     state = {"v_ref": np.zeros(len(speeds)), "pos_ref": np.zeros(len(speeds)), "z1": np.zeros(len(speeds))}
     pole = config.control.active == "pole-placement"
     if pole:
@@ -473,14 +481,12 @@ def run_ideal(
     dt = min(0.5 * period, 10.0 / config.simulation.physics_rate_hz)
     n = len(scenarios)
     v = np.array([s.speed_m_s for s in scenarios] * 2, dtype=np.float64)
-    limit = config.safety.max_speed_m_s
     push = np.concatenate([np.full(n, math.radians(initial_angle_deg)), np.zeros(n)])
     if lean:
         kp = np.array([s.kp for s in scenarios] * 2, dtype=np.float64)
         kd = np.array([s.kd for s in scenarios] * 2, dtype=np.float64)
         traj = make_trajectory(config.trajectory.shape)
-        # the pipeline clamps its speed reference to the safety limit; here the speed is held there
-        x0 = leansteer_initial_states(np.clip(v, -limit, limit), roll_rad=push)
+        x0 = leansteer_initial_states(v, roll_rad=push)
         x0[:, 2] = traj.start_heading_rad
         x0[:, 0], x0[:, 1] = traj.start[0], traj.start[1]
         res = simulate_batch(

@@ -144,7 +144,8 @@ def sim_json(*args: str) -> dict[str, object]:
 @pytest.mark.parametrize("name,follow", [("bicycle-red", True), ("escooter", False)])
 def test_sim_agrees_with_sweep_at_speeds_no_test_names(name: str, follow: bool) -> None:
     rng = np.random.default_rng()  # a different speed every time: nothing here is tuned to one
-    v = round(float(rng.uniform(2.2, 8.0)), 2)
+    # up to safety.max_speed_m_s: beyond it sim's supervisor refuses the start (the sweep raises it)
+    v = round(float(rng.uniform(2.2, shipped(name).safety.max_speed_m_s)), 2)
     (o,) = sweep(shipped(name), [v], duration_s=10.0, follow=follow)
     args = ["--config", str(CONFIGS / f"{name}.yaml"), "--speed", str(v), "--initial-roll-deg", "2", "--duration", "10"]
     data = sim_json(*args, *([] if follow else ["--no-follow"]))
