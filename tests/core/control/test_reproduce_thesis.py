@@ -90,6 +90,7 @@ def test_min_stable_speed_true_state(name: str) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1800)  # 26 full-cycle runs of 20 s per vehicle (about 1 min on 2 quiet cores)
 @pytest.mark.parametrize("name", ["escooter", "bicycle-red"])
 def test_min_stable_speed_full_cycle(name: str) -> None:
     """``sweep speed --no-follow`` on the full cycle: 0.05 m/s steps near the boundary, then on to 8 m/s.
