@@ -1,4 +1,4 @@
-"""The whole control step per vehicle against filterpy's bare KalmanFilter, and a sweep's wall time.
+"""The whole control step per vehicle against filterpy's bare KalmanFilter (sweeps: bench_sweep).
 
 "Whole step" is what one control cycle computes besides talking to the devices: the
 supervisor's checks of the readings and of the cycle, the estimator and controller
@@ -22,7 +22,6 @@ from pathlib import Path
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
-from core.closedloop import min_stable_speed, sweep, with_overrides
 from core.config import ScooterdeckConfig, load_config
 from core.control.pipeline import Pipeline, SensorFrame
 from core.control.pipelines import make_pipeline
@@ -181,24 +180,9 @@ def bench_steps(n: int = 2000) -> None:
               f"(ratio {whole / bare:4.2f}; goal <= {GOAL_RATIO}: {ok})", flush=True)
 
 
-def bench_sweep() -> None:
-    scooter = load_config(CONFIGS / "escooter.yaml")
-    cfg = with_overrides(scooter, controller="cascade", trajectory="circle")
-    speeds = [round(0.5 + 0.25 * k, 3) for k in range(36)]
-    t0 = time.perf_counter()
-    out = sweep(cfg, speeds, duration_s=20.0)
-    wall = time.perf_counter() - t0
-    vmin = min_stable_speed(out)
-    print(
-        f"speed sweep, 36 speeds x 20 s (batch, cascade on the circle): {wall:.2f} s wall "
-        f"(minimum stable speed {vmin} m/s)"
-    )
-
-
 def main() -> None:
     print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} when started")
     bench_steps()
-    bench_sweep()
 
 
 if __name__ == "__main__":

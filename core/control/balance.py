@@ -57,10 +57,10 @@ def where(condition: Any, yes: Any, no: Any) -> Any:
 
 @dataclass(frozen=True, slots=True)
 class PdGains:
-    """Balancing PD gains: kp (1/s), kd (1)."""
+    """Balancing PD gains: kp (1/s), kd (1); floats, or arrays of one gain per vehicle (batch sweeps)."""
 
-    kp_1_s: float
-    kd: float
+    kp_1_s: ArrayLike
+    kd: ArrayLike
 
     @classmethod
     def from_config(cls, balance: BalancePD) -> PdGains:

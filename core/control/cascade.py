@@ -32,9 +32,11 @@ from core.control.balance import ArrayLike, Num, PdGains, clip
 
 @dataclass(frozen=True, slots=True)
 class CascadeGains:
-    outer_kp_1_s: float
-    inner_kp: float
-    inner_kd: float
+    """Cascade gains; the three gains may be arrays of one per vehicle (batch sweeps)."""
+
+    outer_kp_1_s: ArrayLike
+    inner_kp: ArrayLike
+    inner_kd: ArrayLike
     max_roll_ref_rad: float
 
     @classmethod

@@ -1,4 +1,4 @@
-"""core.closedloop: the offline run's metrics, determinism, overrides, sweeps' bookkeeping."""
+"""core.closedloop: the offline run's metrics, determinism, overrides (sweeps: tests/core/test_sweep.py)."""
 
 from __future__ import annotations
 
@@ -9,11 +9,8 @@ import numpy as np
 import pytest
 
 from core.closedloop import (
-    SweepOutcome,
-    min_stable_speed,
     run_closed_loop,
     settling_and_overshoot,
-    sweep,
     with_overrides,
 )
 from core.config import ConfigError, load_config
@@ -77,23 +74,6 @@ def test_with_overrides_validates() -> None:
         with_overrides(cfg, controller="backstepping")  # not a lean-steer controller
     with pytest.raises(ValueError):
         with_overrides(cfg, trajectory="spiral")
-
-
-def test_min_stable_speed_is_where_everything_faster_balances() -> None:
-    def o(v: float, ok: bool) -> SweepOutcome:
-        return SweepOutcome(v, 1.0, 1.0, ok, not ok, None, 0.0, 0.0)
-
-    assert min_stable_speed([o(1.0, False), o(1.5, True), o(2.0, False), o(2.5, True), o(3.0, True)]) == 2.5
-    assert min_stable_speed([o(1.0, True), o(2.0, True)]) == 1.0
-    assert min_stable_speed([o(1.0, True), o(2.0, False)]) is None
-
-
-def test_segway_speed_sweep() -> None:
-    cfg = load_config(CONFIGS / "segway.yaml")
-    # The configured outer speed loop (velocity_kp 0.1 rad s/m) reaches 2 m/s in about 8 s.
-    out = sweep(cfg, [0.0, 1.0, 2.0], duration_s=10.0)
-    assert [o.speed_m_s for o in out] == [0.0, 1.0, 2.0]
-    assert all(o.stable and not o.fell for o in out)
 
 
 def test_the_consoles_held_start_runs_through_the_same_cycle() -> None:

@@ -113,75 +113,42 @@ def test_speed_range() -> None:
 
 
 def test_sweep_speed_json(capsys: pytest.CaptureFixture[str]) -> None:
-    data = run_json(
-        capsys,
-        "sweep",
-        "speed",
-        "--config",
-        str(CONFIGS / "escooter.yaml"),
-        "--from",
-        "1.0",
-        "--to",
-        "3.0",
-        "--step",
-        "1.0",
-        "--duration",
-        "8",
-        "--json",
-    )
+    cmd = ["sweep", "speed", "--config", str(CONFIGS / "escooter.yaml")]
+    # the balancing loop alone (--no-follow), true state: below the linear boundary (1.82 m/s) it falls
+    grid = ["--from", "1.0", "--to", "3.0", "--step", "1.0"]
+    data = run_json(capsys, *cmd, *grid, "--duration", "8", "--ideal", "--no-follow", "--json")
     assert [s["speed_m_s"] for s in data["speeds"]] == [1.0, 2.0, 3.0]
-    assert set(data["speeds"][0]) >= {"speed_m_s", "stable"}
-    assert [s["stable"] for s in data["speeds"]] == [False, True, True]
+    assert set(data["speeds"][0]) == {"speed_m_s", "stable", "fell", "fall_time_s", "max_abs_angle_deg"}
+    assert [(s["stable"], s["fell"]) for s in data["speeds"]] == [(False, True), (True, False), (True, False)]
     assert data["min_stable_speed_m_s"] == 2.0
+    # the full cycle (default): the same shape
+    full = run_json(capsys, *cmd, "--from", "2.5", "--to", "2.5", "--step", "1", "--duration", "1", "--json")
+    assert set(full) == set(data) and set(full["speeds"][0]) == set(data["speeds"][0])
+
+
+def test_sweep_help_states_the_verdicts(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        main(["sweep", "speed", "--help"])
+    text = capsys.readouterr().out
+    assert "fell" in text and "stable" in text and "max_roll_deg" in text and "twin" in text
+    assert "--scheduler" in text and "--ideal" in text and "--no-follow" in text
 
 
 def test_sweep_gains_json_and_table(capsys: pytest.CaptureFixture[str]) -> None:
-    data = run_json(
-        capsys,
-        "sweep",
-        "gains",
-        "--config",
-        str(CONFIGS / "escooter.yaml"),
-        "--kp",
-        "1.3",
-        "--kd",
-        "1.2,3",
-        "--speed",
-        "2.5",
-        "--duration",
-        "8",
-        "--json",
-    )
+    cfg = str(CONFIGS / "escooter.yaml")
+    args = ["--kp", "1.3", "--kd", "1.2,3", "--speed", "2.5", "--duration", "8", "--ideal", "--no-follow"]
+    data = run_json(capsys, "sweep", "gains", "--config", cfg, *args, "--json")
     assert data["speed_m_s"] == 2.5 and data["controller"] == "pd"
+    # the linear boundary at P 1.3 and 2.5 m/s is D = 1.46 (docs/control.md)
     assert [(g["kp"], g["kd"], g["stable"]) for g in data["grid"]] == [(1.3, 1.2, False), (1.3, 3.0, True)]
-    assert (
-        main(
-            [
-                "sweep",
-                "gains",
-                "--config",
-                str(CONFIGS / "escooter.yaml"),
-                "--kp",
-                "1,2",
-                "--kd",
-                "3",
-                "--speed",
-                "2.5",
-                "--duration",
-                "4",
-            ]
-        )
-        == 0
-    )
+    table = ["--kp", "1,2", "--kd", "3", "--speed", "2.5", "--duration", "1"]
+    assert main(["sweep", "gains", "--config", cfg, *table]) == 0
     assert "kp \\ kd" in capsys.readouterr().out
-    assert (
-        main(["sweep", "gains", "--config", str(CONFIGS / "segway.yaml"), "--kp", "1", "--kd", "1", "--speed", "1"])
-        == 2
-    )
-    assert (
-        main(["sweep", "gains", "--config", str(CONFIGS / "escooter.yaml"), "--kp", "x", "--kd", "1", "--speed", "1"])
-        == 2
-    )
+    segway = str(CONFIGS / "segway.yaml")
+    assert main(["sweep", "gains", "--config", segway, "--kp", "1", "--kd", "1", "--speed", "1"]) == 2
+    assert main(["sweep", "gains", "--config", cfg, "--kp", "x", "--kd", "1", "--speed", "1"]) == 2
+    assert main(["sweep", "speed", "--config", cfg, "--from", "1", "--to", "2", "--step", "1", "--workers", "0"]) == 2
+    assert "--workers" in capsys.readouterr().err
 
 
 def test_progress_bar_only_on_a_terminal(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
@@ -189,54 +156,18 @@ def test_progress_bar_only_on_a_terminal(monkeypatch: pytest.MonkeyPatch, capsys
         def isatty(self) -> bool:
             return True
 
-    fake = Tty()
-    monkeypatch.setattr("sys.stderr", fake)
-    assert (
-        main(
-            [
-                "sweep",
-                "speed",
-                "--config",
-                str(CONFIGS / "escooter.yaml"),
-                "--from",
-                "2",
-                "--to",
-                "2",
-                "--step",
-                "1",
-                "--duration",
-                "2",
-            ]
-        )
-        == 0
-    )
-    assert "sim s" in fake.getvalue()  # tqdm drew its bar on the terminal
-    fake2 = Tty()
-    monkeypatch.setattr("sys.stderr", fake2)
-    assert (
-        main(
-            [
-                "sweep",
-                "speed",
-                "--config",
-                str(CONFIGS / "escooter.yaml"),
-                "--from",
-                "2",
-                "--to",
-                "2",
-                "--step",
-                "1",
-                "--duration",
-                "2",
-                "--json",
-            ]
-        )
-        == 0
-    )
-    assert fake2.getvalue() == ""
+    one = ["sweep", "speed", "--config", str(CONFIGS / "escooter.yaml"), "--from", "2", "--to", "2.5", "--step", "0.5"]
+    for extra, unit in ((["--ideal"], "sim s"), ([], "run")):
+        fake = Tty()
+        monkeypatch.setattr("sys.stderr", fake)
+        assert main([*one, "--duration", "1", *extra]) == 0
+        assert unit in fake.getvalue()  # tqdm drew its bar on the terminal
+        fake2 = Tty()
+        monkeypatch.setattr("sys.stderr", fake2)
+        assert main([*one, "--duration", "1", *extra, "--json"]) == 0
+        assert fake2.getvalue() == ""
 
 
-@pytest.mark.reference
 def test_sim_out_has_the_foxglove_views_valid_against_foxglove_schemas(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], shared_reference: Path
 ) -> None:
