@@ -33,7 +33,7 @@ browser:
 	fi
 
 lint: $(STAMP)
-	$(BIN)/ruff check core server tests bench examples
+	$(BIN)/ruff check core server scooterdeck tests bench examples
 	$(BIN)/mypy
 
 test: $(STAMP) $(WEB_STAMP) browser lint

@@ -104,7 +104,7 @@ class ServerProcess:
         self.estop_base = f"http://127.0.0.1:{self.estop_port}"
         env = {**os.environ, "SCOOTERDECK_OPERATOR_TOKEN": TOKEN, "SCOOTERDECK_VIEWER_TOKEN": VIEWER}
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "core.cli", "serve", "--port", str(self.port), "--data-dir", str(data_dir),
+            [sys.executable, "-m", "scooterdeck.cli", "serve", "--port", str(self.port), "--data-dir", str(data_dir),
              "--estop-port", str(self.estop_port)],
             cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
         )

@@ -45,7 +45,6 @@ The sweeps (``core.sweep``) run their full-cycle scenarios through ``run_closed_
 
 from __future__ import annotations
 
-import importlib.util
 import math
 import time
 from collections.abc import Callable
@@ -171,13 +170,6 @@ def with_overrides(
         node[keys[-1]] = value
     return parse_config(data, source=f"{config.name} (overrides)")
 
-
-def recording_available() -> bool:
-    """True when ``core.runtime.recorder`` (MCAP recording) is importable."""
-    try:
-        return importlib.util.find_spec("core.runtime.recorder") is not None
-    except (ImportError, ValueError):
-        return False
 
 
 def assume_gyro_calibration(config: ScooterdeckConfig) -> tuple[ScooterdeckConfig, str | None]:

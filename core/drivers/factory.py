@@ -7,7 +7,6 @@ is not ``sim`` and the simulator's driver for each role whose kind is ``sim`` (t
 
 from __future__ import annotations
 
-import importlib
 from typing import Any
 
 from core.config import (
@@ -87,9 +86,9 @@ def build_sim_driver_set(
     config: ScooterdeckConfig, *, seed: int | None = None, scenario: Any = None
 ) -> DriverSet:
     """The simulator's DriverSet for the vehicle, every role simulated."""
-    sim_module = importlib.import_module("core.sim.drivers")
-    result: DriverSet = sim_module.build_sim_drivers(all_sim_config(config), seed=seed, scenario=scenario)
-    return result
+    from core.sim.drivers import build_sim_drivers  # imported when used (core.sim imports this package)
+
+    return build_sim_drivers(all_sim_config(config), seed=seed, scenario=scenario)
 
 
 def build_drivers(config: ScooterdeckConfig, *, seed: int | None = None, scenario: Any = None) -> DriverSet:

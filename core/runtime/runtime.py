@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
-import importlib
 import itertools
 import math
 import os
@@ -120,9 +119,9 @@ def default_drivers(config: ScooterdeckConfig) -> DriverSet:
 
 def default_pipeline(config: ScooterdeckConfig) -> Pipeline:
     """The configured estimator + controller (``core.control.pipelines.make_pipeline``)."""
-    module = importlib.import_module("core.control.pipelines")
-    pipeline: Pipeline = module.make_pipeline(config)
-    return pipeline
+    from core.control.pipelines import make_pipeline  # imported when used: the runtime loads without a controller
+
+    return make_pipeline(config)
 
 
 # --------------------------------------------------------------------------- the loop's process

@@ -1,4 +1,4 @@
-"""``scooterdeck com|eig|vmin`` through core.cli.main: JSON, tables, and clear errors with exit code 2."""
+"""``scooterdeck com|eig|vmin`` through scooterdeck.cli.main: JSON, tables, and clear errors with exit code 2."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from core.cli import main
+from scooterdeck.cli import main
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 ESCOOTER = str(CONFIGS / "escooter.yaml")

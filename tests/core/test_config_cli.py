@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from core.cli import main
+from scooterdeck.cli import main
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 

@@ -8,9 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from core.cli import main
-from core.closedloop import recording_available
-from core.sim_cli import speed_range
+from scooterdeck.cli import main
+from scooterdeck.commands.sim import speed_range
 
 CONFIGS = Path(__file__).parents[2] / "configs"
 STOP_FIELDS = {"stop_state", "stop_reason"}  # the supervisor's first stop (it is in the loop)
@@ -91,9 +90,6 @@ def test_sim_refuses_bad_arguments(capsys: pytest.CaptureFixture[str]) -> None:
 def test_sim_out_records_mcap_or_says_it_cannot(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "run.mcap"
     code = main(["sim", "--config", str(CONFIGS / "segway.yaml"), "--duration", "1", "--out", str(out), "--json"])
-    if not recording_available():
-        assert code == 2 and "recording is not available" in capsys.readouterr().err
-        return
     assert code == 0, capsys.readouterr().err
     from mcap.reader import make_reader
 

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from core.cli import main
 from core.config import ConfigError, load_config
 from core.vesc_import import import_vesc
+from scooterdeck.cli import main
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 

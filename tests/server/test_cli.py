@@ -10,9 +10,9 @@ from pathlib import Path
 import pytest
 from server_testkit import OPERATOR, REPO, FakeRuntime, make_served
 
-from core.cli import build_parser
 from core.config import ScooterdeckConfig
 from core.config_store import ConfigStore
+from scooterdeck.cli import build_parser
 from server.app import login_url, seed_store, startup_messages
 from server.settings import is_loopback
 
@@ -33,7 +33,7 @@ def test_bad_port_is_refused(port: str) -> None:
 
 
 def test_help_does_not_import_the_server() -> None:
-    code = ("import sys; from core.cli import build_parser; build_parser(); "
+    code = ("import sys; from scooterdeck.cli import build_parser; build_parser(); "
             "print('fastapi' in sys.modules, 'uvicorn' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["False", "False"]

@@ -53,7 +53,7 @@ class Server:
         self.log = data_dir.parent / f"server-{port}.log"
         self._err = self.log.open("wb")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "core.cli", "serve", "--config", str(REPO / "configs" / "escooter.yaml"),
+            [sys.executable, "-m", "scooterdeck.cli", "serve", "--config", str(REPO / "configs" / "escooter.yaml"),
              "--host", "127.0.0.1", "--port", str(port), "--data-dir", str(data_dir)],
             cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=self._err, text=True,
         )
@@ -252,7 +252,7 @@ def test_serve_end_to_end(server: Server, data_dir: Path) -> None:
 
     final_version = http.get("/api/status").json()["config_version"]
     assert final_version >= 2  # the calibration, then the sweep's versions and its rollback
-    assert server.stop() == 130  # SIGINT: a clean shutdown, reported as interrupted (core.cli)
+    assert server.stop() == 130  # SIGINT: a clean shutdown, reported as interrupted (scooterdeck.cli)
     # uvicorn logs errors to stderr and request lines to stdout: the token is in neither
     logged = server.log.read_text() + "".join(line for line in server.output if "open the panel" not in line)
     assert token not in logged

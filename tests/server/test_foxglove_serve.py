@@ -7,7 +7,7 @@ from pathlib import Path
 
 from server_testkit import REPO
 
-from core.cli import build_parser
+from scooterdeck.cli import build_parser
 from server.app import serve
 
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from scooterdeck.commands.serve import register
 from server.app import priority_message
-from server.cli import register
 
 
 def test_serve_warns_when_real_time_priority_was_not_obtained() -> None:

@@ -201,7 +201,7 @@ def _test_config(directory: Path, source: str = "escooter.yaml") -> Path:
 def _serve_command(port: int, data_dir: Path, config: Path) -> list[str]:
     # SCOOTERDECK_SERVE_CMD runs the tests against another entry point with the same options.
     base = os.environ.get("SCOOTERDECK_SERVE_CMD")
-    cmd = shlex.split(base) if base else [sys.executable, "-m", "core.cli", "serve"]
+    cmd = shlex.split(base) if base else [sys.executable, "-m", "scooterdeck.cli", "serve"]
     return [
         *cmd,
         "--config", str(config),

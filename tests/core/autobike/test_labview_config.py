@@ -10,8 +10,8 @@ import pytest
 
 from core.autobike.errors import AutobikeFileError
 from core.autobike.labview_config import import_labview, parse_labview_xml
-from core.cli import main
 from core.config import load_config
+from scooterdeck.cli import main
 
 SESSIONS = ["red-bike-2023-06-02-105059", "red-bike-2023-06-02-115810", "astazero-2024-08-29-rosette-r10"]
 

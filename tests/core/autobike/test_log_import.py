@@ -12,10 +12,10 @@ from core.autobike.data_log import parse_data_log
 from core.autobike.errors import AutobikeFileError
 from core.autobike.log_import import import_autobike
 from core.autobike.mcap_io import read_run
-from core.cli import main
 from core.config import load_config
 from core.messages import GnssFix, ImuSample, LeanSteerEstimate, SteeringReading
 from core.runtime import foxglove
+from scooterdeck.cli import main
 
 BIKE = "autobike-sessions/red-bike-2023-06-02-115810"
 SCOOTER = "autobike-logs/escooter-test-session-01-06-data2.csv"

@@ -12,10 +12,10 @@ import pytest
 from core.autobike.log_import import import_autobike
 from core.autobike.mcap_io import read_run
 from core.autobike.replay import replay_file, replay_run
-from core.cli import main
 from core.closedloop import run_closed_loop
 from core.config import config_to_data, load_config, parse_config
 from core.messages import LeanSteerEstimate
+from scooterdeck.cli import main
 
 BIKE = ["red-bike-2023-06-02-105059", "red-bike-2023-06-02-115810"]
 

@@ -11,9 +11,9 @@ import pytest
 
 from core.autobike.errors import AutobikeFileError
 from core.autobike.trajectory_file import format_trajectory_csv, parse_trajectory_bytes, read_trajectory_csv
-from core.cli import main
 from core.config import ConfigError, TableTrajectory, parse_config
 from core.control.trajectory import make_trajectory
+from scooterdeck.cli import main
 
 ASTAZERO = "autobike-sessions/astazero-2024-08-29-rosette-r10"
 

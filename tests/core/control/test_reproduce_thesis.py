@@ -23,11 +23,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from core.cli import main
 from core.closedloop import run_closed_loop, with_overrides
 from core.config import ScooterdeckConfig, load_config
 from core.models.leansteer import LeanSteerParams, leansteer_closed_loop_matrix
 from core.sweep import SweepOutcome, min_stable_speed, sweep
+from scooterdeck.cli import main
 
 CONFIGS = Path(__file__).parents[3] / "configs"
 THESIS_CASCADE = {

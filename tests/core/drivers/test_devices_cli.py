@@ -16,11 +16,11 @@ import pytest
 import yaml
 
 import core.drivers.lsm9ds1 as lsm9ds1_module
-from core.cli import main
 from core.config import Lsm9ds1Driver
 from core.drivers.lsm9ds1 import SpiRegisterBus
 from core.drivers.vesc_codec import SetCurrent, SetCurrentBrake, SetDuty, SetRpm
 from core.emulators import FakeSpiDev, FakeSysfs, Lsm9ds1RegisterFile, UbxEmulator, VescEmulator
+from scooterdeck.cli import main
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -180,7 +180,7 @@ def test_as_a_subprocess(bench: Bench) -> None:
         chip = Lsm9ds1RegisterFile(free_running=True)
         chip.set_motion((0.0, 0.0, 0.0), (0.0, 0.0, 1.0))
         m.make_bus = lambda s: m.SpiRegisterBus(s.device, s.spi_speed_hz, spi_factory=lambda: FakeSpiDev(chip))
-        from core.cli import main
+        from scooterdeck.cli import main
         sys.exit(main(sys.argv[1:]))
         """
     )

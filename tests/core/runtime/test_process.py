@@ -122,8 +122,8 @@ def test_host_killed_the_loop_process_stops_and_the_recording_recovers(tmp_path:
     """SIGKILL the host of ``scooterdeck run``: the loop process e-stops and exits; the file recovers."""
     cfg = REPO / "configs" / "escooter.yaml"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "core.cli", "run", "--config", str(cfg), "--duration", "60", "--out", str(tmp_path),
-         "--calibrate", "0.5", "--speed", "2.5"],
+        [sys.executable, "-m", "scooterdeck.cli", "run", "--config", str(cfg), "--duration", "60",
+         "--out", str(tmp_path), "--calibrate", "0.5", "--speed", "2.5"],
         cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )
     try:

@@ -9,7 +9,7 @@ import pytest
 from mcap.reader import make_reader
 from runtime_testkit import REPO
 
-from core.cli import main
+from scooterdeck.cli import main
 
 
 def test_run_prints_loop_statistics_and_the_recording(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -29,7 +29,7 @@ def register(sub: Any) -> None:
     diff.set_defaults(handler=_diff)
     _register_import_vesc(csub)
 
-    from core.autobike_cli import register_config_import  # (logs) config import-labview
+    from scooterdeck.commands.autobike import register_config_import  # (logs) config import-labview
 
     register_config_import(csub)
 

@@ -1,6 +1,6 @@
 """``scooterdeck serve``: the operator server on a runtime with the configured (simulated) drivers.
 
-Imported by ``core.cli`` when the parser is built; the server itself (FastAPI, uvicorn)
+Imported by ``scooterdeck.cli`` when the parser is built; the server itself (FastAPI, uvicorn)
 is imported only when the command runs, so the rest of the CLI stays fast.
 """
 

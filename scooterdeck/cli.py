@@ -3,21 +3,15 @@
 from __future__ import annotations
 
 import argparse
-import importlib
 import sys
 from collections.abc import Sequence
 
+from scooterdeck.commands import analysis, autobike, config, devices, run, serve, sim
+
 # Each module defines ``register(subparsers)`` adding its commands, whose handlers take the
-# parsed namespace and return the exit code.
-COMMAND_MODULES: tuple[str, ...] = (
-    "core.config_cli",
-    "core.analysis_cli",
-    "core.sim_cli",
-    "core.devices_cli",
-    "core.run_cli",
-    "core.autobike_cli",  # (logs) import autobike, replay
-    "server.cli",
-)
+# parsed namespace and return the exit code. They import what their commands need when
+# those run (the server's FastAPI and uvicorn only for ``serve``), so the CLI stays quick.
+COMMAND_MODULES = (config, analysis, sim, devices, run, autobike, serve)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -25,8 +19,8 @@ def build_parser() -> argparse.ArgumentParser:
         prog="scooterdeck", description="Operator console and tools for self-balancing vehicles."
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name in COMMAND_MODULES:
-        importlib.import_module(name).register(sub)
+    for module in COMMAND_MODULES:
+        module.register(sub)
     return parser
 
 

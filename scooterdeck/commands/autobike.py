@@ -36,7 +36,7 @@ def register(sub: Any) -> None:
 
 
 def register_config_import(csub: Any) -> None:
-    """``config import-labview`` (added under ``scooterdeck config`` by core.config_cli)."""
+    """``config import-labview`` (added under ``scooterdeck config`` by scooterdeck.commands.config)."""
     lv = csub.add_parser("import-labview", help="LabVIEW configuration.xml over a base config -> a new config")
     lv.add_argument("xml", metavar="configuration.xml")
     lv.add_argument("--base", required=True, metavar="CONFIG.yaml")

@@ -172,7 +172,7 @@ def _load(path: str) -> Any:
 
 
 def _sim(args: argparse.Namespace) -> int:
-    from core.closedloop import recording_available, run_closed_loop, with_overrides
+    from core.closedloop import run_closed_loop, with_overrides
 
     config = _load(args.config)
     if config is None:
@@ -207,9 +207,6 @@ def _sim(args: argparse.Namespace) -> int:
         except (ConfigError, ValueError) as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2
-    if args.out is not None and not recording_available():
-        print("error: recording is not available: core.runtime.recorder is missing", file=sys.stderr)
-        return 2
     if args.duration <= 0 or not math.isfinite(args.duration):
         print("error: --duration must be positive", file=sys.stderr)
         return 2

@@ -1,0 +1,7 @@
+"""``python -m scooterdeck``: the same as the ``scooterdeck`` command."""
+
+import sys
+
+from scooterdeck.cli import main
+
+sys.exit(main())
