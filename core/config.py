@@ -728,6 +728,15 @@ class SimulationConfig(Frozen):
     origin_lat_deg: float = num(57.6896, unit="deg", ge=-90, le=90, description="Simulated GNSS origin")
     origin_lon_deg: float = num(11.9745, unit="deg", ge=-180, le=180)
     noise_scale: float = num(1.0, unit="1", ge=0, le=10, description="Multiplies every sensor noise")
+    # (panele2e) the simulated drive VESC's battery for `serve` (core.sim.scenarios.DriveCondition):
+    # a low or draining pack, to see the drive-health warning and the "battery" stop
+    battery_v: float | None = num(
+        None, unit="V", ge=0, le=150,
+        description="Simulated battery's resting voltage at start (none: a charged pack)",
+    )
+    battery_drain_v_s: float = num(
+        0.0, unit="V/s", ge=0, le=100, description="Simulated battery's voltage lost per second of simulation"
+    )
 
 
 # --------------------------------------------------------------------------- document

@@ -170,7 +170,14 @@ class Scenario(_Frozen):
         Lean-steer: held upright until it reaches 2 m/s (S1's balance tests: the speed was
         raised to 2 m/s by hand, then the vehicle released), caught again below 1 m/s.
         Segway: held until the wheels get their first command that is not a release.
+        The drive VESC's battery is ``simulation.battery_v`` (a charged pack when None),
+        draining by ``simulation.battery_drain_v_s``.
         """
+        sim = config.simulation
+        drive = DriveCondition(
+            battery_v=DriveCondition().battery_v if sim.battery_v is None else sim.battery_v,
+            battery_drain_v_s=sim.battery_drain_v_s,
+        )
         if config.vehicle.kind in LEAN_STEER_KINDS:
-            return cls(name="runtime", held=True, release_speed_m_s=2.0, catch_below_speed_m_s=1.0)
-        return cls(name="runtime", held=True, release_on_command=True)
+            return cls(name="runtime", held=True, release_speed_m_s=2.0, catch_below_speed_m_s=1.0, drive=drive)
+        return cls(name="runtime", held=True, release_on_command=True, drive=drive)

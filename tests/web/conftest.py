@@ -52,7 +52,8 @@ CHROMIUM_FLAGS = [
 ]
 OPERATOR_TOKEN = "web-test-operator-token-0123456789"
 VIEWER_TOKEN = "web-test-viewer-token-0123456789"
-START_TIMEOUT_S = 30.0
+#: A loaded 2-core machine (load average 13) took 21 s to bring ``serve`` up.
+START_TIMEOUT_S = 60.0
 
 
 def free_port() -> int:
