@@ -17,6 +17,7 @@ Screenshots go to tests/web/artifacts/ (``day-*.png``).
 
 from __future__ import annotations
 
+import json
 import multiprocessing as mp
 import os
 import time
@@ -186,6 +187,11 @@ def test_low_battery_reads_low_then_stops_the_run_with_battery(
         with con.api() as c:
             st = c.get("/api/status").json()
         assert (st["first_cause"] or "").startswith("battery"), st
+        # the battery stop is a controlled stop: it ends through the catch like any other
+        expect(page.get_by_test_id("catch-prompt")).to_be_visible(timeout=20000)
+        page.click("#catch-confirm")
+        expect(page.get_by_test_id("vehicle-state")).to_have_text("READY", timeout=15000)
+        assert page.get_by_test_id("stop-reason").inner_text().startswith("battery")
     finally:
         context.close()
     # the recording closes with the console (as Ctrl-C does); read the runs back
@@ -195,10 +201,10 @@ def test_low_battery_reads_low_then_stops_the_run_with_battery(
     assert files, f"no recording in {con.data_dir}"
     for path in files:
         with path.open("rb") as f:
-            for _schema, _channel, message in make_reader(f).iter_messages(topics=["/supervisor/event"]):
-                text = message.data.decode("utf-8", "replace")
-                if '"battery' in text:
-                    found.append(f"{path.name}: {text[:200]}")
+            for _schema, _channel, message in make_reader(f).iter_messages(topics=["/supervisor/events"]):
+                event = json.loads(message.data)
+                if event["source"] == "monitor:battery" and event["state"] == "STOPPING":
+                    found.append(f"{path.name}: {event['reason']}")
     assert found, f"no battery stop in {[p.name for p in files]}"
     print(f"\n[day] battery stop recorded: {found[0]}")
 
