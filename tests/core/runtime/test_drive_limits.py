@@ -139,3 +139,32 @@ def test_a_draining_simulated_battery_stops_a_closed_loop_run_with_battery() -> 
     assert m.stop_state == "STOPPING"
     warnings = [e.reason for e in result.events if e.previous == e.state]
     assert any(w.startswith("battery low: input voltage") for w in warnings), warnings
+
+
+def test_the_configs_simulation_battery_sets_the_runtimes_simulated_vesc() -> None:
+    """``simulation.battery_v`` / ``battery_drain_v_s``: how ``serve`` gets a low or draining pack."""
+    cfg = escooter_config()
+    default = Scenario.for_runtime(cfg).drive
+    assert default == DriveCondition()  # unset: a charged pack, as before
+    sim = cfg.simulation.model_copy(update={"battery_v": 32.0, "battery_drain_v_s": 0.5})
+    low = cfg.model_copy(update={"simulation": sim})
+    scenario = Scenario.for_runtime(low)
+    assert (scenario.drive.battery_v, scenario.drive.battery_drain_v_s) == (32.0, 0.5)
+    assert scenario.held and scenario.catch_below_speed_m_s == Scenario.for_runtime(cfg).catch_below_speed_m_s
+    drive = build_sim_drivers(low, seed=1).drive  # no scenario given: the runtime's
+    assert drive is not None
+    drive.open()
+    first, later = drive.read(0.0), drive.read(4.0)
+    assert first is not None and later is not None
+    assert first.input_voltage_v == pytest.approx(32.0, abs=0.3)
+    assert later.input_voltage_v == pytest.approx(30.0, abs=0.3)
+
+
+def test_the_simulation_battery_fields_refuse_nonsense() -> None:
+    from pydantic import ValidationError
+
+    from core.config import SimulationConfig
+
+    for bad in ({"battery_v": -1.0}, {"battery_drain_v_s": -0.1}, {"battery_v": "32"}):
+        with pytest.raises(ValidationError):
+            SimulationConfig.model_validate(bad)
