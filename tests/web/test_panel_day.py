@@ -230,7 +230,14 @@ def shipped_timeout_console(tmp_path_factory: pytest.TempPathFactory) -> Iterato
     def edit(data: dict[str, Any]) -> None:
         data["safety"]["heartbeat_timeout_s"] = shipped["safety"]["heartbeat_timeout_s"]
 
-    yield from custom_console(tmp_path_factory, edit)
+    for con in custom_console(tmp_path_factory, edit):
+        nice = os.environ.get("DAY_SERVER_NICE")
+        if nice is not None and con.process is not None:
+            # an experiment: the server's threads (not its loop process) at another nice level
+            for task in Path(f"/proc/{con.process.pid}/task").iterdir():
+                os.setpriority(os.PRIO_PROCESS, int(task.name), int(nice))
+            print(f"\n[day] server threads of {con.process.pid} at nice {nice}")
+        yield con
 
 
 def test_heartbeat_trips_per_hour_under_load(browser: Any, shipped_timeout_console: Console, artifacts: Path) -> None:
@@ -243,6 +250,7 @@ def test_heartbeat_trips_per_hour_under_load(browser: Any, shipped_timeout_conso
         page.click("#take-control")
         expect(page.get_by_test_id("link-quality")).to_have_attribute("data-quality", "good", timeout=5000)
         calibrate(con)
+        page.evaluate(BEAT_TAP)
         until = time.monotonic() + LOAD_S
         burners = [ctx.Process(target=_burn, args=(until,), daemon=True) for _ in range(os.cpu_count() or 2)]
         for p in burners:
@@ -283,6 +291,7 @@ def test_heartbeat_trips_per_hour_under_load(browser: Any, shipped_timeout_conso
                 time.sleep(0.5)
             elapsed = time.monotonic() - t0
         page.screenshot(path=str(artifacts / "day-heartbeat-load.png"))
+        beats = page.evaluate("window.__dayBeats")
     finally:
         for p in burners:
             p.terminate()
@@ -295,9 +304,35 @@ def test_heartbeat_trips_per_hour_under_load(browser: Any, shipped_timeout_conso
           f"{late_periods} status samples with the loop late past {STARVED_SHARE:g} x timeout")
     for t in trips + other_stops:
         print(f"[day]   {t}")
+    # where the time went: the browser's gaps between sending heartbeats, against the server's
+    # gaps between receiving them (previous_age_s of each ack) and the round trips
+    half = timeout_s * 1e3 / 2
+    sent_late = sum(1 for b in beats if (b["sendGap"] or 0) > half)
+    recv_late = sum(1 for b in beats if (b["recvGap"] or 0) > half)
+    worst = sorted(beats, key=lambda b: -(b["recvGap"] or 0))[:5]
+    print(f"[day] {len(beats)} heartbeat acks: browser send gap > {half:.0f} ms {sent_late} times "
+          f"(max {max((b['sendGap'] or 0) for b in beats):.0f} ms), server receive gap > {half:.0f} ms "
+          f"{recv_late} times (max {max((b['recvGap'] or 0) for b in beats):.0f} ms), "
+          f"round trip max {max((b['rtt'] or 0) for b in beats):.0f} ms")
+    for b in worst:
+        print(f"[day]   ack at {b['t'] / 1e3:.1f} s: server gap {b['recvGap'] or 0:.0f} ms, browser send gap "
+              f"{b['sendGap'] or 0:.0f} ms, round trip {b['rtt'] or 0:.0f} ms")
     assert starts > 0, "no run was started under load"
     if late_periods == 0:
         assert not trips, f"operator link lost while the loop was not starved: {trips}"
+
+
+#: Records every heartbeat ack the link worker passes to the page.
+BEAT_TAP = """(() => {
+  window.__dayBeats = [];
+  window.__scooterdeck.worker.addEventListener('message', (ev) => {
+    const m = ev.data;
+    if (m && m.kind === 'heartbeat') {
+      window.__dayBeats.push({ t: performance.now(), rtt: m.rttMs, recvGap: m.previousAgeMs,
+                               sendGap: m.stats ? m.stats.lastBeatGapMs : null });
+    }
+  });
+})()"""
 
 
 def _events(c: Any) -> list[dict[str, Any]]:

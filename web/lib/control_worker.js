@@ -88,7 +88,9 @@ function onServer(msg) {
       const t0 = sentAt.get(msg.seq);
       sentAt.delete(msg.seq);
       if (!msg.ok && msg.status === 409) { lost(msg.detail); return; }
-      post("heartbeat", { ok: !!msg.ok, rttMs: t0 == null ? null : performance.now() - t0, state: msg.state, reason: msg.reason, stats });
+      // previousAgeMs: the server's gap between the heartbeats it received (a busy server shows here)
+      post("heartbeat", { ok: !!msg.ok, rttMs: t0 == null ? null : performance.now() - t0, state: msg.state, reason: msg.reason, stats,
+        previousAgeMs: typeof msg.previous_age_s === "number" ? msg.previous_age_s * 1000 : null });
       return;
     }
     if (!msg.ok) post("refused", { of: msg.of, detail: msg.detail, status: msg.status });
@@ -127,7 +129,10 @@ async function heartbeat() {
   const silent = t0 - lastAlive;
   stats.maxAliveGapMs = Math.max(stats.maxAliveGapMs, silent);
   if (silent > UI_STALL_MS) { stats.stallSkips += 1; return; } // the page hung: let the watchdog act
-  if (stats.lastBeat) stats.maxBeatGapMs = Math.max(stats.maxBeatGapMs, t0 - stats.lastBeat);
+  if (stats.lastBeat) {
+    stats.lastBeatGapMs = t0 - stats.lastBeat; // this worker's gap between sends (a busy page shows here)
+    stats.maxBeatGapMs = Math.max(stats.maxBeatGapMs, stats.lastBeatGapMs);
+  }
   stats.lastBeat = t0;
   const seq = ++hbSeq;
   if (send({ type: "heartbeat", seq })) {
