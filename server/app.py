@@ -306,6 +306,35 @@ def priority_message(runtime: object, asked: bool) -> str:
             "loop can come late (spurious link-loss and stale-sensor stops)")
 
 
+#: (panele2e) The server's own nice level when the loop runs SCHED_FIFO: the request path
+#: (heartbeats, e-stops) ahead of ordinary neighbours, still below the real-time loop. Under
+#: a busy process on each core, the server at nice 0 received the panel's heartbeats up to
+#: 690 ms apart (the browser sent them every 100 ms): 40-70 "operator link lost" trips an
+#: hour with the loop never late; at nice -10, none (tests/web/test_panel_day.py).
+SERVER_NICE = -10
+
+
+def raise_server_priority(loop_priority: object) -> str:
+    """Raise every thread of this process to ``SERVER_NICE`` when the loop is real-time; says what it got.
+
+    Only above a SCHED_FIFO loop: a loop that fell back to nice -10 must not share its level
+    with the server. Threads started later inherit the level of the thread that starts them.
+    """
+    if not (isinstance(loop_priority, str) and loop_priority.startswith("SCHED_FIFO")):
+        return "server priority: normal (the loop is not real-time, so the server stays below it)"
+    tasks = Path("/proc/self/task")
+    tids = [int(t.name) for t in tasks.iterdir()] if tasks.is_dir() else [0]
+    try:
+        for tid in tids:
+            with contextlib.suppress(ProcessLookupError):  # a thread that has ended since
+                os.setpriority(os.PRIO_PROCESS, tid, SERVER_NICE)
+    except (AttributeError, OSError) as exc:
+        why = getattr(exc, "strerror", None) or str(exc)
+        return (f"WARNING: server priority: normal (nice {SERVER_NICE} refused: {why}); under CPU load "
+                "the panel's heartbeats can arrive late (spurious link-loss stops)")
+    return f"server priority: nice {SERVER_NICE} (heartbeats and e-stops ahead of neighbours, below the loop)"
+
+
 RuntimeFactory = Callable[[ConfigStore, ServerSettings], ServedRuntime]
 
 
@@ -355,6 +384,8 @@ def serve(
     live = None
     try:
         print(priority_message(runtime, realtime_priority), file=out, flush=True)
+        if realtime_priority:
+            print(raise_server_priority(getattr(runtime, "loop_priority", None)), file=out, flush=True)
         if foxglove_port is not None:
             from core.runtime.foxglove_live import FoxgloveLive
 

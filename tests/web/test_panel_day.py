@@ -233,7 +233,8 @@ def shipped_timeout_console(tmp_path_factory: pytest.TempPathFactory) -> Iterato
     for con in custom_console(tmp_path_factory, edit):
         nice = os.environ.get("DAY_SERVER_NICE")
         if nice is not None and con.process is not None:
-            # an experiment: the server's threads (not its loop process) at another nice level
+            # the experiment behind server.app.SERVER_NICE: DAY_SERVER_NICE=0 puts the server's
+            # threads (not its loop process) back at nice 0, and the trips come back
             for task in Path(f"/proc/{con.process.pid}/task").iterdir():
                 os.setpriority(os.PRIO_PROCESS, int(task.name), int(nice))
             print(f"\n[day] server threads of {con.process.pid} at nice {nice}")
@@ -298,6 +299,8 @@ def test_heartbeat_trips_per_hour_under_load(browser: Any, shipped_timeout_conso
             p.join(timeout=5)
         context.close()
     per_hour = len(trips) * 3600.0 / elapsed
+    server_line = next((ln.strip() for ln in con.output if "server priority" in ln), "server priority: not said")
+    print(f"\n[day] {server_line}")
     print(f"\n[day] heartbeat under load ({len(burners)} busy processes, {elapsed:.0f} s, timeout {timeout_s:g} s): "
           f"{len(trips)} operator-link trips = {per_hour:.0f} per hour; {starts} starts; "
           f"other stops {len(other_stops)}; worst loop lateness {worst_late * 1e3:.0f} ms, "
