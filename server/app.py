@@ -310,7 +310,8 @@ def priority_message(runtime: object, asked: bool) -> str:
 #: (heartbeats, e-stops) ahead of ordinary neighbours, still below the real-time loop. Under
 #: a busy process on each core, the server at nice 0 received the panel's heartbeats up to
 #: 690 ms apart (the browser sent them every 100 ms): 40-70 "operator link lost" trips an
-#: hour with the loop never late; at nice -10, none (tests/web/test_panel_day.py).
+#: hour with the loop never late. At nice -10: none in two 150 s runs, 2 in a 180 s run
+#: (40/h), so it helps but is not the whole cause (tests/web/test_panel_day.py).
 SERVER_NICE = -10
 
 
