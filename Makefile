@@ -39,8 +39,9 @@ lint: $(STAMP)
 test: $(STAMP) $(WEB_STAMP) browser lint
 	$(BIN)/pytest
 
-bench: $(STAMP) $(WEB_STAMP)
+bench: $(STAMP) $(WEB_STAMP) browser
 	$(BIN)/python -m bench
+	$(BIN)/pytest -m load -s -q tests/web/test_panel_day.py  # heartbeat trips per hour under load
 
 clean:
 	rm -rf $(VENV) web/node_modules .pytest_cache .mypy_cache .ruff_cache

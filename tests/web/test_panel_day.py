@@ -241,6 +241,7 @@ def shipped_timeout_console(tmp_path_factory: pytest.TempPathFactory) -> Iterato
         yield con
 
 
+@pytest.mark.load  # a measurement under load (minutes): `make bench` runs it, the suite does not
 @pytest.mark.xfail(
     strict=False,
     reason="issue 12 goal not met: under a busy process on each core the server receives the panel's "
