@@ -248,7 +248,8 @@ def test_serve_end_to_end(server: Server, data_dir: Path) -> None:
         assert time.monotonic() - t0 < 0.5 + 1.0
     events = http.get("/api/events?limit=50").json()["events"]
     assert any(e["state"] == "ESTOP" and "e2e stop" in e["reason"] for e in events)
-    assert events[-1]["state"] == "ESTOP" and events[-1]["reason"].startswith("operator link lost")
+    latched = [e for e in events if e["state"] == "ESTOP" and e["previous"] != "ESTOP"]  # not the notes after it
+    assert latched[-1]["reason"].startswith("operator link lost"), latched
 
     final_version = http.get("/api/status").json()["config_version"]
     assert final_version >= 2  # the calibration, then the sweep's versions and its rollback

@@ -11,6 +11,7 @@ The tests run in file order and build on each other.
 from __future__ import annotations
 
 import contextlib
+import re
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -243,7 +244,11 @@ def test_space_latches_estop(operator: Any, console: Any, artifacts: Path) -> No
     shown = operator.evaluate("performance.now() - window.__estop.pressedAt")
     # (Checked at once: braking below its stable speed the e-scooter may then fall over,
     # and the newest stop reason becomes the roll limit.)
-    expect(operator.get_by_test_id("stop-reason")).to_have_text("browser e-stop (space)", timeout=2000)
+    # The REST e-stop latches from its head ("remote e-stop") before it reads the body; the
+    # browser's words follow into the reason or, after the latch, into a note (docs/runtime.md).
+    expect(operator.get_by_test_id("stop-reason")).to_have_text(
+        re.compile(r"^(browser e-stop \(space\)|remote e-stop)"), timeout=2000
+    )
     operator.wait_for_function("window.__estop.ackAt != null", timeout=5000)
     ack = operator.evaluate("window.__estop.ackAt - window.__estop.pressedAt")
     print(f"\n[e2e] e-stop: Space in the browser -> server latched it and answered: {ack:.1f} ms; "
@@ -251,8 +256,10 @@ def test_space_latches_estop(operator: Any, console: Any, artifacts: Path) -> No
     assert server_state(console) == "ESTOP"
     with console.api() as c:
         events = c.get("/api/events").json()["events"]
-    latched = [e for e in events if e["state"] == "ESTOP"]
-    assert latched and latched[-1]["reason"] == "browser e-stop (space)", latched
+    latched = [e for e in events if e["state"] == "ESTOP" and e["previous"] != "ESTOP"]
+    assert latched, events
+    words = [e["reason"] for e in events if e["state"] == "ESTOP" and e["t_s"] >= latched[-1]["t_s"]]
+    assert any("browser e-stop (space)" in w for w in words), words  # the operator's words are kept
     expect(operator.locator("#banner")).to_have_css("background-color", "rgb(192, 0, 0)")
     operator.screenshot(path=str(artifacts / "drive-estop.png"))
 

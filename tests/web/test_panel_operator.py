@@ -146,7 +146,8 @@ def test_status_strip_shows_what_the_simulator_drives(desk: Any, console: Any, a
           config.motors.drive.battery_cut_start_v = 42.0;
           config.motors.drive.battery_cut_end_v = 38.0;
           const s = window.__scooterdeck.samples;
-          const at = (v) => stripFigures({ ...s, drive: { ...s.drive, input_voltage_v: v } }, config, false)
+          const at = (v) => stripFigures({ ...s, drive: { ...s.drive, input_voltage_v: v },
+                                           health: s.health && { ...s.health, input_voltage_v: v } }, config, false)
             .find((f) => f.id === 'battery');
           return [at(40.0), at(37.0), at(44.0)];
         }"""
