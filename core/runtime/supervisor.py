@@ -210,6 +210,7 @@ class Supervisor:
         self._emit = emit or (lambda e: None)
         self._warn = warn or (lambda m: None)
         self.roles = tuple(roles) if roles is not None else self._configured_roles(config)
+        self._staleness_cache: tuple[object, tuple[str, ...], tuple[tuple[str, float], ...]] | None = None
         self.state = S.IDLE
         self.reason = "starting"
         self.stop_category: StopCategory | None = None
@@ -522,18 +523,29 @@ class Supervisor:
     # ------------------------------------------------------------------ monitors
     def _stale(self, t_s: float, *, ignore_gnss: bool) -> list[str]:
         out = []
-        st = self.config.safety.staleness
-        for role in SENSOR_ROLES:
-            if role not in self.roles or (role == "gnss" and ignore_gnss):
+        seen_t_s = self.readings.seen_t_s
+        for role, limit in self._staleness_limits():
+            if role == "gnss" and ignore_gnss:
                 continue
-            limit: float = getattr(st, f"{role}_s")
-            seen = self.readings.seen_t_s.get(role, self._t0)
+            seen = seen_t_s.get(role, self._t0)
             age = t_s - seen
             if age > limit:
                 never = role not in self.readings.seen_t_s
                 what = "no reading yet" if never else f"no reading for {age:.3f} s"
                 out.append(f"{role} stale: {what} (limit {limit:g} s)")
         return out
+
+    def _staleness_limits(self) -> tuple[tuple[str, float], ...]:
+        """(role, staleness limit s) of each sensor role this supervisor watches, in SENSOR_ROLES order.
+
+        Looked up once per (staleness config, roles), not by name every cycle.
+        """
+        st, roles = self.config.safety.staleness, self.roles
+        cached = self._staleness_cache
+        if cached is None or cached[0] is not st or cached[1] is not roles:
+            limits = tuple((role, float(getattr(st, f"{role}_s"))) for role in SENSOR_ROLES if role in roles)
+            cached = self._staleness_cache = (st, roles, limits)
+        return cached[2]
 
     def _invalid(self, role: str, reading: object) -> str | None:
         """Why a reading is not plausible (NaN, inf, beyond any full scale), or None.
@@ -907,10 +919,10 @@ _READING_CHECKS: dict[type, Callable[[Supervisor, Any], str | None]] = {
 def _command_problem(
     steering: SteeringCommand | None, drive: DriveCommand | None, wheels: WheelsCommand | None
 ) -> str | None:
-    if steering is not None and not _finite(steering.steer_rate_rad_s):
+    if steering is not None and not _isfinite(steering.steer_rate_rad_s):
         return "steering command not finite"
-    if drive is not None and not _finite(drive.value):
+    if drive is not None and not _isfinite(drive.value):
         return "drive command not finite"
-    if wheels is not None and not _finite(wheels.left_torque_nm, wheels.right_torque_nm):
+    if wheels is not None and not (_isfinite(wheels.left_torque_nm) and _isfinite(wheels.right_torque_nm)):
         return "wheel command not finite"
     return None

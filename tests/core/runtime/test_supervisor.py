@@ -468,3 +468,17 @@ def test_a_finite_estimate_passes_and_is_kept() -> None:
     out = output(0.05, roll=0.1, speed=1e300)
     sup.check_output(0.05, out)
     assert sup.state == S.RUNNING and sup.last_estimate is out.estimate
+
+
+def test_staleness_follows_a_new_config_and_new_roles() -> None:
+    sup, _ = running()
+    cfg = sup.config
+    longer = cfg.model_copy(update={"safety": cfg.safety.model_copy(
+        update={"staleness": cfg.safety.staleness.model_copy(update={"imu_s": 1.0})})})
+    sup.config_changed(0.02, longer)
+    sup.readings.seen_t_s.update({"imu": 0.01, "steering": 0.3, "drive": 0.3})
+    sup.check_cycle(0.3, 0)  # the imu 0.29 s old: within the new 1 s, past the old 0.05 s
+    assert sup.state == S.RUNNING, sup.reason
+    sup.roles = ("steering", "drive", "estop")  # the imu no longer watched (drivers changed)
+    sup.check_cycle(1.5, 0)
+    assert sup.state != S.RUNNING and "steering stale" in sup.reason and "imu" not in sup.reason
