@@ -1,4 +1,4 @@
-"""``scooterdeck config validate|schema|diff|import-vesc``: check, describe, compare and import config files."""
+"""``scooterdeck config validate|schema|diff|import-vesc|import-labview``: check, compare and import configs."""
 
 from __future__ import annotations
 
@@ -28,6 +28,10 @@ def register(sub: Any) -> None:
     diff.add_argument("--json", action="store_true", help="machine-readable output")
     diff.set_defaults(handler=_diff)
     _register_import_vesc(csub)
+
+    from core.autobike_cli import register_config_import  # (logs) config import-labview
+
+    register_config_import(csub)
 
 
 def _validate(args: argparse.Namespace) -> int:

@@ -26,6 +26,10 @@ def _port(text: str) -> int:
     return value
 
 
+def _any_port(text: str) -> int:
+    return 0 if text.strip() == "0" else _port(text)
+
+
 def register(subparsers: Any) -> None:
     parser = subparsers.add_parser(
         "serve",
@@ -54,6 +58,9 @@ def register(subparsers: Any) -> None:
     parser.add_argument("--foxglove-allow-remote", action="store_true",
                         help="allow --foxglove-port on a non-loopback --host: anyone who reaches it sees "
                              "every topic")
+    parser.add_argument("--estop-port", type=_any_port, default=None,
+                        help="also answer POST /api/estop on this port, from its own thread and event loop "
+                             "(0: any free port; default: none)")
     parser.set_defaults(handler=run_serve)
 
 
@@ -66,7 +73,8 @@ def run_serve(args: argparse.Namespace) -> int:
         from server.app import serve
 
         return serve(args.config, args.host, args.port, args.data_dir, realtime_priority=args.realtime,
-                     foxglove_port=args.foxglove_port, foxglove_allow_remote=args.foxglove_allow_remote)
+                     foxglove_port=args.foxglove_port, foxglove_allow_remote=args.foxglove_allow_remote,
+                     estop_port=args.estop_port)
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

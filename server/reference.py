@@ -33,6 +33,7 @@ from core.messages import (
     SupervisorState,
 )
 from core.runtime.bus import Envelope, Tap, TopicBus
+from server.api import _errors
 from server.auth import Principal
 from server.auth import viewer as viewer_dependency
 
@@ -218,7 +219,7 @@ router = APIRouter(prefix="/api")
 Viewer = Annotated[Principal, Depends(viewer_dependency)]
 
 
-@router.get("/trajectory/reference", response_model=ReferencePath, tags=["status"])
+@router.get("/trajectory/reference", response_model=ReferencePath, responses=_errors(401), tags=["status"])
 def trajectory_reference(request: Request, _: Viewer) -> ReferencePath:
     """The reference path the controller tracks (its own points), in the run's frame."""
     runtime = request.app.state.ctx.runtime

@@ -23,7 +23,9 @@ the recorder's own thread at that period, so a chunk's compression never lands i
 control cycle. Only this loop calls driver ``read()``/``write()``. Every request from
 other threads (start, stop, reset, drive, config, calibration) reaches it through a
 ``Link`` and is handled at the start of a control cycle; an e-stop reaches it through the
-lock-free latch, checked first in every control cycle, before commands are computed.
+lock-free latch, checked first in every control cycle, before commands are computed. The
+wait between cycles wakes on an e-stop request (``cycle_waiter``): a control cycle then
+runs at once instead of at the next deadline.
 
 Time: the loop's clock (``Clock``) gives seconds since the runtime started. The real
 clock is ``time.monotonic``; tests use ``SteppedClock`` (virtual time, runs as fast as
@@ -34,13 +36,14 @@ from __future__ import annotations
 
 import contextlib
 import math
+import select
 import statistics
 import time
 import traceback
 from array import array
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Protocol, runtime_checkable
 
 from pydantic import BaseModel
 
@@ -76,6 +79,37 @@ class Clock(Protocol):
     def sleep_until(self, t_s: float) -> None: ...
 
 
+@runtime_checkable
+class WakeableClock(Protocol):
+    """A real-time clock whose wait can be cut short by a file descriptor turning readable."""
+
+    def sleep_until_or_wake(self, t_s: float, wake_fd: int) -> bool:
+        """Sleep until ``t_s``; True if ``wake_fd`` turned readable first (returns at once)."""
+        ...
+
+
+def _wait_readable(fd: int, timeout_s: float) -> bool:
+    """True if ``fd`` is readable within ``timeout_s`` (EINTR is retried by Python).
+
+    ``select`` for its microsecond timeout (a 1 kHz loop cannot wait in whole
+    milliseconds); ``poll`` for a descriptor number beyond ``select``'s limit.
+    """
+    timeout_s = max(0.0, timeout_s)
+    try:
+        ready, _, _ = select.select([fd], [], [], timeout_s)
+        return bool(ready)
+    except ValueError:  # fd >= FD_SETSIZE
+        poller = select.poll()
+        poller.register(fd, select.POLLIN)
+        events = poller.poll(math.ceil(timeout_s * 1000.0))
+        if not any(mask & select.POLLNVAL for _, mask in events):
+            return bool(events)
+    except OSError:
+        pass
+    time.sleep(timeout_s)  # a closed descriptor: no wake-ups from it
+    return False
+
+
 class MonotonicClock:
     """Real time: ``time.monotonic()`` minus the start (shared by processes on one host)."""
 
@@ -91,6 +125,14 @@ class MonotonicClock:
             if remaining <= 0:
                 return
             time.sleep(remaining)
+
+    def sleep_until_or_wake(self, t_s: float, wake_fd: int) -> bool:
+        while True:
+            remaining = t_s - (time.monotonic() - self.t0_mono)
+            if remaining <= 0:
+                return False
+            if _wait_readable(wake_fd, remaining):
+                return True
 
 
 class ScaledClock:
@@ -111,6 +153,14 @@ class ScaledClock:
             if remaining <= 0:
                 return
             time.sleep(remaining)
+
+    def sleep_until_or_wake(self, t_s: float, wake_fd: int) -> bool:
+        while True:
+            remaining = (t_s - self.now()) / self.rate
+            if remaining <= 0:
+                return False
+            if _wait_readable(wake_fd, remaining):
+                return True
 
 
 class SteppedClock:
@@ -159,6 +209,39 @@ class Link(Protocol):
     def requests(self) -> Sequence[Request]: ...
     def heartbeat_t_s(self) -> float | None: ...
     def host_alive(self) -> bool: ...
+
+
+@runtime_checkable
+class WakingLink(Protocol):
+    """A link with a descriptor that turns readable on an e-stop request (None: none now)."""
+
+    @property
+    def wake_fd(self) -> int | None: ...
+
+
+def cycle_waiter(clock: Clock, link: Link) -> Callable[[float], bool]:
+    """The loop's wait for its next deadline: ``wait(t_s)`` is True if an e-stop cut it short.
+
+    On a real-time clock with a waking link it waits on the e-stop descriptor with a
+    timeout to the deadline, so a stop goes out as soon as its request reaches the loop's
+    process; other clocks (stepped, virtual) just sleep to the deadline.
+    """
+    if not (isinstance(link, WakingLink) and isinstance(clock, WakeableClock)):
+        def sleep(t_s: float) -> bool:
+            clock.sleep_until(t_s)
+            return False
+
+        return sleep
+    waking, wakeable = link, clock
+
+    def wait(t_s: float) -> bool:
+        fd = waking.wake_fd
+        if fd is None:
+            clock.sleep_until(t_s)
+            return False
+        return wakeable.sleep_until_or_wake(t_s, fd)
+
+    return wait
 
 
 class Outbox(Protocol):
@@ -964,6 +1047,7 @@ class ControlLoop:
         start = clock.now()
         end = math.inf if duration_s is None else start + duration_s
         self.schedule(start)
+        wait = cycle_waiter(clock, self.link)
         while True:
             if not self._stop_requested and ((should_stop is not None and should_stop()) or clock.now() >= end):
                 self.request_stop()
@@ -976,8 +1060,11 @@ class ControlLoop:
                 if clock.now() > self._exit_deadline:
                     self._cut(clock.now())
                     break
-            clock.sleep_until(self.next_due_s())
-            self.step(clock.now())
+            woken = wait(self.next_due_s())
+            now = clock.now()
+            if woken and self.link.latch.pending():
+                self._due["control"] = min(self._due["control"], now)  # act on the e-stop now, not next period
+            self.step(now)
         self.finish(clock.now())
         return self.summary(clock.now() - start)
 

@@ -391,13 +391,14 @@ class SimSteering(_Polled):
         self.rad_per_count = plant.steering_cfg.rad_per_count
         self._zero = world.config.calibration.steering_encoder.zero_counts
         self._mount = world.scenario.steering_encoder_offset_counts
+        self._sign = world.config.sensors.steering_encoder_sign  # (logs) the encoder's counting sense
         self._stuck: SteeringReading | None = None
 
     def _describe(self) -> str:
         return f"simulated ESCON speed mode, encoder {self.rad_per_count:.3e} rad/count"
 
     def raw_counts(self) -> int:
-        return round(self.plant.x[5] / self.rad_per_count) + self._mount
+        return self._sign * round(self.plant.x[5] / self.rad_per_count) + self._mount
 
     def read(self, t_s: float) -> SteeringReading | None:
         new, fault = self._poll(t_s)
@@ -406,9 +407,10 @@ class SimSteering(_Polled):
         counts = self.raw_counts()
         t = t_s
         if fault is not None and fault.kind == "spike" and self._spike_now(fault):
-            counts += round(fault.magnitude / self.rad_per_count)
+            counts += self._sign * round(fault.magnitude / self.rad_per_count)
         reading = trusted(
-            SteeringReading, t_s=float(t), counts=counts, angle_rad=float((counts - self._zero) * self.rad_per_count)
+            SteeringReading, t_s=float(t), counts=counts,
+            angle_rad=float(self._sign * (counts - self._zero) * self.rad_per_count),
         )
         if fault is None or fault.kind == "spike":
             self._stuck = reading
@@ -459,7 +461,8 @@ class SimDrive(_Polled):
         if fault is not None and fault.kind == "spike" and self._spike_now(fault):
             wheel += fault.magnitude
         per = plant.erpm_per_wheel_rad_s
-        erpm = float(round(wheel * per))
+        scale = self.world.config.sensors.wheel_speed_scale  # (logs) what the drive reports per wheel rad/s
+        erpm = float(round(wheel / scale * per))
         current = plant.current_a
         cond = self.world.scenario.drive
         elapsed = max(0.0, self.world.t_s)
@@ -472,7 +475,7 @@ class SimDrive(_Polled):
         duty = min(1.0, abs(wheel) / plant.drive_cfg.max_wheel_speed_rad_s)
         heat = cond.temp_rise_c_s * elapsed
         reading = trusted(
-            DriveReading, t_s=float(t), erpm=erpm, wheel_speed_rad_s=erpm / per,
+            DriveReading, t_s=float(t), erpm=erpm, wheel_speed_rad_s=float(erpm / per * scale),
             motor_current_a=float(round(current, 2)), input_voltage_v=float(round(max(0.0, volts), 1)), fault_code=0,
             input_current_a=float(round(current * duty, 2)),
             fet_temp_c=float(round(cond.fet_temp_c + heat, 1)), motor_temp_c=float(round(cond.motor_temp_c + heat, 1)),

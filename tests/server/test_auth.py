@@ -34,6 +34,23 @@ VIEWER_ROUTES = {
     ("GET", "/api/logs/{name}/csv"),
     ("GET", "/api/run/checks"),
     ("GET", "/api/trajectory/reference"),
+    # (logs) trajectory files and past runs
+    ("GET", "/api/trajectories"),
+    ("GET", "/api/trajectories/{tid}"),
+    ("GET", "/api/runs"),
+    ("GET", "/api/runs/{name}/player"),
+    ("GET", "/api/runs/{name}/series"),
+    ("GET", "/api/runs/{name}/frame"),
+    ("GET", "/api/runs/{name}/track"),
+    # (logsweb) the player's vehicle in the 3D view, the upload limit
+    ("GET", "/api/scene/playback"),
+    ("PUT", "/api/scene/playback"),
+    ("DELETE", "/api/scene/playback"),
+    ("GET", "/api/uploads/limit"),
+}
+NEEDS_A_RUN = {("GET", f"/api/runs/{{name}}/{p}") for p in ("player", "series", "frame", "track")} | {
+    ("GET", "/api/trajectories/{tid}"),
+    ("PUT", "/api/scene/playback"),  # a pose, and a 3D view to show it in
 }
 OPERATOR_ROUTES = {
     ("POST", "/api/control/acquire"),
@@ -51,8 +68,15 @@ OPERATOR_ROUTES = {
     ("POST", "/api/calibration/gyro/accept"),
     ("PUT", "/api/calibration/accel"),
     ("DELETE", "/api/logs/{name}"),
+    # (logs) LabVIEW import, trajectory files, run import and replay
+    ("POST", "/api/config/import-labview"),
+    ("POST", "/api/config/import-labview/{import_id}/save"),
+    ("POST", "/api/trajectories"),
+    ("POST", "/api/trajectories/{tid}/select"),
+    ("POST", "/api/runs/import"),
+    ("POST", "/api/runs/{name}/replay"),
 }
-SAMPLE_PATH = {"{n}": "1", "{name}": "run-001"}
+SAMPLE_PATH = {"{n}": "1", "{name}": "run-001", "{tid}": "0123456789abcdef", "{import_id}": "0123456789abcdef"}
 
 
 def concrete(path: str) -> str:
@@ -112,7 +136,7 @@ def test_viewer_on_operator_route_is_403_and_changes_nothing(served: Served, met
 
 
 @pytest.mark.parametrize(("method", "path"), sorted(VIEWER_ROUTES - {("GET", "/api/logs/{name}"),
-                                                                      ("GET", "/api/logs/{name}/csv")}))
+                                                                      ("GET", "/api/logs/{name}/csv")} - NEEDS_A_RUN))
 def test_viewer_reads(served: Served, method: str, path: str) -> None:
     r = served.client.request(method, concrete(path), headers=served.viewer())
     assert r.status_code == 200, r.text
@@ -136,11 +160,15 @@ def test_login_url_sets_a_strict_httponly_cookie_and_redirects(served: Served) -
     assert r.status_code == 303
     assert r.headers["location"] == "/?tab=drive"  # the token leaves the address bar
     cookie = r.headers["set-cookie"]
-    assert cookie.startswith(f"{COOKIE_NAME}={OPERATOR};")
+    assert cookie.startswith(f"{COOKIE_NAME}=") and OPERATOR not in cookie  # a session id, not the token
     assert "HttpOnly" in cookie and "SameSite=Strict" in cookie and "Path=/" in cookie
-    # the cookie now authenticates REST calls (as operator)
-    served.client.cookies.set(COOKIE_NAME, OPERATOR)
+    # the cookie (kept by the client) now authenticates REST calls (as operator)
     assert served.client.get("/api/auth/whoami").json()["role"] == "operator"
+
+
+def test_the_raw_token_is_not_a_cookie(served: Served) -> None:
+    served.client.cookies.set(COOKIE_NAME, OPERATOR)
+    assert served.client.get("/api/auth/whoami").status_code == 401
 
 
 def test_login_with_a_wrong_token_sets_no_cookie(served: Served) -> None:
@@ -150,9 +178,7 @@ def test_login_with_a_wrong_token_sets_no_cookie(served: Served) -> None:
 
 
 def test_login_with_the_viewer_token_gives_a_viewer(served: Served) -> None:
-    r = served.client.get(f"/?token={VIEWER}", follow_redirects=False)
-    assert r.status_code == 303
-    served.client.cookies.set(COOKIE_NAME, VIEWER)
+    served.login(VIEWER)
     assert served.client.get("/api/auth/whoami").json()["role"] == "viewer"
     assert served.client.post("/api/run/stop", json={}).status_code == 403
 
@@ -163,7 +189,7 @@ def test_tokens_in_api_urls_are_not_logins(served: Served) -> None:
 
 
 def test_cookie_from_another_origin_cannot_command(served: Served) -> None:
-    served.client.cookies.set(COOKIE_NAME, OPERATOR)
+    served.login()
     evil = {"Origin": "http://127.0.0.1:9999"}
     r = served.client.post("/api/control/acquire", json={"client_name": "x"}, headers=evil)
     assert r.status_code == 403 and "cross-origin" in r.json()["detail"]

@@ -207,6 +207,70 @@ export const TOPICS = Object.freeze({
     "recorded": true,
     "description": "Simulator ground truth"
   },
+  "/onboard/estimate": {
+    "models": [
+      "LeanSteerEstimate"
+    ],
+    "rate": "control",
+    "keep": "latest",
+    "recorded": true,
+    "description": "On-board (LabVIEW) state estimate of an imported log"
+  },
+  "/onboard/controller": {
+    "models": [
+      "ControllerInternals"
+    ],
+    "rate": "control",
+    "keep": "latest",
+    "recorded": true,
+    "description": "On-board (LabVIEW) controller of an imported log"
+  },
+  "/recorded/estimate": {
+    "models": [
+      "LeanSteerEstimate",
+      "SegwayEstimate"
+    ],
+    "rate": "control",
+    "keep": "latest",
+    "recorded": true,
+    "description": "The replayed recording's estimate"
+  },
+  "/recorded/controller": {
+    "models": [
+      "ControllerInternals"
+    ],
+    "rate": "control",
+    "keep": "latest",
+    "recorded": true,
+    "description": "The replayed recording's controller internals"
+  },
+  "/recorded/cmd/steering": {
+    "models": [
+      "SteeringCommand"
+    ],
+    "rate": "control",
+    "keep": "latest",
+    "recorded": true,
+    "description": "The replayed recording's steering command"
+  },
+  "/recorded/cmd/drive": {
+    "models": [
+      "DriveCommand"
+    ],
+    "rate": "control",
+    "keep": "latest",
+    "recorded": true,
+    "description": "The replayed recording's drive command"
+  },
+  "/recorded/cmd/wheels": {
+    "models": [
+      "WheelsCommand"
+    ],
+    "rate": "control",
+    "keep": "latest",
+    "recorded": true,
+    "description": "The replayed recording's wheel torques"
+  },
   "/tf": {
     "models": [
       "FrameTransform"
@@ -411,6 +475,8 @@ export const TOPIC_OF_MODEL = Object.freeze(Object.fromEntries(
  * @property {string} since
  * @property {number} heartbeat_timeout_s
  * @property {number} heartbeat_interval_s Suggested heartbeat period (a quarter of the timeout)
+ * @property {(string|null)=} took_over_from The holder this take-over took control from
+ * @property {boolean=} took_over_running Whether a run was going on at the take-over
  */
 
 /**
@@ -592,6 +658,7 @@ export const TOPIC_OF_MODEL = Object.freeze(Object.fromEntries(
  * @property {(string|null)=} first_cause
  * @property {Array<string>=} chain
  * @property {(DriveHealth|null)=} drive_health
+ * @property {boolean=} awaiting_catch
  * @property {ControlSnapshot} control
  * @property {CalibrationProgress} calibration
  * @property {number} server_time_s The server's monotonic clock (s)
