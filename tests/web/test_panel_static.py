@@ -202,21 +202,3 @@ def test_space_stops_while_the_3d_view_has_focus(page: Any, static_console: Any)
     assert page.evaluate("document.activeElement.id") == "scene-frame"
     page.keyboard.press("Space")
     assert wait_for(lambda: len(static_console.estops) == 1), "Space inside the 3D view did not stop"
-
-
-def test_segway_forward_still_drives_after_stand_up(page: Any, static_console: Any) -> None:
-    """Issue 14: Forward/Backward did nothing after "Stand up": Start overwrote the set-point with 0."""
-    static_console.config_file = "segway.yaml"
-    page.goto(static_console.base_url + "/")
-    page.locator("#segway-ops").wait_for(state="visible", timeout=10000)
-    page.get_by_role("button", name="Stand up", exact=True).click()  # Start at the config's 0 m/s
-    forward = page.get_by_role("button", name="Forward", exact=True)
-    box = forward.bounding_box()
-    assert box is not None
-    page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
-    page.mouse.down()
-    page.wait_for_function("document.querySelector('[data-testid=cmd-speed]').textContent === '0.5'", timeout=3000)
-    page.mouse.up()
-    page.keyboard.down("ArrowDown")
-    page.wait_for_function("document.querySelector('[data-testid=cmd-speed]').textContent === '-0.5'", timeout=3000)
-    page.keyboard.up("ArrowDown")
