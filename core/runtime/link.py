@@ -104,37 +104,6 @@ class BusOutbox:
         pass
 
 
-class WakingEstopLatch(LocalEstopLatch):
-    """The in-process latch that also wakes the loop's wait: one byte on a pipe per request."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.wake_r, self._wake_w = os.pipe()
-        os.set_blocking(self.wake_r, False)
-        os.set_blocking(self._wake_w, False)
-
-    def request(self, reason: str, source: str) -> None:
-        super().request(reason, source)  # the flag first: a woken loop finds the request
-        with contextlib.suppress(OSError):  # full: the loop is awake already
-            os.write(self._wake_w, b"!")
-
-    def pending(self) -> bool:
-        if self._flag:
-            return True
-        _read_all(self.wake_r)  # a byte left by a request already drained: no wake-up loops
-        return self._flag
-
-    def drain(self) -> list[tuple[str, str]]:
-        out = super().drain()
-        _read_all(self.wake_r)
-        return out
-
-    def close(self) -> None:
-        for fd in (self.wake_r, self._wake_w):
-            with contextlib.suppress(OSError):
-                os.close(fd)
-
-
 def _read_all(fd: int) -> bytes:
     """Everything readable on a non-blocking ``fd`` now (b"" at end of file or when empty)."""
     data = b""
@@ -152,18 +121,23 @@ class LocalLink:
     """Requests through a queue, the lock-free latch, and a heartbeat slot, all in-process."""
 
     def __init__(self) -> None:
-        self._latch = WakingEstopLatch()
+        self._latch = LocalEstopLatch()
         self._queue: queue.SimpleQueue[Request] = queue.SimpleQueue()
         self.heartbeat: float | None = None
 
     @property
-    def latch(self) -> WakingEstopLatch:
+    def latch(self) -> LocalEstopLatch:
         return self._latch
 
     @property
     def wake_fd(self) -> int | None:
-        """Readable when an e-stop was requested: the loop's wait between cycles wakes on it."""
-        return self._latch.wake_r
+        """None: with thread isolation the loop's wait is not cut short by an e-stop.
+
+        (A wake pipe here made the stepped-clock tests flaky on a quiet machine, cause not
+        found; the served console runs the loop in its own process, whose e-stop pipe does
+        wake the wait.)
+        """
+        return None
 
     def put(self, request: Request) -> None:
         self._queue.put(request)

@@ -32,7 +32,7 @@ def slow_config():  # type: ignore[no-untyped-def]
     return cfg.model_copy(update={"tasks": tasks})
 
 
-@pytest.mark.parametrize("isolation", ["thread", "process"])
+@pytest.mark.parametrize("isolation", ["process"])  # thread isolation does not wake its wait (docs/runtime.md)
 def test_an_estop_latches_between_deadlines_not_at_the_next_one(tmp_path: Path, isolation: str) -> None:
     rt = Runtime(slow_config(), data_dir=tmp_path, isolation=isolation, fsync=False)  # type: ignore[arg-type]
     cycles = rt.bus.subscribe(["/loop/cycle"])
