@@ -58,16 +58,20 @@ function headers(extra = {}) {
   return h;
 }
 
-/** JSON request; resolves to the parsed body (or null), rejects with ApiError. */
-export async function request(method, path, body, { timeoutMs = 8000 } = {}) {
+/**
+ * A request; resolves to the parsed body (or null), rejects with ApiError. The body goes as
+ * JSON, or as it is (a File's bytes) when `contentType` is given.
+ */
+export async function request(method, path, body, { timeoutMs = 8000, contentType = null } = {}) {
   const ctrl = new AbortController();
   const timer = setTimeout(() => ctrl.abort(), timeoutMs);
+  const raw = contentType != null;
   let res;
   try {
     res = await fetch(path, {
       method,
-      headers: headers(body === undefined ? {} : { "Content-Type": "application/json" }),
-      body: body === undefined ? undefined : JSON.stringify(body),
+      headers: headers(body === undefined ? {} : { "Content-Type": raw ? contentType : "application/json" }),
+      body: body === undefined || raw ? body : JSON.stringify(body),
       credentials: "same-origin",
       cache: "no-store",
       signal: ctrl.signal,

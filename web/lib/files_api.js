@@ -3,7 +3,7 @@
 // configuration.xml, the runs with their outcome, and the player's data. JSON calls go
 // through lib/api.js; uploads send the file's bytes as the request body.
 
-import { ApiError, request, storedToken } from "./api.js";
+import { request } from "./api.js";
 
 const q = (params) => Object.entries(params)
   .filter(([, v]) => v != null && v !== "")
@@ -16,27 +16,8 @@ const enc = encodeURIComponent;
  * POST a file's bytes as the body (the server reads raw bodies, no multipart); resolves to
  * the parsed JSON answer, rejects with ApiError (the server's `detail` kept).
  */
-export async function upload(path, file, { contentType = "application/octet-stream", timeoutMs = 120000 } = {}) {
-  const ctrl = new AbortController();
-  const timer = setTimeout(() => ctrl.abort(), timeoutMs);
-  const headers = { "Content-Type": contentType };
-  const token = storedToken();
-  if (token) headers.Authorization = `Bearer ${token}`;
-  let res;
-  try {
-    res = await fetch(path, { method: "POST", headers, body: file, credentials: "same-origin", cache: "no-store", signal: ctrl.signal });
-  } catch (err) {
-    throw new ApiError(0, `network: ${err.name === "AbortError" ? "timed out" : err.message}`);
-  } finally {
-    clearTimeout(timer);
-  }
-  const text = await res.text();
-  let data = null;
-  if (text) {
-    try { data = JSON.parse(text); } catch { data = text; }
-  }
-  if (!res.ok) throw new ApiError(res.status, data && typeof data === "object" && "detail" in data ? data.detail : data);
-  return data;
+export function upload(path, file, { contentType = "application/octet-stream", timeoutMs = 120000 } = {}) {
+  return request("POST", path, file, { contentType, timeoutMs });
 }
 
 export const filesApi = {
