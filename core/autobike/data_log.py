@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from core.autobike.errors import AutobikeFileError, decode_text
+from core.autobike.errors import AutobikeFileError, decode_text, read_bounded
 from core.config import LeanSteerVehicle, ScooterdeckConfig
 from core.messages import DriveReading, GnssFix, ImuSample, LeanSteerEstimate, SteeringReading
 
@@ -249,13 +249,7 @@ def _check_wheel_speed(log: DataLog) -> None:
 
 def read_data_log(path: str | Path) -> DataLog:
     p = Path(path)
-    try:
-        size = p.stat().st_size
-        if size > MAX_LOG_BYTES:
-            raise AutobikeFileError(str(p), [f"file is {size} bytes, more than the {MAX_LOG_BYTES} allowed"])
-        data = p.read_bytes()
-    except OSError as exc:
-        raise AutobikeFileError(str(p), [f"cannot read: {exc.strerror}"]) from None
+    data = read_bounded(p, MAX_LOG_BYTES)
     return parse_data_log(decode_text(data, str(p), MAX_LOG_BYTES), str(p))
 
 

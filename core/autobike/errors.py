@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 
 class AutobikeFileError(ValueError):
     """A file that cannot be used; ``problems`` holds one readable line each (row or field named)."""
@@ -11,6 +13,17 @@ class AutobikeFileError(ValueError):
         self.problems = problems
         shown = "; ".join(problems[:5]) + (f"; and {len(problems) - 5} more" if len(problems) > 5 else "")
         super().__init__(f"{source}: {shown}")
+
+
+def read_bounded(path: Path, max_bytes: int) -> bytes:
+    """A file's bytes, refused (AutobikeFileError) when larger than ``max_bytes`` or unreadable."""
+    try:
+        size = path.stat().st_size
+        if size > max_bytes:
+            raise AutobikeFileError(str(path), [f"file is {size} bytes, more than the {max_bytes} allowed"])
+        return path.read_bytes()
+    except OSError as exc:
+        raise AutobikeFileError(str(path), [f"cannot read: {exc.strerror}"]) from None
 
 
 def decode_text(data: bytes, source: str, max_bytes: int) -> str:

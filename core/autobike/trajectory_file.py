@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from core.autobike.errors import AutobikeFileError, decode_text
+from core.autobike.errors import AutobikeFileError, decode_text, read_bounded
 
 MAX_TRAJECTORY_BYTES = 8 * 1024 * 1024
 MAX_TRAJECTORY_ROWS = 100_000
@@ -128,13 +128,7 @@ def parse_trajectory_bytes(data: bytes, source: str = "<trajectory>") -> Traject
 def read_trajectory_csv(path: str | Path) -> TrajectoryTable:
     """Read and check a trajectorymat file; raises AutobikeFileError."""
     p = Path(path)
-    try:
-        size = p.stat().st_size
-        if size > MAX_TRAJECTORY_BYTES:
-            raise AutobikeFileError(str(p), [f"file is {size} bytes, more than the {MAX_TRAJECTORY_BYTES} allowed"])
-        data = p.read_bytes()
-    except OSError as exc:
-        raise AutobikeFileError(str(p), [f"cannot read: {exc.strerror}"]) from None
+    data = read_bounded(p, MAX_TRAJECTORY_BYTES)
     return parse_trajectory_bytes(data, str(p))
 
 
