@@ -34,6 +34,7 @@ from core.messages import (
     SteeringReading,
     SupervisorState,
     WheelsReading,
+    trusted,
 )
 from core.runtime.link import PipeOutbox
 from core.runtime.supervisor import Supervisor
@@ -119,7 +120,9 @@ class Cycle:
                 out.emit(f"/cmd/{role}", cmd)
         out.emit("/estimate", output.estimate)
         out.emit("/controller", output.internals)
-        out.emit("/loop/cycle", LoopCycle(t_s=t, cycle=self.k, lateness_s=1e-5, compute_s=1e-4, overrun=False))
+        # as the loop builds it: its own numbers, without validation
+        out.emit("/loop/cycle", trusted(LoopCycle, t_s=t, cycle=self.k, lateness_s=1e-5, compute_s=1e-4,
+                                        overrun=False, missed=0))
         out.end_cycle()
         assert valid and sup.state == SupervisorState.RUNNING, sup.reason
 

@@ -185,9 +185,13 @@ def bench_full_cycle_factor() -> None:
     for name in ("escooter", "segway"):
         config = load_config(CONFIGS / f"{name}.yaml")
         wall, cpu = _best(lambda c=config: run_closed_loop(c, duration_s=sim_s, seed=3), repeat=2)
+        # the same seconds of physics alone (RK4 steps, no devices, no cycle), in the same run
+        _, physics_cpu = _best(lambda c=config: SimWorld(c, scenario=Scenario(initial_speed_m_s=3.0, held=True))
+                               .advance_to(sim_s), repeat=2)
         print(f"{name}: sim (simulated devices + the pipeline, {1 / config.tasks.control_period_s:.0f} Hz control, "
               f"{config.simulation.physics_rate_hz:.0f} Hz physics): {sim_s / wall:5.0f}x real time by the wall "
-              f"clock, {sim_s / cpu:5.0f}x by CPU time (goal >= 100x)")
+              f"clock, {sim_s / cpu:5.0f}x by CPU time (goal >= 100x); the physics alone is "
+              f"{100 * physics_cpu / cpu:.0f} % of it ({sim_s / physics_cpu:.0f}x real time)")
 
 
 def main() -> None:

@@ -263,6 +263,7 @@ class TopicBus:
 
     def __init__(self, *, strict: bool = True) -> None:
         self._subscribers: tuple[Subscription | Tap, ...] = ()
+        self._listened: frozenset[str] | None = frozenset()  # topics someone takes; None: all
         self._latest: dict[str, Envelope] = {}
         self._counts: dict[str, int] = {}
         self._seq = itertools.count(1)
@@ -338,10 +339,30 @@ class TopicBus:
     def _add(self, sub: Subscription | Tap) -> None:
         with self._sub_lock:
             self._subscribers = (*self._subscribers, sub)
+            self._update_listened()
 
     def unsubscribe(self, sub: Subscription | Tap) -> None:
         with self._sub_lock:
             self._subscribers = tuple(s for s in self._subscribers if s is not sub)
+            self._update_listened()
+
+    def _update_listened(self) -> None:
+        topics: set[str] = set()
+        for sub in self._subscribers:
+            if sub.topics is None:
+                self._listened = None
+                return
+            topics |= sub.topics
+        self._listened = frozenset(topics)
+
+    def listened(self, topic: str) -> bool:
+        """Does any subscription or tap take ``topic`` (one taking every topic counts)?
+
+        For work done only to be published (the derived Foxglove views): skipped when it
+        would reach nobody. ``latest(topic)`` then stays at what was last published.
+        """
+        listened = self._listened
+        return listened is None or topic in listened
 
     @property
     def subscriber_count(self) -> int:

@@ -46,7 +46,7 @@ from pydantic import BaseModel
 from core.runtime.bus import TopicBus
 from core.runtime.loop import Request
 from core.runtime.supervisor import LocalEstopLatch
-from core.runtime.topics import DERIVED_FROM, derive, encode
+from core.runtime.topics import DERIVED_VIEWS, derive, encode
 
 FRAME_HEADER = struct.Struct("<I")
 MAX_PENDING_BYTES = 8 * 1024 * 1024
@@ -92,13 +92,14 @@ class BusOutbox:
 
     def emit(self, topic: str, message: BaseModel) -> None:
         env = self.bus.publish(topic, message)
-        if topic in DERIVED_FROM:
+        view = DERIVED_VIEWS.get(topic)
+        if view is not None and self.bus.listened(view):  # a view nobody takes is not made
             min_interval = self.view_min_interval_s.get(topic, 0.0)
             if env.t_s - self._last_view.get(topic, -math.inf) < min_interval:
                 return
             self._last_view[topic] = env.t_s
-            for name, view in derive(topic, message, self.epoch_ns):
-                self.bus.publish(name, view, t_s=env.t_s)
+            for name, derived in derive(topic, message, self.epoch_ns):
+                self.bus.publish(name, derived, t_s=env.t_s)
 
     def end_cycle(self) -> None:
         pass

@@ -60,6 +60,7 @@ from core.messages import (
     SupervisorEvent,
     SupervisorState,
     WheelsCommand,
+    trusted,
 )
 from core.runtime.api import CalibrationResult, Refused
 from core.runtime.supervisor import EstopLatch, Supervisor, Trip
@@ -870,8 +871,9 @@ class ControlLoop:
         self._win_compute.append(compute)
         self.outbox.emit(
             "/loop/cycle",
-            LoopCycle(t_s=t_s, cycle=self.cycle, lateness_s=lateness, compute_s=compute, overrun=overrun,
-                      missed=self._missed_before),
+            # the loop's own numbers: built without validation (core.messages.trusted)
+            trusted(LoopCycle, t_s=float(t_s), cycle=self.cycle, lateness_s=float(lateness),
+                    compute_s=float(compute), overrun=bool(overrun), missed=self._missed_before),
         )
         self._missed_before = 0
         self.outbox.end_cycle()

@@ -56,7 +56,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, Protocol
 
 from core.config import ScooterdeckConfig
 from core.control.pipeline import PipelineMode, PipelineOutput
@@ -168,6 +168,21 @@ def _finite(*values: float) -> bool:
     return all(math.isfinite(v) for v in values)
 
 
+_isfinite = math.isfinite
+
+
+def _estimate_finite(est: LeanSteerEstimate | SegwayEstimate) -> bool:
+    """Every float field and every covariance entry of an estimate finite.
+
+    Reads the fields where the model keeps them (its ``__dict__``, in declaration order)
+    instead of ``model_dump()``: the same values, without building a dict each cycle.
+    """
+    for value in est.__dict__.values():
+        if isinstance(value, float) and not _isfinite(value):
+            return False
+    return all(map(_isfinite, est.covariance_diag))
+
+
 class Supervisor:
     """Owns the state, decides the pipeline mode, runs start checks and monitors.
 
@@ -195,6 +210,7 @@ class Supervisor:
         self._emit = emit or (lambda e: None)
         self._warn = warn or (lambda m: None)
         self.roles = tuple(roles) if roles is not None else self._configured_roles(config)
+        self._staleness_cache: tuple[object, tuple[str, ...], tuple[tuple[str, float], ...]] | None = None
         self.state = S.IDLE
         self.reason = "starting"
         self.stop_category: StopCategory | None = None
@@ -525,12 +541,11 @@ class Supervisor:
     # ------------------------------------------------------------------ monitors
     def _stale(self, t_s: float, *, ignore_gnss: bool) -> list[str]:
         out = []
-        st = self.config.safety.staleness
-        for role in SENSOR_ROLES:
-            if role not in self.roles or (role == "gnss" and ignore_gnss):
+        seen_t_s = self.readings.seen_t_s
+        for role, limit in self._staleness_limits():
+            if role == "gnss" and ignore_gnss:
                 continue
-            limit: float = getattr(st, f"{role}_s")
-            seen = self.readings.seen_t_s.get(role, self._t0)
+            seen = seen_t_s.get(role, self._t0)
             age = t_s - seen
             if age > limit:
                 never = role not in self.readings.seen_t_s
@@ -538,44 +553,82 @@ class Supervisor:
                 out.append(f"{role} stale: {what} (limit {limit:g} s)")
         return out
 
+    def _staleness_limits(self) -> tuple[tuple[str, float], ...]:
+        """(role, staleness limit s) of each sensor role this supervisor watches, in SENSOR_ROLES order.
+
+        Looked up once per (staleness config, roles), not by name every cycle.
+        """
+        st, roles = self.config.safety.staleness, self.roles
+        cached = self._staleness_cache
+        if cached is None or cached[0] is not st or cached[1] is not roles:
+            limits = tuple((role, float(getattr(st, f"{role}_s"))) for role in SENSOR_ROLES if role in roles)
+            cached = self._staleness_cache = (st, roles, limits)
+        return cached[2]
+
     def _invalid(self, role: str, reading: object) -> str | None:
-        """Why a reading is not plausible (NaN, inf, beyond any full scale), or None."""
-        cfg = self.config
-        if isinstance(reading, ImuSample):
-            if not _finite(*reading.gyro_rad_s, *reading.accel_m_s2):
-                return "imu reading not finite"
-            if max(abs(v) for v in reading.gyro_rad_s) > MAX_GYRO_RAD_S:
-                return f"imu gyro beyond {MAX_GYRO_RAD_S:g} rad/s"
-            if max(abs(v) for v in reading.accel_m_s2) > MAX_ACCEL_M_S2:
-                return f"imu accelerometer beyond {MAX_ACCEL_M_S2:.0f} m/s^2"
-        elif isinstance(reading, SteeringReading):
-            if not _finite(reading.angle_rad):
-                return "steering angle not finite"
-            if abs(reading.angle_rad) > MAX_STEER_READING_RAD:
-                return f"steering angle {reading.angle_rad:.2f} rad out of range"
-        elif isinstance(reading, DriveReading):
-            if not _finite(reading.erpm, reading.wheel_speed_rad_s, reading.motor_current_a, reading.input_voltage_v):
-                return "drive reading not finite"
-            drive = cfg.motors.drive
-            vmax = (drive.max_wheel_speed_rad_s if drive else 100.0) * MAX_WHEEL_SPEED_FACTOR
-            if abs(reading.wheel_speed_rad_s) > vmax:
-                return f"drive wheel speed {reading.wheel_speed_rad_s:.1f} rad/s out of range"
-            if not (0.0 <= reading.input_voltage_v <= MAX_INPUT_VOLTAGE_V):
-                return f"drive input voltage {reading.input_voltage_v:.1f} V out of range"
-            if reading.fault_code != 0:
-                return f"drive controller fault code {reading.fault_code} ({fault_name(reading.fault_code)})"
-        elif isinstance(reading, WheelsReading):
-            if not _finite(
-                reading.left_speed_rad_s, reading.right_speed_rad_s, reading.left_angle_rad, reading.right_angle_rad
-            ):
-                return "wheel reading not finite"
-            if max(abs(reading.left_speed_rad_s), abs(reading.right_speed_rad_s)) > MAX_SEGWAY_WHEEL_SPEED_RAD_S:
-                return "wheel speed out of range"
-        elif isinstance(reading, GnssFix):
-            if not _finite(reading.lat_deg, reading.lon_deg, reading.h_acc_m, reading.speed_m_s, reading.heading_deg):
-                return "gnss fix not finite"
-            if abs(reading.lat_deg) > 90 or abs(reading.lon_deg) > 180 or reading.h_acc_m < 0:
-                return "gnss fix out of range"
+        """Why a reading is not plausible (NaN, inf, beyond any full scale), or None.
+
+        One check per message type, found by the reading's type (a dict look-up, not a
+        chain of isinstance tests each cycle); a subclass finds its base's check once.
+        """
+        check = _READING_CHECKS.get(type(reading))
+        if check is None:
+            check = next((c for cls, c in _READING_CHECKS.items() if isinstance(reading, cls)), _no_check)
+            _READING_CHECKS[type(reading)] = check
+        return check(self, reading)
+
+    def _imu_invalid(self, reading: ImuSample) -> str | None:
+        gyro, accel = reading.gyro_rad_s, reading.accel_m_s2
+        if not (all(map(_isfinite, gyro)) and all(map(_isfinite, accel))):
+            return "imu reading not finite"
+        if max(map(abs, gyro)) > MAX_GYRO_RAD_S:
+            return f"imu gyro beyond {MAX_GYRO_RAD_S:g} rad/s"
+        if max(map(abs, accel)) > MAX_ACCEL_M_S2:
+            return f"imu accelerometer beyond {MAX_ACCEL_M_S2:.0f} m/s^2"
+        return None
+
+    def _steering_invalid(self, reading: SteeringReading) -> str | None:
+        angle = reading.angle_rad
+        if not _isfinite(angle):
+            return "steering angle not finite"
+        if abs(angle) > MAX_STEER_READING_RAD:
+            return f"steering angle {angle:.2f} rad out of range"
+        return None
+
+    def _drive_invalid(self, reading: DriveReading) -> str | None:
+        speed, volts = reading.wheel_speed_rad_s, reading.input_voltage_v
+        if not (_isfinite(reading.erpm) and _isfinite(speed) and _isfinite(reading.motor_current_a)
+                and _isfinite(volts)):
+            return "drive reading not finite"
+        if abs(speed) > self._max_wheel_speed_rad_s:
+            return f"drive wheel speed {speed:.1f} rad/s out of range"
+        if not (0.0 <= volts <= MAX_INPUT_VOLTAGE_V):
+            return f"drive input voltage {volts:.1f} V out of range"
+        if reading.fault_code != 0:
+            return f"drive controller fault code {reading.fault_code} ({fault_name(reading.fault_code)})"
+        return None
+
+    @property
+    def _max_wheel_speed_rad_s(self) -> float:
+        drive = self.config.motors.drive
+        return (drive.max_wheel_speed_rad_s if drive else 100.0) * MAX_WHEEL_SPEED_FACTOR
+
+    def _wheels_invalid(self, reading: WheelsReading) -> str | None:
+        left, right = reading.left_speed_rad_s, reading.right_speed_rad_s
+        if not (_isfinite(left) and _isfinite(right) and _isfinite(reading.left_angle_rad)
+                and _isfinite(reading.right_angle_rad)):
+            return "wheel reading not finite"
+        if max(abs(left), abs(right)) > MAX_SEGWAY_WHEEL_SPEED_RAD_S:
+            return "wheel speed out of range"
+        return None
+
+    def _gnss_invalid(self, reading: GnssFix) -> str | None:
+        lat, lon, h_acc = reading.lat_deg, reading.lon_deg, reading.h_acc_m
+        if not (_isfinite(lat) and _isfinite(lon) and _isfinite(h_acc) and _isfinite(reading.speed_m_s)
+                and _isfinite(reading.heading_deg)):
+            return "gnss fix not finite"
+        if abs(lat) > 90 or abs(lon) > 180 or h_acc < 0:
+            return "gnss fix out of range"
         return None
 
     def _gnss_problem(self, t_s: float, problem: str) -> Trip | None:
@@ -649,9 +702,7 @@ class Supervisor:
         if output is None:
             return
         est = output.estimate
-        values = [v for k, v in est.model_dump().items() if k != "covariance_diag" and isinstance(v, float)]
-        values.extend(est.covariance_diag)
-        if not _finite(*values):
+        if not _estimate_finite(est):
             self.trip(t_s, Trip(S.FAULT, 0, "state estimate not finite", "monitor:estimate"))
             return
         self.last_estimate = est
@@ -869,13 +920,27 @@ class Supervisor:
             self._drive_warned.discard(key)
 
 
+def _no_check(sup: Supervisor, reading: object) -> str | None:
+    return None
+
+
+_READING_CHECKS: dict[type, Callable[[Supervisor, Any], str | None]] = {
+    ImuSample: Supervisor._imu_invalid,
+    SteeringReading: Supervisor._steering_invalid,
+    DriveReading: Supervisor._drive_invalid,
+    WheelsReading: Supervisor._wheels_invalid,
+    GnssFix: Supervisor._gnss_invalid,
+}
+"""The plausibility check of each reading type (``Supervisor._invalid``); other types pass."""
+
+
 def _command_problem(
     steering: SteeringCommand | None, drive: DriveCommand | None, wheels: WheelsCommand | None
 ) -> str | None:
-    if steering is not None and not _finite(steering.steer_rate_rad_s):
+    if steering is not None and not _isfinite(steering.steer_rate_rad_s):
         return "steering command not finite"
-    if drive is not None and not _finite(drive.value):
+    if drive is not None and not _isfinite(drive.value):
         return "drive command not finite"
-    if wheels is not None and not _finite(wheels.left_torque_nm, wheels.right_torque_nm):
+    if wheels is not None and not (_isfinite(wheels.left_torque_nm) and _isfinite(wheels.right_torque_nm)):
         return "wheel command not finite"
     return None

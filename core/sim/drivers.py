@@ -55,6 +55,7 @@ from core.messages import (
     SteeringReading,
     WheelsCommand,
     WheelsReading,
+    trusted,
 )
 from core.sim.scenarios import DriveCondition, Scenario, SensorFault
 from core.sim.world import SEGWAY_IMU_HEIGHT_ABOVE_AXLE_M, LeanSteerPlant, SegwayPlant, SimWorld, Vec3
@@ -259,7 +260,8 @@ class SimImu(_SimSensor):
             _quantize(accel_true[1] + off[1] + sa * z[4], ACCEL_LSB_M_S2) - cal_o[1],
             _quantize(accel_true[2] + off[2] + sa * z[5], ACCEL_LSB_M_S2) - cal_o[2],
         )
-        sample = ImuSample(t_s=snap.t_s, gyro_rad_s=gyro, accel_m_s2=accel)
+        # Python floats computed here: built without validation (core.messages.trusted)
+        sample = trusted(ImuSample, t_s=float(snap.t_s), gyro_rad_s=gyro, accel_m_s2=accel)
         if fault is None:
             self._stuck = sample
             return sample
@@ -333,11 +335,11 @@ class SimGnss(_SimSensor):
             north += fault.magnitude
         lat, lon = self._to_geodetic(east, north)
         heading = (90.0 - math.degrees(course)) % 360.0
-        fix = GnssFix(
-            t_s=snap.t_s, fix_type=3, carr_soln=2, num_sv=18, lat_deg=lat, lon_deg=lon,
-            h_acc_m=self._noise.gnss_h_acc_m * max(scale, 0.1),
-            speed_m_s=abs(speed) + self._noise.gnss_speed_m_s * scale * float(z[2]),
-            heading_deg=heading,
+        fix = trusted(
+            GnssFix, t_s=float(snap.t_s), fix_type=3, carr_soln=2, num_sv=18, lat_deg=float(lat),
+            lon_deg=float(lon), h_acc_m=float(self._noise.gnss_h_acc_m * max(scale, 0.1)),
+            speed_m_s=float(abs(speed) + self._noise.gnss_speed_m_s * scale * float(z[2])),
+            heading_deg=float(heading),
         )
         if fault is None or fault.kind == "spike":
             self._stuck = fix
@@ -406,8 +408,9 @@ class SimSteering(_Polled):
         t = t_s
         if fault is not None and fault.kind == "spike" and self._spike_now(fault):
             counts += self._sign * round(fault.magnitude / self.rad_per_count)
-        reading = SteeringReading(
-            t_s=t, counts=counts, angle_rad=self._sign * (counts - self._zero) * self.rad_per_count
+        reading = trusted(
+            SteeringReading, t_s=float(t), counts=counts,
+            angle_rad=float(self._sign * (counts - self._zero) * self.rad_per_count),
         )
         if fault is None or fault.kind == "spike":
             self._stuck = reading
@@ -471,11 +474,11 @@ class SimDrive(_Polled):
         # battery current ~ motor current x duty; duty ~ wheel speed / the configured maximum
         duty = min(1.0, abs(wheel) / plant.drive_cfg.max_wheel_speed_rad_s)
         heat = cond.temp_rise_c_s * elapsed
-        reading = DriveReading(
-            t_s=t, erpm=erpm, wheel_speed_rad_s=erpm / per * scale, motor_current_a=round(current, 2),
-            input_voltage_v=round(max(0.0, volts), 1), fault_code=0,
-            input_current_a=round(current * duty, 2),
-            fet_temp_c=round(cond.fet_temp_c + heat, 1), motor_temp_c=round(cond.motor_temp_c + heat, 1),
+        reading = trusted(
+            DriveReading, t_s=float(t), erpm=erpm, wheel_speed_rad_s=float(erpm / per * scale),
+            motor_current_a=float(round(current, 2)), input_voltage_v=float(round(max(0.0, volts), 1)), fault_code=0,
+            input_current_a=float(round(current * duty, 2)),
+            fet_temp_c=float(round(cond.fet_temp_c + heat, 1)), motor_temp_c=float(round(cond.motor_temp_c + heat, 1)),
         )
         if fault is None or fault.kind == "spike":
             self._stuck = reading
@@ -527,8 +530,9 @@ class SimWheels(_Polled):
             right_w += fault.magnitude
         q = self.rad_per_count
         per = self.erpm_per_rad_s
-        reading = WheelsReading(
-            t_s=t,
+        reading = trusted(
+            WheelsReading,
+            t_s=float(t),
             left_speed_rad_s=round(left_w * per) / per,
             right_speed_rad_s=round(right_w * per) / per,
             left_angle_rad=math.floor(left_a / q) * q,
@@ -570,7 +574,7 @@ class SimEstop(_Polled):
         if not new:
             return None
         t = t_s
-        return EstopReading(t_s=t, pressed=self.world.estop_pressed(t_s))
+        return trusted(EstopReading, t_s=float(t), pressed=bool(self.world.estop_pressed(t_s)))
 
 
 class SimTruthSource:

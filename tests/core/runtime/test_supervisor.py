@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import threading
 
+import numpy as np
 import pytest
 from runtime_testkit import escooter_config, uncalibrated
 
@@ -310,3 +311,174 @@ def test_gnss_loss_warns_once_for_balance_and_stops_a_path_run() -> None:
     path.start(0.01, 2.0)
     fresh(path, 1.5)
     assert (path.state, path.stop_category) == (S.STOPPING, 2) and "gnss stale" in path.reason
+
+
+# ------------------------------------------------------------- plausibility checks, verdict by verdict
+
+
+def _reference_invalid(sup: Supervisor, reading: object) -> str | None:
+    """The plausibility checks as written before the per-type dispatch: the oracle for it."""
+    from core.drivers.vesc_codec import fault_name
+    from core.messages import DriveReading, WheelsReading
+    from core.runtime import supervisor as m
+
+    def fin(*values: float) -> bool:
+        return all(math.isfinite(v) for v in values)
+
+    if isinstance(reading, ImuSample):
+        if not fin(*reading.gyro_rad_s, *reading.accel_m_s2):
+            return "imu reading not finite"
+        if max(abs(v) for v in reading.gyro_rad_s) > m.MAX_GYRO_RAD_S:
+            return f"imu gyro beyond {m.MAX_GYRO_RAD_S:g} rad/s"
+        if max(abs(v) for v in reading.accel_m_s2) > m.MAX_ACCEL_M_S2:
+            return f"imu accelerometer beyond {m.MAX_ACCEL_M_S2:.0f} m/s^2"
+    elif isinstance(reading, SteeringReading):
+        if not fin(reading.angle_rad):
+            return "steering angle not finite"
+        if abs(reading.angle_rad) > m.MAX_STEER_READING_RAD:
+            return f"steering angle {reading.angle_rad:.2f} rad out of range"
+    elif isinstance(reading, DriveReading):
+        if not fin(reading.erpm, reading.wheel_speed_rad_s, reading.motor_current_a, reading.input_voltage_v):
+            return "drive reading not finite"
+        drive = sup.config.motors.drive
+        vmax = (drive.max_wheel_speed_rad_s if drive else 100.0) * m.MAX_WHEEL_SPEED_FACTOR
+        if abs(reading.wheel_speed_rad_s) > vmax:
+            return f"drive wheel speed {reading.wheel_speed_rad_s:.1f} rad/s out of range"
+        if not (0.0 <= reading.input_voltage_v <= m.MAX_INPUT_VOLTAGE_V):
+            return f"drive input voltage {reading.input_voltage_v:.1f} V out of range"
+        if reading.fault_code != 0:
+            return f"drive controller fault code {reading.fault_code} ({fault_name(reading.fault_code)})"
+    elif isinstance(reading, WheelsReading):
+        if not fin(reading.left_speed_rad_s, reading.right_speed_rad_s, reading.left_angle_rad,
+                   reading.right_angle_rad):
+            return "wheel reading not finite"
+        if max(abs(reading.left_speed_rad_s), abs(reading.right_speed_rad_s)) > m.MAX_SEGWAY_WHEEL_SPEED_RAD_S:
+            return "wheel speed out of range"
+    elif isinstance(reading, GnssFix):
+        if not fin(reading.lat_deg, reading.lon_deg, reading.h_acc_m, reading.speed_m_s, reading.heading_deg):
+            return "gnss fix not finite"
+        if abs(reading.lat_deg) > 90 or abs(reading.lon_deg) > 180 or reading.h_acc_m < 0:
+            return "gnss fix out of range"
+    return None
+
+
+def _odd_values(rng: np.random.Generator, typical: float, limit: float) -> float:
+    """A value that is typical, at or just past a limit, huge, NaN or +-inf."""
+    pick = int(rng.integers(0, 8))
+    return [typical * float(rng.standard_normal()), limit, limit * 1.0001, -limit * 1.0001, 1e308,
+            math.nan, math.inf, -math.inf][pick]
+
+
+def _odd_readings(n: int, seed: int) -> list[object]:
+    from core.messages import DriveReading, WheelsReading
+
+    rng = np.random.default_rng(seed)
+    out: list[object] = []
+    for k in range(n):
+        t = 0.01 * k
+
+        def v(typical: float, limit: float) -> float:
+            return _odd_values(rng, typical, limit) if rng.random() < 0.3 else typical * float(rng.standard_normal())
+
+        out.append(ImuSample(t_s=t, gyro_rad_s=(v(1.0, 40.0), v(1.0, 40.0), v(1.0, 40.0)),
+                             accel_m_s2=(v(3.0, 164.8), v(3.0, 164.8), 9.81 + v(1.0, 160.0))))
+        out.append(SteeringReading(t_s=t, counts=k, angle_rad=v(0.2, math.pi)))
+        out.append(DriveReading(t_s=t, erpm=v(100.0, 1e4), wheel_speed_rad_s=v(10.0, 200.0),
+                                motor_current_a=v(2.0, 50.0), input_voltage_v=abs(v(40.0, 150.0)),
+                                fault_code=int(rng.integers(0, 3)) if rng.random() < 0.1 else 0))
+        out.append(WheelsReading(t_s=t, left_speed_rad_s=v(5.0, 500.0), right_speed_rad_s=v(5.0, 500.0),
+                                 left_angle_rad=v(1.0, 1e3), right_angle_rad=v(1.0, 1e3)))
+        out.append(GnssFix(t_s=t, fix_type=3, carr_soln=2, num_sv=18, lat_deg=v(50.0, 90.0),
+                           lon_deg=v(100.0, 180.0), h_acc_m=v(0.02, 0.0), speed_m_s=v(2.0, 10.0),
+                           heading_deg=v(90.0, 360.0)))
+        out.append(EstopReading(t_s=t, pressed=bool(rng.random() < 0.5)))
+    return out
+
+
+def test_plausibility_verdicts_equal_the_isinstance_chain_they_replace() -> None:
+    sup, _ = make()
+    readings = _odd_readings(400, seed=11)
+    verdicts = [(sup._invalid("x", r), _reference_invalid(sup, r)) for r in readings]
+    differ = [(v, r) for v, r in zip(verdicts, readings, strict=True) if v[0] != v[1]]
+    assert not differ, differ[:3]
+    # the sample covers every verdict: each kind of problem and plausible readings of each type
+    seen = {old for _, old in verdicts}
+    for words in ("imu reading not finite", "imu gyro beyond", "imu accelerometer beyond", "steering angle not finite",
+                  "rad out of range", "drive reading not finite", "drive wheel speed", "drive input voltage",
+                  "drive controller fault code", "wheel reading not finite", "wheel speed out of range",
+                  "gnss fix not finite", "gnss fix out of range"):
+        assert any(s is not None and words in s for s in seen), words
+    assert None in seen
+
+
+def test_a_reading_of_a_subclass_is_checked_as_its_base() -> None:
+    class Imu2(ImuSample):
+        pass
+
+    sup, _ = make()
+    bad = Imu2(t_s=0.0, gyro_rad_s=(math.nan, 0.0, 0.0), accel_m_s2=(0.0, 0.0, 9.8))
+    assert sup._invalid("imu", bad) == "imu reading not finite"
+    assert sup._invalid("imu", Imu2(t_s=0.0, gyro_rad_s=(0.0, 0.0, 0.0), accel_m_s2=(0.0, 0.0, 9.8))) is None
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+@pytest.mark.parametrize("field", ["x_m", "y_m", "yaw_rad", "roll_rad", "roll_rate_rad_s", "steer_rad", "speed_m_s",
+                                   "t_s", "covariance"])
+@pytest.mark.parametrize("built", ["validated", "trusted"])
+def test_every_field_of_an_estimate_not_finite_stops(field: str, bad: float, built: str) -> None:
+    from core.messages import trusted
+
+    sup, _ = running()
+    t = 0.05
+    values: dict[str, object] = {"t_s": t, "x_m": 0.0, "y_m": 0.0, "yaw_rad": 0.0, "roll_rad": 0.0,
+                                 "roll_rate_rad_s": 0.0, "steer_rad": 0.0, "speed_m_s": 1.0,
+                                 "covariance_diag": (0.1,) * 7}
+    if field == "covariance":
+        values["covariance_diag"] = (0.1, 0.1, bad, 0.1, 0.1, 0.1, 0.1)
+    else:
+        values[field] = bad
+    est = LeanSteerEstimate(**values) if built == "validated" else trusted(LeanSteerEstimate, **values)  # type: ignore[arg-type]
+    good = output(t)
+    sup.check_output(t, PipelineOutput(good.steering, good.drive, None, est, good.internals, False))
+    assert sup.state == S.FAULT and "state estimate not finite" in sup.reason
+
+
+@pytest.mark.parametrize("field", ["pitch_rad", "pitch_rate_rad_s", "gyro_bias_rad_s", "position_m", "speed_m_s",
+                                   "yaw_rad", "x_m", "y_m", "covariance"])
+def test_a_segway_estimate_not_finite_stops(field: str) -> None:
+    from core.messages import SegwayEstimate
+
+    sup, _ = running()
+    t = 0.05
+    values: dict[str, object] = {"t_s": t, "pitch_rad": 0.0, "pitch_rate_rad_s": 0.0, "gyro_bias_rad_s": 0.0,
+                                 "position_m": 0.0, "speed_m_s": 0.0, "yaw_rad": 0.0, "x_m": 0.0, "y_m": 0.0,
+                                 "covariance_diag": (0.1, 0.1, 0.1)}
+    if field == "covariance":
+        values["covariance_diag"] = (0.1, math.nan, 0.1)
+    else:
+        values[field] = math.nan
+    good = output(t)
+    sup.check_output(t, PipelineOutput(good.steering, good.drive, None, SegwayEstimate(**values),  # type: ignore[arg-type]
+                                       good.internals, False))
+    assert sup.state == S.FAULT and "state estimate not finite" in sup.reason
+
+
+def test_a_finite_estimate_passes_and_is_kept() -> None:
+    sup, _ = running()
+    out = output(0.05, roll=0.1, speed=1e300)
+    sup.check_output(0.05, out)
+    assert sup.state == S.RUNNING and sup.last_estimate is out.estimate
+
+
+def test_staleness_follows_a_new_config_and_new_roles() -> None:
+    sup, _ = running()
+    cfg = sup.config
+    longer = cfg.model_copy(update={"safety": cfg.safety.model_copy(
+        update={"staleness": cfg.safety.staleness.model_copy(update={"imu_s": 1.0})})})
+    sup.config_changed(0.02, longer)
+    sup.readings.seen_t_s.update({"imu": 0.01, "steering": 0.3, "drive": 0.3})
+    sup.check_cycle(0.3, 0)  # the imu 0.29 s old: within the new 1 s, past the old 0.05 s
+    assert sup.state == S.RUNNING, sup.reason
+    sup.roles = ("steering", "drive", "estop")  # the imu no longer watched (drivers changed)
+    sup.check_cycle(1.5, 0)
+    assert sup.state != S.RUNNING and "steering stale" in sup.reason and "imu" not in sup.reason

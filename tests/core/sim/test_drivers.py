@@ -305,3 +305,42 @@ def test_sensor_noise_follows_noise_scale(escooter: ScooterdeckConfig, scale: fl
     samples = [drivers.imu.read(k * 5e-4) for k in range(1, 4001)]
     gyro_x = np.array([s.gyro_rad_s[0] for s in samples if s is not None])
     assert np.std(gyro_x) == pytest.approx(0.01 * scale, rel=0.1)
+
+
+def _same_types(a: object, b: object) -> bool:
+    """Leaf by leaf, the same Python types (a float field holds a float, not an int or numpy scalar)."""
+    if isinstance(a, tuple) and isinstance(b, tuple):
+        return len(a) == len(b) and all(_same_types(x, y) for x, y in zip(a, b, strict=True))
+    return type(a) is type(b)
+
+
+@pytest.mark.parametrize("name", ["escooter", "segway"])
+def test_readings_built_without_validation_equal_validated_ones(name: str) -> None:
+    config = load_config(CONFIGS / f"{name}.yaml")
+    drivers = build_sim_drivers(config, seed=5, scenario=Scenario(initial_roll_deg=2.0, initial_pitch_deg=2.0,
+                                                                  initial_speed_m_s=2.0))
+    for d in drivers.all():
+        d.open()
+        d.activate()
+    seen: set[str] = set()
+    for k in range(1, 301):
+        t = k * 0.01
+        if drivers.steering is not None:
+            drivers.steering.write(SteeringCommand(t_s=t, steer_rate_rad_s=0.3 * math.sin(t), enabled=True))
+        if drivers.drive is not None:
+            drivers.drive.write(DriveCommand(t_s=t, mode="current", value=2.0))
+        if drivers.wheels is not None:
+            drivers.wheels.write(WheelsCommand(t_s=t, left_torque_nm=0.5, right_torque_nm=-0.2))
+        for driver in (drivers.imu, drivers.gnss, drivers.steering, drivers.drive, drivers.wheels, drivers.estop):
+            reading = None if driver is None else driver.read(t)
+            if reading is None:
+                continue
+            seen.add(type(reading).__name__)
+            validated = type(reading).model_validate(reading.model_dump())
+            assert reading == validated
+            assert reading.model_dump_json() == validated.model_dump_json()
+            for field in type(reading).model_fields:
+                assert _same_types(getattr(reading, field), getattr(validated, field)), (type(reading), field)
+    expected = {"ImuSample", "EstopReading"} | (
+        {"GnssFix", "SteeringReading", "DriveReading"} if name == "escooter" else {"WheelsReading"})
+    assert expected <= seen

@@ -1,0 +1,96 @@
+"""Publishing without the costs nobody needs: the serializer called directly, views made only when taken."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+from pydantic import BaseModel
+
+from core.config import load_config
+from core.control.pipelines import make_pipeline
+from core.messages import GnssFix, LeanSteerEstimate, trusted
+from core.runtime import foxglove
+from core.runtime.bus import TopicBus
+from core.runtime.link import BusOutbox, LocalLink
+from core.runtime.loop import ControlLoop, SteppedClock
+from core.runtime.topics import DERIVED_VIEWS, encode
+from core.sim import Scenario, build_sim_drivers
+
+CONFIGS = Path(__file__).resolve().parents[3] / "configs"
+
+
+def model_dump_json_encode(message: BaseModel) -> bytes:
+    """``encode`` as it was written before: pydantic's ``model_dump_json``, then UTF-8."""
+    if type(message) in foxglove.SCHEMA_NAME_OF:
+        return message.model_dump_json(exclude_none=True).encode()
+    return message.model_dump_json().encode()
+
+
+def run(
+    name: str, taps: list[list[str] | None], duration_s: float = 1.0
+) -> tuple[TopicBus, list[list[tuple[str, BaseModel]]]]:
+    config = load_config(CONFIGS / f"{name}.yaml")
+    clock = SteppedClock()
+    bus = TopicBus()
+    made = [bus.tap(t, maxlen=1_000_000) for t in taps]
+    drivers = build_sim_drivers(config, seed=4, scenario=Scenario(initial_roll_deg=1.0, initial_pitch_deg=1.0))
+    loop = ControlLoop(config, drivers, make_pipeline(config), link=LocalLink(), outbox=BusOutbox(bus, 10**18),
+                       clock=clock)
+    loop.open_drivers()
+    loop.boot()
+    loop.run(duration_s=duration_s)
+    loop.close_drivers()
+    return bus, [[(env.topic, env.message) for env in tap.drain()] for tap in made]
+
+
+@pytest.mark.parametrize("name", ["escooter", "segway"])
+def test_every_message_of_a_run_encodes_as_model_dump_json(name: str) -> None:
+    _, (messages,) = run(name, [None])
+    topics = {topic for topic, _ in messages}
+    assert {"/imu", "/estimate", "/controller", "/loop/cycle", "/sim/truth", "/tf", "/supervisor/state"} <= topics
+    for topic, message in messages:
+        assert encode(message) == model_dump_json_encode(message), topic
+
+
+def test_not_finite_and_unset_optional_fields_encode_as_before() -> None:
+    est = trusted(LeanSteerEstimate, t_s=0.0, x_m=math.nan, y_m=math.inf, yaw_rad=-math.inf, roll_rad=0.0,
+                  roll_rate_rad_s=0.0, steer_rad=0.0, speed_m_s=1.0, covariance_diag=(math.nan, 1.0))
+    fix = GnssFix(t_s=0.0, fix_type=3, carr_soln=2, num_sv=18, lat_deg=57.0, lon_deg=11.0, h_acc_m=0.02,
+                  speed_m_s=1.0, heading_deg=0.0)
+    view = foxglove.location_fix(fix, 123)
+    assert view is not None
+    for message in (est, fix, view):
+        assert encode(message) == model_dump_json_encode(message)
+    assert b"null" in encode(est)
+
+
+def test_derived_views_are_made_only_when_some_tap_takes_them() -> None:
+    everything = ["/estimate", "/gnss", "/sim/truth", "/tf", "/gnss/fix"]
+    quiet_bus, (quiet,) = run("escooter", [["/estimate", "/gnss", "/sim/truth"]])
+    full_bus, (full,) = run("escooter", [everything])
+    assert not any(topic in DERIVED_VIEWS.values() for topic in quiet_bus.counts())
+    assert quiet_bus.latest("/tf") is None
+    assert full_bus.counts()["/tf"] > 0 and full_bus.counts()["/gnss/fix"] > 0
+    # the messages themselves are the same, views or not
+    assert [(t, encode(m)) for t, m in quiet] == [(t, encode(m)) for t, m in full if t not in ("/tf", "/gnss/fix")]
+
+
+def test_a_subscription_to_every_topic_takes_the_views_and_unsubscribing_stops_them() -> None:
+    bus = TopicBus()
+    assert not bus.listened("/tf")
+    sub = bus.subscribe()
+    assert bus.listened("/tf") and bus.listened("/log")
+    sub.close()
+    assert not bus.listened("/tf")
+    tap = bus.tap(["/gnss/fix"])
+    assert bus.listened("/gnss/fix") and not bus.listened("/tf")
+    outbox = BusOutbox(bus, 0)
+    fix = GnssFix(t_s=1.0, fix_type=3, carr_soln=2, num_sv=18, lat_deg=57.0, lon_deg=11.0, h_acc_m=0.02,
+                  speed_m_s=1.0, heading_deg=0.0)
+    outbox.emit("/gnss", fix)
+    assert [env.topic for env in tap.drain()] == ["/gnss/fix"]
+    tap.close()
+    outbox.emit("/gnss", fix.model_copy(update={"t_s": 2.0}))
+    assert bus.counts().get("/gnss/fix") == 1
