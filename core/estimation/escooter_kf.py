@@ -80,6 +80,10 @@ from core.models.leansteer import (
 )
 
 _SIGMA_GYRO_RAD_S = 0.01
+_SIGMA_ACCEL_M_S2 = 0.3
+_SIGMA_ROLL_ACCEL_RAD_S2 = 1.0
+"""The roll acceleration a_y's model leaves out (``_h_imu``), as noise seen through the
+IMU's height: the shared logs' moving RMS is 0.35 (red bike) to 0.93 rad/s^2 (e-scooter)."""
 _SIGMA_STEER_RAD = 0.005
 
 STATE_NAMES: tuple[str, ...] = ("x_m", "y_m", "yaw_rad", "roll_rad", "roll_rate_rad_s", "steer_rad", "speed_m_s")
@@ -95,7 +99,7 @@ class EscooterKfParams:
     r_wheel_m: float
     # measurement noise
     sigma_gnss_m: float = 0.05  # floor under the receiver's own h_acc
-    sigma_accel_m_s2: float = 0.3
+    sigma_accel_m_s2: float = 0.3  # _SIGMA_ACCEL_M_S2; from_config adds the unmodelled roll acceleration
     sigma_gyro_rad_s: float = 0.01  # _SIGMA_GYRO_RAD_S
     sigma_steer_rad: float = 0.005  # _SIGMA_STEER_RAD
     sigma_speed_m_s: float = 0.1
@@ -117,7 +121,11 @@ class EscooterKfParams:
 
     @classmethod
     def from_config(cls, config: ScooterdeckConfig) -> EscooterKfParams:
-        """Geometry from ``vehicle``, gyro noise from the calibration when it was measured."""
+        """Geometry from ``vehicle``, gyro noise from the calibration when it was measured.
+
+        a_y's noise: the sensor's and the unmodelled roll acceleration through the IMU
+        height, sqrt(0.3^2 + (h_imu _SIGMA_ROLL_ACCEL_RAD_S2)^2) m/s^2.
+        """
         v = config.vehicle
         if not isinstance(v, LeanSteerVehicle):
             raise ValueError(f"{config.name!r} is a {v.kind}, not a lean-steer vehicle")
@@ -134,6 +142,7 @@ class EscooterKfParams:
             imu_offset_m=(v.imu_offset_x_m, v.imu_offset_y_m, v.imu_height_m),
             gps_offset_m=(v.gps_offset_x_m, v.gps_offset_y_m),
             r_wheel_m=v.r_wheel_m,
+            sigma_accel_m_s2=math.hypot(_SIGMA_ACCEL_M_S2, v.imu_height_m * _SIGMA_ROLL_ACCEL_RAD_S2),
             sigma_gyro_rad_s=sigma_gyro,
             sigma_steer_rad=sigma_steer,
         )
