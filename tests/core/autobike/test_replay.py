@@ -9,12 +9,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from core.autobike.labview_config import parse_labview_xml
 from core.autobike.log_import import import_autobike
-from core.autobike.mcap_io import read_run
+from core.autobike.mcap_io import RunFile, read_run
 from core.autobike.replay import replay_file, replay_run
 from core.closedloop import run_closed_loop
 from core.config import config_to_data, load_config, parse_config
-from core.messages import LeanSteerEstimate
+from core.messages import ImuSample, LeanSteerEstimate
+from core.models.leansteer import G_STANDARD_M_S2
 from scooterdeck.cli import main
 
 BIKE = ["red-bike-2023-06-02-105059", "red-bike-2023-06-02-115810"]
@@ -84,3 +86,60 @@ def test_replay_of_a_file_that_is_not_a_run(tmp_path: Path, capsys: pytest.Captu
     assert "not a readable run file" in capsys.readouterr().err
     assert not out.exists()
     assert math.isfinite(float(np.float64(1.0)))
+
+
+def _mean_roll_offset_deg(run: RunFile, ours: list[LeanSteerEstimate]) -> float:
+    """Mean of our roll minus the on-board roll (deg), on the on-board rows (finite ones)."""
+    onboard = [m for m in run.topic("/onboard/estimate") if isinstance(m, LeanSteerEstimate) and math.isfinite(m.roll_rad)]
+    t_on = np.array([m.t_s for m in onboard])
+    mine = np.interp(t_on, [m.t_s for m in ours], [m.roll_rad for m in ours])
+    return math.degrees(float(np.mean(mine - np.array([m.roll_rad for m in onboard]))))
+
+
+@pytest.mark.reference
+@pytest.mark.parametrize("session", BIKE)
+def test_the_red_bike_roll_offset_is_gone(shared_reference: Path, configs_dir: Path, tmp_path: Path,
+                                          session: str) -> None:
+    """Our roll minus the on-board roll on the red bike's logs: mean within 1 deg.
+
+    The offset (+1.6 and +4.0 deg before, following the IMU height) came from our a_y
+    model, which read a static tilt through g (1 - h_imu / h), -0.18 g at the bike's
+    0.615 m (docs/autobike.md, "Findings"); a_y now reads it through g
+    (``core.estimation.escooter_kf._h_imu``). Bound: 1 deg, the on-board filter's own
+    departure from the static tilt asin(a_y / g) standing with the bar turned (up to 1.3 deg
+    over 2 s in data10, 20-26 s): agreement within the reference's own error. Measured -0.21
+    and -0.11 deg.
+
+    The logged a_y is already free of the configuration's accelerometer bias (LabVIEW
+    removes it before logging; ``configs/bicycle-red.yaml``): removing its 0.5797 m/s^2
+    once more must move our mean roll down, towards asin(0.5797 / g) = 3.39 deg; the old
+    model moved it UP by 6.2 deg (the gain's sign flipped above the centre of mass and
+    1 / 0.18 amplified it). Bound: between half and all of 3.39 deg. Not all of it: the
+    filter's model has no support, and standing still it balances the tilt a_y shows against
+    the fall its dynamics predict (measured 2.52 and 2.47 deg, as the e-scooter on its stand).
+    """
+    config = load_config(configs_dir / "bicycle-red.yaml")
+    folder = shared_reference / "autobike-sessions" / session
+    import_autobike(folder, config, tmp_path / "bike.mcap")
+    run = read_run(tmp_path / "bike.mcap")
+    result = replay_run(run, config)
+    ours = [m for m in result.estimates if isinstance(m, LeanSteerEstimate)]
+    offset = _mean_roll_offset_deg(run, ours)
+    bias = float(parse_labview_xml((folder / "configuration.xml").read_text())["Accelerometer Bias/Y (m/s)"])
+    assert bias == pytest.approx(0.5797)
+    twice = RunFile(
+        config=run.config, metadata=run.metadata, epoch_ns=run.epoch_ns,
+        messages=[
+            (t, m.model_copy(update={"accel_m_s2": (m.accel_m_s2[0], m.accel_m_s2[1] - bias, m.accel_m_s2[2])}))
+            if isinstance(m, ImuSample) else (t, m)
+            for t, m in run.messages
+        ],
+    )
+    shifted = _mean_roll_offset_deg(twice, [m for m in replay_run(twice, config).estimates
+                                           if isinstance(m, LeanSteerEstimate)])
+    expected = math.degrees(math.asin(bias / G_STANDARD_M_S2))
+    print(f"\n{session}: mean(ours - on-board roll) {offset:+.2f} deg; RMS {result.metrics.roll_rms_deg:.2f} deg, "
+          f"above 0.3 Hz {result.metrics.roll_rms_above_0_3_hz_deg:.2f} deg; with the bias removed twice "
+          f"{shifted:+.2f} deg (moved {offset - shifted:.2f}, asin(b/g) {expected:.2f})")
+    assert abs(offset) < 1.0
+    assert 0.5 * expected < offset - shifted <= expected
