@@ -50,11 +50,12 @@ def test_replaying_our_own_recording_reproduces_its_estimate(configs_dir: Path, 
 @pytest.mark.parametrize("session", BIKE)
 def test_the_red_bike_replayed_once_mapped(shared_reference: Path, configs_dir: Path, tmp_path: Path,
                                           capsys: pytest.CaptureFixture[str], session: str) -> None:
-    """Bounds: above 0.3 Hz both filters follow the same gyro (< 0.5 deg RMS; measured 0.14-0.16);
+    """Bounds: above 0.3 Hz both filters follow the same gyro (< 0.5 deg RMS; measured 0.04-0.07);
     the steering correlates with the on-board estimate (> 0.9) once the encoder sign is the
     bike's (+1), and turns negative with the e-scooter's sign (-1): the mapping decides it.
-    The whole-band RMS is printed: it holds the slow offset of the on-board filter (a
-    fixed-gain filter at one design speed, like the scooter's; see the report)."""
+    The whole-band RMS (measured 0.34 and 0.84 deg) below 1.5 deg: the on-board filter
+    (fixed-gain, at one design speed) departs from the static tilt by up to 1.3 deg with the
+    bar held turned; the mean offset is ``test_the_red_bike_roll_offset_is_gone``'s."""
     config = load_config(configs_dir / "bicycle-red.yaml")
     imported = tmp_path / "bike.mcap"
     import_autobike(shared_reference / "autobike-sessions" / session, config, imported)
@@ -66,7 +67,7 @@ def test_the_red_bike_replayed_once_mapped(shared_reference: Path, configs_dir: 
     assert m["samples"] > 1000 and m["compared_with"] == "/onboard/estimate"
     assert m["roll_rms_above_0_3_hz_deg"] < 0.5
     assert m["steer_angle_correlation"] > 0.9
-    assert m["roll_rms_deg"] < 10.0
+    assert m["roll_rms_deg"] < 1.5
     # with the scooter's encoder sign the same log correlates negatively
     data = config_to_data(config)
     data["sensors"]["steering_encoder_sign"] = -1
