@@ -45,8 +45,8 @@ calibration:
   # in by hand) and that day's gyro bias -0.0045, -0.0147, -0.0991 rad/s. LabVIEW removes
   # both before it logs, so the importer and the replay use the logged values as they are:
   # standing still the logged yaw rate averages 0.001 and 0.009 rad/s (not -0.099), and the
-  # on-board roll follows asin(logged a_y / g) within about 0.3 deg, so its filter read the
-  # logged a_y, bias already out (with 0.58 m/s^2 left in, the two would differ by 3.4 deg).
+  # on-board roll follows asin(logged a_y / g) to +0.43 and +0.16 deg on average, so its filter
+  # read the logged a_y, bias already out (with 0.58 m/s^2 left in they would differ by 3.4 deg).
   # Removing it once more moves our roll 2.5 deg away from the on-board one; as the logs
   # are, our roll minus the on-board roll averages -0.21 and -0.11 deg (data3, data10).
   # This config drives the SIMULATED bike, whose simulated IMU has offsets of its own: its
@@ -62,7 +62,7 @@ sensors:
   steering_encoder_sign: 1
   # - IMU axes: x forward, y left, z up as mounted: the logged roll and yaw rates and the
   #   lateral acceleration agree in sign with the kinematics above and with the on-board
-  #   estimate's roll (standing still its roll equals asin(a_y / g) within 0.1 deg).
+  #   estimate's roll (standing still its roll follows asin(a_y / g), within 0.5 deg on average).
   imu_axes: ["+x", "+y", "+z"]
   # - wheel speed: LabVIEW's own speed is "Speed VESC" x 0.35 m ("Wheel radius" of its
   #   configuration, and the on-board velocity divided by Speed VESC is 0.3500 on every

@@ -91,7 +91,8 @@ def test_replay_of_a_file_that_is_not_a_run(tmp_path: Path, capsys: pytest.Captu
 
 def _mean_roll_offset_deg(run: RunFile, ours: list[LeanSteerEstimate]) -> float:
     """Mean of our roll minus the on-board roll (deg), on the on-board rows (finite ones)."""
-    onboard = [m for m in run.topic("/onboard/estimate") if isinstance(m, LeanSteerEstimate) and math.isfinite(m.roll_rad)]
+    onboard = [m for m in run.topic("/onboard/estimate")
+               if isinstance(m, LeanSteerEstimate) and math.isfinite(m.roll_rad)]
     t_on = np.array([m.t_s for m in onboard])
     mine = np.interp(t_on, [m.t_s for m in ours], [m.roll_rad for m in ours])
     return math.degrees(float(np.mean(mine - np.array([m.roll_rad for m in onboard]))))
@@ -107,9 +108,9 @@ def test_the_red_bike_roll_offset_is_gone(shared_reference: Path, configs_dir: P
     model, which read a static tilt through g (1 - h_imu / h), -0.18 g at the bike's
     0.615 m (docs/autobike.md, "Findings"); a_y now reads it through g
     (``core.estimation.escooter_kf._h_imu``). Bound: 1 deg, the on-board filter's own
-    departure from the static tilt asin(a_y / g) standing with the bar turned (up to 1.3 deg
-    over 2 s in data10, 20-26 s): agreement within the reference's own error. Measured -0.21
-    and -0.11 deg.
+    departure from the static tilt asin(a_y / g) standing still (1 s means up to 1.0 and
+    1.3 deg; on average +0.43 and +0.16 deg): agreement within the reference's own error.
+    Measured -0.21 and -0.11 deg.
 
     The logged a_y is already free of the configuration's accelerometer bias (LabVIEW
     removes it before logging; ``configs/bicycle-red.yaml``): removing its 0.5797 m/s^2
