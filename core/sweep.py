@@ -380,15 +380,8 @@ def _lean_ideal_controller(
         hint[0] = errs.index
         ref = np.empty(len(x))
         for members, tracker in trackers:
-            sub = type(errs)(
-                lateral_m=errs.lateral_m[members],
-                heading_rad=errs.heading_rad[members],
-                curvature_1_m=errs.curvature_1_m[members],
-                path_heading_rad=errs.path_heading_rad[members],
-                index=errs.index[members],
-            )
             ref[members] = path_tracking(
-                sub, roll[members], roll_rate[members], steer[members], speed[members], tracker
+                errs.take(members), roll[members], roll_rate[members], steer[members], speed[members], tracker
             )
         return ref
 

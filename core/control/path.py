@@ -47,6 +47,12 @@ from core.models.leansteer import LeanSteerParams, roll_coefficients
 SCHEDULE_SPEEDS_M_S = np.round(np.arange(0.5, 15.0001, 0.25), 6)
 MIN_ROLL_CONVERSION_SPEED_M_S = 1.0
 N_Z = 5
+PREVIEW_DT_S = 0.02
+"""Time step (s) of the tabulated preview kernel: the control period of both vehicles' tasks
+at 50 Hz, a fifth of the fastest closed-loop time constant in the schedule (about 0.1 s)."""
+PREVIEW_HORIZON_S = 12.0
+"""How far ahead in time the kernel is tabulated: past its decay to 1 % at every schedule
+speed (10.6 s at 0.5 m/s, the slowest closed-loop pole -0.43 /s; 2-6 s above 1 m/s)."""
 
 
 def tracking_model(speed_m_s: float, params: LeanSteerParams, inner: PdGains) -> tuple[FloatArray, FloatArray]:
@@ -69,14 +75,53 @@ def tracking_model(speed_m_s: float, params: LeanSteerParams, inner: PdGains) ->
     return A, B
 
 
-def path_lqr_gain(speed_m_s: float, params: LeanSteerParams, weights: PathLQR, inner: PdGains) -> FloatArray:
-    """K (5,) of the tracking LQR at one speed (m/s, > 0): phi_ref = phi_ff - K z."""
+def _tracking_lqr(
+    speed_m_s: float, params: LeanSteerParams, weights: PathLQR, inner: PdGains
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """(K (1, 5), P (5, 5), A, B) of the tracking LQR at one speed (m/s, > 0)."""
     if speed_m_s <= 0.0:
         raise ValueError("the path LQR needs a positive speed")
     A, B = tracking_model(speed_m_s, params, inner)
     Q = np.diag([weights.q_lateral, weights.q_heading, 0.0, 0.0, 0.0])
-    K, _, _ = control.lqr(A, B, Q, np.array([[weights.r]]))
-    return np.asarray(K, dtype=np.float64).ravel()
+    K, P, _ = control.lqr(A, B, Q, np.array([[weights.r]]))
+    return np.asarray(K, dtype=np.float64), np.asarray(P, dtype=np.float64), A, B
+
+
+def path_lqr_gain(speed_m_s: float, params: LeanSteerParams, weights: PathLQR, inner: PdGains) -> FloatArray:
+    """K (5,) of the tracking LQR at one speed (m/s, > 0): phi_ref = phi_ff - K z."""
+    return _tracking_lqr(speed_m_s, params, weights, inner)[0].ravel()
+
+
+def preview_kernel(speed_m_s: float, params: LeanSteerParams, weights: PathLQR, inner: PdGains) -> FloatArray:
+    """k(tau) (rad of phi_ref per rad of delta_ff) at tau = 0, PREVIEW_DT_S, ... PREVIEW_HORIZON_S.
+
+    The optimal preview (the LQR's own, for a disturbance known ahead: z' = A z + B u + G w
+    gives u = -K z - R^-1 B^T g, g(t) = int_0^inf exp(Ac^T tau) P G w(t + tau) dtau, Ac = A - B K)
+    of the path's curvature. z shifts with the steady turn of the curvature where the
+    vehicle is, s = [0, 0, phi_ff, 0, delta_ff] = [0, 0, rps, 0, 1] delta_ff, so a change of
+    the curvature ahead enters as w = -d(delta_ff)/dt along G = [0, 0, rps, 0, 1]^T:
+
+        phi_ref += int_0^inf k(tau) d(delta_ff)(t + tau),   k(tau) = R^-1 B^T exp(Ac^T tau) P G.
+
+    k(0) = K G: as a change reaches the vehicle the preview hands over to the feedback on z
+    without a jump. It decays with the slowest closed-loop pole.
+    """
+    return _preview_kernel(speed_m_s, params, weights.r, *_tracking_lqr(speed_m_s, params, weights, inner))
+
+
+def _preview_kernel(
+    speed_m_s: float, params: LeanSteerParams, r: float, K: FloatArray, P: FloatArray, A: FloatArray, B: FloatArray
+) -> FloatArray:
+    Ac = A - B @ K
+    g = np.zeros(N_Z)
+    g[2], g[4] = steady_roll_per_steer(speed_m_s, params), 1.0
+    # exp(Ac^T tau) P g on the whole tau grid through Ac's eigenvectors (its poles are
+    # distinct: the LQR's; a test checks against expm)
+    lam, vec = np.linalg.eig(Ac.T)
+    coef = np.linalg.solve(vec, P @ g)
+    tau = np.arange(round(PREVIEW_HORIZON_S / PREVIEW_DT_S) + 1) * PREVIEW_DT_S
+    bv = B[:, 0] @ vec
+    return np.asarray(np.real(np.exp(np.outer(tau, lam)) @ (bv * coef)) / r, dtype=np.float64)
 
 
 def steady_roll_per_steer(speed_m_s: float, params: LeanSteerParams) -> float:
@@ -94,6 +139,7 @@ class PathTracker:
     roll_per_steer: FloatArray
     wheelbase_m: float
     sin_lambda: float
+    preview: FloatArray  # speeds x preview kernel samples (``preview_kernel``)
     # the schedule as Python lists, for one vehicle per call (the loop) without numpy
     _speeds: list[float] = field(init=False, repr=False, compare=False)
     _rows: list[list[float]] = field(init=False, repr=False, compare=False)
@@ -130,14 +176,22 @@ class PathTracker:
 
     @classmethod
     def _solve(cls, params: LeanSteerParams, weights: PathLQR, inner: PdGains) -> PathTracker:
-        gains = np.array([path_lqr_gain(float(v), params, weights, inner) for v in SCHEDULE_SPEEDS_M_S])
+        solved = [_tracking_lqr(float(v), params, weights, inner) for v in SCHEDULE_SPEEDS_M_S]
+        gains = np.array([K.ravel() for K, _, _, _ in solved])
         rps = np.array([steady_roll_per_steer(float(v), params) for v in SCHEDULE_SPEEDS_M_S])
+        preview = np.array(
+            [
+                _preview_kernel(float(v), params, weights.r, *lqr)
+                for v, lqr in zip(SCHEDULE_SPEEDS_M_S, solved, strict=True)
+            ]
+        )
         return cls(
             speeds_m_s=SCHEDULE_SPEEDS_M_S.astype(np.float64),
             gains=gains,
             roll_per_steer=rps,
             wheelbase_m=params.b_m,
             sin_lambda=math.sin(params.lambda_rad),
+            preview=preview,
         )
 
     def gain_at(self, speed_m_s: ArrayLike) -> FloatArray:
@@ -152,6 +206,35 @@ class PathTracker:
         v = np.abs(np.asarray(speed_m_s, dtype=np.float64))
         rps = np.interp(v, self.speeds_m_s, self.roll_per_steer)
         return np.asarray(delta_ff, dtype=np.float64), np.asarray(rps * delta_ff, dtype=np.float64)
+
+    def preview_term(self, errors: PathErrors, speed_m_s: ArrayLike) -> FloatArray:
+        """The preview's part of phi_ref (rad): sum over the curvature changes ahead of k(tau) d(delta_ff).
+
+        A change of the curvature from one segment to the next, ``errors.ahead_m`` ahead,
+        comes at tau = distance / v and is weighted by the kernel there (0 beyond
+        ``PREVIEW_HORIZON_S``); zero without ``errors.curvature_ahead_1_m`` (a line or a circle).
+        """
+        if errors.curvature_ahead_1_m is None or errors.ahead_m is None:
+            return np.zeros(np.shape(errors.lateral_m))
+        ahead = errors.curvature_ahead_1_m
+        before = np.concatenate([np.asarray(errors.curvature_1_m)[..., None], ahead[..., :-1]], axis=-1)
+        scale = self.wheelbase_m / self.sin_lambda
+        d_ff = np.arctan(scale * ahead) - np.arctan(scale * before)
+        v = np.maximum(np.abs(np.asarray(speed_m_s, dtype=np.float64)), 1e-6)
+        # the kernel at |v| (linear between the schedule's speeds, clamped at its ends) ...
+        sp = self.speeds_m_s
+        i = np.clip(np.searchsorted(sp, v, side="right") - 1, 0, len(sp) - 2)
+        w = np.clip((v - sp[i]) / (sp[i + 1] - sp[i]), 0.0, 1.0)[..., None]
+        kern = self.preview[i] * (1.0 - w) + self.preview[i + 1] * w  # (..., n_tau)
+        # ... at the arrival times of the changes
+        last = kern.shape[-1] - 1
+        pos = np.maximum(errors.ahead_m, 0.0) / (v[..., None] * PREVIEW_DT_S)
+        j = np.minimum(pos.astype(np.int64), last)
+        f = pos - j
+        k0 = np.take_along_axis(kern, j, axis=-1)
+        k = k0 + (np.take_along_axis(kern, np.minimum(j + 1, last), axis=-1) - k0) * f
+        k = np.where(pos <= last, k, 0.0)
+        return np.asarray(np.sum(k * d_ff, axis=-1), dtype=np.float64)
 
 
 @lru_cache(maxsize=64)
@@ -185,7 +268,10 @@ def path_tracking(
         ),
         axis=-1,
     )
-    return np.asarray(phi_ff - np.sum(K * z, axis=-1), dtype=np.float64)
+    ref = phi_ff - np.sum(K * z, axis=-1)
+    if errors.curvature_ahead_1_m is not None:
+        ref = ref + tracker.preview_term(errors, speed_m_s)
+    return np.asarray(ref, dtype=np.float64)
 
 
 def _path_tracking_scalar(
@@ -194,4 +280,7 @@ def _path_tracking_scalar(
     """``path_tracking`` of one vehicle in Python floats (a numpy float64 as result: 0-d, like the array path)."""
     K, delta_ff, phi_ff = tracker._scalar(float(errors.curvature_1_m), speed)
     z = (float(errors.lateral_m), float(errors.heading_rad), roll - phi_ff, roll_rate, steer - delta_ff)
-    return cast(FloatArray, np.float64(phi_ff - sum(k * v for k, v in zip(K, z, strict=True))))
+    ref = phi_ff - sum(k * v for k, v in zip(K, z, strict=True))
+    if errors.curvature_ahead_1_m is not None:
+        ref += float(tracker.preview_term(errors, speed))
+    return cast(FloatArray, np.float64(ref))

@@ -49,6 +49,14 @@ from core.config import (
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 
+PREVIEW_LENGTH_M = 40.0
+"""How far ahead (m of arc) ``path_errors`` lists a polyline's curvature changes for the path
+tracker's preview. Its kernel decays with the slowest closed-loop pole of the tracking
+loop (``core.control.path``): to 1 % within 3.1 s for the red bike and 5.9 s for the
+e-scooter at every speed of the schedule above 1 m/s, so 40 m covers it to 12.9 m/s (red
+bike) and 6.8 m/s (e-scooter, whose hub motor tops out at 6 m/s); beyond, the kernel is
+cut at 40 m."""
+
 HINT_WINDOW_M = 5.0
 """Arc length (m) either side of the previous closest segment that the next search covers:
 far more than one control period's travel (0.15 m at 15 m/s and 100 Hz), far less than the
@@ -69,6 +77,24 @@ class PathErrors:
     curvature_1_m: FloatArray
     path_heading_rad: FloatArray
     index: IntArray  # closest segment (polylines), 0 for analytic paths
+    curvature_ahead_1_m: FloatArray | None = None
+    """Polylines: the curvature of the next segments (those starting within
+    ``PREVIEW_LENGTH_M`` of arc ahead), shape (..., M); after the path's end it repeats the
+    last. None on a line or a circle, whose curvature ahead is the curvature here."""
+    ahead_m: FloatArray | None = None
+    """Polylines: arc length (m) from the closest point to the start of each of those segments."""
+
+    def take(self, members: IntArray) -> PathErrors:
+        """The errors of the vehicles ``members`` (an index array into the first axis)."""
+        ahead = None if self.curvature_ahead_1_m is None else self.curvature_ahead_1_m[members]
+        return PathErrors(
+            lateral_m=self.lateral_m[members],
+            heading_rad=self.heading_rad[members],
+            curvature_1_m=self.curvature_1_m[members],
+            path_heading_rad=self.path_heading_rad[members],
+            index=self.index[members],
+            curvature_ahead_1_m=ahead,
+        )
 
 
 @dataclass(frozen=True, slots=True)
@@ -83,6 +109,7 @@ class Trajectory:
     curvature: FloatArray | None = None  # per polyline segment (1/m)
     arc_m: FloatArray | None = None  # polylines: arc length at each point (m)
     hint_window: int = 0  # polylines: most segments starting within HINT_WINDOW_M of one segment's start
+    preview_segments: int = 0  # polylines: most segments starting within PREVIEW_LENGTH_M after one segment's start
 
     @property
     def start(self) -> tuple[float, float, float]:
@@ -132,9 +159,10 @@ def _polyline(kind: str, pts: FloatArray) -> Trajectory:
     arc = np.concatenate([[0.0], np.cumsum(length)])
     starts = arc[:-1]
     reach = np.searchsorted(starts, starts + HINT_WINDOW_M, side="right") - np.arange(len(starts))
+    ahead = np.searchsorted(starts, starts + PREVIEW_LENGTH_M, side="right") - np.arange(len(starts))
     return Trajectory(
         kind=kind, points=pts, start_heading_rad=float(heading[0]), curvature=seg_k, arc_m=arc,
-        hint_window=int(reach.max()),
+        hint_window=int(reach.max()), preview_segments=int(ahead.max()),
     )
 
 
@@ -273,6 +301,14 @@ def _polyline_errors(
     end_h = seg_heading + 0.5 * wrap_angle(next_h - seg_heading)
     path_heading = wrap_angle(start_h + tb * (end_h - start_h))
     curv = traj.curvature[seg] if traj.curvature is not None else np.zeros(n)
+    ahead = ahead_m = None
+    if traj.curvature is not None and traj.arc_m is not None and traj.preview_segments > 0:
+        # the curvature changes ahead, for the tracker's preview: the curvature is constant
+        # along each segment (``_polyline``), so they are the next segments' starts
+        nxt = np.minimum(seg[:, None] + 1 + np.arange(traj.preview_segments)[None, :], nseg - 1)
+        here = traj.arc_m[seg] + tb * norm
+        ahead = np.asarray(traj.curvature[nxt].reshape(*shape, -1), dtype=np.float64)
+        ahead_m = np.asarray((traj.arc_m[nxt] - here[:, None]).reshape(*shape, -1), dtype=np.float64)
     yaw_flat = np.broadcast_to(np.atleast_1d(yaw).ravel(), (n,))
     return PathErrors(
         lateral_m=np.asarray(cross.reshape(shape), dtype=np.float64),
@@ -280,4 +316,6 @@ def _polyline_errors(
         curvature_1_m=np.asarray(curv.reshape(shape), dtype=np.float64),
         path_heading_rad=np.asarray(path_heading.reshape(shape), dtype=np.float64),
         index=np.asarray(seg.reshape(shape), dtype=np.int64),
+        curvature_ahead_1_m=ahead,
+        ahead_m=ahead_m,
     )

@@ -126,3 +126,86 @@ def test_a_table_circle_has_a_smooth_heading() -> None:
     a = np.linspace(0.5, 5.5, 997)  # positions on the circle, heading along its tangent
     e = path_errors(traj, r * np.sin(a), r - r * np.cos(a), a)
     assert np.max(np.abs(e.heading_rad)) < math.radians(0.2)
+
+
+def _straight_then_arc(
+    radius_m: float = 4.9, straight_m: float = 30.0, step_m: float = 0.3
+) -> tuple[tuple[float, float], ...]:
+    """A table: east along the X axis for ``straight_m``, then a left arc (the rosette's petal entry)."""
+    line = [(s, 0.0) for s in np.arange(0.0, straight_m, step_m)]
+    th = np.arange(0.0, math.pi, step_m / radius_m)
+    arc = [(straight_m + radius_m * math.sin(a), radius_m - radius_m * math.cos(a)) for a in th]
+    return tuple(line + arc)
+
+
+def test_the_preview_kernel_is_the_lqr_solution(params: LeanSteerParams) -> None:
+    """k(tau) = R^-1 B^T exp(Ac^T tau) P G; k(0) = K G, the feedback's response once the change is here."""
+    import control
+    import scipy.linalg
+
+    from core.control.path import PREVIEW_DT_S, preview_kernel, steady_roll_per_steer
+
+    w = PathLQR(q_lateral=1.0, q_heading=1.0, r=2.0)
+    inner = PdGains(1.0, 3.0)
+    for v in (1.5, 2.5, 6.0):
+        A, B = tracking_model(v, params, inner)
+        K, P, _ = control.lqr(A, B, np.diag([1.0, 1.0, 0.0, 0.0, 0.0]), np.array([[2.0]]))
+        g = np.array([0.0, 0.0, steady_roll_per_steer(v, params), 0.0, 1.0])
+        k = preview_kernel(v, params, w, inner)
+        assert k[0] == pytest.approx(float((K @ g)[0]), rel=1e-9)
+        for tau in (0.3, 1.0, 2.5):
+            want = float(B[:, 0] @ scipy.linalg.expm((A - B @ K).T * tau) @ P @ g) / 2.0
+            assert k[round(tau / PREVIEW_DT_S)] == pytest.approx(want, rel=1e-6, abs=1e-9)
+        # it has died out by the end of the horizon
+        assert np.max(np.abs(k[-50:])) < 1e-3 * abs(k[0])
+
+
+def test_the_preview_leans_into_a_curve_before_it_and_hands_over_without_a_jump(params: LeanSteerParams) -> None:
+    w = PathLQR(q_lateral=1.0, q_heading=1.0, r=1.0)
+    tracker = PathTracker.build(params, w, PdGains(1.0, 3.0))
+    traj = make_trajectory(TableTrajectory(kind="table", points=_straight_then_arc()))
+    v = 2.5
+
+    def ref_at(x: float) -> float:
+        # on the straight (or the arc's start), upright, bar straight: the state of a vehicle
+        # that has followed the straight
+        e = path_errors(traj, x, 0.0, 0.0)
+        return float(path_tracking(e, 0.0, 0.0, 0.0, v, tracker))
+
+    far = path_errors(traj, 5.0, 0.0, 0.0)
+    assert far.curvature_ahead_1_m is not None and far.ahead_m is not None
+    assert np.all(far.curvature_ahead_1_m[far.ahead_m < 24.6] == 0.0)
+    # 25 m (10 s) before the arc the kernel has died out: nothing to do yet
+    assert abs(ref_at(5.0)) < 1e-5
+    # 1-2 m before the arc the roll reference already leans left (negative), into the turn
+    assert ref_at(29.0) < ref_at(28.0) < math.radians(-1.0)
+    # as the curvature step passes, the preview's part hands over to the feedback on the
+    # shifted states (phi - phi_ff, delta - delta_ff): no jump beyond what 0.1 m of travel
+    # (40 ms) changes anyway
+    before, after = ref_at(29.95), ref_at(30.05)
+    delta_ff, phi_ff = tracker.feedforward(1 / 4.9, v)
+    step_without_preview = abs(float(phi_ff) - float(tracker.gain_at(v) @ [0, 0, -phi_ff, 0, -delta_ff]))
+    assert abs(after - before) < 0.1 * step_without_preview
+    # on a circle (constant curvature ahead) the preview adds nothing
+    circle = make_trajectory(TableTrajectory(kind="table", points=tuple(
+        (4.9 * math.sin(a), 4.9 - 4.9 * math.cos(a)) for a in np.arange(0.0, 2 * math.pi, 0.3 / 4.9))))
+    e = path_errors(circle, 4.9, 4.9, math.pi / 2)  # the east-most point, far from the table's ends
+    assert e.curvature_ahead_1_m is not None
+    no_preview = type(e)(e.lateral_m, e.heading_rad, e.curvature_1_m, e.path_heading_rad, e.index)  # None ahead
+    assert float(path_tracking(e, -0.1, 0.0, 0.2, v, tracker)) == pytest.approx(
+        float(path_tracking(no_preview, -0.1, 0.0, 0.2, v, tracker)), abs=1e-3)
+
+
+def test_the_preview_is_the_same_for_one_vehicle_and_for_many(params: LeanSteerParams) -> None:
+    w = PathLQR(q_lateral=1.0, q_heading=1.0, r=1.0)
+    tracker = PathTracker.build(params, w, PdGains(1.0, 3.0))
+    traj = make_trajectory(TableTrajectory(kind="table", points=_straight_then_arc()))
+    xs, ys = np.array([26.0, 28.5, 31.0, 33.0]), np.array([0.2, -0.1, 0.4, 1.5])
+    yaws, speeds = np.array([0.0, 0.05, 0.3, 0.6]), np.array([1.5, 2.5, 3.5, 6.0])
+    roll, rate = np.array([0.0, -0.05, -0.1, -0.2]), np.array([0.0, 0.1, -0.1, 0.0])
+    steer = np.array([0.0, 0.1, 0.2, 0.1])
+    many = path_tracking(path_errors(traj, xs, ys, yaws), roll, rate, steer, speeds, tracker)
+    for i in range(4):
+        one = path_tracking(path_errors(traj, float(xs[i]), float(ys[i]), float(yaws[i])), float(roll[i]),
+                            float(rate[i]), float(steer[i]), float(speeds[i]), tracker)
+        assert float(one) == pytest.approx(float(many[i]), abs=1e-12)
