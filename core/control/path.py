@@ -25,7 +25,26 @@ the path's curvature kappa: the steady turn tan(delta_f,ff) = b kappa, and the r
 that steady turn from the roll row, phi_ff = -(b_delta / a_phi) delta_ff (leaning into the
 turn; below 1 m/s the 1 m/s coefficients, near the trail speed the relation degenerates).
 
-    phi_ref = phi_ff - K(v) z.
+    phi_ref = phi_ff - K(v) z + preview.
+
+Preview (``preview_kernel``, ``PathTracker.preview_term``). Where the curvature changes
+(a rosette's petal starts: 0 -> 0.204 1/m in one 0.3 m segment) the shift of z by the
+steady turn jumps with it: phi - phi_ff and delta - delta_ff are off by the whole turn at
+once, and the roll reference jumps to its limit. A vehicle that leans by steering cannot
+lean into a turn in no time; it has to start before the curve. The LQR's own optimal
+preview does that (the tracking problem with a disturbance known ahead; e.g. Tomizuka,
+"Optimal continuous finite preview problem", IEEE TAC 1975): a change of the curvature
+ahead moves z by -G d(delta_ff), G = [0, 0, rps, 0, 1]^T, and its optimal response is
+
+    preview = sum over the changes ahead of k(d / v) d(delta_ff),
+    k(tau) = R^-1 B^T exp((A - B K)^T tau) P G,
+
+d the arc length to the change, P the Riccati solution of K. Nothing in it is tuned: the
+weights are the tracker's, and how far ahead it looks follows from the closed loop (the
+kernel decays with its slowest poles: below 1 % of its peak after 1.2-2.7 s for the red
+bike, 2.1-5.7 s for the e-scooter; at the rosette's 2.6 m/s the red bike's reaches about
+3 m ahead). k(0) = K G: as the change reaches the vehicle the preview's
+part hands over to the feedback without a jump. A line or a circle has nothing ahead.
 """
 
 from __future__ import annotations
@@ -50,9 +69,10 @@ N_Z = 5
 PREVIEW_DT_S = 0.02
 """Time step (s) of the tabulated preview kernel: the control period of both vehicles' tasks
 at 50 Hz, a fifth of the fastest closed-loop time constant in the schedule (about 0.1 s)."""
-PREVIEW_HORIZON_S = 12.0
-"""How far ahead in time the kernel is tabulated: past its decay to 1 % at every schedule
-speed (10.6 s at 0.5 m/s, the slowest closed-loop pole -0.43 /s; 2-6 s above 1 m/s)."""
+PREVIEW_HORIZON_S = 6.0
+"""How far ahead in time the kernel is tabulated: past its decay below 1 % of its peak at
+every schedule speed with the shipped configs (by 2.7 s for the red bike, 5.7 s for the
+e-scooter; ``tests/core/control/test_trajectory_path.py`` checks it)."""
 
 
 def tracking_model(speed_m_s: float, params: LeanSteerParams, inner: PdGains) -> tuple[FloatArray, FloatArray]:

@@ -51,11 +51,10 @@ IntArray = npt.NDArray[np.int64]
 
 PREVIEW_LENGTH_M = 40.0
 """How far ahead (m of arc) ``path_errors`` lists a polyline's curvature changes for the path
-tracker's preview. Its kernel decays with the slowest closed-loop pole of the tracking
-loop (``core.control.path``): to 1 % within 3.1 s for the red bike and 5.9 s for the
-e-scooter at every speed of the schedule above 1 m/s, so 40 m covers it to 12.9 m/s (red
-bike) and 6.8 m/s (e-scooter, whose hub motor tops out at 6 m/s); beyond, the kernel is
-cut at 40 m."""
+tracker's preview. Its kernel (``core.control.path``) is below 1 % of its peak after
+2.7 s (red bike) and 5.7 s (e-scooter) at every speed: 40 m covers it at any speed of the
+schedule for the red bike (34 m at 15 m/s) and to 8 m/s for the e-scooter (whose hub
+motor tops out at 6 m/s); beyond, the kernel is cut at 40 m."""
 
 HINT_WINDOW_M = 5.0
 """Arc length (m) either side of the previous closest segment that the next search covers:

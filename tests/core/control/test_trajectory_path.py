@@ -157,7 +157,7 @@ def test_the_preview_kernel_is_the_lqr_solution(params: LeanSteerParams) -> None
             want = float(B[:, 0] @ scipy.linalg.expm((A - B @ K).T * tau) @ P @ g) / 2.0
             assert k[round(tau / PREVIEW_DT_S)] == pytest.approx(want, rel=1e-6, abs=1e-9)
         # it has died out by the end of the horizon
-        assert np.max(np.abs(k[-50:])) < 1e-3 * abs(k[0])
+        assert np.max(np.abs(k[-15:])) < 0.01 * np.max(np.abs(k))
 
 
 def test_the_preview_leans_into_a_curve_before_it_and_hands_over_without_a_jump(params: LeanSteerParams) -> None:
@@ -209,3 +209,18 @@ def test_the_preview_is_the_same_for_one_vehicle_and_for_many(params: LeanSteerP
         one = path_tracking(path_errors(traj, float(xs[i]), float(ys[i]), float(yaws[i])), float(roll[i]),
                             float(rate[i]), float(steer[i]), float(speeds[i]), tracker)
         assert float(one) == pytest.approx(float(many[i]), abs=1e-12)
+
+
+@pytest.mark.parametrize("config", ["escooter.yaml", "bicycle-red.yaml"])
+def test_the_preview_horizon_covers_the_kernel_of_the_shipped_configs(config: str) -> None:
+    """PREVIEW_HORIZON_S and PREVIEW_LENGTH_M (the constants' docstrings) against the kernels."""
+    from core.control.path import PREVIEW_DT_S, PREVIEW_HORIZON_S
+    from core.control.pipelines import make_pipeline
+    from core.control.trajectory import PREVIEW_LENGTH_M
+
+    cfg = load_config(CONFIGS / config)
+    tracker = make_pipeline(cfg).tracker  # type: ignore[attr-defined]
+    for v, row in zip(tracker.speeds_m_s, tracker.preview, strict=True):
+        alive = np.nonzero(np.abs(row) > 0.01 * np.max(np.abs(row)))[0][-1] * PREVIEW_DT_S
+        assert alive < PREVIEW_HORIZON_S - 0.2
+        assert v > 8.0 or v * alive < PREVIEW_LENGTH_M
