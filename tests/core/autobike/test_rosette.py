@@ -113,6 +113,9 @@ def test_the_red_bike_follows_the_rosette_at_vref_for_120_s(shared_reference: Pa
 
 
 @pytest.mark.reference
-@pytest.mark.xfail(strict=True, reason="falls at 222 s of 705 entering a petal (docs/autobike.md)")
+@pytest.mark.slow
+@pytest.mark.timeout(1800)  # 705 s simulated: about 2.5 min of one quiet core
 def test_the_red_bike_follows_the_whole_rosette_at_vref(shared_reference: Path, configs_dir: Path) -> None:
+    # all 55 petals (1832 m); without the tracker's curvature preview (core/control/path.py)
+    # it fell at 222 s entering the 17th petal, the steering at its limit
     _at_vref(shared_reference, configs_dir, None)
