@@ -224,3 +224,26 @@ def test_the_preview_horizon_covers_the_kernel_of_the_shipped_configs(config: st
         alive = np.nonzero(np.abs(row) > 0.01 * np.max(np.abs(row)))[0][-1] * PREVIEW_DT_S
         assert alive < PREVIEW_HORIZON_S - 0.2
         assert v > 8.0 or v * alive < PREVIEW_LENGTH_M
+
+
+@pytest.mark.slow
+def test_the_escooter_falls_starting_in_its_circle_but_follows_it_ramped_into(params: LeanSteerParams) -> None:
+    """docs/control.md, table note (a): what throws the e-scooter on its 5 m circle at low speed is the start.
+
+    Started upright with the bar straight on the circle, it falls at 1.75 m/s (true state,
+    the pipeline's laws); after a 10 m straight lead-in, which the tracker's preview sees
+    coming, it stays up and the push dies out at the same speed. Nothing else differs.
+    """
+    from core.closedloop import with_overrides
+    from core.sweep import sweep
+
+    cfg = load_config(CONFIGS / "escooter.yaml")
+    r, step = 5.0, 0.1
+    n = int(2 * math.pi * r / step)
+    lead_in = [(-10.0 + i * step, 0.0) for i in range(100)]
+    # three loops, each sampled a third of a step on (a table repeats no point)
+    loops = [(r * math.sin(a), r - r * math.cos(a)) for k in range(3) for a in 2 * math.pi * (np.arange(n) + k / 3) / n]
+    ramped = with_overrides(cfg, updates={"trajectory.shape": {"kind": "table", "points": lead_in + loops}})
+    upright, ramp = (sweep(c, [1.75], ideal=True)[0] for c in (cfg, ramped))
+    assert upright.fell
+    assert not ramp.fell and ramp.stable
