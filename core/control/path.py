@@ -256,6 +256,27 @@ class PathTracker:
         k = np.where(pos <= last, k, 0.0)
         return np.asarray(np.sum(k * d_ff, axis=-1), dtype=np.float64)
 
+    def _preview_scalar(self, curvature: float, ahead: FloatArray, ahead_m: FloatArray, speed: float) -> float:
+        """``preview_term`` of one vehicle: only the changes there are (a table's arcs have none inside)."""
+        kappa = np.concatenate(([curvature], ahead))
+        nz = np.flatnonzero(kappa[1:] != kappa[:-1])
+        if nz.size == 0:
+            return 0.0
+        v = max(abs(speed), 1e-6)
+        last = self.preview.shape[1] - 1
+        pos = np.maximum(ahead_m[nz], 0.0) * (1.0 / (v * PREVIEW_DT_S))
+        keep = pos < last
+        pos, nz = pos[keep], nz[keep]
+        scale = self.wheelbase_m / self.sin_lambda
+        d = np.arctan(kappa[nz + 1] * scale) - np.arctan(kappa[nz] * scale)
+        j = pos.astype(np.int64)
+        f = pos - j
+        i, w = self._bracket(v)
+        lo, hi = self.preview[i], self.preview[i + 1]
+        k_lo = lo[j] + (lo[j + 1] - lo[j]) * f
+        k_hi = hi[j] + (hi[j + 1] - hi[j]) * f
+        return float((k_lo + (k_hi - k_lo) * w) @ d)
+
 
 @lru_cache(maxsize=64)
 def _build_tracker(params: LeanSteerParams, weights: PathLQR, inner: PdGains) -> PathTracker:
@@ -301,6 +322,6 @@ def _path_tracking_scalar(
     K, delta_ff, phi_ff = tracker._scalar(float(errors.curvature_1_m), speed)
     z = (float(errors.lateral_m), float(errors.heading_rad), roll - phi_ff, roll_rate, steer - delta_ff)
     ref = phi_ff - sum(k * v for k, v in zip(K, z, strict=True))
-    if errors.curvature_ahead_1_m is not None:
-        ref += float(tracker.preview_term(errors, speed))
+    if errors.curvature_ahead_1_m is not None and errors.ahead_m is not None:
+        ref += tracker._preview_scalar(float(errors.curvature_1_m), errors.curvature_ahead_1_m, errors.ahead_m, speed)
     return cast(FloatArray, np.float64(ref))
