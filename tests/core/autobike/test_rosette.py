@@ -85,7 +85,9 @@ def _run(shared_reference: Path, configs_dir: Path, speed: float, duration_s: fl
     return result, traj, float(np.sqrt(np.mean(lat**2)))
 
 
-def _at_vref(shared_reference: Path, configs_dir: Path, duration_s: float | None) -> None:
+def _at_vref(
+    shared_reference: Path, configs_dir: Path, duration_s: float | None, off_steer_limit: bool = False
+) -> None:
     path, traj = _rosette(shared_reference)
     assert traj.arc_m is not None
     length = float(traj.arc_m[-1])
@@ -103,6 +105,10 @@ def _at_vref(shared_reference: Path, configs_dir: Path, duration_s: float | None
     # is a tenth of the petal's radius and leaves room for the transients at the kinks and
     # curvature steps, which no tracker follows with zero error
     assert rms < 0.5
+    if off_steer_limit:
+        # the preview starts each lean before its petal: a steady petal needs 13.4 of the 30 deg
+        # of steer, and no entry needs the rest (without it: 966 cycles at the limit, then the fall)
+        assert hits == 0
 
 
 @pytest.mark.reference
@@ -118,4 +124,4 @@ def test_the_red_bike_follows_the_rosette_at_vref_for_120_s(shared_reference: Pa
 def test_the_red_bike_follows_the_whole_rosette_at_vref(shared_reference: Path, configs_dir: Path) -> None:
     # all 55 petals (1832 m); without the tracker's curvature preview (core/control/path.py)
     # it fell at 222 s entering the 17th petal, the steering at its limit
-    _at_vref(shared_reference, configs_dir, None)
+    _at_vref(shared_reference, configs_dir, None, off_steer_limit=True)
