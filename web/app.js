@@ -6,6 +6,7 @@ import { api, ApiError, detailText, Socket, storedToken, takeTokenFromUrl, wsUrl
 import { ConfigEditor, diffTable, el, livePaths } from "./lib/config_editor.js";
 import { SUPERVISOR_STATES, TOPIC_OF_MODEL, TOPICS } from "./lib/generated/messages.js";
 import { Alarms } from "./lib/alarms.js";
+import { setData, setFlag, setProp, setText } from "./lib/dom.js";
 import { stopCause, stripFigures } from "./lib/status.js";
 
 const $ = (id) => document.getElementById(id);
@@ -129,9 +130,8 @@ function setState(state, reason, source) {
   const name = String(state).toUpperCase();
   const previous = S.state;
   S.state = name;
-  const banner = $("banner");
-  banner.dataset.state = SUPERVISOR_STATES.includes(name) ? name : "UNKNOWN";
-  $("vehicle-state").textContent = name;
+  setData($("banner"), "state", SUPERVISOR_STATES.includes(name) ? name : "UNKNOWN");
+  setText($("vehicle-state"), name);
   if (previous !== name) onStateChange(previous, name, reason ?? "");
   if (!S.events.length && reason && ["ESTOP", "FAULT", "STOPPING"].includes(name)) S.lastStop = reason;
   showCause();
@@ -142,11 +142,11 @@ function setState(state, reason, source) {
 function showCause() {
   const c = stopCause(S.samples.supervisor, S.events);
   if (c) S.lastStop = c.cause;
-  $("stop-reason").textContent = S.lastStop ?? "–";
+  setText($("stop-reason"), S.lastStop ?? "–");
   const chain = $("stop-chain");
   const steps = c?.chain ?? [];
-  chain.hidden = !steps.length;
-  chain.textContent = steps.length ? `then: ${steps.slice(0, 4).join(" → ")}${steps.length > 4 ? " …" : ""}` : "";
+  setFlag(chain, "hidden", !steps.length);
+  setText(chain, steps.length ? `then: ${steps.slice(0, 4).join(" → ")}${steps.length > 4 ? " …" : ""}` : "");
 }
 
 /** Sounds and the run clock on every supervisor transition. */
@@ -166,12 +166,11 @@ function applyStatus(st) {
   S.status = st;
   // "Stand up" exists only for a simulated vehicle (the server refuses it on hardware).
   const drivers = Object.values(st.drivers ?? {});
-  $("stand-up").hidden = !(drivers.length && drivers.every((d) => String(d).startsWith("sim")));
+  setFlag($("stand-up"), "hidden", !(drivers.length && drivers.every((d) => String(d).startsWith("sim"))));
   const reason = st.reason ?? "";
   setState(st.state, reason, "status");
-  $("vehicle-name").textContent = st.vehicle ?? "–";
-  const holder = controlHolder(st);
-  $("control-holder").textContent = holder ?? "nobody";
+  setText($("vehicle-name"), st.vehicle ?? "–");
+  setText($("control-holder"), controlHolder(st) ?? "nobody");
   // The server is the judge of who holds control: a lease it no longer shows is gone.
   if (S.haveControl && st.control && st.control.holder !== clientName()) {
     dropControl(st.control.holder ? `control was taken by ${st.control.holder}` : "control was released");
@@ -206,13 +205,13 @@ function setRole(role) {
 function updateButtons() {
   // Start, stop and reset stay pressable for every role: the server decides and its
   // refusal is shown, so a viewer sees why instead of a dead button.
-  $("take-control").disabled = S.haveControl;
-  $("release-control").disabled = !S.haveControl;
+  setFlag($("take-control"), "disabled", S.haveControl);
+  setFlag($("release-control"), "disabled", !S.haveControl);
   // Start only when every start check passes (the supervisor still decides on the press).
   const ready = !!S.checks?.ready && S.state === "READY";
-  $("start-run").disabled = !ready;
-  $("seg-stand").disabled = !ready;
-  $("start-run").title = ready ? "Start the run" : `Blocked: ${(S.checks?.problems ?? ["start checks not known yet"]).join("; ")}`;
+  setFlag($("start-run"), "disabled", !ready);
+  setFlag($("seg-stand"), "disabled", !ready);
+  setProp($("start-run"), "title", ready ? "Start the run" : `Blocked: ${(S.checks?.problems ?? ["start checks not known yet"]).join("; ")}`);
 }
 
 function updateLink() {
@@ -230,9 +229,9 @@ function updateLink() {
     quality = age < 500 ? "good" : age < 2000 ? "poor" : "lost";
     text = Number.isFinite(age) ? `telemetry ${Math.round(age)} ms ago` : "no telemetry";
   }
-  node.textContent = text;
-  node.dataset.quality = quality;
-  $("banner").classList.toggle("stale", quality === "lost");
+  setText(node, text);
+  setData(node, "quality", quality);
+  $("banner").classList.toggle("stale", quality === "lost"); // (a no-op when it agrees)
   // Before the watchdog trips: a warning once the heartbeat is older than half its timeout.
   const warn = $("link-warning");
   if (S.haveControl) {
@@ -240,10 +239,10 @@ function updateLink() {
     const limitMs = heartbeatTimeoutMs();
     const late = age > limitMs / 2;
     if (late && warn.hidden) S.linkWarnedAt = now;
-    warn.hidden = !late;
-    warn.textContent = late ? `LINK WEAK: heartbeat ${Number.isFinite(age) ? Math.round(age) : "–"} ms old, the vehicle stops at ${Math.round(limitMs)} ms` : "";
+    setFlag(warn, "hidden", !late);
+    setText(warn, late ? `LINK WEAK: heartbeat ${Number.isFinite(age) ? Math.round(age) : "–"} ms old, the vehicle stops at ${Math.round(limitMs)} ms` : "");
   } else {
-    warn.hidden = true;
+    setFlag(warn, "hidden", true);
   }
 }
 
@@ -359,30 +358,30 @@ function openTelemetry() {
   });
 }
 
-function drawLoop() {
-  let last = 0;
-  let lastStrip = 0;
-  const frame = (now) => {
-    if (now - last >= DRAW_PERIOD_MS) {
-      last = now;
-      const driveShown = !$("view-drive").hidden;
-      if (S.dirty && driveShown) {
-        S.dirty = false;
-        S.plots?.draw();
-        // The map moves slowly on its scale: 5 Hz is enough.
-        S.mapTick = !S.mapTick;
-        if (S.mapTick) S.map?.draw();
-        if (S.plots?.firstDrawAt != null && S.firstPlotAt == null) S.firstPlotAt = S.plots.firstDrawAt;
-      }
-      updateLink();
+/**
+ * The one render tick, at 10 Hz: plots and map (when new data came and the drive view is
+ * shown), the link line, and every other tick the strip. Everything the panel repaints
+ * periodically is written here, in one task, so the page renders at most ten frames a
+ * second; a requestAnimationFrame loop would run the browser's frame pipeline at 60 Hz
+ * for nothing. Event-driven writes (a state change, a refusal) elsewhere change the DOM
+ * only when the shown value changes (lib/dom.js).
+ */
+function renderLoop() {
+  let tick = 0;
+  setInterval(() => {
+    if (document.hidden) return; // nothing is seen; the heartbeat lives in its worker
+    tick += 1;
+    const driveShown = !$("view-drive").hidden;
+    if (S.dirty && driveShown) {
+      S.dirty = false;
+      S.plots?.draw();
+      if (S.plots?.firstDrawAt != null && S.firstPlotAt == null) S.firstPlotAt = S.plots.firstDrawAt;
     }
-    if (now - lastStrip >= STRIP_PERIOD_MS) {
-      lastStrip = now;
-      renderStrip();
-    }
-    requestAnimationFrame(frame);
-  };
-  requestAnimationFrame(frame);
+    // The map moves slowly on its scale: 5 Hz is enough, and only when it changed.
+    if (driveShown && tick % 2 === 0) S.map?.drawChanged();
+    updateLink();
+    if (tick % (STRIP_PERIOD_MS / DRAW_PERIOD_MS) === 0) renderStrip();
+  }, DRAW_PERIOD_MS);
 }
 
 // ------------------------------------------------------------------ status strip
@@ -410,13 +409,13 @@ function renderStrip() {
   }
   figures.forEach((f, i) => {
     const cell = strip.children[i];
-    cell.dataset.fig = f.id;
-    cell.dataset.level = f.level;
-    cell.title = f.title;
+    setData(cell, "fig", f.id);
+    setData(cell, "level", f.level);
+    setProp(cell, "title", f.title);
     const [label, value, word] = cell.children;
-    if (label.textContent !== f.label) label.textContent = f.label;
-    if (value.textContent !== f.value) value.textContent = f.value;
-    if (word.textContent !== f.word) word.textContent = f.word;
+    setText(label, f.label);
+    setText(value, f.value);
+    setText(word, f.word);
   });
 }
 
@@ -474,7 +473,6 @@ async function loadReference() {
   try {
     S.reference = await api.reference();
     S.map?.setReference(S.reference);
-    S.dirty = true;
   } catch { /* the map keeps the previous path */ }
 }
 
@@ -592,14 +590,14 @@ function driveCommand() {
   } else {
     speed = setpoint;
   }
-  $("input-source").textContent = pad ? "gamepad + keyboard" : "keyboard (arrows / WASD)";
+  setText($("input-source"), pad ? "gamepad + keyboard" : "keyboard (arrows / WASD)");
   return { speed_m_s: speed, turn: Math.max(-1, Math.min(1, turn)), follow_trajectory: $("run-follow").checked };
 }
 
 function driveTick() {
   const cmd = driveCommand();
-  $("cmd-speed").textContent = cmd.speed_m_s.toFixed(1);
-  $("cmd-turn").textContent = cmd.turn.toFixed(2);
+  setText($("cmd-speed"), cmd.speed_m_s.toFixed(1));
+  setText($("cmd-turn"), cmd.turn.toFixed(2));
   // The page is alive: the worker keeps the heartbeat going only while it hears this.
   S.worker?.postMessage({ cmd: "alive" });
   if (!S.haveControl || !S.lease || S.state !== "RUNNING") return;
@@ -1103,7 +1101,7 @@ async function main() {
 
   openTelemetry();
   checksLoop();
-  drawLoop();
+  renderLoop();
   setInterval(driveTick, DRIVE_PERIOD_MS);
   setInterval(pollStatus, 1000);
   document.body.dataset.ready = "true";

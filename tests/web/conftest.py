@@ -297,3 +297,127 @@ def static_console() -> Iterator[StaticConsole]:
     finally:
         server.should_exit = True
         thread.join(timeout=5)
+
+
+# --------------------------------------------------------------------------- panel steps
+# The steps the browser tests share: open the panel logged in, calibrate the gyro, take
+# control and start. One copy here; the modules import them.
+
+#: The operator's laptop screen the desk tests use.
+DESK = {"width": 1440, "height": 900}
+
+
+def expect(locator: Any) -> Any:
+    """Playwright's ``expect`` (imported late: the module loads without Playwright)."""
+    from playwright.sync_api import expect as pw_expect
+
+    return pw_expect(locator)
+
+
+def wait_ready(page: Any, timeout_ms: float = 20000) -> None:
+    """Wait until the panel has loaded (app.js sets ``body[data-ready]`` last in its start-up)."""
+    page.wait_for_function("document.body.dataset.ready === 'true'", timeout=timeout_ms)
+
+
+def open_panel(browser: Any, console: Console, viewport: dict[str, int] | None = None,
+               **context_options: Any) -> tuple[Any, Any]:
+    """A new browser context with the panel logged in as the operator, once it is ready.
+
+    Returns (context, page); the page's uncaught errors collect in ``page.errors``.
+    """
+    context = browser.new_context(viewport=viewport or DESK, **context_options)
+    page = context.new_page()
+    page.errors = []
+    page.on("pageerror", lambda e: page.errors.append(str(e)))
+    page.goto(console.login_url)
+    wait_ready(page)
+    return context, page
+
+
+@contextlib.contextmanager
+def panel(browser: Any, console: Console, viewport: dict[str, int] | None = None) -> Iterator[Any]:
+    """``open_panel`` for a ``with`` block (or a module fixture): the context closes after."""
+    context, page = open_panel(browser, console, viewport)
+    try:
+        yield page
+    finally:
+        context.close()
+
+
+def vehicle_state(page: Any) -> str:
+    """The supervisor state the panel's banner shows."""
+    text: str = page.get_by_test_id("vehicle-state").inner_text()
+    return text
+
+
+def calibrate(console: Console, *, unless_present: bool = False) -> None:
+    """Run a 1 s gyro calibration through REST and accept it (skipped when one is present
+    and ``unless_present``)."""
+    with console.api() as c:
+        if unless_present and c.get("/api/status").json()["calibration_present"]:
+            return
+        assert c.post("/api/calibration/gyro", json={"duration_s": 1.0}).status_code == 200
+        deadline = time.monotonic() + 20
+        while c.get("/api/calibration/gyro").json()["state"] != "done":
+            assert time.monotonic() < deadline, "calibration did not finish"
+            time.sleep(0.2)
+        assert c.post("/api/calibration/gyro/accept").status_code == 200, "accept refused"
+
+
+def take_control(page: Any) -> None:
+    """Press "Take control" and wait until the heartbeat link is good."""
+    page.click("#take-control")
+    expect(page.get_by_test_id("link-quality")).to_have_attribute("data-quality", "good", timeout=5000)
+
+
+def take_control_and_start(page: Any, console: Console, *, calibrated: bool = False) -> None:
+    """Take control, calibrate (unless ``calibrated``), press Start once it is enabled."""
+    take_control(page)
+    if not calibrated:
+        calibrate(console)
+    expect(page.locator("#start-run")).to_be_enabled(timeout=15000)
+    page.click("#start-run")
+    expect(page.get_by_test_id("vehicle-state")).to_have_text("RUNNING", timeout=5000)
+
+
+def strip_figure(page: Any, fid: str) -> dict[str, str]:
+    """One figure of the status strip: its value, word and level."""
+    cell = page.locator(f'#strip .fig[data-fig="{fid}"]')
+    return {
+        "value": cell.locator(".fig-value").inner_text(),
+        "word": cell.locator(".fig-word").inner_text(),
+        "level": cell.get_attribute("data-level") or "",
+    }
+
+
+def count_pixels(png: Path, colour: Any, mask: tuple[float, float, float, float] | None = None) -> int:
+    """Pixels of a screenshot for which ``colour(r, g, b)`` holds, outside ``mask`` (x, y, width, height in px)."""
+    from PIL import Image
+
+    with Image.open(png) as im:
+        rgb = im.convert("RGB")
+        width = rgb.width
+        count = 0
+        for i, (r, g, b) in enumerate(rgb.get_flattened_data()):
+            if not colour(r, g, b):
+                continue
+            x, y = i % width, i // width
+            if mask and mask[0] <= x <= mask[0] + mask[2] and mask[1] <= y <= mask[1] + mask[3]:
+                continue
+            count += 1
+        return count
+
+
+def scene_pixels(frame: Any, shot: Path, colour: Any) -> int:
+    """Screenshot the 3D view's canvas (in ``frame``, the scene iframe) to ``shot`` and count
+    the pixels for which ``colour(r, g, b)`` holds; viser's "software WebGL" notice (orange)
+    is masked."""
+    canvas = frame.locator("canvas").first
+    canvas.screenshot(path=str(shot))
+    box, notice = canvas.bounding_box(), None
+    with contextlib.suppress(Exception):
+        notice = frame.get_by_role("alert").first.bounding_box(timeout=1000)
+    mask = None
+    if box and notice:
+        mask = (notice["x"] - box["x"], notice["y"] - box["y"], notice["width"], notice["height"])
+    return count_pixels(shot, colour, mask)

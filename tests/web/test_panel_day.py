@@ -28,62 +28,11 @@ from typing import Any
 import pytest
 import yaml
 
-from tests.web.conftest import Console, _test_config, free_port
+from tests.web.conftest import Console, _test_config, calibrate, expect, free_port, open_panel, take_control_and_start
+from tests.web.conftest import strip_figure as figure
+from tests.web.conftest import vehicle_state as state
 
 pytestmark = pytest.mark.browser
-
-DESK = {"width": 1440, "height": 900}
-
-
-def expect(locator: Any) -> Any:
-    from playwright.sync_api import expect as pw_expect
-
-    return pw_expect(locator)
-
-
-def open_panel(browser: Any, console: Console) -> tuple[Any, Any]:
-    context = browser.new_context(viewport=DESK)
-    page = context.new_page()
-    page.errors = []
-    page.on("pageerror", lambda e: page.errors.append(str(e)))
-    page.goto(console.login_url)
-    page.wait_for_function("document.body.dataset.ready === 'true'", timeout=20000)
-    return context, page
-
-
-def state(page: Any) -> str:
-    text: str = page.get_by_test_id("vehicle-state").inner_text()
-    return text
-
-
-def calibrate(console: Console) -> None:
-    with console.api() as c:
-        assert c.post("/api/calibration/gyro", json={"duration_s": 1.0}).status_code == 200
-        deadline = time.monotonic() + 20
-        while c.get("/api/calibration/gyro").json()["state"] != "done":
-            assert time.monotonic() < deadline, "calibration did not finish"
-            time.sleep(0.2)
-        assert c.post("/api/calibration/gyro/accept").status_code == 200, "accept refused"
-
-
-def take_control_and_start(page: Any, console: Console, *, calibrated: bool = False) -> None:
-    page.click("#take-control")
-    expect(page.get_by_test_id("link-quality")).to_have_attribute("data-quality", "good", timeout=5000)
-    if not calibrated:
-        calibrate(console)
-    expect(page.locator("#start-run")).to_be_enabled(timeout=15000)
-    page.click("#start-run")
-    expect(page.get_by_test_id("vehicle-state")).to_have_text("RUNNING", timeout=5000)
-
-
-def figure(page: Any, fid: str) -> dict[str, str]:
-    cell = page.locator(f'#strip .fig[data-fig="{fid}"]')
-    return {
-        "value": cell.locator(".fig-value").inner_text(),
-        "word": cell.locator(".fig-word").inner_text(),
-        "level": cell.get_attribute("data-level") or "",
-    }
-
 
 def custom_console(tmp_path_factory: pytest.TempPathFactory, edit: Any) -> Iterator[Console]:
     """A console on the e-scooter's test config as ``edit(data)`` changes it."""

@@ -10,7 +10,6 @@ The tests run in file order and build on each other.
 
 from __future__ import annotations
 
-import contextlib
 import re
 import time
 from collections.abc import Iterator
@@ -19,15 +18,11 @@ from typing import Any
 
 import pytest
 
+from tests.web.conftest import expect, scene_pixels
+
 pytestmark = pytest.mark.browser
 
 VIEWPORT = {"width": 1400, "height": 1000}
-
-
-def expect(locator: Any) -> Any:
-    from playwright.sync_api import expect as pw_expect
-
-    return pw_expect(locator)
 
 
 @pytest.fixture(scope="module")
@@ -209,22 +204,9 @@ def test_telemetry_updates_the_plots_and_map(operator: Any, viewer: Any, console
     operator.screenshot(path=str(artifacts / "drive-running.png"), full_page=True)
 
 
-def yellow_pixels(png: Path, mask: tuple[float, float, float, float] | None = None) -> int:
-    """Pixels that are clearly yellow, outside ``mask`` (x, y, width, height in px)."""
-    from PIL import Image
-
-    with Image.open(png) as im:
-        rgb = im.convert("RGB")
-        width = rgb.width
-        count = 0
-        for i, (r, g, b) in enumerate(rgb.get_flattened_data()):
-            if not (r > 150 and g > 130 and b < 100 and abs(r - g) < 80):
-                continue
-            x, y = i % width, i // width
-            if mask and mask[0] <= x <= mask[0] + mask[2] and mask[1] <= y <= mask[1] + mask[3]:
-                continue
-            count += 1
-        return count
+def yellow(r: int, g: int, b: int) -> bool:
+    """Clearly yellow (the e-scooter's spokes in the 3D view)."""
+    return r > 150 and g > 130 and b < 100 and abs(r - g) < 80
 
 
 def console_is_segway(console: Any) -> bool:
@@ -314,17 +296,9 @@ def test_3d_view_connects_and_shows_the_vehicle(operator: Any, viewer: Any, cons
         assert c.get("/viser/status").json()["updates"] > scene["updates"], "the scene does not follow the estimate"
     viewer.screenshot(path=str(artifacts / "scene-3d.png"))
     # The vehicle is on screen: its yellow spokes are the only yellow in the scene (grid and
-    # ghost grey, path blue, tyres black). viser's "software WebGL" notice (orange) is masked.
-    canvas = frame.locator("canvas").first
+    # ghost grey, path blue, tyres black).
     shot = artifacts / "scene-3d-canvas.png"
-    canvas.screenshot(path=str(shot))
-    box, notice = canvas.bounding_box(), None
-    with contextlib.suppress(Exception):
-        notice = frame.get_by_role("alert").first.bounding_box(timeout=1000)
-    mask = None
-    if box and notice:
-        mask = (notice["x"] - box["x"], notice["y"] - box["y"], notice["width"], notice["height"])
-    assert yellow_pixels(shot, mask) >= 8, "no vehicle in the 3D view (see scene-3d-canvas.png)"
+    assert scene_pixels(frame, shot, yellow) >= 8, "no vehicle in the 3D view (see scene-3d-canvas.png)"
     # Neither the status nor the relay answers a browser that is not logged in.
     import httpx
 

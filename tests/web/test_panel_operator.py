@@ -4,9 +4,9 @@ In file order, on one simulated e-scooter: the map draws the served reference pa
 ascending sine, point for point); the checklist blocks Start until the gyro is calibrated,
 then Start works at once; the status strip shows what the simulator drives; the first
 screen at 1440x900 holds strip, map and main plots; a phone at 390 px never scrolls
-sideways; the panel's CPU use is printed; a heartbeat held back past half its timeout is
-warned of before the watchdog trips, and the banner names that first cause. Screenshots
-go to tests/web/artifacts/ (``operator-*.png``).
+sideways; a heartbeat held back past half its timeout is warned of before the watchdog
+trips, and the banner names that first cause. (The panel's CPU use is measured in
+test_panel_cpu.py.) Screenshots go to tests/web/artifacts/ (``operator-*.png``).
 """
 
 from __future__ import annotations
@@ -18,35 +18,18 @@ from typing import Any
 
 import pytest
 
+from tests.web.conftest import DESK, calibrate, expect, panel, strip_figure, take_control, wait_ready
+from tests.web.conftest import vehicle_state as state
+
 pytestmark = pytest.mark.browser
 
-DESK = {"width": 1440, "height": 900}
 PHONE = {"width": 390, "height": 844}
-
-
-def expect(locator: Any) -> Any:
-    from playwright.sync_api import expect as pw_expect
-
-    return pw_expect(locator)
 
 
 @pytest.fixture(scope="module")
 def desk(browser: Any, console: Any) -> Iterator[Any]:
-    context = browser.new_context(viewport=DESK)
-    page = context.new_page()
-    page.errors = []
-    page.on("pageerror", lambda e: page.errors.append(str(e)))
-    page.goto(console.login_url)
-    page.wait_for_function("document.body.dataset.ready === 'true'", timeout=20000)
-    try:
+    with panel(browser, console, DESK) as page:
         yield page
-    finally:
-        context.close()
-
-
-def state(page: Any) -> str:
-    text: str = page.get_by_test_id("vehicle-state").inner_text()
-    return text
 
 
 def check_state(page: Any, cid: str) -> str:
@@ -68,7 +51,7 @@ def test_map_draws_the_served_reference_path(desk: Any, console: Any, artifacts:
         served = c.get("/api/trajectory/reference").json()
     assert served["kind"] == "ascending_sine"
     desk.reload()
-    desk.wait_for_function("document.body.dataset.ready === 'true'", timeout=20000)
+    wait_ready(desk)
     desk.wait_for_function("(window.__scooterdeck.map?.reference?.[0]?.length ?? 0) > 100", timeout=10000)
     drawn = desk.evaluate("(() => { const d = window.__scooterdeck.map.plot.data[1]; return [d[0], d[1]]; })()")
     xs = [p[0] for p in served["points"]]
@@ -85,8 +68,7 @@ def test_map_draws_the_served_reference_path(desk: Any, console: Any, artifacts:
 
 
 def test_checklist_blocks_start_until_calibrated_then_start_works_at_once(desk: Any, console: Any) -> None:
-    desk.click("#take-control")
-    expect(desk.get_by_test_id("link-quality")).to_have_attribute("data-quality", "good", timeout=5000)
+    take_control(desk)
     # every check is listed with its state; the gyro is not calibrated yet
     expect(desk.locator('#checklist li[data-check="calibration"]')).to_have_attribute("data-state", "fail",
                                                                                       timeout=5000)
@@ -94,13 +76,7 @@ def test_checklist_blocks_start_until_calibrated_then_start_works_at_once(desk: 
     expect(desk.locator('#checklist li[data-check="control"]')).to_have_attribute("data-state", "pass", timeout=5000)
     assert "calibration" in desk.locator('#checklist li[data-check="calibration"]').inner_text()
     expect(desk.locator("#start-run")).to_be_disabled()
-    with console.api() as c:
-        assert c.post("/api/calibration/gyro", json={"duration_s": 1.0}).status_code == 200
-        deadline = time.monotonic() + 20
-        while c.get("/api/calibration/gyro").json()["state"] != "done":
-            assert time.monotonic() < deadline, "calibration did not finish"
-            time.sleep(0.2)
-        assert c.post("/api/calibration/gyro/accept").status_code == 200, "accept refused"
+    calibrate(console)
     # Start is enabled once every check passes, and then the first press runs
     expect(desk.locator("#start-run")).to_be_enabled(timeout=15000)
     assert desk.get_by_test_id("checks-summary").inner_text().startswith("all checks pass")
@@ -112,31 +88,22 @@ def test_checklist_blocks_start_until_calibrated_then_start_works_at_once(desk: 
 # --------------------------------------------------------------------------- strip and layout
 
 
-def figure(page: Any, fid: str) -> dict[str, str]:
-    cell = page.locator(f'#strip .fig[data-fig="{fid}"]')
-    return {
-        "value": cell.locator(".fig-value").inner_text(),
-        "word": cell.locator(".fig-word").inner_text(),
-        "level": cell.get_attribute("data-level") or "",
-    }
-
-
 def test_status_strip_shows_what_the_simulator_drives(desk: Any, console: Any, artifacts: Path) -> None:
     desk.wait_for_function("window.__scooterdeck.samples.drive && window.__scooterdeck.samples.gnss", timeout=10000)
     time.sleep(0.6)  # the strip repaints at 5 Hz
     sim = desk.evaluate("({drive: window.__scooterdeck.samples.drive, gnss: window.__scooterdeck.samples.gnss})")
-    battery = figure(desk, "battery")
+    battery = strip_figure(desk, "battery")
     volts = float(battery["value"].split(" V")[0])
     assert volts == pytest.approx(sim["drive"]["input_voltage_v"], abs=0.3), battery
     assert battery["word"] and battery["level"] in ("ok", "warn", "bad")
-    gnss = figure(desk, "gnss")
+    gnss = strip_figure(desk, "gnss")
     assert gnss["word"] == "RTK fixed" and f"{sim['gnss']['num_sv']} sat" in gnss["value"], gnss
-    speed = figure(desk, "speed")
+    speed = strip_figure(desk, "speed")
     assert "m/s" in speed["value"] and speed["word"], speed
-    link = figure(desk, "link")
+    link = strip_figure(desk, "link")
     assert link["word"] == "GOOD" and "rtt" in link["value"], link
     for fid in ("roll", "steer", "mode", "fault"):
-        f = figure(desk, fid)
+        f = strip_figure(desk, fid)
         assert f["word"], (fid, f)  # colour always comes with a word
     # The thresholds colour the figures: a battery below its configured cut-off reads LOW.
     low = desk.evaluate(
@@ -180,17 +147,17 @@ def test_phone_has_no_sideways_scroll_and_a_big_estop(browser: Any, console: Any
     page = context.new_page()
     try:
         page.goto(f"{console.base_url}/?token={console.viewer_token}")
-        page.wait_for_function("document.body.dataset.ready === 'true'", timeout=20000)
+        wait_ready(page)
         time.sleep(1.0)
         for view in ("drive", "config", "calibration", "logs", "events"):
             page.goto(f"{console.base_url}/#{view}")
-            page.wait_for_function("document.body.dataset.ready === 'true'", timeout=20000)
+            wait_ready(page)
             time.sleep(0.5)
             width = page.evaluate("document.documentElement.scrollWidth")
             assert width <= PHONE["width"], f"{view}: the page is {width} px wide on a {PHONE['width']} px screen"
             page.screenshot(path=str(artifacts / f"operator-phone-{view}.png"))
         page.goto(f"{console.base_url}/#drive")
-        page.wait_for_function("document.body.dataset.ready === 'true'", timeout=20000)
+        wait_ready(page)
         time.sleep(0.5)
         m = page.evaluate(
             """(() => {
@@ -206,67 +173,6 @@ def test_phone_has_no_sideways_scroll_and_a_big_estop(browser: Any, console: Any
         assert m["estop"][0] >= 120 and m["estop"][1] >= 80, m
     finally:
         context.close()
-
-
-def test_panel_cpu_with_plots_running(desk: Any, console: Any) -> None:
-    """Issue 14 item 8: the panel's main-thread CPU over 10 s (CDP), 3D tab closed. A figure, not a verdict."""
-    desk.goto(desk.url.split("#")[0] + "#drive")
-    with console.api() as c:
-        st = c.get("/api/status").json()
-    print(f"\n[cpu] vehicle {st['state']}: {st['reason']}")
-    cdp = desk.context.new_cdp_session(desk)
-    cdp.send("Performance.enable", {"timeDomain": "threadTicks"})
-
-    def metrics() -> dict[str, float]:
-        return {m["name"]: m["value"] for m in cdp.send("Performance.getMetrics")["metrics"]}
-
-    time.sleep(1.0)
-    a, wall0, procs0 = metrics(), time.monotonic(), browser_cpu_s()
-    time.sleep(10.0)
-    b, wall1, procs1 = metrics(), time.monotonic(), browser_cpu_s()
-    wall = wall1 - wall0
-    task = (b["TaskDuration"] - a["TaskDuration"]) / wall
-    script = (b["ScriptDuration"] - a["ScriptDuration"]) / wall
-    layout = (b["LayoutDuration"] + b["RecalcStyleDuration"] - a["LayoutDuration"] - a["RecalcStyleDuration"]) / wall
-    frames = desk.evaluate("window.__scooterdeck.telemetryFrames")
-    print(f"\n[cpu] panel main thread, plots running, 3D closed, state {state(desk)}: "
-          f"{100 * task:.1f} % of one core (script {100 * script:.1f} %, layout+style {100 * layout:.1f} %) "
-          f"over {wall:.1f} s; goal < 15 %; {frames} telemetry messages so far")
-    print(f"[cpu] every chromium process of this test (browser, GPU, renderer, link worker): "
-          f"{100 * (procs1 - procs0) / wall:.1f} % of one core")
-    assert task > 0  # the page did run
-
-
-def browser_cpu_s() -> float:
-    """CPU seconds (user + system) of every chromium process under this test process."""
-    import os
-
-    tick = os.sysconf("SC_CLK_TCK")
-    parent: dict[int, int] = {}
-    cpu: dict[int, float] = {}
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            stat = (entry / "stat").read_text()
-            comm_end = stat.rindex(")")
-            fields = stat[comm_end + 2:].split()
-            name = stat[stat.index("(") + 1:comm_end]
-        except (OSError, ValueError):
-            continue
-        pid = int(entry.name)
-        parent[pid] = int(fields[1])
-        if "chrom" in name:
-            cpu[pid] = (int(fields[11]) + int(fields[12])) / tick
-
-    def under_us(pid: int) -> bool:
-        while pid > 1:
-            if pid == os.getpid():
-                return True
-            pid = parent.get(pid, 1)
-        return False
-
-    return sum(v for pid, v in cpu.items() if under_us(pid))
 
 
 # --------------------------------------------------------------------------- link warning

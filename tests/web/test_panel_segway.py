@@ -13,37 +13,15 @@ from typing import Any
 
 import pytest
 
+from tests.web.conftest import DESK, calibrate, expect, panel
+
 pytestmark = pytest.mark.browser
-
-
-def expect(locator: Any) -> Any:
-    from playwright.sync_api import expect as pw_expect
-
-    return pw_expect(locator)
 
 
 @pytest.fixture(scope="module")
 def page(browser: Any, segway_console: Any) -> Iterator[Any]:
-    context = browser.new_context(viewport={"width": 1440, "height": 900})
-    pg = context.new_page()
-    pg.goto(segway_console.login_url)
-    pg.wait_for_function("document.body.dataset.ready === 'true'", timeout=20000)
-    try:
+    with panel(browser, segway_console, DESK) as pg:
         yield pg
-    finally:
-        context.close()
-
-
-def calibrate(console: Any) -> None:
-    with console.api() as c:
-        if c.get("/api/status").json()["calibration_present"]:
-            return
-        assert c.post("/api/calibration/gyro", json={"duration_s": 1.0}).status_code == 200
-        deadline = time.monotonic() + 20
-        while c.get("/api/calibration/gyro").json()["state"] != "done":
-            assert time.monotonic() < deadline
-            time.sleep(0.2)
-        assert c.post("/api/calibration/gyro/accept").status_code == 200
 
 
 def test_one_stand_up_button_and_the_bindings_shown(page: Any) -> None:
@@ -56,7 +34,7 @@ def test_one_stand_up_button_and_the_bindings_shown(page: Any) -> None:
 
 def test_segway_moves_forward_after_stand_up(page: Any, segway_console: Any, artifacts: Path) -> None:
     page.click("#take-control")
-    calibrate(segway_console)
+    calibrate(segway_console, unless_present=True)
     stand = page.get_by_role("button", name="Stand up", exact=True)
     expect(stand).to_be_enabled(timeout=15000)
     setpoint = float(page.locator("#speed-setpoint").input_value())

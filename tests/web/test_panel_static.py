@@ -15,6 +15,8 @@ from typing import Any
 
 import pytest
 
+from tests.web.conftest import wait_ready
+
 pytestmark = pytest.mark.browser
 
 
@@ -87,7 +89,7 @@ def test_estop_works_without_app_js(page: Any, static_console: Any) -> None:
 
 def test_space_on_a_focused_button_stops_and_never_clicks_it(page: Any, static_console: Any) -> None:
     page.goto(static_console.base_url + "/")
-    page.wait_for_function("document.body.dataset.ready === 'true'", timeout=10000)
+    wait_ready(page, 10000)
     page.evaluate(
         "window.__clicked = 0; document.getElementById('start-run')"
         ".addEventListener('click', () => window.__clicked++, true)"
@@ -155,7 +157,7 @@ def test_gamepad_steers_and_its_b_button_stops(page: Any, static_console: Any) -
         "navigator.getGamepads = () => [window.__pad];"
     )
     page.goto(static_console.base_url + "/")
-    page.wait_for_function("document.body.dataset.ready === 'true'", timeout=10000)
+    wait_ready(page, 10000)
     turn = page.get_by_test_id("cmd-turn")
     page.evaluate("window.__pad.axes = [-0.8, 0]")
     page.wait_for_function("document.querySelector('[data-testid=cmd-turn]').textContent === '-0.80'", timeout=3000)

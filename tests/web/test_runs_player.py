@@ -25,33 +25,19 @@ from typing import Any
 import pytest
 
 from core.autobike.trajectory_file import read_trajectory_csv
+from tests.web.conftest import DESK, expect, panel, scene_pixels, wait_ready
 
 pytestmark = pytest.mark.browser
 
-DESK = {"width": 1440, "height": 900}
 ROSETTE = "autobike-sessions/astazero-2024-08-29-rosette-r10/Reference_trajectory.csv"
 RED_BIKE = "autobike-sessions/red-bike-2023-06-02-105059"
 SCOOTER_CSV = "autobike-logs/escooter-test-session-01-06-data5.csv"
 
 
-def expect(locator: Any) -> Any:
-    from playwright.sync_api import expect as pw_expect
-
-    return pw_expect(locator)
-
-
 @pytest.fixture(scope="module")
 def desk(browser: Any, console: Any) -> Iterator[Any]:
-    context = browser.new_context(viewport=DESK)
-    page = context.new_page()
-    page.errors = []
-    page.on("pageerror", lambda e: page.errors.append(str(e)))
-    page.goto(console.login_url)
-    page.wait_for_function("document.body.dataset.ready === 'true'", timeout=20000)
-    try:
+    with panel(browser, console, DESK) as page:
         yield page
-    finally:
-        context.close()
 
 
 def go(page: Any, view: str) -> None:
@@ -247,29 +233,14 @@ def scene_pose(console: Any) -> dict[str, Any] | None:
     return pose
 
 
-def orange_pixels(png: Path, mask: tuple[float, float, float, float] | None) -> int:
-    """Pixels of the played vehicle's orange (server.viser_scene.PLAYBACK_COLOUR, shaded), outside ``mask``."""
-    from PIL import Image
-
-    with Image.open(png) as im:
-        rgb = im.convert("RGB")
-        width = rgb.width
-        count = 0
-        for i, (r, g, b) in enumerate(rgb.get_flattened_data()):
-            # the vehicle's r/g stays about 2.2 under shading; its path's orange (230, 140, 40) is 1.6
-            if not (r > 90 and r > 1.9 * g and g > 1.5 * b + 10):
-                continue
-            x, y = i % width, i // width
-            if mask and mask[0] <= x <= mask[0] + mask[2] and mask[1] <= y <= mask[1] + mask[3]:
-                continue
-            count += 1
-        return count
+def orange(r: int, g: int, b: int) -> bool:
+    """The played vehicle's orange (server.viser_scene.PLAYBACK_COLOUR, shaded)."""
+    # the vehicle's r/g stays about 2.2 under shading; its path's orange (230, 140, 40) is 1.6
+    return r > 90 and r > 1.9 * g and g > 1.5 * b + 10
 
 
 def look_at_the_3d_view(desk: Any, console: Any, artifacts: Path) -> None:
     """A second tab opens the 3D view: the played vehicle is in frame (its camera follows it)."""
-    import contextlib
-
     page = desk.context.new_page()
     try:
         page.goto(console.base_url + "/#scene")
@@ -280,14 +251,7 @@ def look_at_the_3d_view(desk: Any, console: Any, artifacts: Path) -> None:
         time.sleep(4.0)  # the camera is placed on the vehicle a second or so after connecting
         page.screenshot(path=str(artifacts / "runs-player-3d.png"))
         shot = artifacts / "runs-player-3d-canvas.png"
-        canvas.screenshot(path=str(shot))
-        box, notice = canvas.bounding_box(), None
-        with contextlib.suppress(Exception):
-            notice = frame.get_by_role("alert").first.bounding_box(timeout=1000)
-        mask = None
-        if box and notice:  # viser's "software WebGL" notice is orange too
-            mask = (notice["x"] - box["x"], notice["y"] - box["y"], notice["width"], notice["height"])
-        assert orange_pixels(shot, mask) >= 8, "no played vehicle in the 3D view (see runs-player-3d-canvas.png)"
+        assert scene_pixels(frame, shot, orange) >= 8, f"no played vehicle in the 3D view (see {shot.name})"
     finally:
         page.close()
 
@@ -443,10 +407,10 @@ def test_phone_shows_files_and_runs_without_sideways_scroll(browser: Any, consol
     page = context.new_page()
     try:
         page.goto(f"{console.base_url}/?token={console.viewer_token}")
-        page.wait_for_function("document.body.dataset.ready === 'true'", timeout=20000)
+        wait_ready(page)
         for view in ("logs", "trajectory", "config"):
             page.goto(f"{console.base_url}/#{view}")
-            page.wait_for_function("document.body.dataset.ready === 'true'", timeout=20000)
+            wait_ready(page)
             time.sleep(1.0)
             width = page.evaluate("document.documentElement.scrollWidth")
             page.screenshot(path=str(artifacts / f"runs-phone-{view}.png"))

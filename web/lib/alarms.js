@@ -3,6 +3,10 @@
 // e-stop: a fast high-low siren; link loss: three low beeps; fault: a long falling tone;
 // catch: a rising double chirp repeated while the prompt stands. Browsers let a page make
 // sound only after a user gesture: the first click or key on the page unlocks it.
+//
+// Between alarms the audio context is suspended: a running context renders silence on an
+// audio thread (and in the browser's audio service) all the time, which cost the panel
+// about 1 % of a core. A page once unlocked may resume it without a new gesture.
 
 const MUTE_KEY = "scooterdeck.muted";
 
@@ -17,6 +21,7 @@ export const PATTERNS = {
 export class Alarms {
   constructor() {
     this.ctx = null;
+    this.quietTimer = null;
     this.played = []; // [class, time] for tests and the events view
     try { this.muted = sessionStorage.getItem(MUTE_KEY) === "1"; } catch { this.muted = false; }
     const unlock = () => { this.audio(); };
@@ -29,7 +34,14 @@ export class Alarms {
     const AC = window.AudioContext || window.webkitAudioContext;
     if (!AC) return null;
     try { this.ctx = new AC(); } catch { this.ctx = null; }
+    this.quietAfter(0.5);
     return this.ctx;
+  }
+
+  /** Suspend the context `s` seconds from now unless another alarm plays meanwhile. */
+  quietAfter(s) {
+    clearTimeout(this.quietTimer);
+    this.quietTimer = setTimeout(() => { this.ctx?.suspend().catch(() => {}); }, s * 1000);
   }
 
   setMuted(m) {
@@ -65,6 +77,8 @@ export class Alarms {
       osc.stop(t + d + 0.02);
       t += d + gap;
     }
-    return t - ctx.currentTime;
+    const lasts = t - ctx.currentTime;
+    this.quietAfter(lasts + 0.5);
+    return lasts;
   }
 }

@@ -2,6 +2,7 @@
 // map of the driven path, the truth and the served reference path in the run's frame.
 
 import uPlot from "/vendor/uplot/uPlot.esm.js";
+import { setData, setText } from "./dom.js";
 import { fixWord, fmt } from "./status.js";
 
 const WINDOW_S = 20;
@@ -177,7 +178,7 @@ class TimePlot {
   draw() {
     if (this.el.hidden) return;
     this.plot.setData(this.data, !this.zoomed);
-    this.el.dataset.points = String(this.points);
+    setData(this.el, "points", this.points);
   }
 
   resize() {
@@ -272,6 +273,7 @@ export class PathMap {
     this.frame = null;
     this.fix = null;
     this.points = 0;
+    this.changed = true; // something to draw since the last draw()
     this.bounds = null; // [x0, x1, y0, y1] of everything drawn, kept incrementally
     this.fixLabel = document.createElement("div");
     this.fixLabel.className = "map-fix";
@@ -385,6 +387,7 @@ export class PathMap {
     this.frame = frame;
     if (changed) this.truth = [[], []];
     this.rebound();
+    this.changed = true;
   }
 
   /** The truth (simulator world frame) in the run's frame. */
@@ -401,10 +404,9 @@ export class PathMap {
   setFix(fix) {
     this.fix = fix;
     const text = fix ? `GNSS: ${fixWord(fix)} · ${fix.num_sv} sats · ±${fmt(fix.h_acc_m, 2)} m` : "GNSS: no fix";
-    if (this.fixLabel.textContent !== text) this.fixLabel.textContent = text;
-    this.fixLabel.dataset.fix = fixWord(fix);
-    const g = document.getElementById("gnss-fix");
-    if (g && g.textContent !== fixWord(fix)) g.textContent = fixWord(fix);
+    setText(this.fixLabel, text);
+    setData(this.fixLabel, "fix", fixWord(fix));
+    setText(document.getElementById("gnss-fix"), fixWord(fix));
   }
 
   push(x, y, truth) {
@@ -414,11 +416,13 @@ export class PathMap {
       series[0].push(px);
       series[1].push(py);
       this.grow(px, py);
+      this.changed = true;
       if (series[0].length > 5000) { series[0].shift(); series[1].shift(); }
     };
     if (Number.isFinite(x) && Number.isFinite(y)) {
       add(this.path, x, y);
-      this.vehicle = [[x], [y]];
+      const [[vx], [vy]] = this.vehicle;
+      if (vx !== x || vy !== y) { this.vehicle = [[x], [y]]; this.changed = true; }
       this.points += 1;
     }
     if (truth && Number.isFinite(truth.x_m) && Number.isFinite(truth.y_m)) {
@@ -431,11 +435,18 @@ export class PathMap {
     this.path = [[], []];
     this.truth = [[], []];
     this.rebound();
+    this.changed = true;
   }
 
   draw() {
+    this.changed = false;
     this.plot.setData([null, this.reference, this.truth, this.path, this.vehicle]);
-    this.container.dataset.points = String(this.points);
+    setData(this.container, "points", this.points);
+  }
+
+  /** The live panel's redraw: only when something changed since the last draw (a vehicle standing still costs nothing). */
+  drawChanged() {
+    if (this.changed) this.draw();
   }
 }
 
