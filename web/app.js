@@ -170,7 +170,7 @@ function applyStatus(st) {
   const reason = st.reason ?? "";
   setState(st.state, reason, "status");
   setText($("vehicle-name"), st.vehicle ?? "–");
-  setText($("control-holder"), controlHolder(st) ?? "nobody");
+  // (The holder line, with its heartbeat age, is written by the render tick.)
   // The server is the judge of who holds control: a lease it no longer shows is gone.
   if (S.haveControl && st.control && st.control.holder !== clientName()) {
     dropControl(st.control.holder ? `control was taken by ${st.control.holder}` : "control was released");
@@ -214,7 +214,12 @@ function updateButtons() {
   setProp($("start-run"), "title", ready ? "Start the run" : `Blocked: ${(S.checks?.problems ?? ["start checks not known yet"]).join("; ")}`);
 }
 
-function updateLink() {
+/**
+ * The link line and the warning. The warning (heartbeat older than half its timeout) is
+ * checked on every render tick; the line's changing figures (ages in ms) only when
+ * `withText`, on the strip's ticks: text that changes costs a layout.
+ */
+function updateLink(withText) {
   const now = performance.now();
   const node = $("link-quality");
   let text;
@@ -229,7 +234,10 @@ function updateLink() {
     quality = age < 500 ? "good" : age < 2000 ? "poor" : "lost";
     text = Number.isFinite(age) ? `telemetry ${Math.round(age)} ms ago` : "no telemetry";
   }
-  setText(node, text);
+  if (withText || node.dataset.quality !== quality) {
+    setText(node, text);
+    if (S.status) setText($("control-holder"), controlHolder(S.status) ?? "nobody");
+  }
   setData(node, "quality", quality);
   $("banner").classList.toggle("stale", quality === "lost"); // (a no-op when it agrees)
   // Before the watchdog trips: a warning once the heartbeat is older than half its timeout.
@@ -240,7 +248,9 @@ function updateLink() {
     const late = age > limitMs / 2;
     if (late && warn.hidden) S.linkWarnedAt = now;
     setFlag(warn, "hidden", !late);
-    setText(warn, late ? `LINK WEAK: heartbeat ${Number.isFinite(age) ? Math.round(age) : "–"} ms old, the vehicle stops at ${Math.round(limitMs)} ms` : "");
+    if (withText || late !== !!warn.textContent) {
+      setText(warn, late ? `LINK WEAK: heartbeat ${Number.isFinite(age) ? Math.round(age) : "–"} ms old, the vehicle stops at ${Math.round(limitMs)} ms` : "");
+    }
   } else {
     setFlag(warn, "hidden", true);
   }
@@ -379,8 +389,9 @@ function renderLoop() {
     }
     // The map moves slowly on its scale: 5 Hz is enough, and only when it changed.
     if (driveShown && tick % 2 === 0) S.map?.drawChanged();
-    updateLink();
-    if (tick % (STRIP_PERIOD_MS / DRAW_PERIOD_MS) === 0) renderStrip();
+    const stripTick = tick % (STRIP_PERIOD_MS / DRAW_PERIOD_MS) === 0;
+    updateLink(stripTick);
+    if (stripTick) renderStrip();
   }, DRAW_PERIOD_MS);
 }
 

@@ -1,36 +1,44 @@
 """The panel's CPU cost (issue 14 item 8): every Chromium process the page causes, against a blank page.
 
-The figure: CPU seconds (user + system, from /proc) of every Chromium process of this
-test's browser (the browser process, GPU/compositor, network service, the renderers with
-their worker threads), per second of wall time, over ``PANEL_CPU_S`` (30 s) with the
-operator's panel open on the drive view (plots and map running, the 3D tab closed),
-holding control (heartbeats and drive commands through its link worker) while the
-simulated e-scooter runs. The baseline: the same browser with only a blank page open,
-measured for ``PANEL_CPU_BASELINE_S`` (10 s) before the panel opens and again after it
-closes. The panel's cost is the difference, printed with its parts (by process and by
-renderer thread) and the renderer main thread alone (CDP ``Performance.getMetrics``
-``TaskDuration`` in thread time). Printed, not asserted (a timing on a shared machine);
-the asserts are that the panel did its work meanwhile.
+The figure: CPU seconds (user + system, from /proc) of every process of a Chromium of its
+own (the browser process, GPU/compositor, network service, the renderer with the link
+worker's thread), per second of wall time, over ``PANEL_CPU_S`` (30 s) with the operator's
+panel on the drive view (plots and map running, the 3D tab closed), holding control
+(heartbeats and drive commands through its link worker) while the simulated e-scooter
+runs. The baseline: the same browser showing a blank page, for ``PANEL_CPU_BASELINE_S``
+(10 s) before the panel opens and again after it closes, each once the browser has
+settled; the quieter of the two counts. The panel's cost is the difference, printed with
+its parts (by process and by renderer thread), and the renderer main thread alone (/proc,
+and CDP ``Performance.getMetrics`` ``TaskDuration`` in thread time).
 
-``PANEL_CPU_PROFILE=out.cpuprofile`` also writes a CPU profile of the panel's main thread
-over the measurement (CDP ``Profiler``; open it in Chromium's DevTools, Performance tab).
+This Chromium is not Playwright's: Playwright's instrumentation (every websocket frame and
+request reported over the DevTools protocol) costs the renderer and the browser process
+more than some of what is measured. Here one bare DevTools connection clicks like the
+operator (mouse events at the buttons) and reads the page's counters; it enables no domain
+but ``Performance``, so nothing streams over it meanwhile.
+
+Printed, not asserted (a timing on a shared machine); the asserts are that the panel did
+its work meanwhile: telemetry came, the plots and the map grew, the run kept running.
 """
 
 from __future__ import annotations
 
+import contextlib
+import itertools
 import json
 import os
 import re
+import subprocess
 import time
 from collections import defaultdict
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import pytest
 
-from tests.web.conftest import Console, open_panel, take_control_and_start, vehicle_state
+from tests.web.conftest import CHROMIUM, CHROMIUM_FLAGS, DESK, Console, calibrate
 
 pytestmark = pytest.mark.browser
 
@@ -160,30 +168,139 @@ def parts(use: Mapping[str, float], prefix: str = "") -> str:
     return ", ".join(f"{k.removeprefix(prefix)} {use[k]:.1f}" for k in keys if abs(use[k]) >= 0.05)
 
 
+# --------------------------------------------------------------------------- a bare Chromium
+
+
+class Cdp:
+    """One DevTools protocol connection to a page: commands and their answers, events ignored."""
+
+    def __init__(self, ws_url: str) -> None:
+        from websockets.sync.client import connect
+
+        self.ws = connect(ws_url, max_size=None, open_timeout=20)
+        self.ids = itertools.count(1)
+
+    def send(self, method: str, params: dict[str, Any] | None = None, timeout_s: float = 30.0) -> dict[str, Any]:
+        n = next(self.ids)
+        self.ws.send(json.dumps({"id": n, "method": method, "params": params or {}}))
+        deadline = time.monotonic() + timeout_s
+        while True:
+            reply = json.loads(self.ws.recv(timeout=max(0.1, deadline - time.monotonic())))
+            if reply.get("id") != n:
+                continue  # an event
+            if "error" in reply:
+                raise AssertionError(f"{method}: {reply['error']}")
+            result: dict[str, Any] = reply["result"]
+            return result
+
+    def evaluate(self, expression: str) -> Any:
+        out = self.send("Runtime.evaluate", {"expression": expression, "returnByValue": True, "awaitPromise": True})
+        if "exceptionDetails" in out:
+            raise AssertionError(f"{expression[:80]}: {out['exceptionDetails']}")
+        return out["result"].get("value")
+
+    def wait_for(self, expression: str, timeout_s: float = 20.0, what: str = "") -> Any:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            value = self.evaluate(expression)
+            if value:
+                return value
+            if time.monotonic() > deadline:
+                raise AssertionError(f"not within {timeout_s} s: {what or expression}")
+            time.sleep(0.2)
+
+    def click(self, selector: str) -> None:
+        """Press and release the mouse on an element, as the operator does (the mouse stays there)."""
+        box = self.evaluate(f"(() => {{ const b = document.querySelector({json.dumps(selector)})"
+                            ".getBoundingClientRect(); return [b.left + b.width / 2, b.top + b.height / 2]; })()")
+        for kind in ("mouseMoved", "mousePressed", "mouseReleased"):
+            self.send("Input.dispatchMouseEvent", {"type": kind, "x": box[0], "y": box[1], "button": "left",
+                                                   "clickCount": 0 if kind == "mouseMoved" else 1})
+
+    def navigate(self, url: str) -> None:
+        self.send("Page.navigate", {"url": url})
+
+    def close(self) -> None:
+        self.ws.close()
+
+
+@contextlib.contextmanager
+def bare_chromium(profile: Path) -> Iterator[Cdp]:
+    """Debian's chromium with the tests' flags at the desk's size, showing about:blank; its page's connection."""
+    import httpx
+
+    profile.mkdir(parents=True, exist_ok=True)
+    proc = subprocess.Popen(
+        [str(CHROMIUM), *CHROMIUM_FLAGS, f"--user-data-dir={profile}", "--remote-debugging-port=0",
+         f"--window-size={DESK['width']},{DESK['height']}", "about:blank"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
+    cdp: Cdp | None = None
+    try:
+        port_file = profile / "DevToolsActivePort"
+        deadline = time.monotonic() + 30
+        while not (port_file.exists() and port_file.read_text().strip()):
+            assert proc.poll() is None, f"chromium exited with {proc.returncode}"
+            assert time.monotonic() < deadline, "chromium did not open its DevTools port"
+            time.sleep(0.1)
+        port = int(port_file.read_text().split()[0])
+        pages = [t for t in httpx.get(f"http://127.0.0.1:{port}/json/list", timeout=10).json() if t["type"] == "page"]
+        cdp = Cdp(pages[0]["webSocketDebuggerUrl"])
+        yield cdp
+    finally:
+        if cdp is not None:
+            cdp.close()
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=5)
+
+
 # --------------------------------------------------------------------------- the measurement
 
 
 def measure_blank(seconds: float) -> dict[str, float]:
-    """The browser with its blank page only (the caller keeps one open)."""
+    """The browser on its blank page, once it has settled (its start-up, or the panel's
+    teardown, done: a second under 2 % of a core, or 15 s)."""
+    deadline = time.monotonic() + 15
+    while time.monotonic() < deadline:
+        a = snapshot()
+        time.sleep(1.0)
+        if snapshot().since(a).get("total", 0.0) < 2.0:
+            break
     a = snapshot()
     time.sleep(seconds)
     return snapshot().since(a)
 
 
-def test_panel_cpu_with_plots_running_and_the_3d_tab_closed(browser: Any, console: Console) -> None:
-    blank_context = browser.new_context()
-    blank = blank_context.new_page()
-    blank.goto("about:blank")
-    time.sleep(2.0)  # the browser's start-up work is done
-    before = measure_blank(BASELINE_S)
-    known = set(snapshot().process_s)
+COUNTERS = """({ frames: window.__scooterdeck.telemetryFrames,
+  roll: Number(document.querySelector('[data-testid=plot-roll]').dataset.points),
+  map: Number(document.getElementById('map').dataset.points),
+  state: document.getElementById('vehicle-state').textContent,
+  view: location.hash || '#drive', sceneHidden: document.getElementById('view-scene').hidden,
+  errors: window.__errors ?? [], loadError: document.getElementById('load-error').textContent })"""
 
-    context, page = open_panel(browser, console)
-    try:
-        take_control_and_start(page, console)
-        assert page.evaluate("location.hash || '#drive'") == "#drive"
-        assert page.locator("#view-scene").is_hidden() and page.locator("#view-drive").is_visible()
-        cdp = page.context.new_cdp_session(page)
+
+def test_panel_cpu_with_plots_running_and_the_3d_tab_closed(tmp_path: Path, console: Console) -> None:
+    if not CHROMIUM.exists():
+        pytest.skip(f"{CHROMIUM} is absent: install Debian's chromium (make browser) to run the browser tests")
+    with bare_chromium(tmp_path / "profile") as cdp:
+        before = measure_blank(BASELINE_S)
+
+        # the desk's viewport, as the other tests' (a headless window's size includes its frame)
+        cdp.send("Emulation.setDeviceMetricsOverride",
+                 {"width": DESK["width"], "height": DESK["height"], "deviceScaleFactor": 1, "mobile": False})
+        cdp.navigate(console.login_url)
+        cdp.wait_for("document.body?.dataset.ready === 'true'", what="the panel did not load")
+        cdp.evaluate("window.__errors = []; addEventListener('error', (e) => window.__errors.push(String(e.message)))")
+        cdp.click("#take-control")
+        cdp.wait_for("window.__scooterdeck.haveControl && window.__scooterdeck.controlAttached", what="no control")
+        calibrate(console)
+        cdp.wait_for("!document.getElementById('start-run').disabled", what="Start stayed blocked")
+        cdp.click("#start-run")
+        cdp.wait_for("document.getElementById('vehicle-state').textContent === 'RUNNING'", what="not RUNNING")
         cdp.send("Performance.enable", {"timeDomain": "threadTicks"})
         profile_to = os.environ.get("PANEL_CPU_PROFILE")
         if profile_to:
@@ -193,55 +310,46 @@ def test_panel_cpu_with_plots_running_and_the_3d_tab_closed(browser: Any, consol
         def metrics() -> dict[str, float]:
             return {m["name"]: m["value"] for m in cdp.send("Performance.getMetrics")["metrics"]}
 
-        def counters() -> dict[str, int]:
-            counts: dict[str, int] = page.evaluate(
-                """({ frames: window.__scooterdeck.telemetryFrames,
-                      roll: Number(document.querySelector('[data-testid=plot-roll]').dataset.points),
-                      map: Number(document.getElementById('map').dataset.points) })"""
-            )
-            return counts
-
         time.sleep(2.0)  # past the run's first second (reference reloads, first fixes)
-        state0 = vehicle_state(page)
-        c0, m0, s0 = counters(), metrics(), snapshot()
+        c0, m0, s0 = cdp.evaluate(COUNTERS), metrics(), snapshot()
         time.sleep(MEASURE_S)
-        s1, m1, c1 = snapshot(), metrics(), counters()
-        state1 = vehicle_state(page)
+        s1, m1, c1 = snapshot(), metrics(), cdp.evaluate(COUNTERS)
         if profile_to:
             Path(profile_to).write_text(json.dumps(cdp.send("Profiler.stop")["profile"]))
-        errors = list(page.errors)
-    finally:
-        context.close()
-    after = measure_blank(BASELINE_S)
-    blank_context.close()
+        with console.api() as c:
+            holder = c.get("/api/status").json()["control"]
+
+        cdp.navigate("about:blank")
+        after = measure_blank(BASELINE_S)
 
     wall = s1.t - s0.t
     panel = s1.since(s0)
-    own = s1.since(s0, only=set(s1.process_s) - known)  # the panel's renderer(s): new since the baseline
-    base = {k: (before.get(k, 0.0) + after.get(k, 0.0)) / 2 for k in set(before) | set(after)}
+    # the quieter of the two blank stretches: what is left is the panel's (never flattered by a busy baseline)
+    base = min(before, after, key=lambda b: b.get("total", 0.0))
     cost = {k: panel.get(k, 0.0) - base.get(k, 0.0) for k in set(panel) | set(base)}
 
     def per_s(name: str) -> float:
         return 100 * (m1[name] - m0[name]) / wall
 
     load = os.getloadavg()[0]
-    print(f"\n[cpu] baseline, a blank page in the same browser: {base.get('total', 0):.1f} % of one core "
-          f"(before {before.get('total', 0):.1f}, after {after.get('total', 0):.1f}; {parts(base)})")
-    print(f"[cpu] panel on the drive view, plots and map running, 3D tab closed, holding control, "
-          f"e-scooter {state0} -> {state1}, over {wall:.0f} s (load average {load:.1f} on {os.cpu_count()} cores):")
+    print(f"\n[cpu] baseline, the same browser on a blank page: {base.get('total', 0):.1f} % of one core "
+          f"(the quieter of before {before.get('total', 0):.1f} and after {after.get('total', 0):.1f}; {parts(base)})")
+    print(f"[cpu] the panel on the drive view, plots and map running, 3D tab closed, holding control, "
+          f"e-scooter {c0['state']} -> {c1['state']}, {wall:.0f} s "
+          f"(load average {load:.1f} on {os.cpu_count()} cores):")
     print(f"[cpu]   every chromium process: {panel.get('total', 0):.1f} % of one core ({parts(panel)})")
-    print(f"[cpu]   the panel's cost (minus the baseline): {cost.get('total', 0):.1f} % of one core "
+    print(f"[cpu]   THE PANEL'S COST, minus the baseline: {cost.get('total', 0):.1f} % of one core "
           f"({parts(cost)}); goal < {GOAL_PERCENT:g} %")
-    print(f"[cpu]   the panel's renderer by thread: {parts(own, 'renderer:')}")
+    print(f"[cpu]   its renderer by thread: {parts(cost, 'renderer:')}")
     print(f"[cpu]   renderer main thread (CDP TaskDuration): {per_s('TaskDuration'):.1f} % of one core "
           f"(script {per_s('ScriptDuration'):.1f}, layout {per_s('LayoutDuration'):.1f}, "
-          f"style {per_s('RecalcStyleDuration'):.1f}); {c1['frames'] - c0['frames']} telemetry messages, "
-          f"{(c1['frames'] - c0['frames']) / wall:.0f}/s")
+          f"style {per_s('RecalcStyleDuration'):.1f}); {(c1['frames'] - c0['frames']) / wall:.0f} telemetry messages/s")
 
     # The panel did its work over the measurement: telemetry came, the plots and the map grew.
-    assert state0 == "RUNNING", f"the run was not running when the measurement began ({state0})"
+    assert c0["view"] == "#drive" and c0["sceneHidden"], c0
+    assert c0["state"] == "RUNNING", f"the run was not running when the measurement began: {c0}"
     assert c1["frames"] - c0["frames"] > 5 * wall, (c0, c1)
     assert c1["roll"] > c0["roll"] and c1["map"] > c0["map"], (c0, c1)
     assert m1["TaskDuration"] > m0["TaskDuration"]
-    assert own.get("renderer", 0.0) > 0, "the panel's renderer was not found among the new processes"
-    assert not errors, errors
+    assert holder["holder"] and holder["link"], f"the panel did not hold control to the end: {holder}"
+    assert not c1["errors"] and not c1["loadError"], c1
