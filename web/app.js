@@ -11,14 +11,19 @@ import { stopCause, stripFigures } from "./lib/status.js";
 
 const $ = (id) => document.getElementById(id);
 
-// Plots redraw at 10 Hz and the strip at 5 Hz: enough to read, light on the laptop.
+// Plots redraw at 10 Hz, the strip and the link line at 5 Hz, the map at 2.5 Hz: enough to
+// read, light on the laptop (docs: README, "The panel's cost").
 const DRAW_PERIOD_MS = 100;
 const STRIP_PERIOD_MS = 200;
+/** The map redraws on every MAP_EVERY-th render tick (2.5 Hz). */
+const MAP_EVERY = 4;
 const CHECKS_PERIOD_MS = 500;
 const TELEMETRY_RATE_HZ = 20;
 /** Messages that clear themselves (a refusal, "E-stop sent") once this old. */
 const TRANSIENT_MS = 8000;
 const DRIVE_PERIOD_MS = 50;
+/** The drive tick tells the link worker the page is alive every this many ticks (250 ms). */
+const ALIVE_EVERY = 5;
 const HEARTBEAT_PERIOD_MS = 100;
 
 const S = {
@@ -62,8 +67,8 @@ window.__scooterdeck = S;
 
 function showError(text) {
   const box = $("load-error");
-  box.textContent = text;
-  box.hidden = !text;
+  setText(box, text);
+  setFlag(box, "hidden", !text);
 }
 
 const sayTimers = new Map();
@@ -387,8 +392,9 @@ function renderLoop() {
       S.plots?.draw();
       if (S.plots?.firstDrawAt != null && S.firstPlotAt == null) S.firstPlotAt = S.plots.firstDrawAt;
     }
-    // The map moves slowly on its scale: 5 Hz is enough, and only when it changed.
-    if (driveShown && tick % 2 === 0) S.map?.drawChanged();
+    // The map moves slowly on its scale (a metre is a few pixels): 2.5 Hz is enough, and
+    // only when it changed. It is the largest canvas: its redraw costs the most.
+    if (driveShown && tick % MAP_EVERY === 0) S.map?.drawChanged();
     const stripTick = tick % (STRIP_PERIOD_MS / DRAW_PERIOD_MS) === 0;
     updateLink(stripTick);
     if (stripTick) renderStrip();
@@ -605,12 +611,17 @@ function driveCommand() {
   return { speed_m_s: speed, turn: Math.max(-1, Math.min(1, turn)), follow_trajectory: $("run-follow").checked };
 }
 
+let driveTicks = 0;
+
 function driveTick() {
   const cmd = driveCommand();
   setText($("cmd-speed"), cmd.speed_m_s.toFixed(1));
   setText($("cmd-turn"), cmd.turn.toFixed(2));
-  // The page is alive: the worker keeps the heartbeat going only while it hears this.
-  S.worker?.postMessage({ cmd: "alive" });
+  // The page is alive: the worker keeps the heartbeat going only while it hears this (or
+  // the page's answers to its pings). Every ALIVE_EVERY-th tick is plenty against its
+  // 1.5 s stall limit; each message costs both threads a wake-up.
+  driveTicks += 1;
+  if (driveTicks % ALIVE_EVERY === 0) S.worker?.postMessage({ cmd: "alive" });
   if (!S.haveControl || !S.lease || S.state !== "RUNNING") return;
   S.worker?.postMessage({ cmd: "drive", ...cmd });
 }
