@@ -11,11 +11,12 @@ import { stopCause, stripFigures } from "./lib/status.js";
 
 const $ = (id) => document.getElementById(id);
 
-// Plots redraw at 10 Hz, the strip and the link line at 5 Hz, the map at 2.5 Hz: enough to
-// read, light on the laptop (docs: README, "The panel's cost").
-const DRAW_PERIOD_MS = 100;
-const STRIP_PERIOD_MS = 200;
-/** The map redraws on every MAP_EVERY-th render tick (2.5 Hz). */
+// One render tick every TICK_MS checks the link warning; the plots, the strip and the link
+// line repaint every PAINT_EVERY-th tick (5 Hz), the map every MAP_EVERY-th (2.5 Hz). Each
+// repaint is a frame, and on this machine a frame costs about 1 % of a core per Hz in all
+// (README, "The panel's cost"): 5 Hz keeps the panel under the 15 %, 10 Hz did not.
+const TICK_MS = 100;
+const PAINT_EVERY = 2;
 const MAP_EVERY = 4;
 const CHECKS_PERIOD_MS = 500;
 const TELEMETRY_RATE_HZ = 20;
@@ -374,31 +375,32 @@ function openTelemetry() {
 }
 
 /**
- * The one render tick, at 10 Hz: plots and map (when new data came and the drive view is
- * shown), the link line, and every other tick the strip. Everything the panel repaints
- * periodically is written here, in one task, so the page renders at most ten frames a
- * second; a requestAnimationFrame loop would run the browser's frame pipeline at 60 Hz
- * for nothing. Event-driven writes (a state change, a refusal) elsewhere change the DOM
- * only when the shown value changes (lib/dom.js).
+ * The one render loop. Everything the panel repaints periodically is written here, in the
+ * same tick, so that it all goes into one frame: plots (when new data came and the drive
+ * view is shown), map (when it changed), strip and link line, at 5 Hz. A
+ * requestAnimationFrame loop would run the browser's frame pipeline at 60 Hz for nothing,
+ * and writes spread over separate timers each cost a frame. The link warning is checked
+ * on every 100 ms tick (it must show between half the heartbeat timeout and the trip) and
+ * written only when it changes. Event-driven writes elsewhere (a state change, a refusal)
+ * change the DOM only when the shown value changes (lib/dom.js).
  */
 function renderLoop() {
   let tick = 0;
   setInterval(() => {
     if (document.hidden) return; // nothing is seen; the heartbeat lives in its worker
     tick += 1;
+    const paint = tick % PAINT_EVERY === 0;
     const driveShown = !$("view-drive").hidden;
-    if (S.dirty && driveShown) {
+    if (paint && S.dirty && driveShown) {
       S.dirty = false;
       S.plots?.draw();
       if (S.plots?.firstDrawAt != null && S.firstPlotAt == null) S.firstPlotAt = S.plots.firstDrawAt;
     }
-    // The map moves slowly on its scale (a metre is a few pixels): 2.5 Hz is enough, and
-    // only when it changed. It is the largest canvas: its redraw costs the most.
+    // The map moves slowly on its scale (a metre is a few pixels) and is the largest canvas.
     if (driveShown && tick % MAP_EVERY === 0) S.map?.drawChanged();
-    const stripTick = tick % (STRIP_PERIOD_MS / DRAW_PERIOD_MS) === 0;
-    updateLink(stripTick);
-    if (stripTick) renderStrip();
-  }, DRAW_PERIOD_MS);
+    updateLink(paint);
+    if (paint) renderStrip();
+  }, TICK_MS);
 }
 
 // ------------------------------------------------------------------ status strip
