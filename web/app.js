@@ -6,18 +6,25 @@ import { api, ApiError, detailText, Socket, storedToken, takeTokenFromUrl, wsUrl
 import { ConfigEditor, diffTable, el, livePaths } from "./lib/config_editor.js";
 import { SUPERVISOR_STATES, TOPIC_OF_MODEL, TOPICS } from "./lib/generated/messages.js";
 import { Alarms } from "./lib/alarms.js";
+import { setData, setFlag, setProp, setText } from "./lib/dom.js";
 import { stopCause, stripFigures } from "./lib/status.js";
 
 const $ = (id) => document.getElementById(id);
 
-// Plots redraw at 10 Hz and the strip at 5 Hz: enough to read, light on the laptop.
-const DRAW_PERIOD_MS = 100;
-const STRIP_PERIOD_MS = 200;
+// One render tick every TICK_MS checks the link warning; the plots, the strip and the link
+// line repaint every PAINT_EVERY-th tick (5 Hz), the map every MAP_EVERY-th (2.5 Hz). Each
+// repaint is a frame, and on this machine a frame costs about 1 % of a core per Hz in all
+// (README, "The panel's cost"): 5 Hz keeps the panel under the issue's 15 %, 10 Hz did not.
+const TICK_MS = 100;
+const PAINT_EVERY = 2;
+const MAP_EVERY = 4;
 const CHECKS_PERIOD_MS = 500;
 const TELEMETRY_RATE_HZ = 20;
 /** Messages that clear themselves (a refusal, "E-stop sent") once this old. */
 const TRANSIENT_MS = 8000;
 const DRIVE_PERIOD_MS = 50;
+/** The drive tick tells the link worker the page is alive every this many ticks (250 ms). */
+const ALIVE_EVERY = 5;
 const HEARTBEAT_PERIOD_MS = 100;
 
 const S = {
@@ -61,8 +68,8 @@ window.__scooterdeck = S;
 
 function showError(text) {
   const box = $("load-error");
-  box.textContent = text;
-  box.hidden = !text;
+  setText(box, text);
+  setFlag(box, "hidden", !text);
 }
 
 const sayTimers = new Map();
@@ -129,9 +136,8 @@ function setState(state, reason, source) {
   const name = String(state).toUpperCase();
   const previous = S.state;
   S.state = name;
-  const banner = $("banner");
-  banner.dataset.state = SUPERVISOR_STATES.includes(name) ? name : "UNKNOWN";
-  $("vehicle-state").textContent = name;
+  setData($("banner"), "state", SUPERVISOR_STATES.includes(name) ? name : "UNKNOWN");
+  setText($("vehicle-state"), name);
   if (previous !== name) onStateChange(previous, name, reason ?? "");
   if (!S.events.length && reason && ["ESTOP", "FAULT", "STOPPING"].includes(name)) S.lastStop = reason;
   showCause();
@@ -142,11 +148,11 @@ function setState(state, reason, source) {
 function showCause() {
   const c = stopCause(S.samples.supervisor, S.events);
   if (c) S.lastStop = c.cause;
-  $("stop-reason").textContent = S.lastStop ?? "–";
+  setText($("stop-reason"), S.lastStop ?? "–");
   const chain = $("stop-chain");
   const steps = c?.chain ?? [];
-  chain.hidden = !steps.length;
-  chain.textContent = steps.length ? `then: ${steps.slice(0, 4).join(" → ")}${steps.length > 4 ? " …" : ""}` : "";
+  setFlag(chain, "hidden", !steps.length);
+  setText(chain, steps.length ? `then: ${steps.slice(0, 4).join(" → ")}${steps.length > 4 ? " …" : ""}` : "");
 }
 
 /** Sounds and the run clock on every supervisor transition. */
@@ -166,12 +172,11 @@ function applyStatus(st) {
   S.status = st;
   // "Stand up" exists only for a simulated vehicle (the server refuses it on hardware).
   const drivers = Object.values(st.drivers ?? {});
-  $("stand-up").hidden = !(drivers.length && drivers.every((d) => String(d).startsWith("sim")));
+  setFlag($("stand-up"), "hidden", !(drivers.length && drivers.every((d) => String(d).startsWith("sim"))));
   const reason = st.reason ?? "";
   setState(st.state, reason, "status");
-  $("vehicle-name").textContent = st.vehicle ?? "–";
-  const holder = controlHolder(st);
-  $("control-holder").textContent = holder ?? "nobody";
+  setText($("vehicle-name"), st.vehicle ?? "–");
+  // (The holder line, with its heartbeat age, is written by the render tick.)
   // The server is the judge of who holds control: a lease it no longer shows is gone.
   if (S.haveControl && st.control && st.control.holder !== clientName()) {
     dropControl(st.control.holder ? `control was taken by ${st.control.holder}` : "control was released");
@@ -206,16 +211,21 @@ function setRole(role) {
 function updateButtons() {
   // Start, stop and reset stay pressable for every role: the server decides and its
   // refusal is shown, so a viewer sees why instead of a dead button.
-  $("take-control").disabled = S.haveControl;
-  $("release-control").disabled = !S.haveControl;
+  setFlag($("take-control"), "disabled", S.haveControl);
+  setFlag($("release-control"), "disabled", !S.haveControl);
   // Start only when every start check passes (the supervisor still decides on the press).
   const ready = !!S.checks?.ready && S.state === "READY";
-  $("start-run").disabled = !ready;
-  $("seg-stand").disabled = !ready;
-  $("start-run").title = ready ? "Start the run" : `Blocked: ${(S.checks?.problems ?? ["start checks not known yet"]).join("; ")}`;
+  setFlag($("start-run"), "disabled", !ready);
+  setFlag($("seg-stand"), "disabled", !ready);
+  setProp($("start-run"), "title", ready ? "Start the run" : `Blocked: ${(S.checks?.problems ?? ["start checks not known yet"]).join("; ")}`);
 }
 
-function updateLink() {
+/**
+ * The link line and the warning. The warning (heartbeat older than half its timeout) is
+ * checked on every render tick; the line's changing figures (ages in ms) only when
+ * `withText`, on the strip's ticks: text that changes costs a layout.
+ */
+function updateLink(withText) {
   const now = performance.now();
   const node = $("link-quality");
   let text;
@@ -230,9 +240,12 @@ function updateLink() {
     quality = age < 500 ? "good" : age < 2000 ? "poor" : "lost";
     text = Number.isFinite(age) ? `telemetry ${Math.round(age)} ms ago` : "no telemetry";
   }
-  node.textContent = text;
-  node.dataset.quality = quality;
-  $("banner").classList.toggle("stale", quality === "lost");
+  if (withText || node.dataset.quality !== quality) {
+    setText(node, text);
+    if (S.status) setText($("control-holder"), controlHolder(S.status) ?? "nobody");
+  }
+  setData(node, "quality", quality);
+  $("banner").classList.toggle("stale", quality === "lost"); // (a no-op when it agrees)
   // Before the watchdog trips: a warning once the heartbeat is older than half its timeout.
   const warn = $("link-warning");
   if (S.haveControl) {
@@ -240,10 +253,12 @@ function updateLink() {
     const limitMs = heartbeatTimeoutMs();
     const late = age > limitMs / 2;
     if (late && warn.hidden) S.linkWarnedAt = now;
-    warn.hidden = !late;
-    warn.textContent = late ? `LINK WEAK: heartbeat ${Number.isFinite(age) ? Math.round(age) : "–"} ms old, the vehicle stops at ${Math.round(limitMs)} ms` : "";
+    setFlag(warn, "hidden", !late);
+    if (withText || late !== !!warn.textContent) {
+      setText(warn, late ? `LINK WEAK: heartbeat ${Number.isFinite(age) ? Math.round(age) : "–"} ms old, the vehicle stops at ${Math.round(limitMs)} ms` : "");
+    }
   } else {
-    warn.hidden = true;
+    setFlag(warn, "hidden", true);
   }
 }
 
@@ -359,30 +374,33 @@ function openTelemetry() {
   });
 }
 
-function drawLoop() {
-  let last = 0;
-  let lastStrip = 0;
-  const frame = (now) => {
-    if (now - last >= DRAW_PERIOD_MS) {
-      last = now;
-      const driveShown = !$("view-drive").hidden;
-      if (S.dirty && driveShown) {
-        S.dirty = false;
-        S.plots?.draw();
-        // The map moves slowly on its scale: 5 Hz is enough.
-        S.mapTick = !S.mapTick;
-        if (S.mapTick) S.map?.draw();
-        if (S.plots?.firstDrawAt != null && S.firstPlotAt == null) S.firstPlotAt = S.plots.firstDrawAt;
-      }
-      updateLink();
+/**
+ * The one render loop. Everything the panel repaints periodically is written here, in the
+ * same tick, so that it all goes into one frame: plots (when new data came and the drive
+ * view is shown), map (when it changed), strip and link line, at 5 Hz. A
+ * requestAnimationFrame loop would run the browser's frame pipeline at 60 Hz for nothing,
+ * and writes spread over separate timers each cost a frame. The link warning is checked
+ * on every 100 ms tick (it must show between half the heartbeat timeout and the trip) and
+ * written only when it changes. Event-driven writes elsewhere (a state change, a refusal)
+ * change the DOM only when the shown value changes (lib/dom.js).
+ */
+function renderLoop() {
+  let tick = 0;
+  setInterval(() => {
+    if (document.hidden) return; // nothing is seen; the heartbeat lives in its worker
+    tick += 1;
+    const paint = tick % PAINT_EVERY === 0;
+    const driveShown = !$("view-drive").hidden;
+    if (paint && S.dirty && driveShown) {
+      S.dirty = false;
+      S.plots?.draw();
+      if (S.plots?.firstDrawAt != null && S.firstPlotAt == null) S.firstPlotAt = S.plots.firstDrawAt;
     }
-    if (now - lastStrip >= STRIP_PERIOD_MS) {
-      lastStrip = now;
-      renderStrip();
-    }
-    requestAnimationFrame(frame);
-  };
-  requestAnimationFrame(frame);
+    // The map moves slowly on its scale (a metre is a few pixels) and is the largest canvas.
+    if (driveShown && tick % MAP_EVERY === 0) S.map?.drawChanged();
+    updateLink(paint);
+    if (paint) renderStrip();
+  }, TICK_MS);
 }
 
 // ------------------------------------------------------------------ status strip
@@ -410,13 +428,13 @@ function renderStrip() {
   }
   figures.forEach((f, i) => {
     const cell = strip.children[i];
-    cell.dataset.fig = f.id;
-    cell.dataset.level = f.level;
-    cell.title = f.title;
+    setData(cell, "fig", f.id);
+    setData(cell, "level", f.level);
+    setProp(cell, "title", f.title);
     const [label, value, word] = cell.children;
-    if (label.textContent !== f.label) label.textContent = f.label;
-    if (value.textContent !== f.value) value.textContent = f.value;
-    if (word.textContent !== f.word) word.textContent = f.word;
+    setText(label, f.label);
+    setText(value, f.value);
+    setText(word, f.word);
   });
 }
 
@@ -474,7 +492,6 @@ async function loadReference() {
   try {
     S.reference = await api.reference();
     S.map?.setReference(S.reference);
-    S.dirty = true;
   } catch { /* the map keeps the previous path */ }
 }
 
@@ -592,16 +609,21 @@ function driveCommand() {
   } else {
     speed = setpoint;
   }
-  $("input-source").textContent = pad ? "gamepad + keyboard" : "keyboard (arrows / WASD)";
+  setText($("input-source"), pad ? "gamepad + keyboard" : "keyboard (arrows / WASD)");
   return { speed_m_s: speed, turn: Math.max(-1, Math.min(1, turn)), follow_trajectory: $("run-follow").checked };
 }
 
+let driveTicks = 0;
+
 function driveTick() {
   const cmd = driveCommand();
-  $("cmd-speed").textContent = cmd.speed_m_s.toFixed(1);
-  $("cmd-turn").textContent = cmd.turn.toFixed(2);
-  // The page is alive: the worker keeps the heartbeat going only while it hears this.
-  S.worker?.postMessage({ cmd: "alive" });
+  setText($("cmd-speed"), cmd.speed_m_s.toFixed(1));
+  setText($("cmd-turn"), cmd.turn.toFixed(2));
+  // The page is alive: the worker keeps the heartbeat going only while it hears this (or
+  // the page's answers to its pings). Every ALIVE_EVERY-th tick is plenty against its
+  // 1.5 s stall limit; each message costs both threads a wake-up.
+  driveTicks += 1;
+  if (driveTicks % ALIVE_EVERY === 0) S.worker?.postMessage({ cmd: "alive" });
   if (!S.haveControl || !S.lease || S.state !== "RUNNING") return;
   S.worker?.postMessage({ cmd: "drive", ...cmd });
 }
@@ -1103,7 +1125,7 @@ async function main() {
 
   openTelemetry();
   checksLoop();
-  drawLoop();
+  renderLoop();
   setInterval(driveTick, DRIVE_PERIOD_MS);
   setInterval(pollStatus, 1000);
   document.body.dataset.ready = "true";
