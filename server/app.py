@@ -308,34 +308,55 @@ def priority_message(runtime: object, asked: bool) -> str:
             "loop can come late (spurious link-loss and stale-sensor stops)")
 
 
-#: (panele2e) The server's own nice level when the loop runs SCHED_FIFO: the request path
-#: (heartbeats, e-stops) ahead of ordinary neighbours, still below the real-time loop. Under
-#: a busy process on each core, the server at nice 0 received the panel's heartbeats up to
-#: 690 ms apart (the browser sent them every 100 ms): 40-70 "operator link lost" trips an
-#: hour with the loop never late. At nice -10: none in two 150 s runs, 2 in a 180 s run
-#: (40/h), so it helps but is not the whole cause (tests/web/test_panel_day.py).
+#: The server's own scheduling when the loop runs SCHED_FIFO: every thread of the server
+#: process real-time too (SCHED_RR), below the loop (core.runtime.runtime.REALTIME_PRIORITY),
+#: so the request path (heartbeats, e-stops) runs ahead of every ordinary process. A nice
+#: level is not enough: with autogroups (Linux's default, sched_autogroup_enabled) nice only
+#: orders the threads of one session, and busy processes of other sessions share the CPU
+#: with the server's session as a whole. Measured with the panel under load (a busy process
+#: per core and other sessions' work, tests/web/test_panel_day.py): at nice -10 the server's
+#: event loop waited 81 s of 128 s runnable on the run queue and read the heartbeats up to
+#: 6 s after they reached loopback (p50 97 ms); at SCHED_RR 5, 0.6 s, p50 0.2 ms, p99 1.3 ms.
+SERVER_RT_PRIORITY = 5
+#: Where SCHED_RR is refused: still ahead of neighbours of the same session.
 SERVER_NICE = -10
 
 
-def raise_server_priority(loop_priority: object) -> str:
-    """Raise every thread of this process to ``SERVER_NICE`` when the loop is real-time; says what it got.
+def _server_tids() -> list[int]:
+    tasks = Path("/proc/self/task")
+    return [int(t.name) for t in tasks.iterdir()] if tasks.is_dir() else [0]
 
-    Only above a SCHED_FIFO loop: a loop that fell back to nice -10 must not share its level
-    with the server. Threads started later inherit the level of the thread that starts them.
+
+def raise_server_priority(loop_priority: object) -> str:
+    """Put every thread of this process at SCHED_RR ``SERVER_RT_PRIORITY`` when the loop is real-time.
+
+    Falls back to nice ``SERVER_NICE`` when SCHED_RR is refused; says what it got. Only
+    above a SCHED_FIFO loop (and below it): a loop that fell back to nice -10 must not
+    share its level with the server. Threads (and processes) started later inherit the
+    scheduling of the thread that starts them.
     """
     if not (isinstance(loop_priority, str) and loop_priority.startswith("SCHED_FIFO")):
         return "server priority: normal (the loop is not real-time, so the server stays below it)"
-    tasks = Path("/proc/self/task")
-    tids = [int(t.name) for t in tasks.iterdir()] if tasks.is_dir() else [0]
+    why = ""
     try:
-        for tid in tids:
+        for tid in _server_tids():
             with contextlib.suppress(ProcessLookupError):  # a thread that has ended since
-                os.setpriority(os.PRIO_PROCESS, tid, SERVER_NICE)
+                os.sched_setscheduler(tid, os.SCHED_RR, os.sched_param(SERVER_RT_PRIORITY))
+        return (f"server priority: SCHED_RR {SERVER_RT_PRIORITY} (heartbeats and e-stops ahead of every "
+                "ordinary process, below the loop)")
     except (AttributeError, OSError) as exc:
         why = getattr(exc, "strerror", None) or str(exc)
-        return (f"WARNING: server priority: normal (nice {SERVER_NICE} refused: {why}); under CPU load "
-                "the panel's heartbeats can arrive late (spurious link-loss stops)")
-    return f"server priority: nice {SERVER_NICE} (heartbeats and e-stops ahead of neighbours, below the loop)"
+    try:
+        for tid in _server_tids():
+            with contextlib.suppress(ProcessLookupError):
+                os.setpriority(os.PRIO_PROCESS, tid, SERVER_NICE)
+    except (AttributeError, OSError) as exc:
+        also = getattr(exc, "strerror", None) or str(exc)
+        return (f"WARNING: server priority: normal (SCHED_RR {SERVER_RT_PRIORITY} refused: {why}; nice "
+                f"{SERVER_NICE} refused: {also}); under CPU load the panel's heartbeats can arrive late "
+                "(spurious link-loss stops)")
+    return (f"WARNING: server priority: nice {SERVER_NICE} (SCHED_RR {SERVER_RT_PRIORITY} refused: {why}); "
+            "busy processes of other sessions can still delay the panel's heartbeats (spurious link-loss stops)")
 
 
 RuntimeFactory = Callable[[ConfigStore, ServerSettings], ServedRuntime]

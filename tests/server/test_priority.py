@@ -7,8 +7,11 @@ import os
 import subprocess
 import sys
 
+import pytest
+
+from core.runtime.runtime import REALTIME_PRIORITY
 from scooterdeck.commands.serve import register
-from server.app import SERVER_NICE, priority_message, raise_server_priority
+from server.app import SERVER_NICE, SERVER_RT_PRIORITY, priority_message, raise_server_priority
 
 
 def test_serve_warns_when_real_time_priority_was_not_obtained() -> None:
@@ -34,19 +37,51 @@ def test_serve_has_the_realtime_switch() -> None:
 def test_the_server_rises_only_above_a_real_time_loop() -> None:
     assert raise_server_priority("nice -10 (SCHED_FIFO refused)").startswith("server priority: normal")
     assert raise_server_priority(None).startswith("server priority: normal")
-    # in a child process: the level of every thread, or the refusal said plainly
+    assert 0 < SERVER_RT_PRIORITY < REALTIME_PRIORITY  # real-time, and below the loop
+    # in a child process: the scheduling of every thread (one started before, one after), or
+    # the refusal and the fallback said plainly
     code = (
         "import os, threading\n"
         "from server.app import raise_server_priority\n"
         "e = threading.Event(); t = threading.Thread(target=e.wait); t.start()\n"
         "print(raise_server_priority('SCHED_FIFO 10'))\n"
-        "print(os.getpriority(os.PRIO_PROCESS, 0), os.getpriority(os.PRIO_PROCESS, t.native_id))\n"
-        "e.set(); t.join()\n"
+        "t2 = threading.Thread(target=e.wait); t2.start()\n"
+        "for tid in (0, t.native_id, t2.native_id):\n"
+        "    print(os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority,"
+        " os.getpriority(os.PRIO_PROCESS, tid))\n"
+        "e.set(); t.join(); t2.join()\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
                          env={**os.environ}, check=True).stdout.splitlines()
-    if out[0].startswith("WARNING"):
-        assert f"nice {SERVER_NICE} refused" in out[0]
+    threads = [line.split() for line in out[1:]]
+    assert len(threads) == 3, out
+    if out[0].startswith(f"server priority: SCHED_RR {SERVER_RT_PRIORITY}"):
+        assert all(t[:2] == [str(os.SCHED_RR), str(SERVER_RT_PRIORITY)] for t in threads), out
+    elif out[0].startswith(f"WARNING: server priority: nice {SERVER_NICE}"):
+        assert f"SCHED_RR {SERVER_RT_PRIORITY} refused" in out[0]
+        assert all(t == [str(os.SCHED_OTHER), "0", str(SERVER_NICE)] for t in threads), out
     else:
-        assert out[0].startswith(f"server priority: nice {SERVER_NICE}")
-        assert out[1].split() == [str(SERVER_NICE), str(SERVER_NICE)], out
+        assert out[0].startswith("WARNING: server priority: normal"), out
+        assert "refused" in out[0], out
+
+
+def test_the_fallback_when_real_time_is_refused(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Without the right to real-time scheduling: nice -10 where allowed, else normal; each a warning."""
+    asked: list[tuple[str, int]] = []
+
+    def refuse(*_: object) -> None:
+        raise PermissionError(1, "Operation not permitted")
+
+    def nice(_which: int, tid: int, level: int) -> None:
+        asked.append(("nice", level))
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    monkeypatch.setattr(os, "setpriority", nice)
+    said = raise_server_priority("SCHED_FIFO 10")
+    assert said.startswith(f"WARNING: server priority: nice {SERVER_NICE}"), said
+    assert f"SCHED_RR {SERVER_RT_PRIORITY} refused: Operation not permitted" in said
+    assert asked and all(a == ("nice", SERVER_NICE) for a in asked), asked
+    monkeypatch.setattr(os, "setpriority", refuse)
+    said = raise_server_priority("SCHED_FIFO 10")
+    assert said.startswith("WARNING: server priority: normal"), said
+    assert f"nice {SERVER_NICE} refused" in said and f"SCHED_RR {SERVER_RT_PRIORITY} refused" in said

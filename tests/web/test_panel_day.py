@@ -17,6 +17,7 @@ Screenshots go to tests/web/artifacts/ (``day-*.png``).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import multiprocessing as mp
 import os
@@ -222,6 +223,53 @@ def _burn(until: float) -> None:
         pass
 
 
+#: The browser's scheduling in this test: "rt" (the default) puts the test's chromium at
+#: SCHED_RR 1, the lowest real-time level (below the server's and the loop's), so that the
+#: busy processes do not take its CPU: on the field the browser runs on another machine,
+#: not among the vehicle computer's neighbours. "normal" leaves it among them (the browser
+#: then misses its own send times; the test prints its send gaps beside the server's).
+BROWSER_PRIORITY = os.environ.get("DAY_BROWSER_PRIORITY", "rt")
+BROWSER_RT_PRIORITY = 1
+
+
+def _descendants(root: int) -> list[int]:
+    children: dict[int, list[int]] = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            children.setdefault(ppid, []).append(int(entry.name))
+    out, todo = [], [root]
+    while todo:
+        pid = todo.pop()
+        for child in children.get(pid, []):
+            out.append(child)
+            todo.append(child)
+    return out
+
+
+def raise_browser(level: str) -> str:
+    """Every thread of this test's chromium processes at ``level`` ("rt" or "normal"); says what it did."""
+    if level == "normal":
+        return "browser priority: normal (among the busy processes)"
+    pids = []
+    for pid in _descendants(os.getpid()):
+        with contextlib.suppress(OSError):
+            if "chromium" in os.readlink(f"/proc/{pid}/exe"):
+                pids.append(pid)
+    try:
+        for pid in pids:
+            for task in Path(f"/proc/{pid}/task").iterdir():
+                with contextlib.suppress(ProcessLookupError):
+                    os.sched_setscheduler(int(task.name), os.SCHED_RR, os.sched_param(BROWSER_RT_PRIORITY))
+    except OSError as exc:
+        return f"browser priority: normal (SCHED_RR refused: {exc.strerror})"
+    return (f"browser priority: SCHED_RR {BROWSER_RT_PRIORITY} ({len(pids)} chromium processes; "
+            "the field's browser is on another machine)")
+
+
 @pytest.fixture(scope="module")
 def shipped_timeout_console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Console]:
     """The e-scooter with the heartbeat timeout as shipped (0.5 s), not the tests' roomier one."""
@@ -233,11 +281,12 @@ def shipped_timeout_console(tmp_path_factory: pytest.TempPathFactory) -> Iterato
     for con in custom_console(tmp_path_factory, edit):
         nice = os.environ.get("DAY_SERVER_NICE")
         if nice is not None and con.process is not None:
-            # the experiment behind server.app.SERVER_NICE: DAY_SERVER_NICE=0 puts the server's
-            # threads (not its loop process) back at nice 0, and the trips come back
+            # the experiment behind server.app.SERVER_RT_PRIORITY: DAY_SERVER_NICE=-10 puts the
+            # server's threads (not its loop process) at that nice level instead of SCHED_RR
             for task in Path(f"/proc/{con.process.pid}/task").iterdir():
+                os.sched_setscheduler(int(task.name), os.SCHED_OTHER, os.sched_param(0))
                 os.setpriority(os.PRIO_PROCESS, int(task.name), int(nice))
-            print(f"\n[day] server threads of {con.process.pid} at nice {nice}")
+            print(f"\n[day] server threads of {con.process.pid} at SCHED_OTHER, nice {nice}")
         yield con
 
 
@@ -252,6 +301,7 @@ def test_heartbeat_trips_per_hour_under_load(browser: Any, shipped_timeout_conso
     con = shipped_timeout_console
     timeout_s = yaml.safe_load(con.config.read_text())["safety"]["heartbeat_timeout_s"]
     context, page = open_panel(browser, con)
+    browser_line = raise_browser(BROWSER_PRIORITY)
     ctx = mp.get_context("spawn")
     burners: list[Any] = []
     try:
@@ -307,7 +357,7 @@ def test_heartbeat_trips_per_hour_under_load(browser: Any, shipped_timeout_conso
         context.close()
     per_hour = len(trips) * 3600.0 / elapsed
     server_line = next((ln.strip() for ln in con.output if "server priority" in ln), "server priority: not said")
-    print(f"\n[day] {server_line}")
+    print(f"\n[day] {server_line}; {browser_line}")
     print(f"\n[day] heartbeat under load ({len(burners)} busy processes, {elapsed:.0f} s, timeout {timeout_s:g} s): "
           f"{len(trips)} operator-link trips = {per_hour:.0f} per hour; {starts} starts; "
           f"other stops {len(other_stops)}; worst loop lateness {worst_late * 1e3:.0f} ms, "
