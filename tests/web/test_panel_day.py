@@ -223,13 +223,16 @@ def _burn(until: float) -> None:
         pass
 
 
-#: The browser's scheduling in this test: "rt" (the default) puts the test's chromium at
-#: SCHED_RR 1, the lowest real-time level (below the server's and the loop's), so that the
-#: busy processes do not take its CPU: on the field the browser runs on another machine,
-#: not among the vehicle computer's neighbours. "normal" leaves it among them (the browser
-#: then misses its own send times; the test prints its send gaps beside the server's).
-BROWSER_PRIORITY = os.environ.get("DAY_BROWSER_PRIORITY", "rt")
-BROWSER_RT_PRIORITY = 1
+#: The browser's share of the CPU in this test: "raised" (the default) gives the test's
+#: chromium session (Playwright starts it in a session of its own, so an autogroup of its
+#: own) the autogroup nice level BROWSER_GROUP_NICE, so that the busy processes do not take
+#: its CPU: on the field the browser runs on another machine, not among the vehicle
+#: computer's neighbours. "normal" leaves it among them (it then misses its own send times;
+#: the test prints its send gaps beside the server's receive gaps). Not real-time: a browser
+#: drawing the 3D view in software at a real-time level used up the kernel's real-time
+#: budget (95 % of each CPU), and the throttling stalled the loop and the server with it.
+BROWSER_PRIORITY = os.environ.get("DAY_BROWSER_PRIORITY", "raised")
+BROWSER_GROUP_NICE = -10
 
 
 def _descendants(root: int) -> list[int]:
@@ -251,22 +254,25 @@ def _descendants(root: int) -> list[int]:
 
 
 def raise_browser(level: str) -> str:
-    """Every thread of this test's chromium processes at ``level`` ("rt" or "normal"); says what it did."""
+    """This test's chromium session at ``level`` ("raised" or "normal"); says what it did."""
     if level == "normal":
         return "browser priority: normal (among the busy processes)"
-    pids = []
+    groups = set()
     for pid in _descendants(os.getpid()):
         with contextlib.suppress(OSError):
             if "chromium" in os.readlink(f"/proc/{pid}/exe"):
-                pids.append(pid)
+                groups.add((pid, Path(f"/proc/{pid}/autogroup").read_text().split()[0]))
+    own = Path("/proc/self/autogroup").read_text().split()[0] if Path("/proc/self/autogroup").exists() else None
+    if not groups:
+        return "browser priority: normal (no chromium process found)"
+    if any(group == own for _, group in groups):
+        return "browser priority: normal (chromium shares this test's autogroup, and so the burners')"
     try:
-        for pid in pids:
-            for task in Path(f"/proc/{pid}/task").iterdir():
-                with contextlib.suppress(ProcessLookupError):
-                    os.sched_setscheduler(int(task.name), os.SCHED_RR, os.sched_param(BROWSER_RT_PRIORITY))
+        for pid, _ in {group: (pid, group) for pid, group in groups}.values():
+            Path(f"/proc/{pid}/autogroup").write_text(str(BROWSER_GROUP_NICE))
     except OSError as exc:
-        return f"browser priority: normal (SCHED_RR refused: {exc.strerror})"
-    return (f"browser priority: SCHED_RR {BROWSER_RT_PRIORITY} ({len(pids)} chromium processes; "
+        return f"browser priority: normal (autogroup nice {BROWSER_GROUP_NICE} refused: {exc.strerror})"
+    return (f"browser priority: autogroup nice {BROWSER_GROUP_NICE} ({len(groups)} chromium processes; "
             "the field's browser is on another machine)")
 
 
