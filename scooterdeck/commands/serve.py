@@ -50,8 +50,8 @@ def register(subparsers: Any) -> None:
     parser.add_argument("--data-dir", type=Path, default=DEFAULT_DATA_DIR,
                         help=f"config store, tokens and recordings (default ./{DEFAULT_DATA_DIR}; created)")
     parser.add_argument("--realtime", action=argparse.BooleanOptionalAction, default=True,
-                        help="ask for real-time (SCHED_FIFO) priority for the control loop's process; "
-                             "says so when the OS refuses (default: on)")
+                        help="ask for real-time (SCHED_FIFO) priority for the control loop's process, and "
+                             "SCHED_RR below it for the server's threads; says so when the OS refuses (default: on)")
     parser.add_argument("--foxglove-port", type=_port, default=None, metavar="N",
                         help="also serve the live topics over the Foxglove WebSocket protocol on this port, "
                              "on the same host (off by default; the protocol has no authentication)")
