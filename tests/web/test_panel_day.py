@@ -17,6 +17,7 @@ Screenshots go to tests/web/artifacts/ (``day-*.png``).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import multiprocessing as mp
 import os
@@ -171,6 +172,59 @@ def _burn(until: float) -> None:
         pass
 
 
+#: The browser's share of the CPU in this test: "raised" (the default) gives the test's
+#: chromium session (Playwright starts it in a session of its own, so an autogroup of its
+#: own) the autogroup nice level BROWSER_GROUP_NICE, so that the busy processes do not take
+#: its CPU: on the field the browser runs on another machine, not among the vehicle
+#: computer's neighbours. "normal" leaves it among them (it then misses its own send times;
+#: the test prints its send gaps beside the server's receive gaps). Not real-time: a browser
+#: drawing the 3D view in software at a real-time level used up the kernel's real-time
+#: budget (95 % of each CPU), and the throttling stalled the loop and the server with it.
+BROWSER_PRIORITY = os.environ.get("DAY_BROWSER_PRIORITY", "raised")
+BROWSER_GROUP_NICE = -10
+
+
+def _descendants(root: int) -> list[int]:
+    children: dict[int, list[int]] = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            children.setdefault(ppid, []).append(int(entry.name))
+    out, todo = [], [root]
+    while todo:
+        pid = todo.pop()
+        for child in children.get(pid, []):
+            out.append(child)
+            todo.append(child)
+    return out
+
+
+def raise_browser(level: str) -> str:
+    """This test's chromium session at ``level`` ("raised" or "normal"); says what it did."""
+    if level == "normal":
+        return "browser priority: normal (among the busy processes)"
+    groups = set()
+    for pid in _descendants(os.getpid()):
+        with contextlib.suppress(OSError):
+            if "chromium" in os.readlink(f"/proc/{pid}/exe"):
+                groups.add((pid, Path(f"/proc/{pid}/autogroup").read_text().split()[0]))
+    own = Path("/proc/self/autogroup").read_text().split()[0] if Path("/proc/self/autogroup").exists() else None
+    if not groups:
+        return "browser priority: normal (no chromium process found)"
+    if any(group == own for _, group in groups):
+        return "browser priority: normal (chromium shares this test's autogroup, and so the burners')"
+    try:
+        for pid, _ in {group: (pid, group) for pid, group in groups}.values():
+            Path(f"/proc/{pid}/autogroup").write_text(str(BROWSER_GROUP_NICE))
+    except OSError as exc:
+        return f"browser priority: normal (autogroup nice {BROWSER_GROUP_NICE} refused: {exc.strerror})"
+    return (f"browser priority: autogroup nice {BROWSER_GROUP_NICE} ({len(groups)} chromium processes; "
+            "the field's browser is on another machine)")
+
+
 @pytest.fixture(scope="module")
 def shipped_timeout_console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Console]:
     """The e-scooter with the heartbeat timeout as shipped (0.5 s), not the tests' roomier one."""
@@ -182,25 +236,28 @@ def shipped_timeout_console(tmp_path_factory: pytest.TempPathFactory) -> Iterato
     for con in custom_console(tmp_path_factory, edit):
         nice = os.environ.get("DAY_SERVER_NICE")
         if nice is not None and con.process is not None:
-            # the experiment behind server.app.SERVER_NICE: DAY_SERVER_NICE=0 puts the server's
-            # threads (not its loop process) back at nice 0, and the trips come back
+            # the experiment behind server.app.SERVER_RT_PRIORITY: DAY_SERVER_NICE=-10 puts the
+            # server's threads (not its loop process) at that nice level instead of SCHED_RR
             for task in Path(f"/proc/{con.process.pid}/task").iterdir():
+                os.sched_setscheduler(int(task.name), os.SCHED_OTHER, os.sched_param(0))
                 os.setpriority(os.PRIO_PROCESS, int(task.name), int(nice))
-            print(f"\n[day] server threads of {con.process.pid} at nice {nice}")
+            print(f"\n[day] server threads of {con.process.pid} at SCHED_OTHER, nice {nice}")
         yield con
 
 
 @pytest.mark.load  # a measurement under load (minutes): `make bench` runs it, the suite does not
 @pytest.mark.xfail(
     strict=False,
-    reason="issue 12 goal not met: under a busy process on each core the server receives the panel's "
-    "heartbeats up to ~0.7 s apart though the browser sends them every 100 ms and the loop is never late "
-    "(0-72 trips an hour measured; server.app.SERVER_NICE helps, is not the whole cause)",
+    reason="issue 12 goal not yet shown to hold: with the server at SCHED_RR (server.app.SERVER_RT_PRIORITY) "
+    "it reads each heartbeat within ~2 ms of its arrival on loopback, and 2 of 3 runs of 180 s had no trip; "
+    "the third tripped in a stall of the whole shared machine (the SCHED_FIFO loop itself 105 ms late); "
+    "docs/runtime.md 'Where the loop runs' has the figures",
 )
 def test_heartbeat_trips_per_hour_under_load(browser: Any, shipped_timeout_console: Console, artifacts: Path) -> None:
     con = shipped_timeout_console
     timeout_s = yaml.safe_load(con.config.read_text())["safety"]["heartbeat_timeout_s"]
     context, page = open_panel(browser, con)
+    browser_line = raise_browser(BROWSER_PRIORITY)
     ctx = mp.get_context("spawn")
     burners: list[Any] = []
     try:
@@ -256,7 +313,7 @@ def test_heartbeat_trips_per_hour_under_load(browser: Any, shipped_timeout_conso
         context.close()
     per_hour = len(trips) * 3600.0 / elapsed
     server_line = next((ln.strip() for ln in con.output if "server priority" in ln), "server priority: not said")
-    print(f"\n[day] {server_line}")
+    print(f"\n[day] {server_line}; {browser_line}")
     print(f"\n[day] heartbeat under load ({len(burners)} busy processes, {elapsed:.0f} s, timeout {timeout_s:g} s): "
           f"{len(trips)} operator-link trips = {per_hour:.0f} per hour; {starts} starts; "
           f"other stops {len(other_stops)}; worst loop lateness {worst_late * 1e3:.0f} ms, "
