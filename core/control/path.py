@@ -36,10 +36,10 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Any, cast
 
-import control
 import numpy as np
 
 from core.config import PathLQR
+from core.control import linear as control  # python-control's lqr without its 2 s import
 from core.control.balance import ArrayLike, FloatArray, PdGains
 from core.control.trajectory import PathErrors
 from core.models.leansteer import LeanSteerParams, roll_coefficients

@@ -41,11 +41,11 @@ import math
 from dataclasses import dataclass
 from typing import Any, cast
 
-import control
 import numpy as np
 
 from core.config import Backstepping, PolePlacement
 from core.control.balance import ArrayLike, FloatArray, Num, clip
+from core.control.linear import acker
 from core.models.segway import SegwayParams, segway_linearization, segway_terms
 
 DEFAULT_MAX_YAW_RATE_RAD_S = 1.0
@@ -62,8 +62,8 @@ def configured_poles(pp: PolePlacement) -> list[complex]:
 
 
 def ackermann_gain(A: FloatArray, B: FloatArray, poles: list[complex]) -> FloatArray:
-    """K (1 x n) with eig(A - B K) = poles, by Ackermann's formula (python-control ``acker``)."""
-    return np.asarray(control.acker(A, B, poles), dtype=np.float64).reshape(1, -1)
+    """K (1 x n) with eig(A - B K) = poles, by Ackermann's formula (as python-control's ``acker``)."""
+    return acker(A, B, poles).reshape(1, -1)
 
 
 def pole_placement_gain(params: SegwayParams, pp: PolePlacement) -> FloatArray:
