@@ -36,8 +36,12 @@ lint: $(STAMP)
 	$(BIN)/ruff check core server scooterdeck tests bench examples
 	$(BIN)/mypy
 
+# Two workers (pytest-xdist): the browser tests in one group, every other module in its own
+# (tests/conftest.py). `make test TEST_JOBS=` runs the suite in one process, as before.
+TEST_JOBS ?= -n 2 --dist loadgroup --no-loadscope-reorder
+
 test: $(STAMP) $(WEB_STAMP) browser lint
-	$(BIN)/pytest
+	$(BIN)/pytest $(TEST_JOBS)
 
 bench: $(STAMP) $(WEB_STAMP) browser
 	$(BIN)/python -m bench
