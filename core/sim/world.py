@@ -35,16 +35,15 @@ from typing import Literal, NamedTuple
 
 from core.config import LeanSteerVehicle, ScooterdeckConfig, SegwayVehicle
 from core.messages import DriveMode, SimTruth, trusted
-from core.models.leansteer import (
-    LeanSteerParams,
-    imu_kinematics,
-    leansteer_planar_rates,
-    leansteer_rates,
-    leansteer_roll_acceleration,
-    leansteer_steer_terms,
-    rear_contact_acceleration,
+from core.models.leansteer import LeanSteerParams, imu_kinematics, leansteer_rates, rear_contact_acceleration
+from core.models.segway import SegwayParams, body_imu_kinematics, yaw_acceleration
+from core.sim.physics import (
+    leansteer_constants,
+    leansteer_rk4,
+    segway_accelerations,
+    segway_constants,
+    segway_rk4,
 )
-from core.models.segway import SegwayParams, body_imu_kinematics, segway_terms, yaw_acceleration
 from core.sim.scenarios import ActuatorFault, Scenario
 
 Vec3 = tuple[float, float, float]
@@ -107,6 +106,7 @@ class LeanSteerPlant:
         steering, drive = config.motors.steering, config.motors.drive
         assert steering is not None and drive is not None
         self.params = LeanSteerParams.from_vehicle(vehicle)
+        self.constants = leansteer_constants(self.params)
         self.vehicle = vehicle
         self.steering_cfg = steering
         self.drive_cfg = drive
@@ -207,7 +207,7 @@ class LeanSteerPlant:
         return (f_drive - self.rolling_n * math.tanh(v / 0.05) - self.drag * v * abs(v)) / self.m
 
     def step(self, t_s: float, h: float) -> None:
-        """Advance one physics step of h seconds from time t_s (RK4).
+        """Advance one physics step of h seconds from time t_s (RK4, compiled: ``core.sim.physics``).
 
         The steering set-point, the drive force and the longitudinal acceleration are held
         over the step (zero-order hold at the physics rate); the steering axis rate ω is a
@@ -232,47 +232,8 @@ class LeanSteerPlant:
         if self.fallen:
             self._step_fallen(h, w_set, jam)
             return
-        x0, x1, x2, x3, x4, x5, x6, x7 = x
-        accel = self._accel(f_drive, x6)
-        p = self.params
-        steer, roll, planar = leansteer_steer_terms, leansteer_roll_acceleration, leansteer_planar_rates
-        inv_tau = 0.0 if jam else self.inv_tau
-        on = 0.0 if jam else 1.0
-        hh = 0.5 * h
-        # Stages: ψ̇ from the steer terms, φ̈ from the roll, (Ẋ, Ẏ) from the heading; φ̇ and
-        # ω = δ̇ are states; ω̇ = (ω_set − ω)/τ.
-        w1 = on * x7
-        s1 = steer(x5, x6, w1, accel, p)
-        a1 = roll(x3, s1, f_side, p)
-        q1 = planar(x2, s1)
-        d1 = (w_set - x7) * inv_tau
-        p2 = x4 + hh * a1
-        w2 = on * (x7 + hh * d1)
-        s2 = steer(x5 + hh * w1, x6 + hh * accel, w2, accel, p)
-        a2 = roll(x3 + hh * x4, s2, f_side, p)
-        q2 = planar(x2 + hh * s1[2], s2)
-        d2 = (w_set - w2) * inv_tau
-        p3 = x4 + hh * a2
-        w3 = on * (x7 + hh * d2)
-        s3 = steer(x5 + hh * w2, x6 + hh * accel, w3, accel, p)
-        a3 = roll(x3 + hh * p2, s3, f_side, p)
-        q3 = planar(x2 + hh * s2[2], s3)
-        d3 = (w_set - w3) * inv_tau
-        p4 = x4 + h * a3
-        w4 = on * (x7 + h * d3)
-        s4 = steer(x5 + h * w3, x6 + h * accel, w4, accel, p)
-        a4 = roll(x3 + h * p3, s4, f_side, p)
-        q4 = planar(x2 + h * s3[2], s4)
-        d4 = (w_set - w4) * inv_tau
-        h6 = h / 6.0
-        x[0] = x0 + h6 * (q1[0] + 2.0 * (q2[0] + q3[0]) + q4[0])
-        x[1] = x1 + h6 * (q1[1] + 2.0 * (q2[1] + q3[1]) + q4[1])
-        x[2] = x2 + h6 * (s1[2] + 2.0 * (s2[2] + s3[2]) + s4[2])
-        x[3] = x3 + h6 * (x4 + 2.0 * (p2 + p3) + p4)
-        x[4] = x4 + h6 * (a1 + 2.0 * (a2 + a3) + a4)
-        x[5] = x5 + h6 * (w1 + 2.0 * (w2 + w3) + w4)
-        x[6] = x6 + h * accel
-        x[7] = x7 + h6 * (d1 + 2.0 * (d2 + d3) + d4) if not jam else 0.0
+        accel = self._accel(f_drive, x[6])
+        x[:] = leansteer_rk4(*x, w_set, jam, accel, f_side, self.inv_tau, h, self.constants)
         self._constraints()
 
     def _step_fallen(self, h: float, w_set: float, jam: bool) -> None:
@@ -406,6 +367,7 @@ class SegwayPlant:
         wheels = config.motors.wheels
         assert wheels is not None
         self.params = SegwayParams.from_vehicle(vehicle)
+        self.constants = segway_constants(self.params)
         self.wheels_cfg = wheels
         self.scenario = scenario
         self.max_torque = wheels.torque_constant_nm_a * wheels.max_current_a * wheels.gear_ratio
@@ -482,17 +444,10 @@ class SegwayPlant:
 
     def _accelerations(self, theta: float, theta_dot: float, c: float, f: float) -> tuple[float, float]:
         """(θ̈, ẍ); held, the hand takes the body's reaction: θ̈ = 0, ẍ = (C/R + F) / m_x."""
-        if self.held:
-            return 0.0, (c / self.params.R + f) / self.m_x
-        return segway_terms(theta, theta_dot, c, f, self.params)
-
-    def _rhs(self, x: tuple[float, ...] | list[float], c: float, yaw_acc: float, f: float) -> tuple[float, ...]:
-        theta_ddot, x_ddot = self._accelerations(x[0], x[1], c, f)
-        vel, psi = x[3], x[4]
-        return x[1], theta_ddot, vel, x_ddot, x[5], yaw_acc, vel * math.cos(psi), vel * math.sin(psi)
+        return segway_accelerations(theta, theta_dot, c, f, self.held, self.constants, self.m_x)  # type: ignore[no-any-return]
 
     def step(self, t_s: float, h: float) -> None:
-        """Advance one physics step of h seconds from time t_s (RK4, torques held over the step)."""
+        """Advance one physics step of h seconds from t_s (RK4, compiled: ``core.sim.physics``; torques held)."""
         s = self.scenario
         if self.held and s.release_s is not None and t_s >= s.release_s:
             self.held = False
@@ -510,30 +465,8 @@ class SegwayPlant:
             x[7] += h * x[3] * math.sin(x[4])
             x[5] = 0.0
             return
-        c = left + right
         yaw_acc = float(yaw_acceleration(left, right, self.params))
-        rhs = self._rhs
-        x0, x1, x2, x3, x4, x5, x6, x7 = x
-        hh = 0.5 * h
-        k1 = rhs(x, c, yaw_acc, f)
-        k2 = rhs(
-            (x0 + hh * k1[0], x1 + hh * k1[1], x2 + hh * k1[2], x3 + hh * k1[3],
-             x4 + hh * k1[4], x5 + hh * k1[5], x6 + hh * k1[6], x7 + hh * k1[7]),
-            c, yaw_acc, f,
-        )
-        k3 = rhs(
-            (x0 + hh * k2[0], x1 + hh * k2[1], x2 + hh * k2[2], x3 + hh * k2[3],
-             x4 + hh * k2[4], x5 + hh * k2[5], x6 + hh * k2[6], x7 + hh * k2[7]),
-            c, yaw_acc, f,
-        )
-        k4 = rhs(
-            (x0 + h * k3[0], x1 + h * k3[1], x2 + h * k3[2], x3 + h * k3[3],
-             x4 + h * k3[4], x5 + h * k3[5], x6 + h * k3[6], x7 + h * k3[7]),
-            c, yaw_acc, f,
-        )
-        h6 = h / 6.0
-        for i in range(8):
-            x[i] += h6 * (k1[i] + 2.0 * (k2[i] + k3[i]) + k4[i])
+        x[:] = segway_rk4(*x, left + right, yaw_acc, f, self.held, h, self.constants, self.m_x)
         if self.held:
             x[0] = self.hold_pitch
             x[1] = 0.0
