@@ -34,11 +34,14 @@ same seed) reads as instability.
 
 from __future__ import annotations
 
+import functools
 import math
+import multiprocessing
 import os
+import sys
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -253,12 +256,38 @@ def run_full(run: FullRun) -> RunRecord:
     )
 
 
+def warm_up(run: FullRun) -> None:
+    """Run the first two control cycles of ``run``: what any run of the sweep first spends.
+
+    The imports (numpy, scipy, python-control, the pydantic models), the path tracker's LQR
+    schedule (cached per process), the compiled physics (numba's cache loaded) and the
+    first-call costs are paid once here instead of in every worker: a local pool forks its
+    workers from a warmed process (``run_tasks``). A failure is left to the run itself to
+    report (with its own message); here it only means nothing was warmed.
+    """
+    period = run.config.tasks.control_period_s
+    try:
+        run_full(replace(run, duration_s=2 * period))
+    except Exception:  # the real run raises it again, where it is reported
+        return
+
+
 def default_workers() -> int:
     """Processes for a local sweep: the cores this process may run on."""
     try:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # not on Linux
         return max(1, os.cpu_count() or 1)
+
+
+def _local_pool(count: int, warm: Callable[[], None] | None) -> ProcessPoolExecutor:
+    """``count`` worker processes, warmed: forked from this process after ``warm()`` where fork is
+    safe (Linux; no thread of ours runs yet, see ``run_tasks``), else each running ``warm`` first."""
+    if sys.platform.startswith("linux") and "fork" in multiprocessing.get_all_start_methods():
+        if warm is not None:
+            warm()
+        return ProcessPoolExecutor(max_workers=count, mp_context=multiprocessing.get_context("fork"))
+    return ProcessPoolExecutor(max_workers=count, initializer=warm)
 
 
 def run_tasks(
@@ -268,26 +297,35 @@ def run_tasks(
     scheduler: str | None = None,
     workers: int | None = None,
     progress: Progress | None = None,
+    warm: Callable[[], None] | None = None,
+    order: Sequence[int] | None = None,
 ) -> list[Any]:
     """``[fn(t) for t in tasks]``, in that order, run locally (processes) or on a Dask scheduler.
 
     ``scheduler`` is a Dask scheduler address (``tcp://host:8786``): the tasks go to that
     cluster's workers, which must be able to import ``core`` (the same scooterdeck
     installed). Otherwise ``workers`` processes (default: this machine's cores; 1 runs in
-    this process). The order of the results is the order of the tasks whatever finished first.
+    this process), one pool for all the tasks, each process warmed once by ``warm`` (a
+    picklable callable; see ``_local_pool``). ``order``: the order to hand the tasks out in
+    (the longest first balances the cores best); the results come back in the order of the
+    tasks whatever finished first. ``progress(done, total)`` is first called once the
+    workers exist (so a progress bar's thread never runs while they are forked).
     """
     n = len(tasks)
     results: list[Any] = [None] * n
     done = 0
-    if progress is not None:
-        progress(0, n)
+    sequence = list(range(n)) if order is None else list(order)
+    if sorted(sequence) != list(range(n)):
+        raise ValueError("order must be a permutation of the tasks' indices")
     if scheduler is not None:
         from distributed import Client
         from distributed import as_completed as dask_completed
 
+        if progress is not None:
+            progress(0, n)
         with Client(scheduler, timeout="30s") as client:  # type: ignore[no-untyped-call]
-            futures = client.map(fn, list(tasks), pure=False)
-            index = {f.key: i for i, f in enumerate(futures)}
+            futures = client.map(fn, [tasks[i] for i in sequence], pure=False)
+            index = {f.key: i for i, f in zip(sequence, futures, strict=True)}
             for future in dask_completed(futures):  # type: ignore[no-untyped-call]
                 results[index[future.key]] = future.result()
                 done += 1
@@ -296,13 +334,18 @@ def run_tasks(
         return results
     count = min(workers or default_workers(), n)
     if count <= 1:
-        for i, task in enumerate(tasks):
-            results[i] = fn(task)
+        if progress is not None:
+            progress(0, n)
+        for i in sequence:
+            results[i] = fn(tasks[i])
+            done += 1
             if progress is not None:
-                progress(i + 1, n)
+                progress(done, n)
         return results
-    with ProcessPoolExecutor(max_workers=count) as pool:
-        pending = {pool.submit(fn, task): i for i, task in enumerate(tasks)}
+    with _local_pool(count, warm) as pool:
+        pending = {pool.submit(fn, tasks[i]): i for i in sequence}
+        if progress is not None:
+            progress(0, n)
         for future in as_completed(pending):
             results[pending[future]] = future.result()
             done += 1
@@ -571,6 +614,12 @@ def sweep(
             for s in scenarios
             for pushed in (True, False)
         ]
-        records = run_tasks(run_full, tasks, scheduler=scheduler, workers=workers, progress=progress)
+        # the fastest speeds first: a run that falls ends early, and the slowest fall first,
+        # so the short runs come last and fill the cores' ends evenly
+        order = sorted(range(len(tasks)), key=lambda i: -abs(tasks[i].scenario.speed_m_s))
+        records = run_tasks(
+            run_full, tasks, scheduler=scheduler, workers=workers, progress=progress,
+            warm=functools.partial(warm_up, tasks[order[0]]), order=order,
+        )
         pairs = [(records[2 * i], records[2 * i + 1]) for i in range(len(scenarios))]
     return [outcome(s, pushed, twin) for s, (pushed, twin) in zip(scenarios, pairs, strict=True)]

@@ -57,7 +57,7 @@ from core.messages import (
     WheelsReading,
     trusted,
 )
-from core.sim.scenarios import DriveCondition, Scenario, SensorFault
+from core.sim.scenarios import ActuatorFault, DriveCondition, Scenario, SensorFault
 from core.sim.world import SEGWAY_IMU_HEIGHT_ABOVE_AXLE_M, LeanSteerPlant, SegwayPlant, SimWorld, Vec3
 
 STANDARD_GRAVITY = 9.80665
@@ -125,6 +125,31 @@ class LocalTangentPlane:
 
 def _rng(seed: int, stream: int) -> np.random.Generator:
     return np.random.Generator(np.random.PCG64(np.random.SeedSequence([seed, stream])))
+
+
+class _Normals:
+    """Standard normals of one generator, ``width`` per reading, drawn ``BLOCK`` readings at a time.
+
+    The generator yields the same numbers in the same order whether drawn one at a time or
+    in blocks, so the readings are those of a draw per reading, without a numpy call each.
+    """
+
+    BLOCK = 256
+
+    def __init__(self, rng: np.random.Generator, width: int) -> None:
+        self._rng = rng
+        self._width = width
+        self._block: list[list[float]] = []
+
+    def next(self) -> list[float]:
+        if not self._block:
+            self._block = self._rng.standard_normal((self.BLOCK, self._width)).tolist()[::-1]
+        return self._block.pop()
+
+
+def _write_errors(world: SimWorld, role: str) -> tuple[ActuatorFault, ...]:
+    """The scenario's ``error`` faults of an actuator (its ``write`` raises while one is active)."""
+    return tuple(f for f in world.scenario.actuator_faults(role) if f.kind == "error")
 
 
 def _quantize(value: float, lsb: float) -> float:
@@ -203,7 +228,7 @@ class SimImu(_SimSensor):
         self._gyro_sigma = noise.gyro_noise_rad_s * scale
         self._accel_sigma = noise.accel_noise_m_s2 * scale
         self._walk = noise.gyro_bias_walk_rad_s_sqrt_s * scale
-        self._block: list[list[float]] = []
+        self._normals = _Normals(self._rng, 9).next  # after the bias and offsets: the same stream
         vehicle = config.vehicle
         if isinstance(vehicle, LeanSteerVehicle):
             self._offset: Vec3 = (vehicle.imu_offset_x_m, vehicle.imu_offset_y_m, vehicle.imu_height_m)
@@ -221,12 +246,6 @@ class SimImu(_SimSensor):
 
     def _describe(self) -> str:
         return "simulated LSM9DS1: gyro ±500 dps, accel ±4 g, both at 952 Hz"
-
-    def _normals(self) -> list[float]:
-        """Nine standard normals per sample, drawn 256 samples at a time (the same stream either way)."""
-        if not self._block:
-            self._block = self._rng.standard_normal((256, 9)).tolist()[::-1]
-        return self._block.pop()
 
     def read(self, t_s: float) -> ImuSample | None:
         fault = self._begin_read(t_s)
@@ -289,6 +308,7 @@ class SimGnss(_SimSensor):
     def __init__(self, world: SimWorld, noise: SensorNoise = SensorNoise()) -> None:
         super().__init__("gnss", world)
         self._rng = _rng(world.seed, 2)
+        self._normals = _Normals(self._rng, 3).next
         self._noise = noise
         self._sampler = world.add_sampler(GNSS_RATE_HZ)
         self._last_tick = -1
@@ -327,10 +347,10 @@ class SimGnss(_SimSensor):
         east += ax * math.cos(yaw) - ay * math.sin(yaw)
         north += ax * math.sin(yaw) + ay * math.cos(yaw)
         scale = self.world.noise_scale
-        z = self._rng.standard_normal(3)
+        z = self._normals()
         sigma = self._noise.gnss_position_m * scale
-        east += sigma * float(z[0])
-        north += sigma * float(z[1])
+        east += sigma * z[0]
+        north += sigma * z[1]
         if fault is not None and fault.kind == "spike" and self._spike_now(fault):
             north += fault.magnitude
         lat, lon = self._to_geodetic(east, north)
@@ -338,7 +358,7 @@ class SimGnss(_SimSensor):
         fix = trusted(
             GnssFix, t_s=float(snap.t_s), fix_type=3, carr_soln=2, num_sv=18, lat_deg=float(lat),
             lon_deg=float(lon), h_acc_m=float(self._noise.gnss_h_acc_m * max(scale, 0.1)),
-            speed_m_s=float(abs(speed) + self._noise.gnss_speed_m_s * scale * float(z[2])),
+            speed_m_s=float(abs(speed) + self._noise.gnss_speed_m_s * scale * z[2]),
             heading_deg=float(heading),
         )
         if fault is None or fault.kind == "spike":
@@ -393,6 +413,7 @@ class SimSteering(_Polled):
         self._mount = world.scenario.steering_encoder_offset_counts
         self._sign = world.config.sensors.steering_encoder_sign  # (logs) the encoder's counting sense
         self._stuck: SteeringReading | None = None
+        self._write_errors = _write_errors(world, "steering")
 
     def _describe(self) -> str:
         return f"simulated ESCON speed mode, encoder {self.rad_per_count:.3e} rad/count"
@@ -423,7 +444,7 @@ class SimSteering(_Polled):
 
     def write(self, command: SteeringCommand) -> None:
         self._require_active()
-        if any(f.kind == "error" and f.active(self.world.t_s) for f in self.world.scenario.actuator_faults("steering")):
+        if self._write_errors and any(f.active(self.world.t_s) for f in self._write_errors):
             self._fail("simulated ESCON stopped answering")
         self.plant.set_steering(command.steer_rate_rad_s, command.enabled)
 
@@ -445,8 +466,10 @@ class SimDrive(_Polled):
         assert isinstance(plant, LeanSteerPlant)
         self.plant = plant
         self._rng = _rng(world.seed, 3)
+        self._normal = _Normals(self._rng, 1).next
         self._noise = noise
         self._stuck: DriveReading | None = None
+        self._write_errors = _write_errors(world, "drive")
 
     def _describe(self) -> str:
         return "simulated VESC 6 in current / rpm / brake mode"
@@ -469,7 +492,7 @@ class SimDrive(_Polled):
         volts = (
             max(0.0, cond.battery_v - cond.battery_drain_v_s * elapsed)
             - 0.02 * current
-            + self._noise.battery_voltage_v * self.world.noise_scale * float(self._rng.standard_normal())
+            + self._noise.battery_voltage_v * self.world.noise_scale * self._normal()[0]
         )
         # battery current ~ motor current x duty; duty ~ wheel speed / the configured maximum
         duty = min(1.0, abs(wheel) / plant.drive_cfg.max_wheel_speed_rad_s)
@@ -493,7 +516,7 @@ class SimDrive(_Polled):
 
     def write(self, command: DriveCommand) -> None:
         self._require_active()
-        if any(f.kind == "error" and f.active(self.world.t_s) for f in self.world.scenario.actuator_faults("drive")):
+        if self._write_errors and any(f.active(self.world.t_s) for f in self._write_errors):
             self._fail("simulated VESC stopped answering")
         self.plant.set_drive(command.mode, command.value)
 
@@ -513,6 +536,7 @@ class SimWheels(_Polled):
         self.rad_per_count = 2.0 * math.pi / (cfg.hall_counts_per_rev * cfg.gear_ratio)
         self.erpm_per_rad_s = cfg.gear_ratio * cfg.motor_poles / 2.0 * 60.0 / (2.0 * math.pi)
         self._stuck: WheelsReading | None = None
+        self._write_errors = _write_errors(world, "wheels")
 
     def _describe(self) -> str:
         return "simulated VESC pair with Hall sensors"
@@ -552,7 +576,7 @@ class SimWheels(_Polled):
 
     def write(self, command: WheelsCommand) -> None:
         self._require_active()
-        if any(f.kind == "error" and f.active(self.world.t_s) for f in self.world.scenario.actuator_faults("wheels")):
+        if self._write_errors and any(f.active(self.world.t_s) for f in self._write_errors):
             self._fail("simulated VESC pair stopped answering")
         self.plant.set_wheels(command.left_torque_nm, command.right_torque_nm, command.released)
 

@@ -628,4 +628,5 @@ class SimWorld:
         """The e-stop input: the scenario's presses, or ``estop_override`` when set."""
         if self.estop_override is not None:
             return self.estop_override
-        return any(p.active(t_s) for p in self.scenario.estop_presses)
+        presses = self.scenario.estop_presses
+        return bool(presses) and any(p.active(t_s) for p in presses)

@@ -141,18 +141,25 @@ class _Progress:
     def __init__(self, enabled: bool, total: float, desc: str, unit: str = "sim s") -> None:
         self.bar: Any = None
         self.done = 0.0
+        self._make: Callable[[], Any] | None = None
         if enabled:
             from tqdm import tqdm
 
-            self.bar = tqdm(total=round(total, 3), desc=desc, unit=unit, file=sys.stderr, leave=False)
+            # made at the first report: a sweep forks its workers before it reports, and the
+            # bar's monitor thread should not be running in the process being forked
+            self._make = lambda: tqdm(total=round(total, 3), desc=desc, unit=unit, file=sys.stderr, leave=False)
 
     def to(self, t_s: float) -> None:
+        if self.bar is None and self._make is not None:
+            self.bar, self._make = self._make(), None
         if self.bar is not None and t_s - self.done >= 0.1:
             self.bar.update(round(t_s - self.done, 3))
             self.done = t_s
 
     def of(self, done: float, total: float) -> None:
         """``core.sweep.Progress``: ``done`` of ``total`` so far."""
+        if self.bar is None and self._make is not None:
+            self.bar, self._make = self._make(), None
         if self.bar is not None and self.bar.total != round(total, 3):
             self.bar.total = round(total, 3)
             self.bar.refresh()

@@ -17,6 +17,7 @@ from core.sweep import (
     SweepScenario,
     classify,
     min_stable_speed,
+    run_tasks,
     scenario_config,
     sweep,
     sweep_scenarios,
@@ -134,3 +135,27 @@ def test_refuses_what_it_cannot_sweep() -> None:
         sweep(load_config(CONFIGS / "escooter.yaml"), [1.0], duration_s=math.nan)
     with pytest.raises(ValueError, match="at least one speed"):
         sweep(load_config(CONFIGS / "escooter.yaml"), [])
+
+
+_WARMED: list[str] = []
+
+
+def _warm_flag() -> None:
+    _WARMED.append("warm")
+
+
+def _square_and_warmed(x: int) -> tuple[int, tuple[str, ...]]:
+    return x * x, tuple(_WARMED)
+
+
+def test_run_tasks_warms_once_hands_out_in_order_and_returns_in_task_order() -> None:
+    """A pool's workers start warmed (forked after ``warm`` on Linux, else each ran it), the tasks
+    go out in ``order`` and the results come back in the tasks' order."""
+    _WARMED.clear()
+    out = run_tasks(_square_and_warmed, [1, 2, 3, 4], workers=2, warm=_warm_flag, order=[3, 2, 1, 0])
+    assert [r[0] for r in out] == [1, 4, 9, 16]
+    assert all(r[1] == ("warm",) for r in out)  # every worker saw one warm-up
+    serial = run_tasks(_square_and_warmed, [5, 6], workers=1, order=[1, 0])
+    assert [r[0] for r in serial] == [25, 36]
+    with pytest.raises(ValueError, match="permutation"):
+        run_tasks(_square_and_warmed, [1, 2], workers=2, order=[0, 0])
