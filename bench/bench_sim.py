@@ -1,4 +1,4 @@
-"""Simulator figures: a closed-loop-ready step, real-time factors (devices; devices + pipeline), batch runs.
+"""Simulator figures: the compiled physics step, a closed-loop-ready step, real-time factors, batch runs.
 
 Every figure is the best of a few repeats, in wall-clock time and in this process's CPU
 time (the latter less disturbed by other work on a shared machine); ratios compare runs
@@ -13,6 +13,7 @@ import statistics
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -21,6 +22,7 @@ from core.messages import DriveCommand, SteeringCommand
 from core.models.leansteer import IPHI, IPHI_DOT, LeanSteerParams, leansteer_derivative
 from core.sim import Scenario, SimWorld, build_sim_drivers
 from core.sim.batch import leansteer_initial_states, simulate_batch
+from core.sim.physics import interpreted, leansteer_rk4
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 KP, KD = 1.0, 3.0  # the e-scooter's balancing PD (S1 hardware values)
@@ -49,6 +51,13 @@ def bench_single_step() -> None:
     n = 5000
     wall, cpu = _best(lambda: [plant.step(0.0, world.dt_s) for _ in range(n)])
     physics_us, physics_cpu_us = wall / n * 1e6, cpu / n * 1e6
+    # the RK4 kernel alone, compiled and as the interpreter runs the same source (the baseline)
+    args = (*plant.x, 0.1, False, 0.5, 0.0, plant.inv_tau, world.dt_s, plant.constants)  # type: ignore[union-attr]
+    _, kernel_cpu = _best(lambda: [leansteer_rk4(*args) for _ in range(n)])
+    with interpreted() as python:
+        _, python_cpu = _best(lambda: [python["leansteer_rk4"](*args) for _ in range(n)], repeat=3)
+    print(f"RK4 step kernel (e-scooter): compiled {kernel_cpu / n * 1e6:6.2f} µs CPU, the same source interpreted "
+          f"{python_cpu / n * 1e6:6.2f} µs: {python_cpu / kernel_cpu:4.1f}x")
 
     drivers = build_sim_drivers(config, seed=1, scenario=Scenario(initial_roll_deg=1.0, initial_speed_m_s=3.0))
     for d in drivers.all():
@@ -177,21 +186,63 @@ def bench_batch() -> None:
     print("  goal >= 20x")
 
 
+class _TimedPipeline:
+    """A pipeline whose ``step`` adds its CPU time up (everything else passed through)."""
+
+    def __init__(self, inner: Any) -> None:
+        self._inner = inner
+        self.cpu_s = 0.0
+
+    def step(self, *args: Any) -> Any:
+        c0 = time.process_time()
+        try:
+            return self._inner.step(*args)
+        finally:
+            self.cpu_s += time.process_time() - c0
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._inner, name)
+
+
 def bench_full_cycle_factor() -> None:
-    """``scooterdeck sim``: the simulated devices and the whole pipeline (estimator, controller) per cycle."""
-    from core.closedloop import run_closed_loop
+    """``scooterdeck sim``: the simulated devices and the whole pipeline (estimator, controller) per cycle.
+
+    Split, in CPU time of the same runs: the pipeline's ``step`` (estimator + controller,
+    timed around each call), the physics (the same seconds of a world alone) and the rest
+    (simulated devices, supervisor, bus and derived views, the offline runner).
+    """
+    import core.closedloop as closedloop
 
     sim_s = 10.0
-    for name in ("escooter", "segway"):
-        config = load_config(CONFIGS / f"{name}.yaml")
-        wall, cpu = _best(lambda c=config: run_closed_loop(c, duration_s=sim_s, seed=3), repeat=2)
-        # the same seconds of physics alone (RK4 steps, no devices, no cycle), in the same run
-        _, physics_cpu = _best(lambda c=config: SimWorld(c, scenario=Scenario(initial_speed_m_s=3.0, held=True))
-                               .advance_to(sim_s), repeat=2)
-        print(f"{name}: sim (simulated devices + the pipeline, {1 / config.tasks.control_period_s:.0f} Hz control, "
-              f"{config.simulation.physics_rate_hz:.0f} Hz physics): {sim_s / wall:5.0f}x real time by the wall "
-              f"clock, {sim_s / cpu:5.0f}x by CPU time (goal >= 100x); the physics alone is "
-              f"{100 * physics_cpu / cpu:.0f} % of it ({sim_s / physics_cpu:.0f}x real time)")
+    timed: list[_TimedPipeline] = []
+    make = closedloop.make_pipeline
+
+    def make_timed(config: Any) -> Any:
+        timed.append(_TimedPipeline(make(config)))
+        return timed[-1]
+
+    closedloop.make_pipeline = make_timed  # type: ignore[assignment]
+    try:
+        for name in ("escooter", "bicycle-red", "segway"):
+            config = load_config(CONFIGS / f"{name}.yaml")
+            runs: list[tuple[float, float, float]] = []
+            for _ in range(2):
+                w0, c0 = time.perf_counter(), time.process_time()
+                closedloop.run_closed_loop(config, duration_s=sim_s, seed=3)
+                runs.append((time.perf_counter() - w0, time.process_time() - c0, timed[-1].cpu_s))
+            wall, cpu, pipeline_cpu = min(runs, key=lambda r: r[1])
+            # the same seconds of physics alone (RK4 steps, no devices, no cycle), in the same run
+            _, physics_cpu = _best(lambda c=config: SimWorld(c, scenario=Scenario(initial_speed_m_s=3.0, held=True))
+                                   .advance_to(sim_s), repeat=2)
+            rest = cpu - pipeline_cpu - physics_cpu
+            print(f"{name}: sim (simulated devices + the pipeline, {1 / config.tasks.control_period_s:.0f} Hz "
+                  f"control, {config.simulation.physics_rate_hz:.0f} Hz physics): {sim_s / wall:5.0f}x real time by "
+                  f"the wall clock, {sim_s / cpu:5.0f}x by CPU time (goal >= 100x); of its CPU: pipeline.step "
+                  f"{100 * pipeline_cpu / cpu:.0f} %, physics {100 * physics_cpu / cpu:.0f} % "
+                  f"({sim_s / physics_cpu:.0f}x real time alone), the rest {100 * rest / cpu:.0f} % "
+                  f"(devices, supervisor, bus, runner: {sim_s / max(rest, 1e-9):.0f}x real time)")
+    finally:
+        closedloop.make_pipeline = make
 
 
 def main() -> None:

@@ -13,19 +13,25 @@ did (tests/core/sim/test_physics.py compares the two on random states).
 The model functions read their parameters as attributes (``p._sin_lambda``, ``p.M_B``);
 numba cannot take the frozen dataclasses, so the kernels get the same values in a tuple
 type whose fields carry those names (``leansteer_constants``, ``segway_constants``).
-Compiled once per machine: ``cache=True`` keeps the machine code beside the sources
-(``__pycache__``) for the next process, so a sweep's worker loads instead of compiling.
+Compiled once per checkout (about 2 s): the machine code is kept beside the sources
+(``__pycache__``, numba's ``cache=True``) for the next process, keyed on a hash of the model
+sources as well (``MODEL_STAMP``: numba alone would not see an edit of the model files).
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
-from collections.abc import Callable, Iterable
+import sys
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import fields
 from operator import itemgetter
+from pathlib import Path
 from typing import Any, TypeVar
 
 import numba  # type: ignore[import-untyped]
+from numba.core.caching import FunctionCache  # type: ignore[import-untyped]
 
 from core.models import leansteer as ls
 from core.models import segway as sg
@@ -35,9 +41,39 @@ from core.models.segway import SegwayParams
 T = TypeVar("T")
 
 
-def _njit(fn: Callable[..., T]) -> Callable[..., T]:
-    """Compiled, cached on disk; the arguments are checked by numba's own typing when called."""
-    return numba.njit(cache=True, nogil=True)(fn)  # type: ignore[no-any-return]
+def _model_stamp() -> str:
+    """A hash of the model sources the kernels compile in (and of this file)."""
+    digest = hashlib.sha256()
+    for module in (ls, sg, sys.modules[__name__]):
+        digest.update(Path(str(module.__file__)).read_bytes())
+    return digest.hexdigest()
+
+
+MODEL_STAMP = _model_stamp()
+
+
+class _StampedCache(FunctionCache):  # type: ignore[misc]
+    """numba's on-disk cache of a kernel, keyed on the model sources too.
+
+    numba invalidates a cached kernel when the kernel's own file changes, not when a function
+    it calls from another file does (its documented limitation): an edit of
+    ``core.models.leansteer`` would otherwise leave the old physics running from the cache.
+    """
+
+    def _index_key(self, sig: Any, codegen: Any) -> tuple[Any, ...]:
+        return (*super()._index_key(sig, codegen), MODEL_STAMP)  # type: ignore[no-untyped-call]
+
+
+def _callee(fn: Callable[..., T]) -> Callable[..., T]:
+    """Compiled into the kernels that call it (not cached by itself)."""
+    return numba.njit(nogil=True)(fn)  # type: ignore[no-any-return]
+
+
+def _kernel(fn: Callable[..., T]) -> Callable[..., T]:
+    """Compiled, cached on disk under the model stamp; numba types the arguments when called."""
+    dispatcher: Any = numba.njit(nogil=True)(fn)
+    dispatcher._cache = _StampedCache(fn)  # type: ignore[no-untyped-call]  # cache=True's, with the stamp
+    return dispatcher  # type: ignore[no-any-return]
 
 
 def _named_floats(name: str, field_names: tuple[str, ...], doc: str) -> type[tuple[float, ...]]:
@@ -90,13 +126,13 @@ def segway_constants(p: SegwayParams) -> tuple[float, ...]:
     return tuple(float(getattr(p, name)) for name in SegwayConstants._fields)  # type: ignore[attr-defined]
 
 
-_steer = _njit(ls.leansteer_steer_terms)
-_roll = _njit(ls.leansteer_roll_acceleration)
-_planar = _njit(ls.leansteer_planar_rates)
-_segway_terms = _njit(sg.segway_terms)
+_steer = _callee(ls.leansteer_steer_terms)
+_roll = _callee(ls.leansteer_roll_acceleration)
+_planar = _callee(ls.leansteer_planar_rates)
+_segway_terms = _callee(sg.segway_terms)
 
 
-@_njit
+@_kernel
 def leansteer_rk4(
     x0: float, x1: float, x2: float, x3: float, x4: float, x5: float, x6: float, x7: float,
     w_set: float, jam: bool, accel: float, f_side: float, inv_tau: float, h: float, constants: tuple[float, ...],
@@ -148,7 +184,7 @@ def leansteer_rk4(
     )
 
 
-@_njit
+@_kernel
 def segway_accelerations(
     theta: float, theta_dot: float, c: float, f: float, held: bool, constants: tuple[float, ...], m_x: float
 ) -> tuple[float, float]:
@@ -156,7 +192,7 @@ def segway_accelerations(
     return _segway_accelerations(theta, theta_dot, c, f, held, SegwayConstants(*constants), m_x)
 
 
-@_njit
+@_callee
 def _segway_accelerations(
     theta: float, theta_dot: float, c: float, f: float, held: bool, p: Any, m_x: float
 ) -> tuple[float, float]:
@@ -165,7 +201,7 @@ def _segway_accelerations(
     return _segway_terms(theta, theta_dot, c, f, p)  # type: ignore[no-any-return]
 
 
-@_njit
+@_callee
 def _segway_rhs(
     x0: float, x1: float, x3: float, x4: float, x5: float,
     c: float, yaw_acc: float, f: float, held: bool, p: Any, m_x: float,
@@ -175,7 +211,7 @@ def _segway_rhs(
     return x1, theta_ddot, x3, x_ddot, x5, yaw_acc, x3 * math.cos(x4), x3 * math.sin(x4)
 
 
-@_njit
+@_kernel
 def segway_rk4(
     x0: float, x1: float, x2: float, x3: float, x4: float, x5: float, x6: float, x7: float,
     c: float, yaw_acc: float, f: float, held: bool, h: float, constants: tuple[float, ...], m_x: float,
@@ -209,9 +245,33 @@ def segway_rk4(
     )
 
 
+@contextmanager
+def interpreted() -> Iterator[dict[str, Callable[..., Any]]]:
+    """Within: the kernels' own Python source, calling the model's Python functions (for tests
+    and the benchmark to compare the compiled step with). Yields the kernels by name. Call no
+    compiled kernel inside: one compiled there would see the swapped callees."""
+    kernels: dict[str, Any] = {
+        "leansteer_rk4": leansteer_rk4, "segway_rk4": segway_rk4, "segway_accelerations": segway_accelerations,
+    }
+    callees: dict[str, Any] = {"_segway_accelerations": _segway_accelerations, "_segway_rhs": _segway_rhs}
+    swap = {
+        "_steer": ls.leansteer_steer_terms, "_roll": ls.leansteer_roll_acceleration,
+        "_planar": ls.leansteer_planar_rates, "_segway_terms": sg.segway_terms,
+        **{name: f.py_func for name, f in callees.items()},
+    }
+    module = globals()
+    saved = {name: module[name] for name in swap}
+    module.update(swap)
+    try:
+        yield {name: k.py_func for name, k in kernels.items()}
+    finally:
+        module.update(saved)
+
+
 __all__ = [
     "LeanSteerConstants",
     "SegwayConstants",
+    "interpreted",
     "leansteer_constants",
     "leansteer_rk4",
     "segway_accelerations",

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -18,19 +20,8 @@ CONFIGS = Path(__file__).resolve().parents[3] / "configs"
 N = 400
 
 
-def _python(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Make the kernels' Python source call the model's Python functions (the compiled ones are
-    already compiled: numba froze its callees then)."""
-    monkeypatch.setattr(physics, "_steer", ls.leansteer_steer_terms)
-    monkeypatch.setattr(physics, "_roll", ls.leansteer_roll_acceleration)
-    monkeypatch.setattr(physics, "_planar", ls.leansteer_planar_rates)
-    monkeypatch.setattr(physics, "_segway_terms", sg.segway_terms)
-    monkeypatch.setattr(physics, "_segway_accelerations", physics._segway_accelerations.py_func)
-    monkeypatch.setattr(physics, "_segway_rhs", physics._segway_rhs.py_func)
-
-
 @pytest.mark.parametrize("config_name", ["escooter", "bicycle-red"])
-def test_leansteer_step_is_bit_identical_to_python(config_name: str, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_leansteer_step_is_bit_identical_to_python(config_name: str) -> None:
     """Random states and inputs (zero and non-zero acceleration and side force, jammed or not):
     the compiled RK4 step gives exactly the floats the interpreter computes from the same source."""
     params = LeanSteerParams.from_config(load_config(CONFIGS / f"{config_name}.yaml"))
@@ -43,13 +34,15 @@ def test_leansteer_step_is_bit_identical_to_python(config_name: str, monkeypatch
         side = 0.0 if k % 2 == 0 else float(rng.normal() * 50)
         cases.append((*x, float(rng.normal()), k % 5 == 0, accel, side, 50.0, 1e-3, constants))
     compiled = [physics.leansteer_rk4(*c) for c in cases]
-    _python(monkeypatch)
-    interpreted = [physics.leansteer_rk4.py_func(*c) for c in cases]
+    with physics.interpreted() as python:
+        interpreted = [python["leansteer_rk4"](*c) for c in cases]
+        assert physics._steer is ls.leansteer_steer_terms  # really the interpreter's model
+    assert physics._steer is not ls.leansteer_steer_terms
     assert compiled == interpreted
     assert len({c[3] for c in compiled}) == N  # the states moved, each differently
 
 
-def test_segway_step_is_bit_identical_to_python(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_segway_step_is_bit_identical_to_python() -> None:
     params = SegwayParams.from_config(load_config(CONFIGS / "segway.yaml"))
     constants = physics.segway_constants(params)
     m_x = 2.0 * params.M_W + params.M_B + 2.0 * params.I_W / params.R**2
@@ -61,11 +54,11 @@ def test_segway_step_is_bit_identical_to_python(monkeypatch: pytest.MonkeyPatch)
         cases.append((*x, c, yaw_acc, f, k % 4 == 0, 1e-3, constants, m_x))
     compiled = [physics.segway_rk4(*c) for c in cases]
     accelerations = [physics.segway_accelerations(c[0], c[1], c[8], c[10], c[11], constants, m_x) for c in cases]
-    _python(monkeypatch)
-    assert compiled == [physics.segway_rk4.py_func(*c) for c in cases]
-    assert accelerations == [
-        physics.segway_accelerations.py_func(c[0], c[1], c[8], c[10], c[11], constants, m_x) for c in cases
-    ]
+    with physics.interpreted() as python:
+        assert compiled == [python["segway_rk4"](*c) for c in cases]
+        assert accelerations == [
+            python["segway_accelerations"](c[0], c[1], c[8], c[10], c[11], constants, m_x) for c in cases
+        ]
     assert accelerations[1] == sg.segway_terms(cases[1][0], cases[1][1], cases[1][8], cases[1][10], params)
 
 
@@ -74,3 +67,18 @@ def test_constants_carry_the_model_parameters() -> None:
     named = physics.LeanSteerConstants(*physics.leansteer_constants(params))
     assert named._k == params._k and named.h_m == params.h_m and named._trail_coeff == params._trail_coeff
     assert named._asdict()["_sin_lambda"] == params._sin_lambda
+
+
+def test_the_disk_cache_is_keyed_on_the_model_sources() -> None:
+    """numba alone re-compiles a cached kernel only when the kernel's own file changes; the key
+    also carries a hash of the model files, so an edit of the model is never run from a stale cache."""
+    params = LeanSteerParams.from_config(load_config(CONFIGS / "escooter.yaml"))
+    physics.leansteer_rk4(*([0.0] * 8), 0.0, False, 0.0, 0.0, 50.0, 1e-3, physics.leansteer_constants(params))
+    kernel: Any = physics.leansteer_rk4
+    sig = kernel.signatures[0]
+    key = kernel._cache._index_key(sig, kernel.targetctx.codegen())
+    assert key[-1] == physics.MODEL_STAMP
+    digest = hashlib.sha256()
+    for module in (ls, sg, physics):
+        digest.update(Path(str(module.__file__)).read_bytes())
+    assert digest.hexdigest() == physics.MODEL_STAMP
