@@ -11,8 +11,7 @@ vehicle:
   c_m: 0.06                    # S1 appendix C: trail
   m_kg: 45.0                   # S1 appendix C
   lambda_deg: 70.0             # S1 appendix C
-  imu_height_m: 0.615          # S1 appendix C (Autobike's LoadBikeParameters: 0.71, roll mounting 0 deg); the
-                               # replay's roll hardly depends on it since a_y reads a static tilt through g
+  imu_height_m: 0.615          # S1 appendix C (Autobike's LoadBikeParameters: 0.71, roll mounting 0 deg)
 motors:
   drive:                       # assumed like the e-scooter: VESC hub drive
     gear_ratio: 1.0            # our value (direct drive hub)
@@ -47,8 +46,8 @@ calibration:
   # standing still the logged yaw rate averages 0.001 and 0.009 rad/s (not -0.099), and the
   # on-board roll follows asin(logged a_y / g) to +0.43 and +0.16 deg on average, so its filter
   # read the logged a_y, bias already out (with 0.58 m/s^2 left in they would differ by 3.4 deg).
-  # Removing it once more moves our roll 2.5 deg away from the on-board one; as the logs
-  # are, our roll minus the on-board roll averages -0.21 and -0.11 deg (data3, data10).
+  # Applying it once more is no fix for our roll offset (+1.6 and +4.0 deg in data3, data10):
+  # that offset is our a_y model's (docs/autobike.md, "Findings").
   # This config drives the SIMULATED bike, whose simulated IMU has offsets of its own: its
   # calibration stays 0 here. A hardware config for the red bike carries them:
   # `scooterdeck config import-labview configuration.xml --base this --out red-hw.yaml`.
