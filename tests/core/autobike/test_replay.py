@@ -105,8 +105,8 @@ def test_the_red_bike_roll_offset_is_gone(shared_reference: Path, configs_dir: P
                                           session: str) -> None:
     """Our roll minus the on-board roll on the red bike's logs: mean within 1 deg.
 
-    The offset (+1.6 and +4.0 deg before, following the IMU height) came from our a_y
-    model, which read a static tilt through g (1 - h_imu / h), -0.18 g at the bike's
+    The offset (+1.6 and +4.0 deg, following the IMU height) comes from our a_y
+    model, which reads a static tilt through g (1 - h_imu / h), -0.18 g at the bike's
     0.615 m (docs/autobike.md, "Findings"). Bound: 1 deg, the on-board filter's own
     departure from the static tilt asin(a_y / g) standing still (1 s means up to 1.0 and
     1.3 deg; on average +0.43 and +0.16 deg): agreement within the reference's own error.
@@ -129,6 +129,9 @@ def test_the_red_bike_roll_offset_is_gone(shared_reference: Path, configs_dir: P
     result = replay_run(run, config)
     ours = [m for m in result.estimates if isinstance(m, LeanSteerEstimate)]
     offset = _mean_roll_offset_deg(run, ours)
+    print(f"\n{session}: mean(ours - on-board roll) {offset:+.2f} deg; RMS {result.metrics.roll_rms_deg:.2f} deg, "
+          f"above 0.3 Hz {result.metrics.roll_rms_above_0_3_hz_deg:.2f} deg")
+    assert abs(offset) < 1.0
     bias = float(parse_labview_xml((folder / "configuration.xml").read_text())["Accelerometer Bias/Y (m/s)"])
     assert bias == pytest.approx(0.5797)
     twice = RunFile(
@@ -142,8 +145,5 @@ def test_the_red_bike_roll_offset_is_gone(shared_reference: Path, configs_dir: P
     shifted = _mean_roll_offset_deg(twice, [m for m in replay_run(twice, config).estimates
                                            if isinstance(m, LeanSteerEstimate)])
     expected = math.degrees(math.asin(bias / G_STANDARD_M_S2))
-    print(f"\n{session}: mean(ours - on-board roll) {offset:+.2f} deg; RMS {result.metrics.roll_rms_deg:.2f} deg, "
-          f"above 0.3 Hz {result.metrics.roll_rms_above_0_3_hz_deg:.2f} deg; with the bias removed twice "
-          f"{shifted:+.2f} deg (moved {offset - shifted:.2f}, asin(b/g) {expected:.2f})")
-    assert abs(offset) < 1.0
+    print(f"with the bias removed twice {shifted:+.2f} deg (moved {offset - shifted:.2f}, asin(b/g) {expected:.2f})")
     assert 0.5 * expected < offset - shifted <= expected
