@@ -14,7 +14,7 @@ const $ = (id) => document.getElementById(id);
 // One render tick every TICK_MS checks the link warning; the plots, the strip and the link
 // line repaint every PAINT_EVERY-th tick (5 Hz), the map every MAP_EVERY-th (2.5 Hz). Each
 // repaint is a frame, and on this machine a frame costs about 1 % of a core per Hz in all
-// (README, "The panel's cost"): 5 Hz keeps the panel under the 15 %, 10 Hz did not.
+// (README, "The panel's cost"): at 5 Hz the panel measured 12-15 %, at 10 Hz 17-19 %.
 const TICK_MS = 100;
 const PAINT_EVERY = 2;
 const MAP_EVERY = 4;
