@@ -261,6 +261,20 @@ def bare_chromium(profile: Path) -> Iterator[Cdp]:
 # --------------------------------------------------------------------------- the measurement
 
 
+def take_control(cdp: Cdp) -> None:
+    """Click "Take control" until the panel holds it (the page may still move its layout
+    just after it is ready, and a click on where the button was is lost)."""
+    held = "window.__scooterdeck.haveControl && window.__scooterdeck.controlAttached"
+    for _ in range(3):
+        cdp.wait_for("!document.getElementById('take-control').disabled", what="Take control stayed disabled")
+        cdp.click("#take-control")
+        with contextlib.suppress(AssertionError):
+            cdp.wait_for(held, timeout_s=8.0)
+            return
+    refusal = cdp.evaluate("document.getElementById('refusal').textContent")
+    raise AssertionError(f"the panel did not take control: {refusal!r}")
+
+
 def measure_blank(seconds: float) -> dict[str, float]:
     """The browser on its blank page, once it has settled (its start-up, or the panel's
     teardown, done: a second under 2 % of a core, or 15 s)."""
@@ -295,8 +309,7 @@ def test_panel_cpu_with_plots_running_and_the_3d_tab_closed(tmp_path: Path, cons
         cdp.navigate(console.login_url)
         cdp.wait_for("document.body?.dataset.ready === 'true'", what="the panel did not load")
         cdp.evaluate("window.__errors = []; addEventListener('error', (e) => window.__errors.push(String(e.message)))")
-        cdp.click("#take-control")
-        cdp.wait_for("window.__scooterdeck.haveControl && window.__scooterdeck.controlAttached", what="no control")
+        take_control(cdp)
         calibrate(console)
         cdp.wait_for("!document.getElementById('start-run').disabled", what="Start stayed blocked")
         cdp.click("#start-run")
