@@ -93,6 +93,7 @@ class PathErrors:
             path_heading_rad=self.path_heading_rad[members],
             index=self.index[members],
             curvature_ahead_1_m=ahead,
+            ahead_m=None if self.ahead_m is None else self.ahead_m[members],
         )
 
 

@@ -204,7 +204,12 @@ def test_the_preview_is_the_same_for_one_vehicle_and_for_many(params: LeanSteerP
     yaws, speeds = np.array([0.0, 0.05, 0.3, 0.6]), np.array([1.5, 2.5, 3.5, 6.0])
     roll, rate = np.array([0.0, -0.05, -0.1, -0.2]), np.array([0.0, 0.1, -0.1, 0.0])
     steer = np.array([0.0, 0.1, 0.2, 0.1])
-    many = path_tracking(path_errors(traj, xs, ys, yaws), roll, rate, steer, speeds, tracker)
+    errs = path_errors(traj, xs, ys, yaws)
+    many = path_tracking(errs, roll, rate, steer, speeds, tracker)
+    # a subset (the sweep's groups of scenarios) keeps everything the preview needs
+    some = np.array([1, 3])
+    np.testing.assert_allclose(path_tracking(errs.take(some), roll[some], rate[some], steer[some], speeds[some],
+                                             tracker), many[some], atol=1e-12)
     for i in range(4):
         one = path_tracking(path_errors(traj, float(xs[i]), float(ys[i]), float(yaws[i])), float(roll[i]),
                             float(rate[i]), float(steer[i]), float(speeds[i]), tracker)
