@@ -29,7 +29,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import brentq
 
 from core.config import (
     BenchmarkBicycleVehicle,
@@ -255,6 +254,10 @@ class CriticalSpeeds:
 
 
 def _roots(fn: Callable[[float], float], lo: float, hi: float, n_grid: int) -> list[float]:
+    # here, not at the top: scipy.optimize is most of a second of CPU that every
+    # ``scooterdeck`` command and console start paid, through the CLI's analysis commands
+    from scipy.optimize import brentq
+
     grid = np.linspace(lo, hi, n_grid)
     values = [fn(float(v)) for v in grid]
     roots: list[float] = []

@@ -34,7 +34,6 @@ from typing import Any
 
 import numpy as np
 from pydantic import BaseModel
-from scipy.signal import butter, filtfilt
 
 from core.autobike.mcap_io import RunFile, read_run, write_run
 from core.config import ScooterdeckConfig
@@ -271,6 +270,10 @@ def compare(ours: Sequence[BaseModel], recorded: Sequence[BaseModel], period_s: 
     band: float | None = None
     fs = 1.0 / period_s
     if len(diff) > 30:
+        # here, not at the top: scipy.signal (with scipy.stats) is over a second of CPU that
+        # every console start and command paid, through server.autobike_api, for this filter
+        from scipy.signal import butter, filtfilt
+
         b, a = butter(2, HIGH_PASS_HZ / (fs / 2.0), "high")
         band = math.degrees(_rms(filtfilt(b, a, diff)))
     corr: float | None = None
