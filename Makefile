@@ -36,7 +36,7 @@ lint: $(STAMP)
 	$(BIN)/ruff check core server scooterdeck tests bench examples
 	$(BIN)/mypy
 
-# Two workers (pytest-xdist): the browser tests in one group, every other module in its own
+# Two workers (pytest-xdist): the real-time tests in one group, every other module in its own
 # (tests/conftest.py). `make test TEST_JOBS=` runs the suite in one process, as before.
 TEST_JOBS ?= -n 2 --dist loadgroup --no-loadscope-reorder
 

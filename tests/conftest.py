@@ -33,30 +33,33 @@ def shared_reference() -> Path:
 # --------------------------------------------------------------------------- make test: two workers
 
 #: Under pytest-xdist (``make test`` runs ``-n 2 --dist loadgroup``) one group runs on one
-#: worker, in collection order. The browser tests form one group: one chromium, console and
-#: 3D view at a time, as the serial suite has them (a busy browser made the panel's timings
-#: flaky); every other module is a group of its own, so that its module-scoped fixtures
-#: (a real runtime, a served console) start once and its tests keep their order.
-BROWSER_GROUP = "browser"
+#: worker, in collection order. Everything that runs in real time (the browser and its
+#: console, the served runtime, the loop's deadlines, e-stop latency, heartbeats, the
+#: recorder, devices on pseudo-terminals) is one group: those tests run one after another
+#: as in the serial suite, never two at once. Every other module (the simulations, models,
+#: estimators, configs: virtual time only) is a group of its own, run on the other worker,
+#: so that module-scoped fixtures start once and a module's tests keep their order.
+REALTIME_GROUP = "realtime"
+REALTIME_DIRS = tuple(REPO / "tests" / d for d in ("web", "server", "core/runtime", "core/drivers"))
 
 
 def _xdist_group(item: pytest.Item) -> str:
     path = Path(str(item.path)).resolve()
-    if path.is_relative_to(REPO / "tests" / "web"):
-        return BROWSER_GROUP
+    if any(path.is_relative_to(d) for d in REALTIME_DIRS):
+        return REALTIME_GROUP
     return path.relative_to(REPO).as_posix()
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """Under xdist: mark each test's group, and queue the browser group first.
+    """Under xdist: mark each test's group, and queue the real-time group first.
 
-    The browser group is the longest (minutes): started first, it runs beside the others
-    instead of after them (with ``--no-loadscope-reorder`` the queue keeps this order).
-    Without xdist nothing changes.
+    The real-time group is the longest (minutes): started first, it runs beside the other
+    modules instead of after them (with ``--no-loadscope-reorder`` the queue keeps this
+    order). Without xdist nothing changes.
     """
     # the workers (which collect) see ``loadgroup``; the controller sees ``dist``
     if not (getattr(config.option, "loadgroup", False) or getattr(config.option, "dist", "no") == "loadgroup"):
         return
     for item in items:
         item.add_marker(pytest.mark.xdist_group(_xdist_group(item)))
-    items.sort(key=lambda item: _xdist_group(item) != BROWSER_GROUP)  # stable: the rest keeps its order
+    items.sort(key=lambda item: _xdist_group(item) != REALTIME_GROUP)  # stable: the rest keeps its order
