@@ -29,8 +29,15 @@ df/dx and dh/dx are analytic (``_rolling``, ``_f_and_jacobian``, ``_imu_and_jaco
 ``_wheel_and_jacobian``: the model is), computed once per evaluation point together with
 f and h; tests/core/estimation/test_escooter_kf.py checks them against central
 differences of ``leansteer_rates`` / ``leansteer_imu``, and the whole step against the
-filter with numerical Jacobians and filterpy's ``update`` it replaced (no numpy call on a
-scalar, no array built twice: a Pi-class computer runs this at 100 Hz with room to spare).
+filter with numerical Jacobians and filterpy's ``update`` it replaced.
+
+The arithmetic of a step (predict, h and H of what arrived, the stacked update) is one
+compiled kernel, ``_ekf_kernel`` (numba, ``core.estimation.kernel``: compiled once and
+cached on disk), with the model terms above compiled beside it; ``escooter_kf_step``
+checks and lays out the measurements for it and turns a GNSS fix into east/north. As
+numpy calls on 7 x 7 matrices the step was ~70 µs of call overhead; compiled it is a
+few microseconds. The IMU's measurement model h(x) and its Jacobian are in one place,
+``_imu_and_jacobian`` (the kernel's update takes its rows from there).
 
 h for the IMU is ``core.models.leansteer.leansteer_imu``: specific force and rates at the
 IMU point of the rolling frame (gravity, centripetal v psi_dot, the roll and yaw
@@ -47,10 +54,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from typing import NamedTuple
 
 import numpy as np
 import pymap3d
-from scipy.linalg import lapack
 
 from core.config import LeanSteerVehicle, ScooterdeckConfig
 from core.estimation import (
@@ -61,6 +68,7 @@ from core.estimation import (
     checked_scalar,
     checked_vector,
 )
+from core.estimation.kernel import compiled
 from core.models.leansteer import (
     IDELTA,
     IPHI,
@@ -106,10 +114,22 @@ class EscooterKfParams:
     initial_std: tuple[float, ...] = (10.0, 10.0, math.pi, 0.1, 0.3, 0.1, 2.0)
     fd_step: float = 1e-6  # relative step of the numerical derivatives the analytic ones are tested on
     _q_density: FloatArray = field(init=False, repr=False, compare=False)
+    kernel: KernelParams = field(init=False, repr=False, compare=False)
+    """The same figures as the compiled step takes them."""
+    _packed: FloatArray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         q = (self.q_position, self.q_position, self.q_yaw, self.q_roll, self.q_roll_rate, self.q_steer, self.q_speed)
         object.__setattr__(self, "_q_density", np.array(q, dtype=np.float64))
+        m = self.model
+        kernel = KernelParams(
+            m._sin_lambda, m._k, m._k2, m._inv_b, m._inv_h, m._lr_h, m._g_h, m._trail_coeff, m.lr_m, m.g_m_s2,
+            *self.imu_offset_m, *self.gps_offset_m, self.r_wheel_m,
+            self.sigma_gnss_m, self.sigma_accel_m_s2**2, self.sigma_gyro_rad_s**2, self.sigma_steer_rad**2,
+            self.sigma_speed_m_s**2, *q,
+        )
+        object.__setattr__(self, "kernel", kernel)
+        object.__setattr__(self, "_packed", np.array(kernel, dtype=np.float64))
 
     @classmethod
     def from_config(cls, config: ScooterdeckConfig) -> EscooterKfParams:
@@ -185,12 +205,59 @@ _DYNAMIC = (IPSI, IPHI, IPHI_DOT, IDELTA, IV)
 """The states the model's right-hand side depends on (not X, Y)."""
 _ROLLING = (IPHI, IPHI_DOT, IDELTA, IV)
 """The states the IMU and the wheel speed depend on."""
-_EYE = np.eye(N_STATES)
-_EYE.setflags(write=False)
 
 
-@dataclass(frozen=True, slots=True)
-class _Rolling:
+class KernelParams(NamedTuple):
+    """Everything the compiled step needs of ``EscooterKfParams``, as floats (SI units).
+
+    Built once per ``EscooterKfParams`` (``EscooterKfParams.kernel``) and handed to the
+    kernel as one float64 array in this order (``_unpack`` turns it back into this tuple
+    inside the kernel: a tuple of 30 floats costs more to pass than one array).
+    """
+
+    # the model's derived constants (``core.models.leansteer.LeanSteerParams``)
+    sin_lambda: float
+    k: float  # lr / b
+    k2: float
+    inv_b: float
+    inv_h: float
+    lr_h: float  # lr / h
+    g_h: float  # g / h
+    trail_coeff: float
+    lr_m: float
+    g_m_s2: float
+    # geometry
+    imu_dx_m: float
+    imu_dy_m: float
+    imu_dz_m: float
+    gps_dx_m: float
+    gps_dy_m: float
+    r_wheel_m: float
+    # measurement noise: the GNSS floor (m), the others as variances
+    sigma_gnss_m: float
+    var_accel: float
+    var_gyro: float
+    var_steer: float
+    var_speed: float
+    # process noise densities, state order
+    q_x: float
+    q_y: float
+    q_yaw: float
+    q_roll: float
+    q_roll_rate: float
+    q_steer: float
+    q_speed: float
+
+
+@compiled
+def _unpack(a: FloatArray) -> KernelParams:
+    return KernelParams(
+        a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7], a[8], a[9], a[10], a[11], a[12], a[13], a[14],
+        a[15], a[16], a[17], a[18], a[19], a[20], a[21], a[22], a[23], a[24], a[25], a[26], a[27],
+    )
+
+
+class _Rolling(NamedTuple):
     """The lean-steer right-hand side at one state, and its partial derivatives (accel = 0).
 
     Derivatives ``*_d`` (by delta) and ``*_v`` (by v); the roll acceleration's by phi too.
@@ -217,7 +284,8 @@ class _Rolling:
     kt_d: float
 
 
-def _rolling(phi: float, delta: float, v: float, steer_rate: float, m: LeanSteerParams) -> _Rolling:
+@compiled
+def _rolling(phi: float, delta: float, v: float, steer_rate: float, m: KernelParams) -> _Rolling:
     """``leansteer_rates`` (accel and side force 0) with its analytic derivatives.
 
     With T = tan delta, t = sin(lambda) T (tan delta_f), k = lr/b, cb = cos(beta) =
@@ -229,16 +297,16 @@ def _rolling(phi: float, delta: float, v: float, steer_rate: float, m: LeanSteer
     """
     tan_d = math.tan(delta)
     sec2 = 1.0 + tan_d * tan_d
-    sl = m._sin_lambda
+    sl = m.sin_lambda
     t = sl * tan_d
     t_d = sl * sec2
     t_dot = sl * steer_rate * sec2
     t_dot_d = 2.0 * tan_d * t_dot
-    k = m._k
+    k = m.k
     kt = k * t
     cb = 1.0 / math.sqrt(1.0 + kt * kt)
     cb_d = -k * kt * cb * cb * cb * t_d
-    inv_b = m._inv_b
+    inv_b = m.inv_b
     v_r = v * cb
     v_r_d = v * cb_d
     psi_dot = v_r * t * inv_b
@@ -248,17 +316,17 @@ def _rolling(phi: float, delta: float, v: float, steer_rate: float, m: LeanSteer
     psi_ddot = v * cb3 * t_dot * inv_b
     psi_ddot_d = v * (3.0 * cb * cb * cb_d * t_dot + cb3 * t_dot_d) * inv_b
     psi_ddot_v = cb3 * t_dot * inv_b
-    inv_h, lr_h = m._inv_h, m._lr_h
+    inv_h, lr_h = m.inv_h, m.lr_h
     lateral = inv_h * v_r * psi_dot + lr_h * psi_ddot
     lateral_d = inv_h * (v_r_d * psi_dot + v_r * psi_dot_d) + lr_h * psi_ddot_d
     lateral_v = inv_h * (cb * psi_dot + v_r * psi_dot_v) + lr_h * psi_ddot_v
     s_phi, c_phi = math.sin(phi), math.cos(phi)
     sc = s_phi * c_phi
     pd2 = psi_dot * psi_dot
-    trail = -m._trail_coeff * math.atan(t)
-    trail_d = -m._trail_coeff * t_d / (1.0 + t * t)
-    phi_ddot = m._g_h * s_phi + c_phi * lateral + pd2 * sc + trail
-    phi_ddot_phi = m._g_h * c_phi - s_phi * lateral + pd2 * (c_phi * c_phi - s_phi * s_phi)
+    trail = -m.trail_coeff * math.atan(t)
+    trail_d = -m.trail_coeff * t_d / (1.0 + t * t)
+    phi_ddot = m.g_h * s_phi + c_phi * lateral + pd2 * sc + trail
+    phi_ddot_phi = m.g_h * c_phi - s_phi * lateral + pd2 * (c_phi * c_phi - s_phi * s_phi)
     phi_ddot_d = c_phi * lateral_d + 2.0 * psi_dot * psi_dot_d * sc + trail_d
     phi_ddot_v = c_phi * lateral_v + 2.0 * psi_dot * psi_dot_v * sc
     return _Rolling(
@@ -267,15 +335,18 @@ def _rolling(phi: float, delta: float, v: float, steer_rate: float, m: LeanSteer
     )
 
 
-def _f_and_jacobian(x: FloatArray, steer_rate: float, p: EscooterKfParams) -> tuple[list[float], FloatArray]:
+@compiled
+def _f_and_jacobian(x: FloatArray, steer_rate: float, p: KernelParams) -> tuple[FloatArray, FloatArray]:
     """f(x, u) (``leansteer_rates``, accel 0) and df/dx, analytic (tested against differences)."""
-    psi, phi, phi_dot, delta, v = x[IPSI], x[IPHI], x[IPHI_DOT], x[IDELTA], x[IV]
-    r = _rolling(float(phi), float(delta), float(v), steer_rate, p.model)
+    psi, phi_dot = x[IPSI], x[IPHI_DOT]
+    r = _rolling(x[IPHI], x[IDELTA], x[IV], steer_rate, p)
     c_psi, s_psi = math.cos(psi), math.sin(psi)
     ex = c_psi - r.kt * s_psi  # cos(psi + beta) / cos(beta)
     ey = s_psi + r.kt * c_psi
     xd, yd = r.v_r * ex, r.v_r * ey
-    f = [xd, yd, r.psi_dot, float(phi_dot), r.phi_ddot, steer_rate, 0.0]
+    f = np.empty(N_STATES)
+    f[IX], f[IY], f[IPSI], f[IPHI] = xd, yd, r.psi_dot, phi_dot
+    f[IPHI_DOT], f[IDELTA], f[IV] = r.phi_ddot, steer_rate, 0.0
     J = np.zeros((N_STATES, N_STATES))
     J[IX, IPSI] = -yd
     J[IX, IDELTA] = r.v_r_d * ex - r.v_r * r.kt_d * s_psi
@@ -292,21 +363,23 @@ def _f_and_jacobian(x: FloatArray, steer_rate: float, p: EscooterKfParams) -> tu
     return f, J
 
 
-def _imu_and_jacobian(x: FloatArray, steer_rate: float, p: EscooterKfParams) -> tuple[list[float], list[float]]:
-    """h_imu = (a_y, omega_x, omega_z) and its derivatives by (phi, phi_dot, delta, v).
+@compiled
+def _imu_and_jacobian(x: FloatArray, steer_rate: float, p: KernelParams) -> tuple[FloatArray, FloatArray]:
+    """h_imu = (a_y, omega_x, omega_z) and its derivatives by (phi, phi_dot, delta, v): the IMU's h(x).
 
-    The terms of ``core.models.leansteer.imu_kinematics`` (a point ``lr + dx`` ahead of
-    the rear contact, ``dy`` left, ``dz`` up): r2 = cos phi dy - sin phi dz and
+    The one place of the IMU's measurement model in the filter (the reference it is tested
+    on is ``leansteer_imu``, in ``_h_imu``). The terms of
+    ``core.models.leansteer.imu_kinematics`` (a point ``lr + dx`` ahead of the rear
+    contact, ``dy`` left, ``dz`` up): r2 = cos phi dy - sin phi dz and
     a_y = cos phi a2 + sin phi (r3'' + g),
     a2 = v_r psi_dot + r2'' + psi_ddot r1 - psi_dot^2 r2. Returned as (h, dh) with dh
-    the 3 x 4 derivatives row by row.
+    the 3 x 4 derivatives (rows: a_y, omega_x, omega_z; columns: ``_ROLLING``).
     """
-    m = p.model
-    phi, w, delta, v = float(x[IPHI]), float(x[IPHI_DOT]), float(x[IDELTA]), float(x[IV])
-    r = _rolling(phi, delta, v, steer_rate, m)
+    phi, w, delta, v = x[IPHI], x[IPHI_DOT], x[IDELTA], x[IV]
+    r = _rolling(phi, delta, v, steer_rate, p)
     s, c = r.s_phi, r.c_phi
-    r1 = m.lr_m + p.imu_offset_m[0]
-    L, Hh = p.imu_offset_m[1], p.imu_offset_m[2]
+    r1 = p.lr_m + p.imu_dx_m
+    L, Hh = p.imu_dy_m, p.imu_dz_m
     A, A_phi, A_d, A_v = r.phi_ddot, r.phi_ddot_phi, r.phi_ddot_d, r.phi_ddot_v
     w2 = w * w
     r2 = c * L - s * Hh
@@ -325,28 +398,30 @@ def _imu_and_jacobian(x: FloatArray, steer_rate: float, p: EscooterKfParams) -> 
     a2_w = r2dd_w
     a2_d = r.v_r_d * pd + r.v_r * r.psi_dot_d + lever2 * A_d + r.psi_ddot_d * r1 - 2.0 * pd * r.psi_dot_d * r2
     a2_v = r.v_r_v * pd + r.v_r * r.psi_dot_v + lever2 * A_v + r.psi_ddot_v * r1 - 2.0 * pd * r.psi_dot_v * r2
-    f3 = r3dd + m.g_m_s2
-    h = [c * a2 + s * f3, w, pd * c]
-    dh = [
-        -s * a2 + c * a2_phi + c * f3 + s * r3dd_phi, c * a2_w + s * r3dd_w,
-        c * a2_d + s * lever3 * A_d, c * a2_v + s * lever3 * A_v,
-        0.0, 1.0, 0.0, 0.0,
-        -pd * s, 0.0, r.psi_dot_d * c, r.psi_dot_v * c,
-    ]
+    f3 = r3dd + p.g_m_s2
+    h = np.empty(3)
+    h[0], h[1], h[2] = c * a2 + s * f3, w, pd * c
+    dh = np.empty((3, 4))
+    dh[0, 0] = -s * a2 + c * a2_phi + c * f3 + s * r3dd_phi
+    dh[0, 1] = c * a2_w + s * r3dd_w
+    dh[0, 2] = c * a2_d + s * lever3 * A_d
+    dh[0, 3] = c * a2_v + s * lever3 * A_v
+    dh[1, 0], dh[1, 1], dh[1, 2], dh[1, 3] = 0.0, 1.0, 0.0, 0.0
+    dh[2, 0], dh[2, 1], dh[2, 2], dh[2, 3] = -pd * s, 0.0, r.psi_dot_d * c, r.psi_dot_v * c
     return h, dh
 
 
-def _wheel_and_jacobian(x: FloatArray, p: EscooterKfParams) -> tuple[float, float, float]:
+@compiled
+def _wheel_and_jacobian(x: FloatArray, p: KernelParams) -> tuple[float, float, float]:
     """Front wheel ground speed v sqrt((1 + t^2) / (1 + k^2 t^2)) (m/s), and its d/d delta, d/d v."""
-    m = p.model
-    tan_d = math.tan(float(x[IDELTA]))
-    sl = m._sin_lambda
+    tan_d = math.tan(x[IDELTA])
+    sl = p.sin_lambda
     t = sl * tan_d
     t_d = sl * (1.0 + tan_d * tan_d)
-    k2 = m._k2
+    k2 = p.k2
     den = 1.0 + k2 * t * t
     root = math.sqrt((1.0 + t * t) / den)
-    v = float(x[IV])
+    v = x[IV]
     # d root / dt = t (1 - k^2) / (den^2 root)
     return v * root, v * t * (1.0 - k2) / (den * den * root) * t_d, root
 
@@ -373,6 +448,198 @@ def _h_wheel(x: FloatArray, p: EscooterKfParams) -> FloatArray:
     return np.array([x[IV] * math.sqrt((1.0 + t * t) / (1.0 + k * k * t * t))])
 
 
+# --------------------------------------------------------------------------- the compiled step
+
+# what arrived (bits of ``flags``) and where its values are in the measurement vector ``z``
+_HAS_GNSS, _HAS_HEADING, _HAS_IMU, _HAS_STEER, _HAS_WHEEL = 1, 2, 4, 8, 16
+_Z_EAST, _Z_NORTH, _Z_H_ACC, _Z_YAW = range(4)
+_Z_ACCEL, _Z_GYRO = 4, 7  # x, y, z of each
+_Z_STEER, _Z_WHEEL = 10, 11
+_N_Z = 12
+_MAX_ROWS = 7  # GNSS 2 + IMU 3 + steer 1 + wheel 1
+_HEADING_UNKNOWN_VAR = 0.5**2
+_HEADING_INIT_VAR = math.radians(10.0) ** 2
+
+
+@compiled
+def _ekf_kernel(
+    x0: FloatArray, P0: FloatArray, u: float, dt: float, packed: FloatArray, z: FloatArray, flags: int
+) -> tuple[FloatArray, FloatArray, int]:
+    """One EKF cycle on new arrays (x0, P0 untouched): (x, P, 0), or (x0, P0, 1) if z is not finite.
+
+    The equations of the module docstring. ``z`` holds the measurements ``flags`` says
+    arrived, at the ``_Z_*`` places: east/north of the origin (m) and the receiver's
+    h_acc (m), the receiver's course as a yaw (rad, used only while the yaw is unknown),
+    the IMU's specific force and rates (body x, y, z), the steer angle (rad), the front
+    wheel's ground speed (m/s); zeros elsewhere.
+    """
+    n = N_STATES
+    for i in range(_N_Z):
+        if not math.isfinite(z[i]):
+            return x0, P0, 1
+    p = _unpack(packed)
+
+    # ---- predict: x- = x + dt f, P- = F P F^T + Q dt with F = I + dt df/dx
+    f, F = _f_and_jacobian(x0, u, p)
+    x = np.empty(n)
+    for i in range(n):
+        x[i] = x0[i] + dt * f[i]
+        for j in range(n):
+            F[i, j] *= dt
+        F[i, i] += 1.0
+    FP = np.zeros((n, n))
+    for i in range(n):
+        for k in range(n):
+            fik = F[i, k]
+            if fik != 0.0:  # F is sparse: I plus the model's 12 derivatives
+                for j in range(n):
+                    FP[i, j] += fik * P0[k, j]
+    P = np.zeros((n, n))
+    for i in range(n):
+        for k in range(n):
+            fik = F[i, k]
+            if fik != 0.0:
+                for j in range(n):
+                    P[j, i] += FP[j, k] * fik
+    q = (p.q_x, p.q_y, p.q_yaw, p.q_roll, p.q_roll_rate, p.q_steer, p.q_speed)
+    for i in range(n):
+        P[i, i] += q[i] * dt
+
+    # ---- innovations y = z - h(x-), rows of H = dh/dx at x-, variances R
+    H = np.zeros((_MAX_ROWS, n))
+    y = np.empty(_MAX_ROWS)
+    r = np.empty(_MAX_ROWS)
+    m = 0
+    if flags & _HAS_GNSS:
+        if flags & _HAS_HEADING and P[IPSI, IPSI] > _HEADING_UNKNOWN_VAR:
+            # a heading still unknown is taken from the receiver's course over ground
+            x[IPSI] = z[_Z_YAW]
+            for i in range(n):
+                P[IPSI, i] = 0.0
+                P[i, IPSI] = 0.0
+            P[IPSI, IPSI] = _HEADING_INIT_VAR
+        sigma = max(p.sigma_gnss_m, z[_Z_H_ACC])
+        dx, dy = p.gps_dx_m, p.gps_dy_m
+        c, s = math.cos(x[IPSI]), math.sin(x[IPSI])
+        y[m] = z[_Z_EAST] - (x[IX] + c * dx - s * dy)
+        y[m + 1] = z[_Z_NORTH] - (x[IY] + s * dx + c * dy)
+        H[m, IX] = 1.0
+        H[m, IPSI] = -s * dx - c * dy
+        H[m + 1, IY] = 1.0
+        H[m + 1, IPSI] = c * dx - s * dy
+        r[m] = r[m + 1] = sigma * sigma
+        m += 2
+    if flags & _HAS_IMU:
+        h, dh = _imu_and_jacobian(x, u, p)
+        y[m] = z[_Z_ACCEL + 1] - h[0]  # a_y
+        y[m + 1] = z[_Z_GYRO] - h[1]  # omega_x
+        y[m + 2] = z[_Z_GYRO + 2] - h[2]  # omega_z
+        for i in range(3):
+            H[m + i, IPHI] = dh[i, 0]
+            H[m + i, IPHI_DOT] = dh[i, 1]
+            H[m + i, IDELTA] = dh[i, 2]
+            H[m + i, IV] = dh[i, 3]
+        r[m] = p.var_accel
+        r[m + 1] = r[m + 2] = p.var_gyro
+        m += 3
+    if flags & _HAS_STEER:
+        y[m] = z[_Z_STEER] - x[IDELTA]
+        H[m, IDELTA] = 1.0
+        r[m] = p.var_steer
+        m += 1
+    if flags & _HAS_WHEEL:
+        hw, hw_d, hw_v = _wheel_and_jacobian(x, p)
+        y[m] = z[_Z_WHEEL] - hw
+        H[m, IDELTA] = hw_d
+        H[m, IV] = hw_v
+        r[m] = p.var_speed
+        m += 1
+
+    if m > 0:
+        # S = H P H^T + R, K = P H^T S^-1, x += K y, P -= K (P H^T)^T. filterpy's ``update``
+        # computes the same P in Joseph form, (I - KH) P (I - KH)^T + K R K^T, equal for
+        # this (optimal) K up to round-off (tests: 1e-6 of P's largest entry) at a third of
+        # the matrix products.
+        PHt = np.empty((n, m))
+        Kt = np.empty((m, n))  # (P H^T)^T, then solved in place for K^T = S^-1 (P H^T)^T
+        for i in range(n):
+            for a in range(m):
+                acc = 0.0
+                for j in range(n):
+                    acc += P[i, j] * H[a, j]
+                PHt[i, a] = Kt[a, i] = acc
+        S = np.empty((m, m))
+        for a in range(m):
+            for b in range(m):
+                acc = 0.0
+                for j in range(n):
+                    acc += H[a, j] * PHt[j, b]
+                S[a, b] = acc
+            S[a, a] += r[a]
+        _solve_spd(S, Kt)
+        for i in range(n):
+            acc = 0.0
+            for a in range(m):
+                acc += y[a] * Kt[a, i]
+            x[i] += acc
+            for j in range(n):
+                acc = 0.0
+                for a in range(m):
+                    acc += PHt[i, a] * Kt[a, j]
+                P[i, j] -= acc
+    for i in range(n):  # symmetrize: the round-off asymmetry the update leaves
+        for j in range(i + 1, n):
+            P[i, j] = P[j, i] = 0.5 * (P[i, j] + P[j, i])
+    return x, P, 0
+
+
+@compiled
+def _solve_spd(S: FloatArray, B: FloatArray) -> None:
+    """B := S^-1 B for a symmetric positive definite S (m x m) by Cholesky, B (m x k).
+
+    S is positive definite while P is (R > 0); should round-off ever break that, numpy's
+    LU solve (LAPACK) gives the answer instead.
+    """
+    m, k = B.shape
+    L = np.zeros((m, m))
+    for i in range(m):
+        for j in range(i + 1):
+            acc = S[i, j]
+            for t in range(j):
+                acc -= L[i, t] * L[j, t]
+            if i == j:
+                if acc <= 0.0:
+                    B[:, :] = np.linalg.solve(S, B)
+                    return
+                L[i, i] = math.sqrt(acc)
+            else:
+                L[i, j] = acc / L[j, j]
+    for c in range(k):  # L L^T X = B: forward, then back substitution
+        for i in range(m):
+            acc = B[i, c]
+            for t in range(i):
+                acc -= L[i, t] * B[t, c]
+            B[i, c] = acc / L[i, i]
+        for i in range(m - 1, -1, -1):
+            acc = B[i, c]
+            for t in range(i + 1, m):
+                acc -= L[t, i] * B[t, c]
+            B[i, c] = acc / L[i, i]
+
+
+def _float(name: str, value: object) -> float:
+    """A measurement as a float: a Python float passes as it is (the kernel checks it is finite)."""
+    return value if type(value) is float else checked_scalar(name, value)
+
+
+def _floats3(name: str, value: object) -> tuple[float, ...]:
+    """A 3-vector as a tuple of floats: a tuple of three floats passes as it is (the kernel checks them)."""
+    if type(value) is tuple and len(value) == 3 and type(value[0]) is float and type(value[1]) is float \
+            and type(value[2]) is float:
+        return value
+    return checked_floats(name, value, 3)
+
+
 def escooter_kf_step(
     state: EscooterKfState,
     meas: EscooterMeasurements,
@@ -384,89 +651,57 @@ def escooter_kf_step(
 
     Raises MeasurementError (a ValueError) for any arrived measurement that is not finite
     or not of its shape, before computing anything: ``state`` stays the valid estimate.
+    The arithmetic is ``_ekf_kernel`` (compiled); here the measurements are checked and
+    laid out for it, and the GNSS fix becomes east/north of the origin.
     """
     dt = checked_dt(dt_s)
     u = checked_scalar("steer_rate_rad_s", steer_rate_rad_s)
+    z = [0.0] * _N_Z
+    flags = 0
+    origin = state.origin_deg
     gnss = _gnss_checked(meas)
     h_acc = _opt("gnss_h_acc_m", meas.gnss_h_acc_m)
-    gnss_speed = _opt("gnss_speed_m_s", meas.gnss_speed_m_s)
-    gnss_heading = _opt("gnss_heading_deg", meas.gnss_heading_deg)
-    accel = None if meas.accel_m_s2 is None else checked_floats("accel_m_s2", meas.accel_m_s2, 3)
-    gyro = None if meas.gyro_rad_s is None else checked_floats("gyro_rad_s", meas.gyro_rad_s, 3)
-    if (accel is None) != (gyro is None):
-        raise MeasurementError("accel_m_s2 and gyro_rad_s come together from one IMU sample")
-    steer = _opt("steer_rad", meas.steer_rad)
-    wheel = _opt("wheel_speed_rad_s", meas.wheel_speed_rad_s)
-    p = params
-
-    # ---- predict
-    f, J = _f_and_jacobian(state.x, u, p)
-    F = J
-    F *= dt
-    F += _EYE
-    x = state.x + dt * np.array(f)
-    P = F @ state.P @ F.T
-    P.flat[:: N_STATES + 1] += p._q_density * dt
-
-    # ---- GNSS origin and heading initialisation
-    origin = state.origin_deg
-    z: list[float] = []  # innovations z - h(x-)
-    r: list[float] = []
-    rows: list[tuple[int, tuple[int, ...], list[float]]] = []  # (row, states, dh/dx at those states)
+    speed = _opt("gnss_speed_m_s", meas.gnss_speed_m_s)
+    heading = _opt("gnss_heading_deg", meas.gnss_heading_deg)
     if gnss is not None:
+        lat, lon = gnss
         if origin is None:
-            origin = gnss
-        e, n, _ = pymap3d.geodetic2enu(gnss[0], gnss[1], 0.0, origin[0], origin[1], 0.0)
-        if gnss_heading is not None and gnss_speed is not None and gnss_speed >= 1.0 and P[IPSI, IPSI] > 0.5**2:
-            # a heading still unknown is taken from the receiver's course over ground
-            x[IPSI] = math.radians(90.0 - gnss_heading)
-            P[IPSI, :] = 0.0
-            P[:, IPSI] = 0.0
-            P[IPSI, IPSI] = math.radians(10.0) ** 2
-        sigma = max(p.sigma_gnss_m, h_acc if h_acc is not None else 0.0)
-        dx, dy = p.gps_offset_m
-        c, s = math.cos(x[IPSI]), math.sin(x[IPSI])
-        z += [float(e) - (x[IX] + c * dx - s * dy), float(n) - (x[IY] + s * dx + c * dy)]
-        rows += [(len(r), (IX, IPSI), [1.0, -s * dx - c * dy]), (len(r) + 1, (IY, IPSI), [1.0, c * dx - s * dy])]
-        r += [sigma**2, sigma**2]
-    if accel is not None and gyro is not None:
-        h, dh = _imu_and_jacobian(x, u, p)
-        k0 = len(r)
-        z += [accel[1] - h[0], gyro[0] - h[1], gyro[2] - h[2]]
-        rows += [(k0 + i, _ROLLING, dh[4 * i : 4 * i + 4]) for i in range(3)]
-        r += [p.sigma_accel_m_s2**2, p.sigma_gyro_rad_s**2, p.sigma_gyro_rad_s**2]
-    if steer is not None:
-        z.append(steer - x[IDELTA])
-        rows.append((len(r), (IDELTA,), [1.0]))
-        r.append(p.sigma_steer_rad**2)
-    if wheel is not None:
-        hw, hw_d, hw_v = _wheel_and_jacobian(x, p)
-        z.append(wheel * p.r_wheel_m - hw)
-        rows.append((len(r), (IDELTA, IV), [hw_d, hw_v]))
-        r.append(p.sigma_speed_m_s**2)
-
-    if r:
-        # EKF update on the innovations y = z - h(x-), H = dh/dx at x-: S = H P H^T + R,
-        # K = P H^T S^-1, x += K y, P -= K (P H^T)^T. filterpy's ``update`` computes the same
-        # P in Joseph form, (I - KH) P (I - KH)^T + K R K^T, equal for this (optimal) K up to
-        # round-off (tests: 1e-6 of P's largest entry) at a third of the matrix products.
-        H = np.zeros((len(r), N_STATES))
-        for row, states, values in rows:
-            for i, value in zip(states, values, strict=True):
-                H[row, i] = value
-        PHt = P @ H.T
-        S = H @ PHt
-        S.flat[:: len(r) + 1] += r
-        # K^T = S^-1 (P H^T)^T by Cholesky (LAPACK dposv: S is symmetric positive definite,
-        # R > 0), a third of the cost of numpy's inv for a 7 x 7; then x += K y, P -= K (P H^T)^T
-        _, Kt, info = lapack.dposv(S, PHt.T)
-        if info != 0:  # pragma: no cover - S is positive definite unless P went bad
-            Kt = np.linalg.solve(S, PHt.T)
-        x += np.array(z) @ Kt
-        P -= PHt @ Kt
-    P += P.T
-    P *= 0.5
+            origin = (lat, lon)
+        e, n, _ = pymap3d.geodetic2enu(lat, lon, 0.0, origin[0], origin[1], 0.0)
+        z[_Z_EAST], z[_Z_NORTH] = float(e), float(n)
+        z[_Z_H_ACC] = h_acc if h_acc is not None else 0.0
+        flags |= _HAS_GNSS
+        if heading is not None and speed is not None and speed >= 1.0:
+            z[_Z_YAW] = math.radians(90.0 - heading)
+            flags |= _HAS_HEADING
+    if meas.accel_m_s2 is not None or meas.gyro_rad_s is not None:
+        if meas.accel_m_s2 is None or meas.gyro_rad_s is None:
+            raise MeasurementError("accel_m_s2 and gyro_rad_s come together from one IMU sample")
+        z[_Z_ACCEL : _Z_ACCEL + 3] = _floats3("accel_m_s2", meas.accel_m_s2)
+        z[_Z_GYRO : _Z_GYRO + 3] = _floats3("gyro_rad_s", meas.gyro_rad_s)
+        flags |= _HAS_IMU
+    if meas.steer_rad is not None:
+        z[_Z_STEER] = _float("steer_rad", meas.steer_rad)
+        flags |= _HAS_STEER
+    if meas.wheel_speed_rad_s is not None:
+        z[_Z_WHEEL] = _float("wheel_speed_rad_s", meas.wheel_speed_rad_s) * params.r_wheel_m
+        flags |= _HAS_WHEEL
+    x, P, bad = _ekf_kernel(state.x, state.P, u, dt, params._packed, np.array(z), flags)
+    if bad:
+        raise MeasurementError(f"not finite: {_not_finite(meas)}")
     return EscooterKfState(x=x, P=P, origin_deg=origin)
+
+
+def _not_finite(meas: EscooterMeasurements) -> str:
+    """The names of the measurements with a value that is not finite (for the error)."""
+    names = []
+    for name in ("gnss_lat_lon_deg", "gnss_h_acc_m", "gnss_speed_m_s", "gnss_heading_deg", "accel_m_s2",
+                 "gyro_rad_s", "steer_rad", "wheel_speed_rad_s"):
+        value = getattr(meas, name)
+        values = value if isinstance(value, tuple) else (value,)
+        if value is not None and not all(math.isfinite(float(v)) for v in values):
+            names.append(f"{name}={value}")
+    return ", ".join(names) or "wheel speed times the wheel radius"
 
 
 def wrapped_yaw(state: EscooterKfState) -> float:

@@ -228,14 +228,14 @@ def test_analytic_jacobians_match_differences_of_the_model(
     from core.estimation import escooter_kf as kf
 
     xa = np.array(x)
-    f, J = kf._f_and_jacobian(xa, rate, params)
+    f, J = kf._f_and_jacobian(xa, rate, params.kernel)
     np.testing.assert_allclose(f, kf._f(xa, rate, params), rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(J, _central(lambda s: kf._f(s, rate, params), xa, range(7)), rtol=1e-6, atol=1e-6)
-    h, dh = kf._imu_and_jacobian(xa, rate, params)
+    h, dh = kf._imu_and_jacobian(xa, rate, params.kernel)
     np.testing.assert_allclose(h, kf._h_imu(xa, rate, params), rtol=1e-12, atol=1e-12)
     numeric = _central(lambda s: kf._h_imu(s, rate, params), xa, kf._ROLLING)
     np.testing.assert_allclose(np.reshape(dh, (3, 4)), numeric, rtol=1e-6, atol=1e-6)
-    hw, hw_d, hw_v = kf._wheel_and_jacobian(xa, params)
+    hw, hw_d, hw_v = kf._wheel_and_jacobian(xa, params.kernel)
     assert hw == pytest.approx(float(kf._h_wheel(xa, params)[0]), rel=1e-12, abs=1e-12)
     numeric_w = _central(lambda s: kf._h_wheel(s, params), xa, (IDELTA, IV))
     np.testing.assert_allclose([hw_d, hw_v], numeric_w[0], rtol=1e-6, atol=1e-6)
@@ -313,3 +313,21 @@ def test_estimates_equal_the_numerical_jacobian_filter(scooter: ScooterdeckConfi
         np.testing.assert_allclose(new.x, x_old, rtol=0, atol=1e-8)
         np.testing.assert_allclose(new.P, P_old, rtol=0, atol=1e-6 * float(np.max(np.abs(P_old))))
         state = new
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), m=st.integers(1, 7), k=st.integers(1, 7), indefinite=st.booleans())
+def test_the_kernels_solve_is_numpys(seed: int, m: int, k: int, indefinite: bool) -> None:
+    """``_solve_spd`` (Cholesky, in place) against numpy's solve; a matrix that is not
+    positive definite (round-off gone wrong) takes the LU solve instead of failing."""
+    from core.estimation import escooter_kf as kf
+
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(m, m))
+    S = A @ A.T + 0.1 * np.eye(m)
+    if indefinite:
+        S -= (np.max(np.linalg.eigvalsh(S)) + 1.0) * np.eye(m) * (m > 1) + 2.0 * (m == 1)
+    B = rng.normal(size=(m, k))
+    X = B.copy()
+    kf._solve_spd(S, X)
+    np.testing.assert_allclose(S @ X, B, rtol=1e-9, atol=1e-9)
