@@ -18,9 +18,14 @@ in the host): the loop process has one thread, so nothing shares its interpreter
   memory; the loop reads it every cycle.
 - requests: pickled over a duplex pipe; the loop polls it without blocking once per
   cycle and answers with the supervisor status or the reason of a refusal.
-- messages: the loop encodes each message once as JSON, batches a cycle's messages into
-  one length-prefixed pickle frame, and writes it to a non-blocking pipe. If the host is
-  not reading, frames queue up to ``MAX_PENDING_BYTES`` and then new ones are dropped and
+- messages: the loop batches a cycle's messages as (topic, model name, the model's field
+  values) into one length-prefixed pickle frame and writes it to a non-blocking pipe; the
+  host rebuilds each model from its fields without validating them again
+  (``core.messages.trusted``: the loop built or validated them) and encodes it as JSON
+  when a consumer first needs the bytes (``Envelope.json``): the same model, the same
+  bytes as if the loop had encoded it, and the loop's cycle does not pay the encoding
+  (pickling the field dicts costs about half of encoding the models). If the host is not
+  reading, frames queue up to ``MAX_PENDING_BYTES`` and then new ones are dropped and
   counted: a slow host never slows the loop.
 """
 
@@ -43,10 +48,11 @@ from typing import Any
 
 from pydantic import BaseModel
 
+from core.messages import trusted
 from core.runtime.bus import TopicBus
 from core.runtime.loop import Request
 from core.runtime.supervisor import LocalEstopLatch
-from core.runtime.topics import DERIVED_VIEWS, derive, encode
+from core.runtime.topics import DERIVED_VIEWS, MODEL_BY_NAME, derive
 
 FRAME_HEADER = struct.Struct("<I")
 MAX_PENDING_BYTES = 8 * 1024 * 1024
@@ -279,21 +285,26 @@ class ChildLink:
         return not self.host_gone and os.getppid() == self._ppid
 
 
+Fields = dict[str, Any]
+"""A model's field values by name, in declaration order (its ``__dict__``)."""
+
+
 class PipeOutbox:
-    """Batches a cycle's messages as JSON and writes them to the host without ever blocking."""
+    """Batches a cycle's messages (their field values) and writes them to the host without ever blocking."""
 
     def __init__(self, fd: int, link: ChildLink | None = None) -> None:
         self._fd = fd
         os.set_blocking(fd, False)
         grow_pipe(fd)
-        self._batch: list[tuple[str, str, float, bytes]] = []
+        self._batch: list[tuple[str, str, Fields]] = []
         self._pending = bytearray()
         self._link = link
         self.frames = 0
         self.dropped_frames = 0
 
     def emit(self, topic: str, message: BaseModel) -> None:
-        self._batch.append((topic, type(message).__name__, float(getattr(message, "t_s", 0.0)), encode(message)))
+        # the model's own field dict: a frozen model's, pickled at the end of this cycle
+        self._batch.append((topic, type(message).__name__, message.__dict__))
 
     def end_cycle(self) -> None:
         if self._batch:
@@ -327,8 +338,8 @@ class FrameReader:
         self._fd = fd
         self._buf = bytearray()
 
-    def read(self) -> list[list[tuple[str, str, float, bytes]]] | None:
-        """The next complete frames (blocks for data); None at end of file."""
+    def read(self) -> list[list[tuple[str, str, Fields]]] | None:
+        """The next complete frames (blocks for data); None at end of file. ``rebuild`` makes the models."""
         chunk = os.read(self._fd, 1 << 20)
         if not chunk:
             return None
@@ -342,3 +353,13 @@ class FrameReader:
             del self._buf[: FRAME_HEADER.size + n]
             frames.append(pickle.loads(payload))
         return frames
+
+
+def rebuild(model_name: str, fields: Fields) -> tuple[BaseModel, float]:
+    """(the model, its ``t_s``) of one message of a ``PipeOutbox`` frame, built without validation.
+
+    The loop validated (drivers) or built (``trusted``) every value; the model is equal to
+    the loop's and serializes to the same bytes (tests/core/runtime/test_link.py).
+    """
+    message = trusted(MODEL_BY_NAME[model_name], **fields)
+    return message, float(fields.get("t_s", 0.0))

@@ -76,6 +76,7 @@ from core.runtime.link import (
     SharedEstopLatch,
     attach_doubles,
     grow_pipe,
+    rebuild,
     shared_doubles,
 )
 from core.runtime.loop import (
@@ -534,8 +535,9 @@ class Runtime:
             if frames is None:
                 break
             for frame in frames:
-                for topic, model_name, t_s, data in frame:
-                    env = bus.publish_json(topic, model_name, data, t_s)
+                for topic, model_name, fields in frame:
+                    message, t_s = rebuild(model_name, fields)
+                    env = bus.publish(topic, message, t_s)
                     if topic in DERIVED_FROM:
                         if t_s - last_view.get(topic, -math.inf) < VIEW_MIN_INTERVAL_S.get(topic, 0.0):
                             continue  # the Foxglove pose needs no more than 100 Hz

@@ -94,3 +94,55 @@ def test_a_subscription_to_every_topic_takes_the_views_and_unsubscribing_stops_t
     tap.close()
     outbox.emit("/gnss", fix.model_copy(update={"t_s": 2.0}))
     assert bus.counts().get("/gnss/fix") == 1
+
+
+def test_pipe_frames_rebuild_the_same_models_and_bytes() -> None:
+    """The process-isolated loop ships each message's field values; the host's rebuilt model
+    is equal to the loop's and encodes to the same JSON bytes (NaN, None, enums, dicts, tuples)."""
+    import math
+    import os
+
+    from core.messages import (
+        DriveReading,
+        GnssFix,
+        ImuSample,
+        LeanSteerEstimate,
+        SupervisorState,
+        SupervisorStatus,
+        trusted,
+    )
+    from core.runtime.link import FrameReader, PipeOutbox, rebuild
+    from core.runtime.topics import DriverStates, LoopCycle, encode
+
+    messages = [
+        ("/imu", ImuSample(t_s=0.25, gyro_rad_s=(0.1, -0.2, 1e-7), accel_m_s2=(0.0, 9.81, 1e16))),
+        ("/gnss", GnssFix(t_s=0.3, fix_type=3, carr_soln=2, num_sv=18, lat_deg=57.6896, lon_deg=11.9745,
+                          h_acc_m=0.02, speed_m_s=2.5, heading_deg=90.0)),
+        ("/drive", DriveReading(t_s=0.3, erpm=1.0, wheel_speed_rad_s=math.nan, motor_current_a=1.0,
+                                input_voltage_v=40.0, fet_temp_c=31.5)),
+        ("/estimate", trusted(LeanSteerEstimate, t_s=0.3, x_m=1.0, y_m=-2.0, yaw_rad=0.1, roll_rad=math.inf,
+                              roll_rate_rad_s=0.0, steer_rad=0.0, speed_m_s=2.0, covariance_diag=(1.0,) * 7)),
+        ("/supervisor/state", SupervisorStatus(t_s=0.3, state=SupervisorState.RUNNING, reason="é \"run\"",
+                                               chain=("a", "b"))),
+        ("/runtime/drivers", DriverStates(t_s=0.3, drivers={"imu": "sim (active)"})),
+        ("/loop/cycle", trusted(LoopCycle, t_s=0.3, cycle=7, lateness_s=1e-5, compute_s=2e-4, overrun=False,
+                                missed=0)),
+    ]
+    r, w = os.pipe()
+    try:
+        out = PipeOutbox(w)
+        for topic, message in messages:
+            out.emit(topic, message)
+        out.end_cycle()
+        frames = FrameReader(r).read()
+    finally:
+        os.close(r)
+        os.close(w)
+    assert frames is not None and len(frames) == 1
+    got = frames[0]
+    assert [topic for topic, _, _ in got] == [topic for topic, _ in messages]
+    for (_, name, fields), (_, sent) in zip(got, messages, strict=True):
+        model, t_s = rebuild(name, fields)
+        assert type(model) is type(sent) and t_s == sent.t_s
+        assert encode(model) == encode(sent)
+        assert model.model_dump_json() == sent.model_dump_json()
