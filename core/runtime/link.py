@@ -44,11 +44,11 @@ import struct
 import time
 from collections.abc import Sequence
 from multiprocessing.connection import Connection
-from typing import Any
+from typing import Any, cast
 
 from pydantic import BaseModel
 
-from core.messages import trusted
+from core.messages import Message, trusted
 from core.runtime.bus import TopicBus
 from core.runtime.loop import Request
 from core.runtime.supervisor import LocalEstopLatch
@@ -361,5 +361,5 @@ def rebuild(model_name: str, fields: Fields) -> tuple[BaseModel, float]:
     The loop validated (drivers) or built (``trusted``) every value; the model is equal to
     the loop's and serializes to the same bytes (tests/core/runtime/test_link.py).
     """
-    message = trusted(MODEL_BY_NAME[model_name], **fields)
+    message = trusted(cast(type[Message], MODEL_BY_NAME[model_name]), **fields)
     return message, float(fields.get("t_s", 0.0))
