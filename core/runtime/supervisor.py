@@ -811,14 +811,17 @@ class Supervisor:
                 trips.append(Trip(S.ESTOP, 0, "stop did not reach standstill in time: drive power cut",
                                   "monitor:stop_timeout"))
         if moving:
-            for problem in self._stale(t_s, ignore_gnss=True):
-                trips.append(Trip(S.FAULT, 0, problem, "monitor:stale:" + problem.split(" ", 1)[0]))
-            if "gnss" in self.roles:
-                for problem in self._stale(t_s, ignore_gnss=False):
-                    if problem.startswith("gnss"):
-                        trip = self._gnss_problem(t_s, problem)
-                        if trip:
-                            trips.append(trip)
+            # one pass over the roles: GNSS staleness goes to the GNSS rule, the others stop
+            gnss_stale: list[str] = []
+            for problem in self._stale(t_s, ignore_gnss=False):
+                if problem.startswith("gnss"):
+                    gnss_stale.append(problem)
+                else:
+                    trips.append(Trip(S.FAULT, 0, problem, "monitor:stale:" + problem.split(" ", 1)[0]))
+            for problem in gnss_stale:
+                trip = self._gnss_problem(t_s, problem)
+                if trip:
+                    trips.append(trip)
             steer = self.readings.steering
             if steer is not None and "steering" in self.roles:
                 lim = cfg.safety.steer_stop_limit_deg
