@@ -3,8 +3,9 @@
 "Whole step" is what one control cycle computes besides talking to the devices: the
 supervisor's checks of the readings and of the cycle, the estimator and controller
 (``Pipeline.step``), the supervisor's check of the output, and publishing every message
-of the cycle the way the loop's own process does it (``PipeOutbox``: each message encoded
-to JSON once, the cycle's batch pickled into one frame and written; here to /dev/null).
+of the cycle the way the loop's own process does it (``PipeOutbox``: each message's field
+values, the cycle's batch pickled into one frame and written; here to /dev/null; the host
+rebuilds and encodes them, outside the loop's cycle).
 The baseline is a bare ``filterpy.kalman.KalmanFilter`` predict + update of the same size,
 timed in the same run, interleaved with the step, in CPU time (best of 5), so the ratio
 holds on a loaded machine. Goal: ratio <= 2.5 for both
