@@ -281,15 +281,15 @@ class LoopStats(Message):
 # --------------------------------------------------------------------------- trusted construction
 
 _M = TypeVar("_M", bound=Message)
-_TEMPLATES: dict[type[Message], tuple[dict[str, Any], frozenset[str]]] = {}
+_TEMPLATES: dict[type[Message], tuple[dict[str, Any], frozenset[str], tuple[str, ...]]] = {}
 _REQUIRED = object()
 
 
-def _template(cls: type[Message]) -> tuple[dict[str, Any], frozenset[str]]:
-    """Every field in declaration order with its default (or a marker), and the required names."""
+def _template(cls: type[Message]) -> tuple[dict[str, Any], frozenset[str], tuple[str, ...]]:
+    """Every field in declaration order with its default (or a marker), the required names, all names in order."""
     fields = cls.model_fields
     template = {n: (_REQUIRED if f.is_required() else f.default) for n, f in fields.items()}
-    entry = (template, frozenset(n for n, f in fields.items() if f.is_required()))
+    entry = (template, frozenset(n for n, f in fields.items() if f.is_required()), tuple(fields))
     _TEMPLATES[cls] = entry
     return entry
 
@@ -307,13 +307,16 @@ def trusted(cls: type[_M], **values: Any) -> _M:
     same but costs more than the validation it skips (pydantic 2 builds it in Python).
     """
     entry = _TEMPLATES.get(cls)
-    template, required = entry if entry is not None else _template(cls)
-    data = dict(template)  # field order, which the serializer keeps
-    data.update(values)  # an existing key keeps its place
-    if len(data) != len(template) or not required <= values.keys():
-        unknown = sorted(set(values) - set(template))
-        missing = sorted(required - values.keys())
-        raise TypeError(f"{cls.__name__}: unknown fields {unknown}, missing fields {missing}")
+    template, required, names = entry if entry is not None else _template(cls)
+    if len(values) == len(names) and tuple(values) == names:
+        data = values  # every field, in declaration order: the call's own kwargs dict is the field dict
+    else:
+        data = dict(template)  # field order, which the serializer keeps
+        data.update(values)  # an existing key keeps its place
+        if len(data) != len(template) or not required <= values.keys():
+            unknown = sorted(set(values) - set(template))
+            missing = sorted(required - values.keys())
+            raise TypeError(f"{cls.__name__}: unknown fields {unknown}, missing fields {missing}")
     message = cls.__new__(cls)
     object.__setattr__(message, "__dict__", data)
     object.__setattr__(message, "__pydantic_fields_set__", set(values))

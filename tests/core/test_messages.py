@@ -59,3 +59,21 @@ def test_released_commands_release_every_actuator() -> None:
     assert steer == SteeringCommand(t_s=4.0, steer_rate_rad_s=0.0, enabled=False)
     assert drive == DriveCommand(t_s=4.0, mode="release", value=0.0)
     assert wheels == WheelsCommand(t_s=4.0, left_torque_nm=0.0, right_torque_nm=0.0, released=True)
+
+
+def test_trusted_with_every_field_in_order_or_not_is_the_validated_message() -> None:
+    """All fields given in declaration order take the fast path (the kwargs dict is the field
+    dict); another order or a partial set takes the template: the same model and bytes."""
+    from core.messages import SteeringCommand, trusted
+
+    values = {"t_s": 0.5, "steer_rate_rad_s": -0.25, "enabled": True}
+    validated = SteeringCommand(**values)
+    in_order = trusted(SteeringCommand, **values)
+    shuffled = trusted(SteeringCommand, enabled=True, steer_rate_rad_s=-0.25, t_s=0.5)
+    for m in (in_order, shuffled):
+        assert m == validated
+        assert m.model_dump_json() == validated.model_dump_json()
+        assert list(m.__dict__) == list(validated.__dict__)
+        assert m.model_fields_set == validated.model_fields_set
+    values["t_s"] = 9.0  # the caller's dict is not the message's
+    assert in_order.t_s == 0.5
