@@ -130,6 +130,8 @@ class EscooterKfParams:
         )
         object.__setattr__(self, "kernel", kernel)
         object.__setattr__(self, "_packed", np.array(kernel, dtype=np.float64))
+        # compile (or load from numba's cache) now, not in the first control cycle
+        _ekf_kernel(np.zeros(N_STATES), np.eye(N_STATES), 0.0, 0.01, self._packed, np.zeros(_N_Z), 31)
 
     @classmethod
     def from_config(cls, config: ScooterdeckConfig) -> EscooterKfParams:

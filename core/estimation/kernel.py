@@ -11,8 +11,8 @@ microseconds. ``compiled`` is ``numba.njit(cache=True)``:
   ~0.4 s to import numba. A change to the module's source invalidates the cache (numba
   keys it on the file's time stamp and size), so an edit costs one compile, once.
 - Process-isolated loops, sweeps on a process pool and the test suite therefore load the
-  cache; ``warm_up()`` of the module that defines kernels compiles (or loads) them
-  ahead of a run, outside any timed cycle.
+  cache. ``EscooterKfParams`` calls its kernel once when it is made (a pipeline's
+  construction), so the load or compile never lands in a control cycle.
 - ``NUMBA_DISABLE_JIT=1`` runs the same functions as plain Python (slow, for debugging a
   kernel with pdb); the results are the same up to round-off.
 """
