@@ -46,8 +46,8 @@ calibration:
   # standing still the logged yaw rate averages 0.001 and 0.009 rad/s (not -0.099), and the
   # on-board roll follows asin(logged a_y / g) to +0.43 and +0.16 deg on average, so its filter
   # read the logged a_y, bias already out (with 0.58 m/s^2 left in they would differ by 3.4 deg).
-  # Applying it once more is no fix for our roll offset (+1.6 and +4.0 deg in data3, data10):
-  # that offset is our a_y model's (docs/autobike.md, "Findings").
+  # Applying it once more was no fix for the roll offset we had (+1.6 and +4.0 deg in data3,
+  # data10): that offset was our a_y model's, now fixed (docs/autobike.md, "Findings").
   # This config drives the SIMULATED bike, whose simulated IMU has offsets of its own: its
   # calibration stays 0 here. A hardware config for the red bike carries them:
   # `scooterdeck config import-labview configuration.xml --base this --out red-hw.yaml`.

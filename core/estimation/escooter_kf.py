@@ -28,7 +28,7 @@ every step (EKF), so the gain follows the speed and the heading:
 df/dx and dh/dx are analytic (``_rolling``, ``_f_and_jacobian``, ``_imu_and_jacobian``,
 ``_wheel_and_jacobian``: the model is), computed once per evaluation point together with
 f and h; tests/core/estimation/test_escooter_kf.py checks them against central
-differences of ``leansteer_rates`` / ``leansteer_imu``, and the whole step against the
+differences of ``leansteer_rates`` / ``_h_imu``, and the whole step against the
 filter with numerical Jacobians and filterpy's ``update`` it replaced.
 
 The arithmetic of a step (predict, h and H of what arrived, the stacked update) is one
@@ -39,11 +39,14 @@ numpy calls on 7 x 7 matrices the step was ~70 µs of call overhead; compiled it
 few microseconds. The IMU's measurement model h(x) and its Jacobian are in one place,
 ``_imu_and_jacobian`` (the kernel's update takes its rows from there).
 
-h for the IMU is ``core.models.leansteer.leansteer_imu``: specific force and rates at the
-IMU point of the rolling frame (gravity, centripetal v psi_dot, the roll and yaw
-accelerations through the IMU's lever arm). With the IMU at the centre-of-mass height
-(the e-scooter: 0.23 m both) gravity and the roll acceleration nearly cancel in a_y, so
-roll is observed mostly through the gyro and the roll dynamics, as in Autobike's filter.
+h for the IMU is ``core.models.leansteer.imu_kinematics`` at the model's rates: specific
+force and rates at the IMU point of the rolling frame (gravity, centripetal v psi_dot, the
+yaw acceleration through the IMU's lever arm, the roll rate's centripetal terms), with the
+roll acceleration taken as zero-mean noise rather than the model's free-fall value
+(``_h_imu``): standing still, a_y = g sin phi at any IMU height. With the free-fall value
+a_y per rad of roll would be g (1 - h_imu / h), 0 on the e-scooter (IMU at the centre of
+mass) and -0.18 g on the red bike (IMU above it), and a small a_y residual became degrees
+of roll, of either sign (docs/autobike.md, "Findings on the shared logs").
 
 The longitudinal acceleration is not an input (unknown drive torque): v is a random walk
 with density ``q_speed``. Latitude/longitude become local east/north through pymap3d's
@@ -79,11 +82,16 @@ from core.models.leansteer import (
     IY,
     N_STATES,
     LeanSteerParams,
-    leansteer_imu,
+    imu_kinematics,
     leansteer_rates,
+    rear_contact_acceleration,
 )
 
 _SIGMA_GYRO_RAD_S = 0.01
+_SIGMA_ACCEL_M_S2 = 0.3
+_SIGMA_ROLL_ACCEL_RAD_S2 = 1.0
+"""The roll acceleration a_y's model leaves out (``_h_imu``), as noise seen through the
+IMU's height: the shared logs' moving RMS is 0.35 (red bike) to 0.93 rad/s^2 (e-scooter)."""
 _SIGMA_STEER_RAD = 0.005
 
 STATE_NAMES: tuple[str, ...] = ("x_m", "y_m", "yaw_rad", "roll_rad", "roll_rate_rad_s", "steer_rad", "speed_m_s")
@@ -99,7 +107,7 @@ class EscooterKfParams:
     r_wheel_m: float
     # measurement noise
     sigma_gnss_m: float = 0.05  # floor under the receiver's own h_acc
-    sigma_accel_m_s2: float = 0.3
+    sigma_accel_m_s2: float = 0.3  # _SIGMA_ACCEL_M_S2; from_config adds the unmodelled roll acceleration
     sigma_gyro_rad_s: float = 0.01  # _SIGMA_GYRO_RAD_S
     sigma_steer_rad: float = 0.005  # _SIGMA_STEER_RAD
     sigma_speed_m_s: float = 0.1
@@ -135,7 +143,11 @@ class EscooterKfParams:
 
     @classmethod
     def from_config(cls, config: ScooterdeckConfig) -> EscooterKfParams:
-        """Geometry from ``vehicle``, gyro noise from the calibration when it was measured."""
+        """Geometry from ``vehicle``, gyro noise from the calibration when it was measured.
+
+        a_y's noise: the sensor's and the unmodelled roll acceleration through the IMU
+        height, sqrt(0.3^2 + (h_imu _SIGMA_ROLL_ACCEL_RAD_S2)^2) m/s^2.
+        """
         v = config.vehicle
         if not isinstance(v, LeanSteerVehicle):
             raise ValueError(f"{config.name!r} is a {v.kind}, not a lean-steer vehicle")
@@ -152,6 +164,7 @@ class EscooterKfParams:
             imu_offset_m=(v.imu_offset_x_m, v.imu_offset_y_m, v.imu_height_m),
             gps_offset_m=(v.gps_offset_x_m, v.gps_offset_y_m),
             r_wheel_m=v.r_wheel_m,
+            sigma_accel_m_s2=math.hypot(_SIGMA_ACCEL_M_S2, v.imu_height_m * _SIGMA_ROLL_ACCEL_RAD_S2),
             sigma_gyro_rad_s=sigma_gyro,
             sigma_steer_rad=sigma_steer,
         )
@@ -370,44 +383,42 @@ def _imu_and_jacobian(x: FloatArray, steer_rate: float, p: KernelParams) -> tupl
     """h_imu = (a_y, omega_x, omega_z) and its derivatives by (phi, phi_dot, delta, v): the IMU's h(x).
 
     The one place of the IMU's measurement model in the filter (the reference it is tested
-    on is ``leansteer_imu``, in ``_h_imu``). The terms of
-    ``core.models.leansteer.imu_kinematics`` (a point ``lr + dx`` ahead of the rear
-    contact, ``dy`` left, ``dz`` up): r2 = cos phi dy - sin phi dz and
-    a_y = cos phi a2 + sin phi (r3'' + g),
-    a2 = v_r psi_dot + r2'' + psi_ddot r1 - psi_dot^2 r2. Returned as (h, dh) with dh
-    the 3 x 4 derivatives (rows: a_y, omega_x, omega_z; columns: ``_ROLLING``).
+    on is ``_h_imu``). The terms of ``core.models.leansteer.imu_kinematics`` (a point
+    ``lr + dx`` ahead of the rear contact, ``dy`` left, ``dz`` up) with the roll
+    acceleration taken as zero (``_h_imu`` says why): r2 = cos phi dy - sin phi dz,
+    r2'' = phi_dot^2 (sin phi dz - cos phi dy), r3'' = -phi_dot^2 (sin phi dy + cos phi dz),
+    a2 = v_r psi_dot + r2'' + psi_ddot r1 - psi_dot^2 r2 and
+    a_y = cos phi a2 + sin phi (r3'' + g): standing still, g sin phi. Returned as (h, dh)
+    with dh the 3 x 4 derivatives (rows: a_y, omega_x, omega_z; columns: ``_ROLLING``).
     """
     phi, w, delta, v = x[IPHI], x[IPHI_DOT], x[IDELTA], x[IV]
     r = _rolling(phi, delta, v, steer_rate, p)
     s, c = r.s_phi, r.c_phi
     r1 = p.lr_m + p.imu_dx_m
     L, Hh = p.imu_dy_m, p.imu_dz_m
-    A, A_phi, A_d, A_v = r.phi_ddot, r.phi_ddot_phi, r.phi_ddot_d, r.phi_ddot_v
     w2 = w * w
     r2 = c * L - s * Hh
     r2_phi = -s * L - c * Hh
-    r2dd = -L * (c * w2 + s * A) + Hh * (s * w2 - c * A)
-    r2dd_phi = -L * (-s * w2 + c * A + s * A_phi) + Hh * (c * w2 + s * A - c * A_phi)
-    r2dd_w = -2.0 * L * c * w + 2.0 * Hh * s * w
-    lever2 = -(L * s + Hh * c)  # d r2'' / d A
-    r3dd = L * (c * A - s * w2) - Hh * (c * w2 + s * A)
-    r3dd_phi = L * (-s * A + c * A_phi - c * w2) - Hh * (-s * w2 + c * A + s * A_phi)
-    r3dd_w = -2.0 * L * s * w - 2.0 * Hh * c * w
-    lever3 = L * c - Hh * s  # d r3'' / d A
+    r2dd = w2 * (s * Hh - c * L)
+    r2dd_phi = w2 * (c * Hh + s * L)
+    r2dd_w = 2.0 * w * (s * Hh - c * L)
+    r3dd = -w2 * (s * L + c * Hh)
+    r3dd_phi = w2 * (s * Hh - c * L)
+    r3dd_w = -2.0 * w * (s * L + c * Hh)
     pd, pdd = r.psi_dot, r.psi_ddot
     a2 = r.v_r * pd + r2dd + pdd * r1 - pd * pd * r2
     a2_phi = r2dd_phi - pd * pd * r2_phi
     a2_w = r2dd_w
-    a2_d = r.v_r_d * pd + r.v_r * r.psi_dot_d + lever2 * A_d + r.psi_ddot_d * r1 - 2.0 * pd * r.psi_dot_d * r2
-    a2_v = r.v_r_v * pd + r.v_r * r.psi_dot_v + lever2 * A_v + r.psi_ddot_v * r1 - 2.0 * pd * r.psi_dot_v * r2
+    a2_d = r.v_r_d * pd + r.v_r * r.psi_dot_d + r.psi_ddot_d * r1 - 2.0 * pd * r.psi_dot_d * r2
+    a2_v = r.v_r_v * pd + r.v_r * r.psi_dot_v + r.psi_ddot_v * r1 - 2.0 * pd * r.psi_dot_v * r2
     f3 = r3dd + p.g_m_s2
     h = np.empty(3)
     h[0], h[1], h[2] = c * a2 + s * f3, w, pd * c
     dh = np.empty((3, 4))
     dh[0, 0] = -s * a2 + c * a2_phi + c * f3 + s * r3dd_phi
     dh[0, 1] = c * a2_w + s * r3dd_w
-    dh[0, 2] = c * a2_d + s * lever3 * A_d
-    dh[0, 3] = c * a2_v + s * lever3 * A_v
+    dh[0, 2] = c * a2_d
+    dh[0, 3] = c * a2_v
     dh[1, 0], dh[1, 1], dh[1, 2], dh[1, 3] = 0.0, 1.0, 0.0, 0.0
     dh[2, 0], dh[2, 1], dh[2, 2], dh[2, 3] = -pd * s, 0.0, r.psi_dot_d * c, r.psi_dot_v * c
     return h, dh
@@ -437,8 +448,28 @@ def _f(x: FloatArray, steer_rate: float, p: EscooterKfParams) -> FloatArray:
 
 
 def _h_imu(x: FloatArray, steer_rate: float, p: EscooterKfParams) -> FloatArray:
-    """h_imu from the model itself (``leansteer_imu``): the reference the EKF's terms are tested on."""
-    gyro, accel = leansteer_imu(x, (steer_rate, 0.0), p.model, p.imu_offset_m)
+    """h_imu from the model itself: ``imu_kinematics`` with the model's rates, the roll acceleration 0.
+
+    The reference the EKF's terms are tested on. The accelerometer sees the roll
+    acceleration through the IMU's height, a_y = g sin phi - dz phi_ddot + ..., and phi_ddot
+    is no state: the model's free-fall value (g/h) sin phi + ... would make a_y =
+    g sin phi (1 - dz/h) standing still, a gain that is 0 with the IMU at the centre of mass
+    and negative above it (the red bike: -0.18 g), where the real vehicle at rest (held, on
+    a stand, or balanced with zero mean roll acceleration) reads g sin phi. On the shared
+    logs that free-fall phi_ddot along our own estimate predicts the gyro's roll
+    acceleration worse than 0 does (docs/autobike.md, "Findings"), so the unknown roll
+    acceleration is taken as zero-mean measurement noise: phi_ddot = 0 here (as the
+    simulator's IMU reads a held vehicle). The roll rate's centripetal terms stay.
+    """
+    _, _, psi_dot, _, psi_ddot, v_r = leansteer_rates(
+        float(x[IPSI]), float(x[IPHI]), float(x[IDELTA]), float(x[IV]), steer_rate, 0.0, 0.0, p.model
+    )
+    m = p.model
+    gyro, accel = imu_kinematics(
+        float(x[IPHI]), float(x[IPHI_DOT]), 0.0, psi_dot, psi_ddot, v_r,
+        rear_contact_acceleration(float(x[IDELTA]), float(x[IV]), steer_rate, 0.0, m),
+        m.lr_m + p.imu_offset_m[0], p.imu_offset_m[1], p.imu_offset_m[2], m.g_m_s2,
+    )
     return np.array([accel[1], gyro[0], gyro[2]])
 
 

@@ -98,26 +98,23 @@ def _mean_roll_offset_deg(run: RunFile, ours: list[LeanSteerEstimate]) -> float:
 
 
 @pytest.mark.reference
-@pytest.mark.xfail(strict=True, reason="our a_y model reads a static tilt through g (1 - h_imu / h), -0.18 g on the "
-                   "red bike: +1.57 and +4.04 deg; the fix and why it is not in (docs/autobike.md, Findings)")
 @pytest.mark.parametrize("session", BIKE)
 def test_the_red_bike_roll_offset_is_gone(shared_reference: Path, configs_dir: Path, tmp_path: Path,
                                           session: str) -> None:
     """Our roll minus the on-board roll on the red bike's logs: mean within 1 deg.
 
-    The offset (+1.6 and +4.0 deg, following the IMU height) comes from our a_y
-    model, which reads a static tilt through g (1 - h_imu / h), -0.18 g at the bike's
-    0.615 m (docs/autobike.md, "Findings"). Bound: 1 deg, the on-board filter's own
+    The offset (+1.6 and +4.0 deg, following the IMU height) came from our a_y
+    model, which read a static tilt through g (1 - h_imu / h), -0.18 g at the bike's
+    0.615 m (docs/autobike.md, "Findings"); a_y now takes the roll acceleration as
+    zero-mean noise and reads a static tilt through g. Bound: 1 deg, the on-board filter's own
     departure from the static tilt asin(a_y / g) standing still (1 s means up to 1.0 and
     1.3 deg; on average +0.43 and +0.16 deg): agreement within the reference's own error.
-    With a_y reading the tilt through g (the roll acceleration in a_y as zero-mean noise,
-    branch rolloffset commits 3b0e5de and d678020) it measured -0.21 and -0.11 deg; as the
-    code is, +1.57 and +4.04 deg (strict xfail).
+    Measured -0.21 and -0.11 deg; with the old a_y model +1.57 and +4.04 deg.
 
     The logged a_y is already free of the configuration's accelerometer bias (LabVIEW
     removes it before logging; ``configs/bicycle-red.yaml``): removing its 0.5797 m/s^2
-    once more must move our mean roll down, towards asin(0.5797 / g) = 3.39 deg; the current
-    model moves it UP by 6.2 deg (the gain's sign flips above the centre of mass and
+    once more must move our mean roll down, towards asin(0.5797 / g) = 3.39 deg; the old
+    model moved it UP by 6.2 deg (the gain's sign flips above the centre of mass and
     1 / 0.18 amplifies it). Bound: between half and all of 3.39 deg. Not all of it: the
     filter's model has no support, and standing still it balances the tilt a_y shows against
     the fall its dynamics predict (measured 2.52 and 2.47 deg with the fix).

@@ -81,8 +81,9 @@ def _run(shared_reference: Path, configs_dir: Path, speed: float, duration_s: fl
                          updates={"trajectory.shape": {"kind": "table", "file": str(path)}}, speed_m_s=speed)
     result = run_closed_loop(cfg, duration_s=duration_s, speed_m_s=speed)
     tr = result.trace
-    lat = _followed(traj, tr.array("x_m"), tr.array("y_m"), tr.array("yaw_rad"))[:, 1]
-    return result, traj, float(np.sqrt(np.mean(lat**2)))
+    followed = _followed(traj, tr.array("x_m"), tr.array("y_m"), tr.array("yaw_rad"))
+    lat = followed[:, 1]
+    return result, followed[:, 0].astype(int), float(np.sqrt(np.mean(lat**2)))
 
 
 def _at_vref(
@@ -93,12 +94,19 @@ def _at_vref(
     length = float(traj.arc_m[-1])
     speed = read_trajectory_csv(path).reference_speed_m_s  # as ``scooterdeck sim --trajectory-file``: 2.6 m/s
     duration = length / speed if duration_s is None else duration_s
-    result, _, rms = _run(shared_reference, configs_dir, speed, duration)
+    result, segment, rms = _run(shared_reference, configs_dir, speed, duration)
     m = result.metrics
-    hits = sum(result.trace.steer_limit_hit)
+    at_limit = np.asarray(result.trace.steer_limit_hit, dtype=bool)
+    # the petals begin where the lead-in's straight ends: the first segment that turns
+    d = np.diff(traj.points, axis=0)
+    turn = np.abs(np.angle(np.exp(1j * np.diff(np.arctan2(d[:, 1], d[:, 0])))))
+    first_curved = int(np.argmax(turn > 1e-6)) + 1
+    on_petals = segment >= first_curved
+    hits, petal_hits = int(np.sum(at_limit)), int(np.sum(at_limit & on_petals))
     print(f"rosette at {speed:.2f} m/s: {speed * m.duration_s:.0f} of {length:.0f} m in {m.duration_s:.0f} s, "
           f"fell {m.fell}, RMS lateral error {rms:.3f} m, max roll {m.max_abs_roll_deg:.1f} deg, "
-          f"steer limit hit in {hits} cycles")
+          f"steer limit hit in {hits} cycles ({petal_hits} past the lead-in's "
+          f"{float(traj.arc_m[first_curved]):.0f} m)")
     assert not m.fell and m.stop_reason is None
     assert m.duration_s == pytest.approx(duration, abs=0.05)
     # bound: a pass lost at the centre costs metres (3 m before the in-order search); 0.5 m
@@ -107,8 +115,10 @@ def _at_vref(
     assert rms < 0.5
     if off_steer_limit:
         # the preview starts each lean before its petal: a steady petal needs 13.4 of the 30 deg
-        # of steer, and no entry needs the rest (without it: 966 cycles at the limit, then the fall)
-        assert hits == 0
+        # of steer, and no entry needs the rest (without it: 966 cycles at the limit, then the fall).
+        # The start on the lead-in's straight (the estimator and the balancing taking up the
+        # initial roll, about a second) may touch the limit: no petal is involved there.
+        assert petal_hits == 0
 
 
 @pytest.mark.reference

@@ -18,12 +18,22 @@ design speed (the reference ``autobike-kalman`` matrices: A_d, C, K). Wherever t
 held turned it settles, even standing still, at the steady-turn roll of that design speed,
 phi = -(A_d[4,5] / A_d[4,3]) delta_log, with its slow roll mode (the eigenvalue of
 (I - K C) A_d near 1). That artifact, computed from the reference matrices with nothing
-fitted to the logs, explains the difference: what is left is about 1 deg. The bounds:
+fitted to the logs, explains the difference: what is left is 1.3-1.5 deg. The bounds:
 
 - the band above 0.3 Hz, where both filters follow the same gyro: < 1 deg RMS;
 - the difference minus the artifact: < 2 deg RMS (the real vehicle's roll inertia is about
   twice the point mass's, so neither model is exact in the slow band);
 - the raw difference: below the artifact's own RMS plus 2 deg.
+
+data5 stands on a support, wheel spinning, bar turned 12 deg, with a_y = -1.355 m/s^2
+and no roll rate for 21 s: it stands tilted asin(a_y / g) = -7.9 deg (standing, the other
+logs' a_y is within 0.4 m/s^2 of 0, so this is no bias). The on-board filter shows its
+steady-turn artifact there (+6.4 deg), not the tilt; our a_y model reads a static tilt
+with g (``escooter_kf._h_imu``), so data5 is checked against the tilt instead: our roll
+on the tilt's side and more than half of it (measured -5.1 deg: the filter's model has
+no support and balances the tilt a_y shows against the fall its dynamics predict; the
+model with the free-fall roll acceleration in a_y, blind to a static tilt at the
+e-scooter's IMU height, gave +0.5 deg).
 """
 
 from __future__ import annotations
@@ -35,7 +45,7 @@ import numpy as np
 import pytest
 from scipy.signal import butter, filtfilt
 
-from core.autobike.data_log import COL_GPS_V, COL_GZ, COL_STEER, read_data_log
+from core.autobike.data_log import COL_AY, COL_GPS_V, COL_GZ, COL_STEER, read_data_log
 from core.autobike.log_import import import_autobike
 from core.autobike.mcap_io import read_run
 from core.autobike.replay import replay_run
@@ -107,7 +117,12 @@ def test_roll_against_the_onboard_estimate(
         f"replay: {result.metrics.as_json()}"
     )
     assert rms(band) < 1.0
-    assert rms(diff + art) < 2.0
-    assert rms(diff) < rms(art) + 2.0
+    if name in MOVING:
+        assert rms(diff + art) < 2.0
+        assert rms(diff) < rms(art) + 2.0
+    else:  # on the stand: the static tilt, see the module docstring
+        tilt = math.asin(float(np.mean(read_data_log(shared_reference / "autobike-logs" / name).col(COL_AY))) / 9.81)
+        print(f"on the stand: our roll {math.degrees(float(np.mean(ours))):+.2f} deg, tilt {math.degrees(tilt):+.2f} deg")
+        assert float(np.mean(ours)) * tilt > 0.0 and abs(float(np.mean(ours))) > 0.5 * abs(tilt)
     # the replay's own figure is the same comparison
     assert result.metrics.roll_rms_deg == pytest.approx(rms(diff), abs=0.3)
