@@ -122,7 +122,8 @@ def test_roll_against_the_onboard_estimate(
         assert rms(diff) < rms(art) + 2.0
     else:  # on the stand: the static tilt, see the module docstring
         tilt = math.asin(float(np.mean(read_data_log(shared_reference / "autobike-logs" / name).col(COL_AY))) / 9.81)
-        print(f"on the stand: our roll {math.degrees(float(np.mean(ours))):+.2f} deg, tilt {math.degrees(tilt):+.2f} deg")
-        assert float(np.mean(ours)) * tilt > 0.0 and abs(float(np.mean(ours))) > 0.5 * abs(tilt)
+        mean = float(np.mean(ours))
+        print(f"on the stand: our roll {math.degrees(mean):+.2f} deg, tilt {math.degrees(tilt):+.2f} deg")
+        assert mean * tilt > 0.0 and abs(mean) > 0.5 * abs(tilt)
     # the replay's own figure is the same comparison
     assert result.metrics.roll_rms_deg == pytest.approx(rms(diff), abs=0.3)
