@@ -237,8 +237,12 @@ def test_serve_end_to_end(server: Server, data_dir: Path) -> None:
                 assert time.monotonic() < deadline
                 time.sleep(0.1)
             assert wait_state(http, "READY") == "READY"
+            # an e-stop at 2.5 m/s leaves the simulated e-scooter on the ground unless it was caught
+            # in time (as a real one): stand it up, as an operator would, before the next start
+            assert http.post("/api/sim/stand-up").status_code == 200
             # the link goes quiet during a run: e-stop, "operator link lost"
-            assert http.post("/api/run/start", json={"lease": lease}).status_code == 200
+            again = http.post("/api/run/start", json={"lease": lease})
+            assert again.status_code == 200, again.text
             assert wait_state(http, "RUNNING") == "RUNNING"
         finally:
             beat.stop()
