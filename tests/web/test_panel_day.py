@@ -19,8 +19,9 @@ from __future__ import annotations
 
 import contextlib
 import json
-import multiprocessing as mp
 import os
+import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -167,9 +168,10 @@ LOAD_S = float(os.environ.get("DAY_HEARTBEAT_LOAD_S", "180"))
 STARVED_SHARE = 0.5
 
 
-def _burn(until: float) -> None:
-    while time.monotonic() < until:
-        pass
+def _burner(seconds: float) -> subprocess.Popen[bytes]:
+    """A busy process for ``seconds`` (its own interpreter: nothing of this module to import)."""
+    code = f"import time\nend = time.monotonic() + {seconds!r}\nwhile time.monotonic() < end:\n    pass\n"
+    return subprocess.Popen([sys.executable, "-c", code])
 
 
 #: The browser's share of the CPU in this test: "raised" (the default) gives the test's
@@ -258,17 +260,15 @@ def test_heartbeat_trips_per_hour_under_load(browser: Any, shipped_timeout_conso
     timeout_s = yaml.safe_load(con.config.read_text())["safety"]["heartbeat_timeout_s"]
     context, page = open_panel(browser, con)
     browser_line = raise_browser(BROWSER_PRIORITY)
-    ctx = mp.get_context("spawn")
-    burners: list[Any] = []
+    burners: list[subprocess.Popen[bytes]] = []
     try:
         page.click("#take-control")
         expect(page.get_by_test_id("link-quality")).to_have_attribute("data-quality", "good", timeout=5000)
         calibrate(con)
         page.evaluate(BEAT_TAP)
         until = time.monotonic() + LOAD_S
-        burners = [ctx.Process(target=_burn, args=(until,), daemon=True) for _ in range(os.cpu_count() or 2)]
-        for p in burners:
-            p.start()
+        burners = [_burner(LOAD_S) for _ in range(os.cpu_count() or 2)]
+        assert all(p.poll() is None for p in burners), "a busy process did not start"
         trips: list[str] = []
         other_stops: list[str] = []
         starts = 0
@@ -309,7 +309,7 @@ def test_heartbeat_trips_per_hour_under_load(browser: Any, shipped_timeout_conso
     finally:
         for p in burners:
             p.terminate()
-            p.join(timeout=5)
+            p.wait(timeout=5)
         context.close()
     per_hour = len(trips) * 3600.0 / elapsed
     server_line = next((ln.strip() for ln in con.output if "server priority" in ln), "server priority: not said")
