@@ -38,6 +38,7 @@ from typing import Any
 
 import pytest
 
+from tests.proctools import proc_stats
 from tests.web.conftest import CHROMIUM, CHROMIUM_FLAGS, DESK, Console, calibrate
 
 pytestmark = pytest.mark.browser
@@ -118,14 +119,7 @@ class Snapshot:
 def snapshot() -> Snapshot:
     parent: dict[int, int] = {}
     chromium: dict[int, str] = {}
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            stat = (entry / "stat").read_text()
-        except OSError:
-            continue
-        pid = int(entry.name)
+    for pid, stat in proc_stats().items():
         parent[pid] = int(stat[stat.rindex(")") + 2:].split()[1])
         if "chrom" in stat[stat.index("(") + 1:stat.rindex(")")]:
             chromium[pid] = stat

@@ -25,6 +25,7 @@ from core.messages import SupervisorState
 from core.runtime.api import Refused
 from core.runtime.recorder import has_footer, recover_directory
 from core.runtime.runtime import Runtime
+from tests.proctools import proc_stats
 
 S = SupervisorState
 pytestmark = pytest.mark.slow
@@ -96,18 +97,7 @@ def test_process_isolated_run_estop_reset_and_recording(tmp_path: Path, shared_r
 
 
 def _children(pid: int) -> list[int]:
-    out = []
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            stat = (entry / "stat").read_text()
-        except OSError:
-            continue
-        ppid = int(stat.rsplit(")", 1)[1].split()[1])
-        if ppid == pid:
-            out.append(int(entry.name))
-    return out
+    return [child for child, stat in proc_stats().items() if int(stat.rsplit(")", 1)[1].split()[1]) == pid]
 
 
 def _alive(pid: int) -> bool:
