@@ -65,7 +65,8 @@ def test_process_isolated_run_estop_reset_and_recording(tmp_path: Path, shared_r
         t.start()
         start_when_ready(rt, 2.5)
         time.sleep(1.5)
-        assert rt.status().state == S.RUNNING
+        status = rt.status()
+        assert status.state == S.RUNNING, f"{status.state}: {status.reason}"
         assert rt.status().drivers["steering"] == "sim (active)"
         threading.Thread(target=rt.estop, args=("remote e-stop", "estop:test-client")).start()
         rt.wait_for_state(S.ESTOP, 10)
