@@ -41,11 +41,18 @@ def shared_reference() -> Path:
 #: so that module-scoped fixtures start once and a module's tests keep their order.
 REALTIME_GROUP = "realtime"
 REALTIME_DIRS = tuple(REPO / "tests" / d for d in ("web", "server", "core/runtime", "core/drivers"))
+#: Modules there that need no wall clock: the fake runtime's REST checks (no watchdog, no
+#: sleeps) and the config property test on a SteppedClock. CPU-bound, about a minute
+#: together: on the other worker they balance the two.
+NOT_REALTIME = tuple(REPO / "tests" / m for m in (
+    "server/test_bad_input.py", "server/test_auth.py", "server/test_autobike_api.py",
+    "server/test_panel_routes.py", "core/runtime/test_config_property.py",
+))
 
 
 def _xdist_group(item: pytest.Item) -> str:
     path = Path(str(item.path)).resolve()
-    if any(path.is_relative_to(d) for d in REALTIME_DIRS):
+    if path not in NOT_REALTIME and any(path.is_relative_to(d) for d in REALTIME_DIRS):
         return REALTIME_GROUP
     return path.relative_to(REPO).as_posix()
 

@@ -11,6 +11,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -43,14 +44,23 @@ def test_sigkill_of_the_host_cuts_the_drive_at_once_and_the_loop_exits(tmp_path:
         wait_until(lambda: log.exists() and log.read_text().count("write current") > 20, timeout_s=30,
                    what="the run to command the drive")
     finally:
+        killed = time.monotonic()
         host.send_signal(signal.SIGKILL)
         host.wait()
+        reaped = time.monotonic()  # the host is gone, its pipes closed
     wait_until(lambda: not _alive(loop_pid), timeout_s=30, what="the orphaned loop process to exit")
-    entries = [ln.split(" ", 1) for ln in log.read_text().splitlines()]
-    before = [what for ppid, what in entries if int(ppid) == host.pid]
-    after = [what for ppid, what in entries if int(ppid) != host.pid]
+    entries = [(float(t), what) for t, what in (ln.split(" ", 1) for ln in log.read_text().splitlines())]
+    before = [what for t, what in entries if t < killed]
     assert any(w.startswith("write current") for w in before)
-    # after the host died: no more powered commands, the drive released and deactivated
-    assert after, "the loop wrote nothing after its host died: the drive was never released"
+    # The loop can act on the host's death from the moment the host's pipes close, which is
+    # while the host exits (between ``killed`` and ``reaped``): from its first release on,
+    # no more powered commands, and none at all once the host was reaped.
+    releases = [i for i, (_, what) in enumerate(entries) if what.startswith("write release")]
+    assert releases, "the loop never released the drive after its host died"
+    after = [what for _, what in entries[releases[0]:]]
     assert not any(w.startswith("write current") for w in after), after[:5]
-    assert after[0].startswith("write release") and "deactivate" in after
+    assert "deactivate" in after
+    late = [what for t, what in entries if t > reaped and what.startswith("write current")]
+    assert not late, f"powered commands after the host was reaped: {late[:5]}"
+    # the release is the loop's answer to the death, not the end of a stop it began before
+    assert entries[releases[0]][0] > killed, "the drive was released before the host was killed"
