@@ -48,6 +48,7 @@ from server.autobike_api import router as autobike_router
 from server.checks import router as checks_router
 from server.control import ControlManager
 from server.guard import AuthFirst, guarded_h11
+from server.jobs import JobPool
 from server.playback import router as playback_router
 from server.reference import RunFrameTracker
 from server.reference import router as reference_router
@@ -194,6 +195,7 @@ def create_app(runtime: ServedRuntime, store: ConfigStore, settings: ServerSetti
     web: WebMount | None = None
     # The run's frame for the served reference path (GET /api/trajectory/reference).
     run_frame = RunFrameTracker().attach(runtime.bus)
+    jobs = JobPool()  # (heavyproc) imports, replays, previews: worker processes at normal priority
 
     @asynccontextmanager
     async def lifespan(_: FastAPI) -> AsyncIterator[None]:
@@ -203,6 +205,7 @@ def create_app(runtime: ServedRuntime, store: ConfigStore, settings: ServerSetti
         finally:
             control.stop()
             run_frame.close()
+            jobs.close()
             if web is not None:
                 web.close()
 
@@ -225,6 +228,7 @@ def create_app(runtime: ServedRuntime, store: ConfigStore, settings: ServerSetti
     )
     app.add_exception_handler(RequestValidationError, validation_error)
     app.state.ctx = ctx
+    app.state.jobs = jobs
     app.state.tokens = tokens
     sessions = SessionStore()
     app.state.sessions = sessions

@@ -19,7 +19,13 @@
   ``/track`` (the path and the GNSS fixes).
 
 Bad files get a 422 naming the problem (and the row); nothing is written or changed then.
-Heavy work (import, replay, reading a run) runs on the thread pool, one job at a time.
+The CPU-heavy work (the LabVIEW preview, the trajectory check, log import and replay:
+``server.autobike_jobs``) runs in a job worker process at normal priority
+(``server.jobs.JobPool``, at most two jobs at once: 429 beyond), never on the server's
+real-time threads; a job past its time limit is ended (504), a worker that dies is a 500
+naming it, and a client that goes away ends its job. Each job writes only into a work
+directory the route removes afterwards, so a job that did not answer leaves nothing.
+Reading a run for the player and the outcomes still runs on the thread pool.
 """
 
 from __future__ import annotations
@@ -30,6 +36,8 @@ import shutil
 import tempfile
 import threading
 from collections import OrderedDict
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path, PurePath
 from typing import Annotated, Any
 
@@ -39,14 +47,11 @@ from starlette.concurrency import run_in_threadpool
 from starlette.requests import ClientDisconnect
 
 from core.autobike.errors import AutobikeFileError
-from core.autobike.labview_config import import_labview, parse_labview_bytes
-from core.autobike.log_import import import_autobike
 from core.autobike.mcap_io import RunFileError
-from core.autobike.replay import replay_file
 from core.autobike.runs import RunView
-from core.autobike.trajectory_file import TrajectoryTable, parse_trajectory_bytes, read_trajectory_csv
-from core.autobike.upload import content_id, safe_stem, unpack_zip
-from core.config import ConfigError, ScooterdeckConfig, TableTrajectory, config_to_data, diff_documents, parse_config
+from core.autobike.trajectory_file import TrajectoryTable, read_trajectory_csv
+from core.autobike.upload import safe_stem
+from core.config import ConfigError, ScooterdeckConfig, TableTrajectory, config_to_data, parse_config
 from server.api import (
     Ctx,
     LogName,
@@ -59,6 +64,15 @@ from server.api import (
     find_log,
     log_file,
     save_and_apply,
+)
+from server.autobike_jobs import (
+    AlreadyImported,
+    ImportedLog,
+    TrajectoryCheck,
+    check_trajectory,
+    import_log,
+    preview_labview,
+    replay_log,
 )
 from server.autobike_models import (
     FrameResponse,
@@ -76,13 +90,19 @@ from server.autobike_models import (
     TrajectoryPreview,
     TrajectorySummary,
 )
+from server.jobs import JobPool, job_responses
 from server.models import ConfigSaved
 
 router = APIRouter(prefix="/api")
 MAX_PREVIEWS = 8
 MAX_VIEWS = 2
 TRAJECTORY_ID = r"^[0-9a-f]{16}$"
-_JOB = threading.Lock()  # one import or replay at a time: they are CPU-bound and share 2 cores
+#: Time limits of the heavy jobs (s): past them the job's worker is killed (504). The panel
+#: waits 120 s for an upload or a replay; a script may wait longer, not for ever.
+IMPORT_TIMEOUT_S = 300.0
+REPLAY_TIMEOUT_S = 300.0
+CHECK_TIMEOUT_S = 60.0  # a LabVIEW preview, a trajectory check: seconds for the largest file
+JOB_RESPONSES = job_responses()
 _previews: OrderedDict[str, tuple[ScooterdeckConfig, int | None]] = OrderedDict()
 _views: OrderedDict[tuple[str, int, float], RunView] = OrderedDict()
 _views_lock = threading.Lock()
@@ -108,6 +128,22 @@ async def _read(request: Request) -> bytes:
     return raw
 
 
+def _jobs(request: Request) -> JobPool:
+    jobs: JobPool = request.app.state.jobs  # made by server.app.create_app, closed with the app
+    return jobs
+
+
+@contextmanager
+def _work_dir(ctx: ServerContext) -> Iterator[Path]:
+    """A fresh directory for one job's files, removed afterwards whatever happened."""
+    ctx.settings.data_dir.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=".job-", dir=ctx.settings.data_dir))
+    try:
+        yield tmp
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
 def _file_error(exc: AutobikeFileError) -> HTTPException:
     # the file's own name only: where the server unpacked or staged it is none of the client's business
     source = PurePath(exc.source).name
@@ -119,12 +155,29 @@ def _file_error(exc: AutobikeFileError) -> HTTPException:
 # --------------------------------------------------------------------------- LabVIEW configuration
 
 
-def _preview_import(ctx: ServerContext, raw: bytes) -> LabviewImportPreview:
-    values = parse_labview_bytes(raw, "configuration.xml")
-    with ctx.config_lock:
-        base = ctx.runtime.config
-        version = ctx.store.latest_version()
-    result = import_labview(values, base)
+def _import_base(ctx: ServerContext) -> tuple[ScooterdeckConfig, int | None]:
+    with ctx.config_lock:  # a thread-pool call: a config save holds this lock while the loop applies it
+        return ctx.runtime.config, ctx.store.latest_version()
+
+
+@router.post(
+    "/config/import-labview",
+    response_model=LabviewImportPreview,
+    responses=_errors(400, 401, 403, 413, 422) | JOB_RESPONSES,
+    tags=["config"],
+    openapi_extra=_body("LabVIEW's configuration.xml", ["application/xml", "text/xml", "application/octet-stream"]),
+)
+async def import_labview_preview(ctx: Ctx, _: Operator, request: Request) -> LabviewImportPreview:
+    """Lay a configuration.xml over the current config: the result, the diff and the report. Saves nothing."""
+    raw = await _read(request)
+    base, version = await run_in_threadpool(_import_base, ctx)
+    try:
+        result = await _jobs(request).run("the LabVIEW import preview", preview_labview, raw, base,
+                                          timeout_s=CHECK_TIMEOUT_S, request=request)
+    except AutobikeFileError as exc:
+        raise _file_error(exc) from None
+    except ConfigError as exc:
+        raise HTTPException(422, detail=config_problems(exc)) from None
     import_id = secrets.token_hex(8)
     _previews[import_id] = (result.config, version)
     while len(_previews) > MAX_PREVIEWS:
@@ -133,29 +186,11 @@ def _preview_import(ctx: ServerContext, raw: bytes) -> LabviewImportPreview:
         import_id=import_id,
         base_version=version,
         document=result.config,
-        changes=diff_documents(config_to_data(base), config_to_data(result.config)),
-        placed=[Placement(**p.__dict__) for p in result.placed],
-        not_placed=[NotPlaced(**n.__dict__) for n in result.not_placed],
+        changes=result.changes,
+        placed=[Placement(**p) for p in result.placed],
+        not_placed=[NotPlaced(**n) for n in result.not_placed],
         contradictions=result.contradictions,
     )
-
-
-@router.post(
-    "/config/import-labview",
-    response_model=LabviewImportPreview,
-    responses=_errors(400, 401, 403, 413, 422),
-    tags=["config"],
-    openapi_extra=_body("LabVIEW's configuration.xml", ["application/xml", "text/xml", "application/octet-stream"]),
-)
-async def import_labview_preview(ctx: Ctx, _: Operator, request: Request) -> LabviewImportPreview:
-    """Lay a configuration.xml over the current config: the result, the diff and the report. Saves nothing."""
-    raw = await _read(request)
-    try:
-        return await run_in_threadpool(_preview_import, ctx, raw)
-    except AutobikeFileError as exc:
-        raise _file_error(exc) from None
-    except ConfigError as exc:
-        raise HTTPException(422, detail=config_problems(exc)) from None
 
 
 @router.post(
@@ -193,8 +228,8 @@ def _selected_file(ctx: ServerContext) -> str | None:
     return shape.file if isinstance(shape, TableTrajectory) else None
 
 
-def _summary(ctx: ServerContext, tid: str, table: TrajectoryTable, name: str) -> dict[str, Any]:
-    p = table.preview()
+def _summary(ctx: ServerContext, tid: str, p: dict[str, Any], name: str) -> dict[str, Any]:
+    """The listing's fields of a trajectory from its ``TrajectoryTable.preview()`` figures."""
     path = str((_trajectory_dir(ctx) / f"{tid}.csv").resolve())
     return {
         "id": tid, "name": name, "rows": p["rows"], "length_m": p["length_m"],
@@ -214,9 +249,8 @@ def _load_trajectory(ctx: ServerContext, tid: str) -> tuple[TrajectoryTable, str
     return read_trajectory_csv(path), str(name)
 
 
-def _store_trajectory(ctx: ServerContext, raw: bytes, name: str) -> TrajectoryPreview:
-    table = parse_trajectory_bytes(raw, name)
-    tid = content_id(raw)
+def _store_trajectory(ctx: ServerContext, raw: bytes, check: TrajectoryCheck, name: str) -> TrajectoryPreview:
+    tid = check.tid
     d = _trajectory_dir(ctx)
     d.mkdir(parents=True, exist_ok=True)
     path = d / f"{tid}.csv"
@@ -228,13 +262,13 @@ def _store_trajectory(ctx: ServerContext, raw: bytes, name: str) -> TrajectoryPr
             tmp.replace(path)
         finally:
             tmp.unlink(missing_ok=True)
-    return TrajectoryPreview(**_summary(ctx, tid, table, name), points=list(table.points))
+    return TrajectoryPreview(**_summary(ctx, tid, check.preview, name), points=check.points)
 
 
 @router.post(
     "/trajectories",
     response_model=TrajectoryPreview,
-    responses=_errors(400, 401, 403, 413, 422),
+    responses=_errors(400, 401, 403, 413, 422) | JOB_RESPONSES,
     tags=["trajectory"],
     openapi_extra=_body("A trajectorymat CSV: X m, Y m, Psi rad, Vref m/s per row", ["text/csv", "text/plain"]),
 )
@@ -246,9 +280,11 @@ async def upload_trajectory(
     raw = await _read(request)
     safe = safe_stem(name, "trajectory") + ".csv"
     try:
-        return await run_in_threadpool(_store_trajectory, ctx, raw, safe)
+        check = await _jobs(request).run("the trajectory check", check_trajectory, raw, safe,
+                                         timeout_s=CHECK_TIMEOUT_S, request=request)
     except AutobikeFileError as exc:
         raise _file_error(exc) from None
+    return await run_in_threadpool(_store_trajectory, ctx, raw, check, safe)
 
 
 @router.get("/trajectories", response_model=TrajectoriesResponse, responses=_errors(401), tags=["trajectory"])
@@ -263,7 +299,7 @@ def list_trajectories(ctx: Ctx, _: Viewer) -> TrajectoriesResponse:
             table, name = _load_trajectory(ctx, path.stem)
         except (AutobikeFileError, HTTPException, ValueError):
             continue
-        out.append(TrajectorySummary(**_summary(ctx, path.stem, table, name)))
+        out.append(TrajectorySummary(**_summary(ctx, path.stem, table.preview(), name)))
     return TrajectoriesResponse(trajectories=out)
 
 
@@ -275,7 +311,7 @@ TrajectoryId = Annotated[str, PathParam(pattern=TRAJECTORY_ID, description="From
 def get_trajectory(ctx: Ctx, _: Viewer, tid: TrajectoryId) -> TrajectoryPreview:
     """One stored trajectory with its points, for the map."""
     table, name = _load_trajectory(ctx, tid)
-    return TrajectoryPreview(**_summary(ctx, tid, table, name), points=list(table.points))
+    return TrajectoryPreview(**_summary(ctx, tid, table.preview(), name), points=list(table.points))
 
 
 @router.post("/trajectories/{tid}/select", response_model=ConfigSaved, responses=_errors(401, 403, 404, 409, 422),
@@ -347,40 +383,18 @@ def list_runs_with_outcome(ctx: Ctx, _: Viewer) -> RunsResponse:
     return RunsResponse(runs=runs, problems=problems)
 
 
-def _import(ctx: ServerContext, raw: bytes, filename: str) -> ImportResponse:
-    runs_dir = ctx.settings.runs_dir
-    tmp = Path(tempfile.mkdtemp(prefix=".import-", dir=ctx.settings.data_dir))
-    try:
-        if raw[:4] == b"PK\x03\x04":
-            folder = unpack_zip(raw, tmp / "unpacked", filename)
-            source = folder
-            label = folder.name if folder.name != "unpacked" else filename
-        else:
-            folder = tmp / "unpacked"
-            folder.mkdir()
-            source = folder / (safe_stem(filename, "data") + ".csv")
-            source.write_bytes(raw)
-            label = filename
-        name = f"autobike-{safe_stem(label, 'log')}-{content_id(raw)}"
-        out = runs_dir / f"{name}.mcap"
-        if out.exists():
-            raise HTTPException(409, detail=f"this file is already imported as {name!r}")
-        staged = tmp / f"{name}.mcap"
-        with _JOB:
-            result = import_autobike(source, ctx.runtime.config, staged)
-        runs_dir.mkdir(parents=True, exist_ok=True)
-        staged.replace(out)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-    return ImportResponse(run=name, rows=result.rows, duration_s=result.duration_s,
-                          messages=sum(result.counts.values()), counts=result.counts, events=result.events,
-                          files=result.files, warnings=result.warnings)
+def _keep_import(ctx: ServerContext, imported: ImportedLog) -> None:
+    out = ctx.settings.runs_dir / f"{imported.name}.mcap"
+    if out.exists():  # an identical upload finished first
+        raise HTTPException(409, detail=f"this file is already imported as {imported.name!r}")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    imported.staged.replace(out)
 
 
 @router.post(
     "/runs/import",
     response_model=ImportResponse,
-    responses=_errors(400, 401, 403, 409, 413, 422),
+    responses=_errors(400, 401, 403, 409, 413, 422) | JOB_RESPONSES,
     tags=["logs"],
     openapi_extra=_body("A zipped LabVIEW run folder (dataN.csv, configuration.xml, event.log) or a data CSV",
                         ["application/zip", "text/csv", "application/octet-stream"]),
@@ -391,38 +405,50 @@ async def import_run(
 ) -> ImportResponse:
     """Import an Autobike log with the current config (its sensor mapping) as a new run."""
     raw = await _read(request)
-    try:
-        return await run_in_threadpool(_import, ctx, raw, filename)
-    except AutobikeFileError as exc:  # named after the upload: the server's own paths stay private
-        raise _file_error(AutobikeFileError(safe_stem(filename, "upload"), exc.problems)) from None
-    except ValueError as exc:
-        raise HTTPException(422, detail=[{"loc": ["body"], "msg": str(exc), "type": "file"}]) from None
-
-
-def _replay(ctx: ServerContext, name: str) -> ReplayResponse:
-    find_log(ctx, name)
-    path = log_file(ctx, name)
-    target = f"replay-{name}"[:120] + f"-{secrets.token_hex(3)}"
-    out = ctx.settings.runs_dir / f"{target}.mcap"
-    with _JOB:
+    with _work_dir(ctx) as work:
         try:
-            result = replay_file(path, ctx.runtime.config, out)
-        except RunFileError as exc:
-            raise HTTPException(422, detail=str(exc)) from None
+            imported = await _jobs(request).run(
+                "the log import", import_log, raw, filename, ctx.runtime.config, work, ctx.settings.runs_dir,
+                timeout_s=IMPORT_TIMEOUT_S, request=request,
+            )
+        except AlreadyImported as exc:
+            raise HTTPException(409, detail=str(exc)) from None
+        except AutobikeFileError as exc:  # named after the upload: the server's own paths stay private
+            raise _file_error(AutobikeFileError(safe_stem(filename, "upload"), exc.problems)) from None
         except ValueError as exc:
-            raise HTTPException(422, detail=str(exc)) from None
-    return ReplayResponse(run=target, **result.metrics.as_json(), final_state=result.final_state,
-                          final_reason=result.final_reason, warnings=result.warnings)
+            raise HTTPException(422, detail=[{"loc": ["body"], "msg": str(exc), "type": "file"}]) from None
+        await run_in_threadpool(_keep_import, ctx, imported)
+    result = imported.result
+    return ImportResponse(run=imported.name, rows=result.rows, duration_s=result.duration_s,
+                          messages=sum(result.counts.values()), counts=result.counts, events=result.events,
+                          files=result.files, warnings=result.warnings)
 
 
-@router.post("/runs/{name}/replay", response_model=ReplayResponse, responses=_errors(401, 403, 404, 409, 422),
-             tags=["logs"])
-async def replay_run_route(ctx: Ctx, _: Operator, name: LogName) -> ReplayResponse:
+@router.post("/runs/{name}/replay", response_model=ReplayResponse,
+             responses=_errors(400, 401, 403, 404, 409, 422) | JOB_RESPONSES, tags=["logs"])
+async def replay_run_route(ctx: Ctx, _: Operator, name: LogName, request: Request) -> ReplayResponse:
     """Replay a run through the control cycle with the current config into a new run; its figures."""
     info = find_log(ctx, name)
     if info.active:
         raise HTTPException(409, detail=f"{name!r} is being recorded")
-    return await run_in_threadpool(_replay, ctx, name)
+    path = log_file(ctx, name)
+    target = f"replay-{name}"[:120] + f"-{secrets.token_hex(3)}"
+    with _work_dir(ctx) as work:
+        staged = work / f"{target}.mcap"
+        try:
+            result = await _jobs(request).run(f"the replay of {name}", replay_log, path, ctx.runtime.config, staged,
+                                              timeout_s=REPLAY_TIMEOUT_S, request=request)
+        except (RunFileError, ValueError) as exc:
+            raise HTTPException(422, detail=str(exc)) from None
+        await run_in_threadpool(_keep_replay, ctx, staged, target)
+    return ReplayResponse(run=target, **result.metrics.as_json(), final_state=result.final_state,
+                          final_reason=result.final_reason, warnings=result.warnings)
+
+
+def _keep_replay(ctx: ServerContext, staged: Path, target: str) -> None:
+    out = ctx.settings.runs_dir / f"{target}.mcap"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    staged.replace(out)
 
 
 @router.get("/runs/{name}/player", response_model=PlayerIndex, responses=_errors(401, 404, 409, 422),
