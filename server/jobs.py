@@ -23,8 +23,9 @@ errors exactly as before. What the pool adds, each an ``HTTPException`` with its
 - 503 once the pool is closed (the server is stopping) or when no worker can be started.
 
 Workers start on first use (``os.posix_spawn`` with the SCHED_OTHER scheduler attribute:
-not one instruction at real-time priority) and stay for the next job; each dies with the
-server (a pipe only the server holds open). ``close()`` ends them all.
+not one instruction at real-time priority) and stay for the next job, until ``IDLE_S``
+without one; each dies with the server (a pipe only the server holds open), mid-job too.
+``close()`` ends them all.
 
 ``isolation="thread"`` runs the job on the server's own thread pool instead, as before
 this module: for ``bench/bench_heavy.py``'s comparison only (no kill on time-out or
@@ -65,6 +66,10 @@ HEAVY_SLOTS = 2
 START_TIMEOUT_S = 30.0
 #: How often a waiting request looks whether its client is still there (s).
 DISCONNECT_POLL_S = 0.25
+#: An idle worker is ended after this long without a job (s): a worker that replayed a log
+#: keeps its memory (~280 MB resident for the 46 s red-bike run), and a new one starts in
+#: about a second. Back-to-back jobs find it still there.
+IDLE_S = 60.0
 ISOLATION_ENV = "SCOOTERDECK_JOB_ISOLATION"
 _CHILD_CONN_FD = 3
 _CHILD_HOST_FD = 4
@@ -87,7 +92,7 @@ def job_responses() -> dict[int | str, dict[str, Any]]:
     return {c: {"model": ErrorResponse, "description": t} for c, t in text.items()}
 
 
-@dataclass
+@dataclass(eq=False)
 class _Worker:
     pid: int
     conn: Connection
@@ -95,6 +100,7 @@ class _Worker:
     policy: int
     nice: int
     jobs: int = 0
+    idle_since: float = field(default_factory=time.monotonic)
 
 
 @dataclass
@@ -171,6 +177,8 @@ class JobPool:
         self._jobs: dict[int, _Job] = {}
         self._ids = itertools.count(1)
         self._closed = False
+        self._closing = threading.Event()
+        self._reaper: threading.Thread | None = None
 
     # ------------------------------------------------------------------ public
 
@@ -213,6 +221,7 @@ class JobPool:
 
     def close(self) -> None:
         """End every worker (a running job's too) and refuse new jobs (503)."""
+        self._closing.set()
         with self._lock:
             self._closed = True
             idle, self._idle = self._idle, []
@@ -333,9 +342,24 @@ class JobPool:
     def _give_back(self, worker: _Worker) -> None:
         with self._lock:
             if not self._closed:
+                worker.idle_since = time.monotonic()
                 self._idle.append(worker)
+                if self._reaper is None:
+                    self._reaper = threading.Thread(target=self._reap_idle, name="job-worker-reaper", daemon=True)
+                    self._reaper.start()
                 return
         self._bury(worker)
+
+    def _reap_idle(self) -> None:
+        """End the workers idle for ``IDLE_S`` (taking one from the idle list is under the lock: no race)."""
+        while not self._closing.wait(min(IDLE_S / 4, 5.0)):
+            now = time.monotonic()
+            with self._lock:
+                old = [w for w in self._idle if now - w.idle_since >= IDLE_S]
+                self._idle = [w for w in self._idle if w not in old]
+            for w in old:
+                log.info("job worker %d ended after %.0f s idle", w.pid, now - w.idle_since)
+                self._bury(w)
 
     @staticmethod
     def _alive(worker: _Worker) -> bool:

@@ -200,6 +200,13 @@ def test_closing_the_pool_ends_a_running_job(pool: JobPool) -> None:
     assert again.value.status_code == 503
 
 
+def test_an_idle_worker_is_ended_after_idle_s(pool: JobPool, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr("server.jobs.IDLE_S", 0.4)
+    first = run(pool, os.getpid)
+    assert _gone_within(first, 10.0), "the idle worker was not ended"
+    assert run(pool, os.getpid) != first
+
+
 def test_a_worker_dies_with_its_server() -> None:
     """SIGKILL of the server mid-job: its worker exits at once (the pipe only the server held)."""
     script = (

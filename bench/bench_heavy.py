@@ -1,0 +1,204 @@
+"""REST e-stop and heartbeat round trips while the server replays a log: jobs on its threads vs in a worker process.
+
+Issue 12 (Load). ``serve`` runs the server's threads at SCHED_RR (real time, below the
+loop). A CPU-bound request (an Autobike log import or replay) used to run on the
+server's thread pool: at real-time priority, holding the interpreter lock against the
+event loop that answers the e-stop and the heartbeats. ``server.jobs`` moves it to a
+worker process at SCHED_OTHER. This bench measures both in one run, each against a real
+``scooterdeck serve`` process (loop in its own process, simulated drivers) on loopback:
+
+- ``thread``: ``SCOOTERDECK_JOB_ISOLATION=thread``, the jobs on the server's thread pool
+  as before ``server.jobs`` (the baseline);
+- ``process``: the shipped way, a worker process at normal priority.
+
+In each, the probe (this process) sends a REST e-stop (``POST /api/estop``) and a REST
+heartbeat (``POST /api/control/heartbeat``) every 20 ms and times each answer, first
+with the server idle, then while one client replays the imported red-bike log
+(``POST /api/runs/{name}/replay``) back to back. Figures are p50/p99/max and the p99 as
+a ratio to the idle p99 of the same server; the replays finished show that the job was
+not starved either. ``BENCH_HEAVY_S`` sets the seconds per condition (default 12).
+Needs the shared reference data (the red-bike session); says so and stops without it.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import httpx
+
+REPO = Path(__file__).resolve().parent.parent
+SESSION = REPO.parent / "shared" / "reference" / "autobike-sessions" / "red-bike-2023-06-02-105059"
+TOKEN = "bench-heavy-operator-token-0123456789"
+VIEWER = "bench-heavy-viewer-token-0123456789"
+SECONDS = float(os.environ.get("BENCH_HEAVY_S", "12"))
+PROBE_PERIOD_S = 0.02
+
+
+def pct(values: list[float], q: float) -> float:
+    if not values:
+        return float("nan")
+    ordered = sorted(values)
+    return ordered[min(len(ordered) - 1, max(0, round(q / 100 * (len(ordered) - 1))))]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+def seed(data_dir: Path) -> None:
+    """The shipped e-scooter config with a gyro calibration, so the console starts READY."""
+    from core.config import load_config
+    from core.config_store import ConfigStore
+
+    cfg = load_config(REPO / "configs" / "escooter.yaml")
+    gyro = cfg.calibration.gyro.model_copy(update={"obtained_at": "2025-01-01T00:00:00Z", "method": "manual"})
+    cfg = cfg.model_copy(update={"calibration": cfg.calibration.model_copy(update={"gyro": gyro})})
+    ConfigStore(data_dir / "config").save(cfg, author="bench", source="bench_heavy")
+
+
+class Server:
+    """``scooterdeck serve`` on a free loopback port with the jobs' isolation chosen."""
+
+    def __init__(self, data_dir: Path, isolation: str) -> None:
+        self.port = free_port()
+        self.base = f"http://127.0.0.1:{self.port}"
+        self.log = data_dir / "serve.log"
+        env = {**os.environ, "SCOOTERDECK_OPERATOR_TOKEN": TOKEN, "SCOOTERDECK_VIEWER_TOKEN": VIEWER,
+               "SCOOTERDECK_JOB_ISOLATION": isolation, "PYTHONPATH": str(REPO)}
+        with self.log.open("wb") as out:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "scooterdeck.cli", "serve", "--port", str(self.port),
+                 "--data-dir", str(data_dir)],
+                cwd=REPO, env=env, stdout=out, stderr=subprocess.STDOUT,
+            )
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            try:
+                if httpx.get(f"{self.base}/api/health", timeout=1).status_code == 200:
+                    return
+            except httpx.HTTPError:
+                pass
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"the server exited during start-up; see {self.log}")
+            time.sleep(0.2)
+        self.stop()
+        raise RuntimeError("the server did not start in time")
+
+    def priority_lines(self) -> list[str]:
+        return [line.strip() for line in self.log.read_text(errors="replace").splitlines() if "priority" in line]
+
+    def stop(self) -> None:
+        self.proc.send_signal(signal.SIGINT)
+        try:
+            self.proc.wait(30)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(10)
+
+
+def probe(http: httpx.Client, lease: str, seconds: float) -> tuple[list[float], list[float]]:
+    """E-stop and heartbeat round trips (s), one of each every ``PROBE_PERIOD_S``."""
+    estops: list[float] = []
+    beats: list[float] = []
+    t_end = time.monotonic() + seconds
+    next_t = time.monotonic()
+    while time.monotonic() < t_end:
+        t0 = time.perf_counter()
+        r = http.post("/api/estop")
+        estops.append(time.perf_counter() - t0)
+        r.raise_for_status()
+        t0 = time.perf_counter()
+        r = http.post("/api/control/heartbeat", json={"lease": lease})
+        beats.append(time.perf_counter() - t0)
+        r.raise_for_status()
+        next_t += PROBE_PERIOD_S
+        time.sleep(max(0.0, next_t - time.monotonic()))
+    return estops, beats
+
+
+def replay_loop(base: str, run: str, stop: threading.Event, done: list[float]) -> None:
+    with httpx.Client(base_url=base, headers={"Authorization": f"Bearer {TOKEN}"}, timeout=300) as http:
+        while not stop.is_set():
+            t0 = time.monotonic()
+            r = http.post(f"/api/runs/{run}/replay")
+            if r.status_code != 200:
+                print(f"  replay answered {r.status_code}: {r.text[:200]}", flush=True)
+                return
+            done.append(time.monotonic() - t0)
+
+
+def one_server(isolation: str) -> list[tuple[str, list[float], list[float], list[float]]]:
+    rows: list[tuple[str, list[float], list[float], list[float]]] = []
+    with tempfile.TemporaryDirectory(prefix="bench-heavy-") as tmp:
+        data_dir = Path(tmp)
+        seed(data_dir)
+        server = Server(data_dir, isolation)
+        try:
+            for line in server.priority_lines():
+                print(f"  [{isolation}] {line}", flush=True)
+            with httpx.Client(base_url=server.base, headers={"Authorization": f"Bearer {TOKEN}"},
+                              timeout=60) as http:
+                lease = http.post("/api/control/acquire", json={"client_name": "bench"}).raise_for_status().json()
+                data = (SESSION / "data3.csv").read_bytes()
+                r = http.post("/api/runs/import", params={"filename": "red-bike.csv"}, content=data,
+                              headers={"Content-Type": "text/csv"}, timeout=300)
+                r.raise_for_status()
+                run = r.json()["run"]
+                probe(http, lease["lease"], 1.0)  # warm the connection and the routes
+                estops, beats = probe(http, lease["lease"], SECONDS)
+                rows.append((f"{isolation}: idle", estops, beats, []))
+                stop = threading.Event()
+                done: list[float] = []
+                loader = threading.Thread(target=replay_loop, args=(server.base, run, stop, done), daemon=True)
+                loader.start()
+                time.sleep(0.5)
+                estops, beats = probe(http, lease["lease"], SECONDS)
+                stop.set()
+                loader.join(300)
+                rows.append((f"{isolation}: replay running", estops, beats, done))
+        finally:
+            server.stop()
+    return rows
+
+
+def main() -> None:
+    if not SESSION.is_dir():
+        print(f"skipped: the red-bike session is not at {SESSION} (../shared/reference is absent)")
+        return
+    print(f"{SECONDS:g} s per condition; a REST e-stop and a REST heartbeat every {PROBE_PERIOD_S * 1000:g} ms",
+          flush=True)
+    rows: list[tuple[str, list[float], list[float], list[float]]] = []
+    for isolation in ("thread", "process"):
+        rows.extend(one_server(isolation))
+    print()
+    print("| where the replay runs: condition | e-stop p50 | p99 | max | heartbeat p50 | p99 | max "
+          "| e-stop p99 / idle | heartbeat p99 / idle | replays done (mean s) |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    idle: dict[str, tuple[float, float]] = {}
+    for name, estops, beats, done in rows:
+        isolation = name.split(":")[0]
+        if name.endswith("idle"):
+            idle[isolation] = (pct(estops, 99), pct(beats, 99))
+        e99, b99 = pct(estops, 99), pct(beats, 99)
+        ie, ib = idle[isolation]
+        replays = f"{len(done)} ({sum(done) / len(done):.1f})" if done else "-"
+        print(f"| {name} | {pct(estops, 50) * 1e3:.2f} ms | {e99 * 1e3:.2f} ms | {max(estops) * 1e3:.1f} ms "
+              f"| {pct(beats, 50) * 1e3:.2f} ms | {b99 * 1e3:.2f} ms | {max(beats) * 1e3:.1f} ms "
+              f"| {e99 / ie:.2f}x | {b99 / ib:.2f}x | {replays} |")
+    load = os.getloadavg()
+    print(f"\n(load average {load[0]:.1f} {load[1]:.1f} {load[2]:.1f}; {os.cpu_count()} CPUs)")
+
+
+if __name__ == "__main__":
+    main()
