@@ -158,7 +158,7 @@ def _rebuild(blob: bytes | None, name: str, text: str) -> BaseException:
         except Exception:  # a type this process cannot import: say what it was
             pass
     last = text.strip().splitlines()[-1] if text.strip() else name
-    return JobError(500, detail=f"the job failed in its worker process: {last}")
+    return JobError(500, detail=f"the job failed: {last}")
 
 
 class JobPool:
@@ -288,6 +288,10 @@ class JobPool:
                   ) -> tuple[Any, ...]:
         """Send the job, wait for its answer. This thread owns the worker until it gives it back or buries it."""
         try:
+            message = pickle.dumps((fn, args), protocol=pickle.HIGHEST_PROTOCOL)
+        except Exception as exc:  # a programming error: say it as the job's own would be said
+            return ("raised", None, type(exc).__name__, f"the job cannot be sent to a worker: {exc}")
+        try:
             worker = self._take_worker()
         except OSError as exc:
             return ("nostart", f"no worker process: {exc.strerror or exc}")
@@ -300,7 +304,6 @@ class JobPool:
             self._kill(worker)
             return ("died", self._bury(worker))
         try:
-            message = pickle.dumps((fn, args), protocol=pickle.HIGHEST_PROTOCOL)
             worker.conn.send_bytes(message)
             del message
             if not worker.conn.poll(timeout_s):

@@ -114,6 +114,9 @@ def test_the_jobs_errors_come_back_as_themselves(pool: JobPool) -> None:
     assert any("row 3" in p for p in caught.value.problems), caught.value.problems
     with pytest.raises(ValueError, match="invalid literal"):
         run(pool, int, "x")
+    with pytest.raises(JobError, match="the job cannot be sent to a worker"):  # a lambda has no name to travel by
+        run(pool, lambda: 1)
+    assert len({run(pool, os.getpid) for _ in range(3)}) == 1  # and no worker was lost on the way
 
 
 def test_a_worker_that_dies_is_a_500_naming_it_and_the_next_job_gets_a_fresh_one(pool: JobPool) -> None:
