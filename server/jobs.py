@@ -298,11 +298,11 @@ class JobPool:
         except RuntimeError as exc:
             return ("nostart", str(exc))
         with self._lock:
-            job.worker = worker
             abandoned = job.abandoned
-        if abandoned:
-            self._kill(worker)
-            return ("died", self._bury(worker))
+            job.worker = None if abandoned else worker
+        if abandoned:  # the request stopped waiting before the job was sent: the worker is still good
+            self._give_back(worker)
+            return ("died", "ended before it began")
         try:
             worker.conn.send_bytes(message)
             del message
