@@ -15,13 +15,18 @@ In each, the probe (this process) sends a REST e-stop (``POST /api/estop``) and 
 heartbeat (``POST /api/control/heartbeat``) every 20 ms and times each answer, first
 with the server idle, then while one client replays the imported red-bike log
 (``POST /api/runs/{name}/replay``) back to back. Figures are p50/p99/max and the p99 as
-a ratio to the idle p99 of the same server; the replays finished show that the job was
-not starved either. ``BENCH_HEAVY_S`` sets the seconds per condition (default 12).
-Needs the shared reference data (the red-bike session); says so and stops without it.
+a ratio to the idle p99 of the same server; the replays finished show how the job itself
+fared. The probe runs at SCHED_RR 1 where allowed (below the server's 5): on the field
+the operator's client is another machine, so its own wait for a CPU here is not what is
+measured. The two servers take turns (``BENCH_HEAVY_ROUNDS``, default 2), so a change of
+the machine's load shows as a difference between rounds. ``BENCH_HEAVY_S`` sets the
+seconds per condition (default 10). Needs the shared reference data (the red-bike
+session); says so and stops without it.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import socket
@@ -38,7 +43,9 @@ REPO = Path(__file__).resolve().parent.parent
 SESSION = REPO.parent / "shared" / "reference" / "autobike-sessions" / "red-bike-2023-06-02-105059"
 TOKEN = "bench-heavy-operator-token-0123456789"
 VIEWER = "bench-heavy-viewer-token-0123456789"
-SECONDS = float(os.environ.get("BENCH_HEAVY_S", "12"))
+SECONDS = float(os.environ.get("BENCH_HEAVY_S", "10"))
+ROUNDS = int(os.environ.get("BENCH_HEAVY_ROUNDS", "2"))
+PROBE_RT_PRIORITY = 1
 PROBE_PERIOD_S = 0.02
 
 
@@ -107,6 +114,26 @@ class Server:
             self.proc.wait(10)
 
 
+def job_workers(server_pid: int) -> list[str]:
+    """The server's job worker processes with their scheduling: what the kernel says, not the server."""
+    names = {os.SCHED_OTHER: "SCHED_OTHER", os.SCHED_RR: "SCHED_RR", os.SCHED_FIFO: "SCHED_FIFO"}
+    out = []
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit():
+            continue
+        try:
+            cmd = (proc / "cmdline").read_bytes().split(b"\0")
+            ppid = int((proc / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            if b"server.job_worker" not in cmd or ppid != server_pid:
+                continue
+            pid = int(proc.name)
+            policy = names.get(os.sched_getscheduler(pid), "other policy")
+            out.append(f"pid {pid}: {policy}, nice {os.getpriority(os.PRIO_PROCESS, pid)}")
+        except (OSError, ValueError, IndexError):
+            continue
+    return out
+
+
 def probe(http: httpx.Client, lease: str, seconds: float) -> tuple[list[float], list[float]]:
     """E-stop and heartbeat round trips (s), one of each every ``PROBE_PERIOD_S``."""
     estops: list[float] = []
@@ -138,7 +165,15 @@ def replay_loop(base: str, run: str, stop: threading.Event, done: list[float]) -
             done.append(time.monotonic() - t0)
 
 
-def one_server(isolation: str) -> list[tuple[str, list[float], list[float], list[float]]]:
+def raise_probe() -> str:
+    try:
+        os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(PROBE_RT_PRIORITY))
+        return f"probe at SCHED_RR {PROBE_RT_PRIORITY}"
+    except (AttributeError, OSError) as exc:
+        return f"probe at normal priority (SCHED_RR refused: {getattr(exc, 'strerror', None) or exc})"
+
+
+def one_server(isolation: str, label: str) -> list[tuple[str, list[float], list[float], list[float]]]:
     rows: list[tuple[str, list[float], list[float], list[float]]] = []
     with tempfile.TemporaryDirectory(prefix="bench-heavy-") as tmp:
         data_dir = Path(tmp)
@@ -157,16 +192,18 @@ def one_server(isolation: str) -> list[tuple[str, list[float], list[float], list
                 run = r.json()["run"]
                 probe(http, lease["lease"], 1.0)  # warm the connection and the routes
                 estops, beats = probe(http, lease["lease"], SECONDS)
-                rows.append((f"{isolation}: idle", estops, beats, []))
+                rows.append((f"{label}: idle", estops, beats, []))
                 stop = threading.Event()
                 done: list[float] = []
                 loader = threading.Thread(target=replay_loop, args=(server.base, run, stop, done), daemon=True)
                 loader.start()
                 time.sleep(0.5)
                 estops, beats = probe(http, lease["lease"], SECONDS)
+                workers = job_workers(server.proc.pid) or ["none (the jobs run on the server's thread pool)"]
+                print(f"  [{isolation}] job workers during the replays: {'; '.join(workers)}", flush=True)
                 stop.set()
                 loader.join(300)
-                rows.append((f"{isolation}: replay running", estops, beats, done))
+                rows.append((f"{label}: replay running", estops, beats, done))
         finally:
             server.stop()
     return rows
@@ -176,22 +213,28 @@ def main() -> None:
     if not SESSION.is_dir():
         print(f"skipped: the red-bike session is not at {SESSION} (../shared/reference is absent)")
         return
-    print(f"{SECONDS:g} s per condition; a REST e-stop and a REST heartbeat every {PROBE_PERIOD_S * 1000:g} ms",
-          flush=True)
+    said = raise_probe()
+    print(f"{SECONDS:g} s per condition; a REST e-stop and a REST heartbeat every {PROBE_PERIOD_S * 1000:g} ms; "
+          f"{said}", flush=True)
     rows: list[tuple[str, list[float], list[float], list[float]]] = []
-    for isolation in ("thread", "process"):
-        rows.extend(one_server(isolation))
+    try:
+        for rnd in range(1, ROUNDS + 1):
+            for isolation in ("thread", "process"):
+                rows.extend(one_server(isolation, f"{rnd}. {isolation}"))
+    finally:
+        with contextlib.suppress(AttributeError, OSError):  # the benches after this one run as before
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     print()
-    print("| where the replay runs: condition | e-stop p50 | p99 | max | heartbeat p50 | p99 | max "
+    print("| round. where the replay runs: condition | e-stop p50 | p99 | max | heartbeat p50 | p99 | max "
           "| e-stop p99 / idle | heartbeat p99 / idle | replays done (mean s) |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     idle: dict[str, tuple[float, float]] = {}
     for name, estops, beats, done in rows:
-        isolation = name.split(":")[0]
+        server = name.split(":")[0]
         if name.endswith("idle"):
-            idle[isolation] = (pct(estops, 99), pct(beats, 99))
+            idle[server] = (pct(estops, 99), pct(beats, 99))
         e99, b99 = pct(estops, 99), pct(beats, 99)
-        ie, ib = idle[isolation]
+        ie, ib = idle[server]
         replays = f"{len(done)} ({sum(done) / len(done):.1f})" if done else "-"
         print(f"| {name} | {pct(estops, 50) * 1e3:.2f} ms | {e99 * 1e3:.2f} ms | {max(estops) * 1e3:.1f} ms "
               f"| {pct(beats, 50) * 1e3:.2f} ms | {b99 * 1e3:.2f} ms | {max(beats) * 1e3:.1f} ms "

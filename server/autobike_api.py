@@ -36,11 +36,12 @@ import shutil
 import tempfile
 import threading
 from collections import OrderedDict
-from collections.abc import Iterator
-from contextlib import contextmanager
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
 from pathlib import Path, PurePath
 from typing import Annotated, Any
 
+import anyio
 from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi import Path as PathParam
 from starlette.concurrency import run_in_threadpool
@@ -133,15 +134,16 @@ def _jobs(request: Request) -> JobPool:
     return jobs
 
 
-@contextmanager
-def _work_dir(ctx: ServerContext) -> Iterator[Path]:
-    """A fresh directory for one job's files, removed afterwards whatever happened."""
+@asynccontextmanager
+async def _work_dir(ctx: ServerContext) -> AsyncIterator[Path]:
+    """A fresh directory for one job's files, removed afterwards (off the event loop) whatever happened."""
     ctx.settings.data_dir.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=".job-", dir=ctx.settings.data_dir))
     try:
         yield tmp
     finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        with anyio.CancelScope(shield=True):  # removed even when the request is cancelled (shutdown)
+            await run_in_threadpool(shutil.rmtree, tmp, True)
 
 
 def _file_error(exc: AutobikeFileError) -> HTTPException:
@@ -405,7 +407,7 @@ async def import_run(
 ) -> ImportResponse:
     """Import an Autobike log with the current config (its sensor mapping) as a new run."""
     raw = await _read(request)
-    with _work_dir(ctx) as work:
+    async with _work_dir(ctx) as work:
         try:
             imported = await _jobs(request).run(
                 "the log import", import_log, raw, filename, ctx.runtime.config, work, ctx.settings.runs_dir,
@@ -433,7 +435,7 @@ async def replay_run_route(ctx: Ctx, _: Operator, name: LogName, request: Reques
         raise HTTPException(409, detail=f"{name!r} is being recorded")
     path = log_file(ctx, name)
     target = f"replay-{name}"[:120] + f"-{secrets.token_hex(3)}"
-    with _work_dir(ctx) as work:
+    async with _work_dir(ctx) as work:
         staged = work / f"{target}.mcap"
         try:
             result = await _jobs(request).run(f"the replay of {name}", replay_log, path, ctx.runtime.config, staged,
