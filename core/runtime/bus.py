@@ -192,20 +192,22 @@ class Subscription:
             self._aloop = loop
             self._afuture = fut
             try:
-                if not self.pending():
-                    remaining = None if deadline is None else max(0.0, deadline - loop.time())
-                    try:
-                        await asyncio.wait_for(fut, remaining)
-                    except TimeoutError:
-                        return self.poll()
+                # Polled after the future is in place, so a publish from here on wakes it. What
+                # is pending but thinned waits for a newer publish: always await, never poll in
+                # a loop (that held the event loop, and every e-stop read on it, until the
+                # next publish; docs/runtime.md "The e-stop path").
+                got = self.poll()
+                if got or self.closed:
+                    return got
+                remaining = None if deadline is None else deadline - loop.time()
+                if remaining is not None and remaining <= 0:
+                    return got
+                try:
+                    await asyncio.wait_for(fut, remaining)
+                except TimeoutError:
+                    return self.poll()
             finally:
                 self._afuture = None
-            got = self.poll()
-            if got or self.closed:
-                return got
-            if deadline is not None and loop.time() >= deadline:
-                return got
-            # everything pending is thinned: wait for the next publish
 
     def close(self) -> None:
         self.closed = True

@@ -115,6 +115,41 @@ def test_async_next_wakes_on_publish_from_another_thread() -> None:
     assert asyncio.run(main()) == (1, 0)
 
 
+def test_async_next_on_a_thinned_message_yields_the_event_loop() -> None:
+    """A thinned message waiting for a newer one must not make ``next`` spin on the event loop.
+
+    It used to: ``pending()`` was true, so ``next`` polled again at once without awaiting,
+    holding the event loop (and every e-stop read on it) until a newer message came.
+    """
+    bus = TopicBus()
+    sub = bus.subscribe(["/imu"], rate_hz=10.0)
+
+    async def main() -> tuple[list[str], int, int]:
+        order: list[str] = []
+        bus.publish("/imu", imu(0.0))
+        assert len(await sub.next(timeout=1.0)) == 1
+        bus.publish("/imu", imu(0.01))  # within 0.1 s of the last delivered: thinned, pending
+        assert sub.pending()
+
+        async def waiter() -> int:
+            got = await sub.next(timeout=2.0)
+            order.append("next")
+            return len(got)
+
+        async def other() -> None:
+            await asyncio.sleep(0.01)
+            order.append("other")
+            bus.publish("/imu", imu(0.2))  # newer than the interval: deliverable, wakes the waiter
+
+        got, _ = await asyncio.gather(waiter(), other())
+        empty = await sub.next(timeout=0.05)  # nothing newer comes: times out empty, without spinning
+        return order, got, len(empty)
+
+    order, got, empty = asyncio.run(main())
+    assert order == ["other", "next"]
+    assert got == 1 and empty == 0
+
+
 def test_tap_keeps_order_and_counts_overflow() -> None:
     bus = TopicBus()
     tap = bus.tap(["/imu"], maxlen=50)
