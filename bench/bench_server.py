@@ -136,8 +136,8 @@ class Probe:
 
     def __init__(self, base: str, estop_base: str | None = None) -> None:
         self.base = base
+        self.sender = EstopSender(base, estop_base or base)
         self.http = httpx.Client(base_url=base, headers={"Authorization": f"Bearer {TOKEN}"}, timeout=10)
-        self.estop_http = httpx.Client(base_url=estop_base or base, timeout=10)
         ws_base = base.replace("http://", "ws://")
         self.events: queue.Queue[dict[str, Any]] = queue.Queue()
         self.tele = connect(f"{ws_base}/ws/telemetry?topics=/supervisor/events,/loop&rate_hz=100")
@@ -255,22 +255,17 @@ class Probe:
         return None
 
     def estop_rest(self) -> float:
-        t = time.monotonic()
-        self.http.post("/api/estop", json={"reason": "bench"})
-        return t
+        return self.sender.send("rest")
 
     def estop_listener(self) -> float:
-        t = time.monotonic()
-        self.estop_http.post("/api/estop", json={"reason": "bench"})
-        return t
+        return self.sender.send("listener")
 
     def estop_ws(self) -> float:
-        t = time.monotonic()
-        self.ctl.send(json.dumps({"type": "estop", "reason": "bench"}))
-        return t
+        return self.sender.send("ws")
 
     def close(self) -> None:
         self.closed = True
+        self.sender.close()
         for ws in (self.tele, self.ctl):
             with contextlib.suppress(Exception):
                 ws.close()
@@ -352,6 +347,80 @@ def loop_lateness(probe: Probe, seconds: float) -> tuple[float, float, int]:
         return float("nan"), float("nan"), 0
     return (statistics.median(s["lateness_p99_s"] for s in stats), max(s["lateness_max_s"] for s in stats),
             sum(s["overruns"] for s in stats))
+
+
+# --------------------------------------------------------------------------- the e-stop client (its own process)
+
+
+class EstopSender:
+    """The e-stop client in a process of its own: one thread, nothing else to run.
+
+    Its send time is the trial's start. In this process (which also reads the probe's event
+    stream and beats on threads, at normal priority beside the load and attack processes)
+    the stamp and the bytes reaching loopback were up to tens of ms apart under the load
+    (measured against the packets' capture times): the bench measured itself. The sender
+    waits on its stdin, takes the stamp, sends, prints the stamp, then reads the answer. It
+    runs at SCHED_RR one above the server's threads where allowed (on the field the operator's
+    device is another computer; its own scheduling is not the console's), else as it is.
+    """
+
+    def __init__(self, base: str, estop_base: str) -> None:
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "bench.bench_server", "--sender", base, estop_base],
+            cwd=REPO, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1,
+        )
+        assert self.proc.stdout is not None
+        self.priority = self.proc.stdout.readline().strip()
+        if not self.priority.startswith("ready"):
+            raise RuntimeError(f"the e-stop sender did not start: {self.priority!r}")
+
+    def send(self, kind: str) -> float:
+        """Send one e-stop (``rest``, ``listener`` or ``ws``); its send time on CLOCK_MONOTONIC."""
+        assert self.proc.stdin is not None and self.proc.stdout is not None
+        self.proc.stdin.write(kind + "\n")
+        self.proc.stdin.flush()
+        line = self.proc.stdout.readline()
+        if not line:
+            raise RuntimeError("the e-stop sender exited")
+        return float(line)
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):
+            assert self.proc.stdin is not None
+            self.proc.stdin.close()
+            self.proc.wait(5)
+        if self.proc.poll() is None:
+            self.proc.kill()
+
+
+def _sender_main(base: str, estop_base: str) -> None:
+    from server.app import SERVER_RT_PRIORITY
+
+    try:
+        os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(SERVER_RT_PRIORITY + 1))
+        priority = f"SCHED_RR {SERVER_RT_PRIORITY + 1}"
+    except (AttributeError, OSError) as exc:
+        priority = f"normal ({exc})"
+    body = json.dumps({"reason": "bench"})
+    rest = httpx.Client(base_url=base, timeout=10)
+    listener = httpx.Client(base_url=estop_base, timeout=10)
+    for client in (rest, listener):
+        client.get("/api/estop")  # open the keep-alive connection (405: a GET does not stop)
+    ctl = connect(base.replace("http://", "ws://") + "/ws/control")
+    Probe._login(ctl)
+    print(f"ready {priority}", flush=True)
+    for line in sys.stdin:
+        kind = line.strip()
+        t = time.monotonic()
+        if kind == "ws":
+            ctl.send(json.dumps({"type": "estop", "reason": "bench"}))
+        else:
+            (rest if kind == "rest" else listener).post(
+                "/api/estop", content=body, headers={"Content-Type": "application/json"})
+        print(repr(t), flush=True)
+        if kind == "ws":
+            while json.loads(ctl.recv(timeout=10)).get("of") != "estop":
+                pass
 
 
 # --------------------------------------------------------------------------- the load (its own process)
@@ -608,6 +677,8 @@ def main() -> None:
 if __name__ == "__main__":
     if len(sys.argv) == 5 and sys.argv[1] == "--load":
         _load_main(sys.argv[2], float(sys.argv[3]), float(sys.argv[4]))
+    elif len(sys.argv) == 4 and sys.argv[1] == "--sender":
+        _sender_main(sys.argv[2], sys.argv[3])
     elif len(sys.argv) == 4 and sys.argv[1] == "--attack":
         _attack_main(int(sys.argv[2]), float(sys.argv[3]))
     else:

@@ -17,6 +17,7 @@ drivers, tokens, the login URL on the terminal, and uvicorn on the chosen addres
 from __future__ import annotations
 
 import contextlib
+import gc
 import json
 import logging
 import os
@@ -447,6 +448,10 @@ def serve(
         web: WebMount = app.state.web
         if web.viser_port is not None:
             print(f"3D view: relayed at /viser/ (viser itself on 127.0.0.1:{web.viser_port})", file=out)
+        # Everything built so far (imports, app, scene) lives as long as the server: out of the
+        # collector's sight, a full collection no longer walks it. Before this, one stopped every
+        # thread for 50-230 ms under the bench's telemetry load (docs/runtime.md, the e-stop path).
+        gc.freeze()
         server.run()
         return 0
     finally:
