@@ -5,7 +5,9 @@ own process, simulated drivers, MCAP recording on), started on a free port with 
 data directory whose config already holds a gyro calibration (so it starts READY).
 
 - **E-stop latency**: from the client sending ``POST /api/estop`` (or the control
-  websocket's ``estop``) to the control cycle that latches it; that cycle writes the first
+  websocket's ``estop``) to the control cycle that latches it. The client is a process of
+  its own (``EstopSender``: one thread, above the server's priority where allowed), so its
+  send time is not delayed by this process's threads or the load; that cycle writes the first
   stop command to the actuators after computing it (its compute time, printed, is the
   rest). The cycle's time comes from its ``/supervisor/events`` message (loop clock),
   mapped to this process's clock through ``/api/status`` (``server_time_s`` and
