@@ -134,7 +134,7 @@ class ServerProcess:
 
 
 class Probe:
-    """One operator: REST, the control websocket (heartbeats on a thread) and an event stream."""
+    """One operator: REST, the control websocket (heartbeats on a thread), an event stream, and the e-stop sender."""
 
     def __init__(self, base: str, estop_base: str | None = None) -> None:
         self.base = base
