@@ -6,8 +6,10 @@ import argparse
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
+from server_testkit import REPO
 
 from core.runtime.runtime import REALTIME_PRIORITY
 from scooterdeck.commands.serve import register
@@ -85,3 +87,30 @@ def test_the_fallback_when_real_time_is_refused(monkeypatch: pytest.MonkeyPatch)
     said = raise_server_priority("SCHED_FIFO 10")
     assert said.startswith("WARNING: server priority: normal"), said
     assert f"nice {SERVER_NICE} refused" in said and f"SCHED_RR {SERVER_RT_PRIORITY} refused" in said
+
+
+def test_serve_freezes_its_start_up_objects_before_serving(tmp_path: Path) -> None:
+    """A full collection must not walk the imports, app and scene while the server answers e-stops
+    (it stopped every thread for 78 ms under the bench's load; docs/runtime.md, the e-stop path)."""
+    code = (
+        "import gc, io, sys\n"
+        "from pathlib import Path\n"
+        "import uvicorn\n"
+        f"sys.path.insert(0, {str(REPO / 'tests' / 'server')!r})\n"
+        "from server_testkit import FakeRuntime\n"
+        "from server.app import serve\n"
+        "seen = []\n"
+        "uvicorn.Server.run = lambda self, sockets=None: seen.append(gc.get_freeze_count())\n"
+        "before = gc.get_freeze_count()\n"
+        f"data = Path({str(tmp_path)!r})\n"
+        "code = serve(Path('configs/escooter.yaml'), '127.0.0.1', 0, data, out=io.StringIO(),\n"
+        "             runtime_factory=lambda store, s: FakeRuntime(store.latest()[1], s.runs_dir),\n"
+        "             realtime_priority=False)\n"
+        "print('frozen:', code, before, *seen, flush=True)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=REPO,
+                         env={**os.environ}, check=True).stdout.splitlines()
+    line = next(x for x in out if x.startswith("frozen:"))  # viser prints its own lines too
+    code_, before, frozen = (int(x) for x in line.split()[1:])
+    assert code_ == 0 and before == 0
+    assert frozen > 10_000  # the start-up objects, out of the collector's sight when serving begins
