@@ -11,7 +11,8 @@ long as the app is being served (its lifespan).
 
 ``serve`` is what ``scooterdeck serve`` runs: config store in the data directory (seeded
 from the YAML file on first start), runtime with the configured (by default simulated)
-drivers, tokens, the login URL on the terminal, and uvicorn on the chosen address.
+drivers, tokens, the login URL on the terminal, and uvicorn on the chosen address, with
+everything built at start-up frozen out of the garbage collector's sight (``gc.freeze``).
 """
 
 from __future__ import annotations

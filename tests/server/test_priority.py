@@ -1,4 +1,4 @@
-"""``serve`` asks for real-time priority for the loop and says when it could not."""
+"""``serve`` asks for real-time priority for the loop and says when it could not; it freezes its start-up objects."""
 
 from __future__ import annotations
 
