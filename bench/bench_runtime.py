@@ -12,6 +12,10 @@ measured in the same run, under the same load:
    a millisecond a cycle in Python, see docs/runtime.md), and the e-scooter at its
    configured 100 Hz (the goal: no missed 10 ms deadline). ``BENCH_RUNTIME_S`` sets the
    seconds per case (default 10; the issue asks 30: set it to 30 for the full figure).
+   The runtime's loop process asks for a short EEVDF time slice where it runs without
+   SCHED_FIFO (``core.runtime.runtime.LOOP_SLICE_S``); the same run also measures it
+   with the kernel's default slice, and the bare loop with the short slice, so the rows
+   show what the slice does (docs/runtime.md, "Where the loop runs").
 2. Recorder cost at full rate (every recorded topic at its rate, from the 1 kHz runs):
    CPU share of one core, MB per minute, messages per second; and the rate it sustains
    when fed as fast as possible.
@@ -19,6 +23,9 @@ measured in the same run, under the same load:
    p50/p99 over 1000 trials (``BENCH_ESTOP_TRIALS``), at 1 kHz and at 100 Hz: inside one
    process (thread isolation, timed at the write), and across processes (process
    isolation with SCHED_FIFO, an upper bound from the shared loop clock).
+
+``BENCH_RUNTIME_SECTIONS`` picks sections (e.g. ``1`` or ``1,3``; default all): section 2
+reads the 1 kHz run of section 1 and runs its own cases too.
 """
 
 from __future__ import annotations
@@ -41,11 +48,12 @@ from core.runtime.api import Refused
 from core.runtime.bus import TopicBus
 from core.runtime.loop import percentile
 from core.runtime.recorder import Recorder
-from core.runtime.runtime import Runtime
+from core.runtime.runtime import LOOP_SLICE_S, Runtime, request_loop_slice
 
 REPO = Path(__file__).resolve().parent.parent
 DURATION_S = float(os.environ.get("BENCH_RUNTIME_S", "10"))
 ESTOP_TRIALS = int(os.environ.get("BENCH_ESTOP_TRIALS", "1000"))
+SECTIONS = {x.strip() for x in os.environ.get("BENCH_RUNTIME_SECTIONS", "1,2,3").split(",") if x.strip()}
 S = SupervisorState
 
 
@@ -89,18 +97,22 @@ def bare_loop(period_s: float, duration_s: float) -> tuple[list[float], int]:
     return lateness, missed
 
 
-def _bare_child(period_s: float, duration_s: float, out: Any, realtime: bool = False) -> None:
+def _bare_child(period_s: float, duration_s: float, out: Any, realtime: bool = False,
+                slice_s: float | None = None) -> None:
     if realtime:
         from core.runtime.runtime import _set_realtime_priority
 
         _set_realtime_priority()
+    if slice_s is not None:
+        request_loop_slice(slice_s)
     out.put(bare_loop(period_s, duration_s))
 
 
-def bare_process(period_s: float, duration_s: float, realtime: bool = False) -> tuple[list[float], int]:
+def bare_process(period_s: float, duration_s: float, realtime: bool = False,
+                 slice_s: float | None = None) -> tuple[list[float], int]:
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
-    p = ctx.Process(target=_bare_child, args=(period_s, duration_s, q, realtime))
+    p = ctx.Process(target=_bare_child, args=(period_s, duration_s, q, realtime, slice_s))
     p.start()
     result: tuple[list[float], int] = q.get()
     p.join()
@@ -170,10 +182,10 @@ def start_when_ready(rt: Runtime, speed: float, timeout_s: float = 30.0) -> None
 
 
 def runtime_case(cfg: ScooterdeckConfig, isolation: str, duration_s: float, speed: float,
-                 data_dir: Path, realtime: bool = False) -> dict[str, Any]:
+                 data_dir: Path, realtime: bool = False, slice_s: float | None = LOOP_SLICE_S) -> dict[str, Any]:
     """Run the runtime with the simulated devices; timing of the cycles after a 1 s warm-up."""
     rt = Runtime(cfg, data_dir=data_dir, isolation=isolation, fsync=True,  # type: ignore[arg-type]
-                 realtime_priority=realtime)
+                 realtime_priority=realtime, loop_slice_s=slice_s)
     tap = rt.bus.tap(["/loop/cycle"], maxlen=10**7)
     t_wall0 = time.monotonic()
     cpu0 = time.process_time()
@@ -205,6 +217,7 @@ def runtime_case(cfg: ScooterdeckConfig, isolation: str, duration_s: float, spee
         "span_s": span,
         "host_cpu_s": time.process_time() - cpu0,
         "dropped_frames": summary.dropped_frames if summary is not None else 0,
+        "priority": rt.loop_priority,
     }
 
 
@@ -215,7 +228,7 @@ def bench_timing(tmp: Path) -> dict[str, dict[str, Any]]:
     period = 0.001
     d = DURATION_S
     print(f"\n1. loop timing, {d:g} s per case (issue: 30 s; BENCH_RUNTIME_S=30 for that), "
-          "CPU-bound neighbour thread + process running", flush=True)
+          f"CPU-bound neighbour thread + process running; load average before: {_load()}", flush=True)
     results: dict[str, dict[str, Any]] = {}
     seg = calibrated("segway", period)
     esc = calibrated("escooter")
@@ -226,8 +239,11 @@ def bench_timing(tmp: Path) -> dict[str, dict[str, Any]]:
         results["bare-process"] = {"lateness": lat, "missed": missed, "cycles": len(lat)}
         lat, missed = bare_process(period, d, realtime=True)
         results["bare-process-rt"] = {"lateness": lat, "missed": missed, "cycles": len(lat)}
+        lat, missed = bare_process(period, d, slice_s=LOOP_SLICE_S)
+        results["bare-process-slice"] = {"lateness": lat, "missed": missed, "cycles": len(lat)}
         results["runtime-thread-1k"] = runtime_case(seg, "thread", d, 0.0, tmp / "t1k")
         results["runtime-process-1k"] = runtime_case(seg, "process", d, 0.0, tmp / "p1k")
+        results["runtime-process-1k-default"] = runtime_case(seg, "process", d, 0.0, tmp / "p1kd", slice_s=None)
         results["runtime-process-rt-1k"] = runtime_case(seg, "process", d, 0.0, tmp / "r1k", realtime=True)
         results["runtime-thread-100"] = runtime_case(esc, "thread", d, 2.5, tmp / "t100")
         results["runtime-process-100"] = runtime_case(esc, "process", d, 2.5, tmp / "p100")
@@ -236,8 +252,10 @@ def bench_timing(tmp: Path) -> dict[str, dict[str, Any]]:
         ("bare sleep loop, thread of the host", "bare-thread", None),
         ("bare sleep loop, own process", "bare-process", None),
         ("bare sleep loop, own process, SCHED_FIFO", "bare-process-rt", None),
+        (f"bare sleep loop, own process, {LOOP_SLICE_S * 1e3:g} ms slice", "bare-process-slice", "bare-process"),
         ("runtime, segway 1 kHz, thread isolation", "runtime-thread-1k", "bare-thread"),
         ("runtime, segway 1 kHz, process isolation", "runtime-process-1k", "bare-process"),
+        ("runtime, segway 1 kHz, process, default slice", "runtime-process-1k-default", "bare-process"),
         ("runtime, segway 1 kHz, process, SCHED_FIFO", "runtime-process-rt-1k", "bare-process-rt"),
         ("runtime, e-scooter 100 Hz, thread isolation", "runtime-thread-100", None),
         ("runtime, e-scooter 100 Hz, process isolation", "runtime-process-100", None),
@@ -256,12 +274,18 @@ def bench_timing(tmp: Path) -> dict[str, dict[str, Any]]:
             print(f"  {'':48s} compute p50 {percentile(comp, 50) * 1e6:6.0f} us  "
                   f"p99 {percentile(comp, 99) * 1e6:6.0f} us  overruns {r['overruns']}  final state {r['state']}",
                   flush=True)
+            print(f"  {'':48s} loop priority: {r['priority']}", flush=True)
     for key in ("runtime-thread-100", "runtime-process-100", "runtime-process-rt-100"):
         r = results[key]
         late10 = sum(1 for lat, comp in zip(r["lateness"], r["compute"], strict=True) if lat + comp > 0.010)
         print(f"  {key}: cycles ending after their 10 ms deadline: {late10}; missed deadlines: {r['missed']}"
               " (goal: 0)", flush=True)
+    print(f"  load average after: {_load()}", flush=True)
     return results
+
+
+def _load() -> str:
+    return " ".join(f"{x:.1f}" for x in os.getloadavg())
 
 
 # --------------------------------------------------------------------------- 2. recorder
@@ -452,9 +476,11 @@ def bench_estop(tmp: Path) -> None:
 def main() -> None:
     with tempfile.TemporaryDirectory(prefix="bench-runtime-") as d:
         tmp = Path(d)
-        results = bench_timing(tmp)
-        bench_recorder(results, tmp)
-        bench_estop(tmp)
+        results = bench_timing(tmp) if "1" in SECTIONS or "2" in SECTIONS else {}
+        if "2" in SECTIONS:
+            bench_recorder(results, tmp)
+        if "3" in SECTIONS:
+            bench_estop(tmp)
 
 
 if __name__ == "__main__":

@@ -29,8 +29,10 @@ import ctypes
 import itertools
 import math
 import os
+import platform
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import threading
@@ -136,6 +138,7 @@ class _ChildSpec:
     clock: Clock
     require_operator: bool
     realtime_priority: bool
+    loop_slice_s: float | None
 
 
 REALTIME_PRIORITY = 10  # SCHED_FIFO priority of the loop: above ordinary threads, below the kernel's own
@@ -161,6 +164,92 @@ def _set_realtime_priority() -> str:
     except OSError as exc:
         why.append(f"nice -10 refused ({exc.strerror})")
     return "normal (" + "; ".join(why) + ")"
+
+
+#: The loop process's time slice under Linux's EEVDF scheduler where it runs SCHED_OTHER
+#: (no SCHED_FIFO): shorter than the kernel's default (0.7 ms x (1 + log2 CPUs), 1.4 ms on
+#: 2 CPUs), so the loop's wake-up preempts a CPU-bound neighbour at once instead of
+#: waiting behind it until the next scheduler tick (up to 4 ms at HZ=250); longer than a
+#: cycle's CPU time (~0.2 ms for the 1 kHz segway here), so a tick during the cycle does
+#: not preempt it. Measured in docs/runtime.md ("Where the loop runs").
+LOOP_SLICE_S = 0.5e-3
+
+# struct sched_attr (SCHED_ATTR_SIZE_VER1, 56 bytes): size, policy, flags, nice, priority,
+# runtime, deadline, period (ns), util_min, util_max
+_SCHED_ATTR = struct.Struct("=IIQiIQQQII")
+_SCHED_SETATTR_GETATTR = {  # syscall numbers (Python has no os.sched_setattr)
+    "x86_64": (314, 315), "aarch64": (274, 275), "armv7l": (380, 381), "armv6l": (380, 381),
+    "i686": (351, 352),
+}
+_SCHED_NORMAL = 0
+
+
+def _sched_attr_calls() -> tuple[Any, int, int] | str:
+    """(libc, sched_setattr's number, sched_getattr's number), or why there are none here."""
+    nums = _SCHED_SETATTR_GETATTR.get(platform.machine()) if sys.platform.startswith("linux") else None
+    if nums is None:
+        return f"no sched_setattr here: {sys.platform} {platform.machine()}"
+    try:
+        return ctypes.CDLL(None, use_errno=True), nums[0], nums[1]
+    except OSError as exc:  # pragma: no cover - no C library to call through
+        return f"no libc: {exc}"
+
+
+def _get_sched_attr(pid: int) -> list[int] | str:
+    """``sched_getattr(pid)`` as the fields of ``_SCHED_ATTR``, or why not."""
+    calls = _sched_attr_calls()
+    if isinstance(calls, str):
+        return calls
+    libc, _, get_nr = calls
+    buf = ctypes.create_string_buffer(_SCHED_ATTR.size)
+    if libc.syscall(get_nr, pid, buf, _SCHED_ATTR.size, 0) != 0:
+        return f"sched_getattr failed: {os.strerror(ctypes.get_errno())}"
+    return list(_SCHED_ATTR.unpack(buf.raw))
+
+
+def sched_slice_s(pid: int = 0) -> float | None:
+    """The time slice Linux reports for SCHED_OTHER thread ``pid`` (s; 0: the caller), None if it does not.
+
+    Linux 6.12+ reports every fair task's slice (the default one too); older kernels and
+    other policies report none.
+    """
+    attr = _get_sched_attr(pid)
+    if isinstance(attr, str) or attr[1] != _SCHED_NORMAL or attr[5] <= 0:
+        return None
+    return attr[5] * 1e-9
+
+
+def request_loop_slice(slice_s: float, pid: int = 0) -> str:
+    """Ask Linux's EEVDF scheduler for a time slice of ``slice_s`` for thread ``pid`` (0: the caller).
+
+    ``sched_setattr(2)`` with ``sched_runtime`` on a SCHED_OTHER task (Linux 6.12+; no
+    privilege needed; the kernel clamps it to 0.1-100 ms). A waking task whose slice is
+    shorter than the running task's preempts it (the kernel's PREEMPT_SHORT) where it would
+    otherwise wait for the running task's slice to end, noticed at the next tick. The
+    policy and nice value stay as they are; a real-time or other policy is left alone.
+    Best effort: returns what was obtained ("EEVDF slice 0.50 ms") or the kernel's default
+    and why; nothing else changes where the kernel lacks it (older kernels take the call
+    and ignore the field: the slice read back says so).
+    """
+    calls = _sched_attr_calls()
+    if isinstance(calls, str):
+        return f"kernel default slice ({calls})"
+    libc, set_nr, _ = calls
+    attr = _get_sched_attr(pid)
+    if isinstance(attr, str):
+        return f"kernel default slice ({attr})"
+    if attr[1] != _SCHED_NORMAL:
+        return f"kernel default slice (policy {attr[1]}, not SCHED_OTHER)"
+    want_ns = max(1, round(slice_s * 1e9))
+    attr[0], attr[2], attr[5] = _SCHED_ATTR.size, 0, want_ns  # the same policy and nice, a slice
+    buf = ctypes.create_string_buffer(_SCHED_ATTR.pack(*attr))
+    if libc.syscall(set_nr, pid, buf, 0) != 0:
+        return f"kernel default slice (sched_setattr refused: {os.strerror(ctypes.get_errno())})"
+    got = sched_slice_s(pid)
+    clamped = min(max(want_ns, 100_000), 100_000_000)  # the kernel's bounds
+    if got is None or round(got * 1e9) != clamped:
+        return f"kernel default slice (this kernel ignores custom slices, Linux 6.12+ has them: {platform.release()})"
+    return f"EEVDF slice {got * 1e3:.2f} ms"
 
 
 def priority_obtained(priority: str) -> bool:
@@ -215,6 +304,8 @@ def child_main(argv: Sequence[str]) -> int:
         link.send(("failed", f"cannot load the loop's specification: {type(exc).__name__}: {exc}"))
         return 1
     priority = _set_realtime_priority() if spec.realtime_priority else "normal"
+    if spec.loop_slice_s is not None and not priority.startswith("SCHED_FIFO"):
+        priority += "; " + request_loop_slice(spec.loop_slice_s)
     try:
         drivers = spec.driver_factory(spec.config)
         pipeline = spec.pipeline_factory(spec.config)
@@ -265,6 +356,10 @@ class Runtime:
     ``ScaledClock`` runs faster than real time, a ``SteppedClock`` (thread only) as fast as
     the CPU allows. ``require_operator`` (the server sets it) makes an operator holding
     control with a live heartbeat a start condition and a monitor.
+    ``realtime_priority`` asks SCHED_FIFO for the loop's process; where it runs
+    SCHED_OTHER (not asked, or refused) it asks the scheduler for a time slice of
+    ``loop_slice_s`` (``request_loop_slice``; None: the kernel's default), and
+    ``loop_priority`` says what it got.
     """
 
     def __init__(
@@ -283,6 +378,7 @@ class Runtime:
         min_free_bytes: int = DEFAULT_MIN_FREE_BYTES,
         fsync: bool = True,
         realtime_priority: bool = False,
+        loop_slice_s: float | None = LOOP_SLICE_S,
         request_timeout_s: float = 5.0,
         start_timeout_s: float = 60.0,
     ) -> None:
@@ -306,6 +402,7 @@ class Runtime:
         self.min_free_bytes = min_free_bytes
         self.fsync = fsync
         self.realtime_priority = realtime_priority
+        self.loop_slice_s = loop_slice_s
         self.request_timeout_s = request_timeout_s
         self.start_timeout_s = start_timeout_s
         self._bus = TopicBus()
@@ -463,6 +560,7 @@ class Runtime:
             clock=self.clock,
             require_operator=self.require_operator,
             realtime_priority=self.realtime_priority,
+            loop_slice_s=self.loop_slice_s,
         )
         fds = [cmd_child.fileno(), data_w, estop_r, shm_fd]
         env = dict(os.environ)
