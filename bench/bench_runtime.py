@@ -12,10 +12,11 @@ measured in the same run, under the same load:
    a millisecond a cycle in Python, see docs/runtime.md), and the e-scooter at its
    configured 100 Hz (the goal: no missed 10 ms deadline). ``BENCH_RUNTIME_S`` sets the
    seconds per case (default 10; the issue asks 30: set it to 30 for the full figure).
-   The runtime's loop process asks for a short EEVDF time slice where it runs without
-   SCHED_FIFO (``core.runtime.runtime.LOOP_SLICE_S``); the same run also measures it
-   with the kernel's default slice, and the bare loop with the short slice, so the rows
-   show what the slice does (docs/runtime.md, "Where the loop runs").
+   The runtime's loop process runs in a session of its own and asks for a short EEVDF
+   time slice where it runs without SCHED_FIFO (``core.runtime.runtime.LOOP_SLICE_S``);
+   the same run also measures it in the host's session with that slice and with the
+   kernel's default (as before), and the bare loop with the short slice, so the rows show
+   what each does (docs/runtime.md, "Without SCHED_FIFO").
 2. Recorder cost at full rate (every recorded topic at its rate, from the 1 kHz runs):
    CPU share of one core, MB per minute, messages per second; and the rate it sustains
    when fed as fast as possible.
@@ -182,10 +183,11 @@ def start_when_ready(rt: Runtime, speed: float, timeout_s: float = 30.0) -> None
 
 
 def runtime_case(cfg: ScooterdeckConfig, isolation: str, duration_s: float, speed: float,
-                 data_dir: Path, realtime: bool = False, slice_s: float | None = LOOP_SLICE_S) -> dict[str, Any]:
+                 data_dir: Path, realtime: bool = False, slice_s: float | None = LOOP_SLICE_S,
+                 own_session: bool = True) -> dict[str, Any]:
     """Run the runtime with the simulated devices; timing of the cycles after a 1 s warm-up."""
     rt = Runtime(cfg, data_dir=data_dir, isolation=isolation, fsync=True,  # type: ignore[arg-type]
-                 realtime_priority=realtime, loop_slice_s=slice_s)
+                 realtime_priority=realtime, loop_slice_s=slice_s, own_session=own_session)
     tap = rt.bus.tap(["/loop/cycle"], maxlen=10**7)
     t_wall0 = time.monotonic()
     cpu0 = time.process_time()
@@ -243,7 +245,10 @@ def bench_timing(tmp: Path) -> dict[str, dict[str, Any]]:
         results["bare-process-slice"] = {"lateness": lat, "missed": missed, "cycles": len(lat)}
         results["runtime-thread-1k"] = runtime_case(seg, "thread", d, 0.0, tmp / "t1k")
         results["runtime-process-1k"] = runtime_case(seg, "process", d, 0.0, tmp / "p1k")
-        results["runtime-process-1k-default"] = runtime_case(seg, "process", d, 0.0, tmp / "p1kd", slice_s=None)
+        results["runtime-process-1k-hostsession"] = runtime_case(seg, "process", d, 0.0, tmp / "p1kh",
+                                                                 own_session=False)
+        results["runtime-process-1k-before"] = runtime_case(seg, "process", d, 0.0, tmp / "p1kb", slice_s=None,
+                                                            own_session=False)
         results["runtime-process-rt-1k"] = runtime_case(seg, "process", d, 0.0, tmp / "r1k", realtime=True)
         results["runtime-thread-100"] = runtime_case(esc, "thread", d, 2.5, tmp / "t100")
         results["runtime-process-100"] = runtime_case(esc, "process", d, 2.5, tmp / "p100")
@@ -255,7 +260,8 @@ def bench_timing(tmp: Path) -> dict[str, dict[str, Any]]:
         (f"bare sleep loop, own process, {LOOP_SLICE_S * 1e3:g} ms slice", "bare-process-slice", "bare-process"),
         ("runtime, segway 1 kHz, thread isolation", "runtime-thread-1k", "bare-thread"),
         ("runtime, segway 1 kHz, process isolation", "runtime-process-1k", "bare-process"),
-        ("runtime, segway 1 kHz, process, default slice", "runtime-process-1k-default", "bare-process"),
+        ("runtime, segway 1 kHz, process, host's session", "runtime-process-1k-hostsession", "bare-process"),
+        ("  ... host's session, default slice (before)", "runtime-process-1k-before", "bare-process"),
         ("runtime, segway 1 kHz, process, SCHED_FIFO", "runtime-process-rt-1k", "bare-process-rt"),
         ("runtime, e-scooter 100 Hz, thread isolation", "runtime-thread-100", None),
         ("runtime, e-scooter 100 Hz, process isolation", "runtime-process-100", None),

@@ -252,6 +252,21 @@ def request_loop_slice(slice_s: float, pid: int = 0) -> str:
     return f"EEVDF slice {got * 1e3:.2f} ms"
 
 
+def own_autogroup() -> str:
+    """What a session of its own gives this process's scheduling: its autogroup, or why nothing.
+
+    With ``kernel.sched_autogroup_enabled`` each session is a group that shares the CPU
+    with other sessions as a whole; without autogroups (or inside a cgroup with its own
+    CPU control, as under systemd with the cpu controller) a session changes nothing.
+    """
+    try:
+        enabled = Path("/proc/sys/kernel/sched_autogroup_enabled").read_text().strip() == "1"
+        group = Path("/proc/self/autogroup").read_text().split()[0]
+    except (OSError, IndexError):
+        return "own session (no autogroups here)"
+    return f"own session, autogroup {group}" if enabled else "own session (autogroups off)"
+
+
 def priority_obtained(priority: str) -> bool:
     """Whether the loop process got real-time (or at least raised) priority."""
     return not priority.startswith("normal")
@@ -306,6 +321,8 @@ def child_main(argv: Sequence[str]) -> int:
     priority = _set_realtime_priority() if spec.realtime_priority else "normal"
     if spec.loop_slice_s is not None and not priority.startswith("SCHED_FIFO"):
         priority += "; " + request_loop_slice(spec.loop_slice_s)
+    if os.getsid(0) == os.getpid() and not priority.startswith("SCHED_FIFO"):
+        priority += "; " + own_autogroup()
     try:
         drivers = spec.driver_factory(spec.config)
         pipeline = spec.pipeline_factory(spec.config)
@@ -359,7 +376,8 @@ class Runtime:
     ``realtime_priority`` asks SCHED_FIFO for the loop's process; where it runs
     SCHED_OTHER (not asked, or refused) it asks the scheduler for a time slice of
     ``loop_slice_s`` (``request_loop_slice``; None: the kernel's default), and
-    ``loop_priority`` says what it got.
+    ``loop_priority`` says what it got. ``own_session`` starts the loop's process in a
+    session of its own (``setsid``; False: the host's session, as before).
     """
 
     def __init__(
@@ -379,6 +397,7 @@ class Runtime:
         fsync: bool = True,
         realtime_priority: bool = False,
         loop_slice_s: float | None = LOOP_SLICE_S,
+        own_session: bool = True,
         request_timeout_s: float = 5.0,
         start_timeout_s: float = 60.0,
     ) -> None:
@@ -403,6 +422,7 @@ class Runtime:
         self.fsync = fsync
         self.realtime_priority = realtime_priority
         self.loop_slice_s = loop_slice_s
+        self.own_session = own_session
         self.request_timeout_s = request_timeout_s
         self.start_timeout_s = start_timeout_s
         self._bus = TopicBus()
@@ -569,6 +589,11 @@ class Runtime:
         self._proc = subprocess.Popen(
             [sys.executable, "-m", "core.runtime.runtime", "--child", *(str(fd) for fd in fds)],
             pass_fds=fds, env=env, close_fds=True,
+            # a session of its own: with autogroups (Linux's default) the kernel shares the CPU
+            # between sessions first, so the host's busy threads and whatever else runs in the
+            # host's session no longer count against the loop's share (docs/runtime.md); it
+            # also keeps a terminal's Ctrl-C from the loop (the host stops it, with its stop)
+            start_new_session=self.own_session,
         )
         for fd in (data_w, estop_r, shm_fd):
             os.close(fd)

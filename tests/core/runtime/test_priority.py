@@ -100,12 +100,34 @@ def test_the_loop_process_without_real_time_priority_runs_with_the_slice_it_repo
         assert not priority_obtained(said)  # a slice is not real-time priority: serve still warns
         got = sched_slice_s(pid)
         if slice_s is None:
-            assert said == "normal" and (got is None or abs(got - LOOP_SLICE_S) > 1e-9)
+            assert "slice" not in said and (got is None or abs(got - LOOP_SLICE_S) > 1e-9)
         elif "EEVDF slice" in said:
-            assert said == f"normal; EEVDF slice {LOOP_SLICE_S * 1e3:.2f} ms"
+            assert said.startswith(f"normal; EEVDF slice {LOOP_SLICE_S * 1e3:.2f} ms")
             assert got is not None and abs(got - LOOP_SLICE_S) < 1e-12
         else:
             assert said.startswith("normal; kernel default slice (")
             assert got is None or abs(got - LOOP_SLICE_S) > 1e-9
+    finally:
+        rt.stop()
+
+
+@pytest.mark.skipif(not hasattr(os, "getsid"), reason="needs POSIX sessions")
+@pytest.mark.parametrize("own_session", [True, False])
+def test_the_loop_process_runs_in_a_session_of_its_own(tmp_path: Path, own_session: bool) -> None:
+    rt = Runtime(escooter_config(), data_dir=tmp_path, drivers=build_sim_drivers, record=False,
+                 own_session=own_session)
+    rt.start()
+    try:
+        assert rt._proc is not None
+        pid = rt._proc.pid
+        if own_session:
+            assert os.getsid(pid) == pid != os.getsid(0)
+            assert "own session" in rt.loop_priority
+            if Path("/proc/self/autogroup").exists() and "autogroup" in rt.loop_priority:
+                # its own scheduling group, not the host's
+                assert Path(f"/proc/{pid}/autogroup").read_text() != Path("/proc/self/autogroup").read_text()
+        else:
+            assert os.getsid(pid) == os.getsid(0) and "own session" not in rt.loop_priority
+        assert rt.status().state is not None  # the loop answers across the sessions
     finally:
         rt.stop()
