@@ -15,8 +15,10 @@ measured in the same run, under the same load:
    The runtime's loop process runs in a session of its own and asks for a short EEVDF
    time slice where it runs without SCHED_FIFO (``core.runtime.runtime.LOOP_SLICE_S``);
    the same run also measures it in the host's session with that slice and with the
-   kernel's default (as before), and the bare loop with the short slice, so the rows show
-   what each does (docs/runtime.md, "Without SCHED_FIFO").
+   kernel's default (as before), and the bare loop in a session of its own with the short
+   slice (scheduled as the runtime's loop), so the rows show what each does and the
+   runtime's ratio is also given against a bare loop scheduled alike (docs/runtime.md,
+   "Without SCHED_FIFO").
 2. Recorder cost at full rate (every recorded topic at its rate, from the 1 kHz runs):
    CPU share of one core, MB per minute, messages per second; and the rate it sustains
    when fed as fast as possible.
@@ -99,7 +101,9 @@ def bare_loop(period_s: float, duration_s: float) -> tuple[list[float], int]:
 
 
 def _bare_child(period_s: float, duration_s: float, out: Any, realtime: bool = False,
-                slice_s: float | None = None) -> None:
+                slice_s: float | None = None, own_session: bool = False) -> None:
+    if own_session:
+        os.setsid()
     if realtime:
         from core.runtime.runtime import _set_realtime_priority
 
@@ -110,10 +114,10 @@ def _bare_child(period_s: float, duration_s: float, out: Any, realtime: bool = F
 
 
 def bare_process(period_s: float, duration_s: float, realtime: bool = False,
-                 slice_s: float | None = None) -> tuple[list[float], int]:
+                 slice_s: float | None = None, own_session: bool = False) -> tuple[list[float], int]:
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
-    p = ctx.Process(target=_bare_child, args=(period_s, duration_s, q, realtime, slice_s))
+    p = ctx.Process(target=_bare_child, args=(period_s, duration_s, q, realtime, slice_s, own_session))
     p.start()
     result: tuple[list[float], int] = q.get()
     p.join()
@@ -241,8 +245,8 @@ def bench_timing(tmp: Path) -> dict[str, dict[str, Any]]:
         results["bare-process"] = {"lateness": lat, "missed": missed, "cycles": len(lat)}
         lat, missed = bare_process(period, d, realtime=True)
         results["bare-process-rt"] = {"lateness": lat, "missed": missed, "cycles": len(lat)}
-        lat, missed = bare_process(period, d, slice_s=LOOP_SLICE_S)
-        results["bare-process-slice"] = {"lateness": lat, "missed": missed, "cycles": len(lat)}
+        lat, missed = bare_process(period, d, slice_s=LOOP_SLICE_S, own_session=True)
+        results["bare-process-alike"] = {"lateness": lat, "missed": missed, "cycles": len(lat)}
         results["runtime-thread-1k"] = runtime_case(seg, "thread", d, 0.0, tmp / "t1k")
         results["runtime-process-1k"] = runtime_case(seg, "process", d, 0.0, tmp / "p1k")
         results["runtime-process-1k-hostsession"] = runtime_case(seg, "process", d, 0.0, tmp / "p1kh",
@@ -257,7 +261,8 @@ def bench_timing(tmp: Path) -> dict[str, dict[str, Any]]:
         ("bare sleep loop, thread of the host", "bare-thread", None),
         ("bare sleep loop, own process", "bare-process", None),
         ("bare sleep loop, own process, SCHED_FIFO", "bare-process-rt", None),
-        (f"bare sleep loop, own process, {LOOP_SLICE_S * 1e3:g} ms slice", "bare-process-slice", "bare-process"),
+        (f"bare sleep loop, own process+session, {LOOP_SLICE_S * 1e3:g} ms slice", "bare-process-alike",
+         "bare-process"),
         ("runtime, segway 1 kHz, thread isolation", "runtime-thread-1k", "bare-thread"),
         ("runtime, segway 1 kHz, process isolation", "runtime-process-1k", "bare-process"),
         ("runtime, segway 1 kHz, process, host's session", "runtime-process-1k-hostsession", "bare-process"),
@@ -274,6 +279,9 @@ def bench_timing(tmp: Path) -> dict[str, dict[str, Any]]:
             b99 = percentile(sorted(results[base]["lateness"]), 99)
             r99 = percentile(sorted(r["lateness"]), 99)
             line += f"  p99 ratio {r99 / b99:5.2f}x (goal <= 1.5x)" if b99 > 0 else ""
+            a99 = percentile(sorted(results["bare-process-alike"]["lateness"]), 99)
+            if key == "runtime-process-1k" and a99 > 0:  # against a bare loop scheduled as the runtime's
+                line += f"; {r99 / a99:5.2f}x the bare loop in its own session with the slice"
         print(line, flush=True)
         if "compute" in r:
             comp = sorted(r["compute"])
