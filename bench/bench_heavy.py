@@ -28,10 +28,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import signal
-import socket
-import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -39,10 +35,10 @@ from pathlib import Path
 
 import httpx
 
+from bench.bench_server import TOKEN, ServerProcess, seed_calibrated
+
 REPO = Path(__file__).resolve().parent.parent
 SESSION = REPO.parent / "shared" / "reference" / "autobike-sessions" / "red-bike-2023-06-02-105059"
-TOKEN = "bench-heavy-operator-token-0123456789"
-VIEWER = "bench-heavy-viewer-token-0123456789"
 SECONDS = float(os.environ.get("BENCH_HEAVY_S", "10"))
 ROUNDS = int(os.environ.get("BENCH_HEAVY_ROUNDS", "2"))
 PROBE_RT_PRIORITY = 1
@@ -56,62 +52,10 @@ def pct(values: list[float], q: float) -> float:
     return ordered[min(len(ordered) - 1, max(0, round(q / 100 * (len(ordered) - 1))))]
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
-
-
-def seed(data_dir: Path) -> None:
-    """The shipped e-scooter config with a gyro calibration, so the console starts READY."""
-    from core.config import load_config
-    from core.config_store import ConfigStore
-
-    cfg = load_config(REPO / "configs" / "escooter.yaml")
-    gyro = cfg.calibration.gyro.model_copy(update={"obtained_at": "2025-01-01T00:00:00Z", "method": "manual"})
-    cfg = cfg.model_copy(update={"calibration": cfg.calibration.model_copy(update={"gyro": gyro})})
-    ConfigStore(data_dir / "config").save(cfg, author="bench", source="bench_heavy")
-
-
-class Server:
-    """``scooterdeck serve`` on a free loopback port with the jobs' isolation chosen."""
-
-    def __init__(self, data_dir: Path, isolation: str) -> None:
-        self.port = free_port()
-        self.base = f"http://127.0.0.1:{self.port}"
-        self.log = data_dir / "serve.log"
-        env = {**os.environ, "SCOOTERDECK_OPERATOR_TOKEN": TOKEN, "SCOOTERDECK_VIEWER_TOKEN": VIEWER,
-               "SCOOTERDECK_JOB_ISOLATION": isolation, "PYTHONPATH": str(REPO)}
-        with self.log.open("wb") as out:
-            self.proc = subprocess.Popen(
-                [sys.executable, "-m", "scooterdeck.cli", "serve", "--port", str(self.port),
-                 "--data-dir", str(data_dir)],
-                cwd=REPO, env=env, stdout=out, stderr=subprocess.STDOUT,
-            )
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            try:
-                if httpx.get(f"{self.base}/api/health", timeout=1).status_code == 200:
-                    return
-            except httpx.HTTPError:
-                pass
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"the server exited during start-up; see {self.log}")
-            time.sleep(0.2)
-        self.stop()
-        raise RuntimeError("the server did not start in time")
-
-    def priority_lines(self) -> list[str]:
-        return [line.strip() for line in self.log.read_text(errors="replace").splitlines() if "priority" in line]
-
-    def stop(self) -> None:
-        self.proc.send_signal(signal.SIGINT)
-        try:
-            self.proc.wait(30)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait(10)
+def jobs_server(data_dir: Path, isolation: str) -> ServerProcess:
+    """``scooterdeck serve`` on a free loopback port with the jobs' isolation chosen, its output kept."""
+    return ServerProcess(data_dir, env={"SCOOTERDECK_JOB_ISOLATION": isolation}, estop_port=False,
+                         log=data_dir / "serve.log")
 
 
 def job_workers(server_pid: int) -> list[str]:
@@ -177,8 +121,8 @@ def one_server(isolation: str, label: str) -> list[tuple[str, list[float], list[
     rows: list[tuple[str, list[float], list[float], list[float]]] = []
     with tempfile.TemporaryDirectory(prefix="bench-heavy-") as tmp:
         data_dir = Path(tmp)
-        seed(data_dir)
-        server = Server(data_dir, isolation)
+        seed_calibrated(data_dir)
+        server = jobs_server(data_dir, isolation)
         try:
             for line in server.priority_lines():
                 print(f"  [{isolation}] {line}", flush=True)

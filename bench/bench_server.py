@@ -99,17 +99,33 @@ def seed_calibrated(data_dir: Path, config: str = "escooter.yaml") -> None:
 
 
 class ServerProcess:
-    def __init__(self, data_dir: Path) -> None:
+    """``scooterdeck serve`` on a free loopback port, its data in ``data_dir``, until it answers.
+
+    ``env`` adds to the environment (the tokens are this bench's); ``estop_port`` also opens
+    the dedicated e-stop listener; ``launcher`` replaces ``-m scooterdeck.cli`` (a module
+    that wraps the CLI, as ``bench.estop_split`` does); ``log`` takes the server's output
+    (``priority_lines`` reads it), which is dropped otherwise.
+    """
+
+    def __init__(self, data_dir: Path, *, env: dict[str, str] | None = None, estop_port: bool = True,
+                 launcher: list[str] | None = None, log: Path | None = None) -> None:
         self.port = free_port()
         self.base = f"http://127.0.0.1:{self.port}"
-        self.estop_port = free_port()
-        self.estop_base = f"http://127.0.0.1:{self.estop_port}"
-        env = {**os.environ, "SCOOTERDECK_OPERATOR_TOKEN": TOKEN, "SCOOTERDECK_VIEWER_TOKEN": VIEWER}
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "scooterdeck.cli", "serve", "--port", str(self.port), "--data-dir", str(data_dir),
-             "--estop-port", str(self.estop_port)],
-            cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-        )
+        self.estop_port = free_port() if estop_port else None
+        self.estop_base = f"http://127.0.0.1:{self.estop_port}" if estop_port else None
+        self.log = log
+        full_env = {**os.environ, "SCOOTERDECK_OPERATOR_TOKEN": TOKEN, "SCOOTERDECK_VIEWER_TOKEN": VIEWER,
+                    "PYTHONPATH": str(REPO), **(env or {})}
+        argv = [sys.executable, *(launcher or ["-m", "scooterdeck.cli"]), "serve", "--port", str(self.port),
+                "--data-dir", str(data_dir)]
+        if self.estop_port is not None:
+            argv += ["--estop-port", str(self.estop_port)]
+        out = log.open("wb") if log is not None else subprocess.DEVNULL
+        try:
+            self.proc = subprocess.Popen(argv, cwd=REPO, env=full_env, stdout=out, stderr=subprocess.STDOUT)
+        finally:
+            if log is not None:
+                out.close()  # type: ignore[union-attr]
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline:
             try:
@@ -118,9 +134,16 @@ class ServerProcess:
             except httpx.HTTPError:
                 pass
             if self.proc.poll() is not None:
-                raise RuntimeError("the server exited during start-up")
+                raise RuntimeError("the server exited during start-up" + (f"; see {log}" if log else ""))
             time.sleep(0.2)
+        self.stop()
         raise RuntimeError("the server did not start in time")
+
+    def priority_lines(self) -> list[str]:
+        """The server's lines about its scheduling (with ``log`` only)."""
+        if self.log is None:
+            return []
+        return [line.strip() for line in self.log.read_text(errors="replace").splitlines() if "priority" in line]
 
     def stop(self) -> None:
         self.proc.send_signal(signal.SIGINT)
@@ -128,6 +151,7 @@ class ServerProcess:
             self.proc.wait(30)
         except subprocess.TimeoutExpired:
             self.proc.kill()
+            self.proc.wait(10)
 
 
 # --------------------------------------------------------------------------- the probe

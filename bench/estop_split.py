@@ -90,28 +90,7 @@ class SplitServer(B.ServerProcess):
     """``bench_server``'s server, started through the launcher above."""
 
     def __init__(self, data_dir: Path, log: Path) -> None:
-        self.port = B.free_port()
-        self.base = f"http://127.0.0.1:{self.port}"
-        self.estop_port = B.free_port()
-        self.estop_base = f"http://127.0.0.1:{self.estop_port}"
-        env = {**os.environ, "SCOOTERDECK_OPERATOR_TOKEN": B.TOKEN, "SCOOTERDECK_VIEWER_TOKEN": B.VIEWER,
-               "ESTOP_SPLIT_LOG": str(log)}
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "bench.estop_split", LAUNCH, "serve", "--port", str(self.port),
-             "--data-dir", str(data_dir), "--estop-port", str(self.estop_port)],
-            cwd=B.REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-        )
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            try:
-                if B.httpx.get(f"{self.base}/api/health", timeout=1).status_code == 200:
-                    return
-            except B.httpx.HTTPError:
-                pass
-            if self.proc.poll() is not None:
-                raise RuntimeError("the server exited during start-up")
-            time.sleep(0.2)
-        raise RuntimeError("the server did not start in time")
+        super().__init__(data_dir, env={"ESTOP_SPLIT_LOG": str(log)}, launcher=["-m", "bench.estop_split", LAUNCH])
 
 
 Trial = tuple[float, float]  # (client send, the latching cycle), this host's monotonic clock
