@@ -7,8 +7,10 @@ the tests that need the vehicle's behaviour use the real runtime with simulated 
 
 from __future__ import annotations
 
+import io
 import threading
 import time
+import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -247,3 +249,12 @@ def make_served(tmp_path: Path, config: ScooterdeckConfig, **settings: object) -
     s = ServerSettings(data_dir=data, operator_token=OPERATOR, viewer_token=VIEWER, **settings)  # type: ignore[arg-type]
     app = create_app(runtime, store, s)
     return TestClient(app, base_url="http://127.0.0.1:8000"), runtime, store, s
+
+
+def zip_of(entries: dict[str, bytes]) -> bytes:
+    """A zip archive of ``entries`` (name -> bytes), as a browser or script would upload it."""
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
+        for name, data in entries.items():
+            z.writestr(name, data)
+    return buf.getvalue()

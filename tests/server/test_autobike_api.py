@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-import io
 import tempfile
-import zipfile
 from pathlib import Path
 
 import pytest
-from server_testkit import Served
+from server_testkit import Served, zip_of
 
 SESSION = "autobike-sessions/red-bike-2023-06-02-115810"
 SCOOTER = "autobike-logs/escooter-test-session-01-06-data2.csv"
@@ -87,18 +85,10 @@ def test_a_bad_trajectory_names_the_row_and_stores_nothing(served: Served) -> No
     assert _files(served.settings.data_dir) == before and served.store.latest_version() == version
 
 
-def _zip(entries: dict[str, bytes]) -> bytes:
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
-        for name, data in entries.items():
-            z.writestr(name, data)
-    return buf.getvalue()
-
-
 @pytest.mark.reference
 def test_import_a_zipped_folder_list_and_play_it(served: Served, shared_reference: Path) -> None:
     folder = shared_reference / SESSION
-    blob = _zip({f"red-bike/{p.name}": p.read_bytes() for p in folder.iterdir()})
+    blob = zip_of({f"red-bike/{p.name}": p.read_bytes() for p in folder.iterdir()})
     r = served.client.post("/api/runs/import?filename=red-bike.zip", content=blob,
                            headers={**served.op(), "Content-Type": "application/zip"})
     assert r.status_code == 200, r.text
@@ -153,7 +143,7 @@ def test_import_a_zipped_folder_list_and_play_it(served: Served, shared_referenc
 )
 def test_unsafe_zips_are_refused_and_leave_nothing(served: Served, entries: dict[str, bytes], message: str) -> None:
     before = _files(served.settings.data_dir)
-    r = served.client.post("/api/runs/import?filename=x.zip", content=_zip(entries), headers=served.op())
+    r = served.client.post("/api/runs/import?filename=x.zip", content=zip_of(entries), headers=served.op())
     assert r.status_code == 422, r.text
     assert message in r.text
     assert _files(served.settings.data_dir) == before

@@ -9,21 +9,19 @@ kept, and a third job at once is a 429.
 from __future__ import annotations
 
 import contextlib
-import io
 import os
 import signal
 import subprocess
 import sys
 import threading
 import time
-import zipfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import anyio
 import pytest
-from server_testkit import REPO, Served
+from server_testkit import REPO, Served, zip_of
 
 from server.app import raise_server_priority
 from server.jobs import JobError, JobPool
@@ -239,17 +237,9 @@ def test_a_worker_dies_with_its_server() -> None:
 # --------------------------------------------------------------------------- the routes
 
 
-def _zip(files: dict[str, bytes]) -> bytes:
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
-        for name, data in files.items():
-            zf.writestr(name, data)
-    return buf.getvalue()
-
-
 def _red_bike_zip(shared_reference: Path) -> bytes:
     folder = shared_reference / SESSION
-    return _zip({f"red-bike/{p.name}": p.read_bytes() for p in folder.iterdir()})
+    return zip_of({f"red-bike/{p.name}": p.read_bytes() for p in folder.iterdir()})
 
 
 def _post_in_thread(served: Served, url: str, body: bytes) -> tuple[threading.Thread, dict[str, Any]]:

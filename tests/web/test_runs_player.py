@@ -14,10 +14,8 @@ version. Screenshots go to tests/web/artifacts/ (``runs-*.png``).
 
 from __future__ import annotations
 
-import io
 import math
 import time
-import zipfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -25,6 +23,7 @@ from typing import Any
 import pytest
 
 from core.autobike.trajectory_file import read_trajectory_csv
+from tests.server.server_testkit import zip_of
 from tests.web.conftest import DESK, expect, panel, scene_pixels, wait_ready
 
 pytestmark = pytest.mark.browser
@@ -138,14 +137,6 @@ def test_trajectory_is_previewed_on_the_map_and_selected_for_the_next_run(
 
 
 # --------------------------------------------------------------------------- log import
-
-
-def zip_of(entries: dict[str, bytes]) -> bytes:
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
-        for name, data in entries.items():
-            z.writestr(name, data)
-    return buf.getvalue()
 
 
 def test_bad_logs_are_refused_and_leave_nothing_behind(
