@@ -26,9 +26,11 @@ odometry) the tilt is taken with it removed, theta_acc = atan2(-a_x + cos(theta-
 a_z - sin(theta-) a) at the predicted pitch theta-. What is left of the error grows the
 tilt's variance with how far the compensated |a| is from g:
 R_tilt = r_tilt^2 + (tilt_accel_gain (|a_comp| - g))^2. The prediction and the two scalar
-updates are filterpy's ``predict`` and ``update`` written out for three states in Python
-floats (equal up to round-off: tests/core/estimation/test_segway_kf.py checks it against
-filterpy), then P is symmetrized.
+updates are filterpy's ``predict`` and ``update`` written out for three states, compiled
+(``_pitch_kernel``, numba through ``core.estimation.kernel``: one call of a few µs where
+the same arithmetic in Python floats took ~14), equal up to round-off
+(tests/core/estimation/test_segway_kf.py checks it against filterpy); then P is
+symmetrized.
 
 Wheel odometry integrates the Hall-sensor wheel speeds (speed and angle of each wheel
 relative to the body, as a hub motor measures them) into position along the heading,
@@ -45,6 +47,7 @@ import numpy as np
 
 from core.config import ScooterdeckConfig, SegwayVehicle
 from core.estimation import FloatArray, checked_dt, checked_floats, checked_scalar, checked_vector
+from core.estimation.kernel import compiled
 
 PITCH = 0
 PITCH_RATE = 1
@@ -65,6 +68,16 @@ class PitchFilterParams:
     initial_pitch_std_rad: float = 0.2
     initial_rate_std_rad_s: float = 0.5
     initial_bias_std_rad_s: float = 0.02
+    # what the compiled step takes: (q_rate, q_bias, r_tilt_rad, r_gyro_rad_s, tilt_accel_gain, g) as floats
+    _packed: tuple[float, float, float, float, float, float] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        packed = (float(self.q_rate), float(self.q_bias), float(self.r_tilt_rad), float(self.r_gyro_rad_s),
+                  float(self.tilt_accel_gain), float(self.g))
+        object.__setattr__(self, "_packed", packed)
+        # compile (or load from numba's cache) now, not in the first control cycle
+        _pitch_kernel(np.zeros(3), np.eye(3), 0.01, packed, 0.0, _NO_VECTOR, 0.0, _HAS_ACCEL | _HAS_GYRO,
+                      np.empty(3), np.empty((3, 3)))
 
     @classmethod
     def from_config(cls, config: ScooterdeckConfig) -> PitchFilterParams:
@@ -129,24 +142,83 @@ def _process(dt: float, params: PitchFilterParams) -> tuple[FloatArray, FloatArr
     return F, Q
 
 
-Sym3 = list[list[float]]
+_HAS_ACCEL, _HAS_GYRO = 1, 2
 
 
-def _scalar_update(x: list[float], P: Sym3, h: tuple[float, float, float], z: float, r: float) -> None:
+@compiled
+def _scalar_update(x: FloatArray, P: FloatArray, h0: float, h1: float, h2: float, z: float, r: float) -> None:
     """Kalman update of (x, P) in place on one scalar measurement z = h x + v, var(v) = r.
 
     k = P h / s, s = h P h + r; x += k (z - h x); P -= k (P h)^T. Equal to filterpy's
-    ``update`` (Joseph form) for the optimal gain, in Python floats (3 states: no numpy).
+    ``update`` (Joseph form) for the optimal gain, written out for three states.
     """
-    ph = [P[i][0] * h[0] + P[i][1] * h[1] + P[i][2] * h[2] for i in range(3)]
-    s = h[0] * ph[0] + h[1] * ph[1] + h[2] * ph[2] + r
-    k = [v / s for v in ph]
-    y = z - (h[0] * x[0] + h[1] * x[1] + h[2] * x[2])
-    for i in range(3):
-        x[i] += k[i] * y
-        row = P[i]
-        for j in range(3):
-            row[j] -= k[i] * ph[j]
+    ph0 = P[0, 0] * h0 + P[0, 1] * h1 + P[0, 2] * h2
+    ph1 = P[1, 0] * h0 + P[1, 1] * h1 + P[1, 2] * h2
+    ph2 = P[2, 0] * h0 + P[2, 1] * h1 + P[2, 2] * h2
+    s = h0 * ph0 + h1 * ph1 + h2 * ph2 + r
+    k0, k1, k2 = ph0 / s, ph1 / s, ph2 / s
+    y = z - (h0 * x[0] + h1 * x[1] + h2 * x[2])
+    x[0] += k0 * y
+    x[1] += k1 * y
+    x[2] += k2 * y
+    P[0, 0] -= k0 * ph0
+    P[0, 1] -= k0 * ph1
+    P[0, 2] -= k0 * ph2
+    P[1, 0] -= k1 * ph0
+    P[1, 1] -= k1 * ph1
+    P[1, 2] -= k1 * ph2
+    P[2, 0] -= k2 * ph0
+    P[2, 1] -= k2 * ph1
+    P[2, 2] -= k2 * ph2
+
+
+@compiled
+def _pitch_kernel(
+    x0: FloatArray,
+    P0: FloatArray,
+    dt: float,
+    p: tuple[float, float, float, float, float, float],
+    a_axle: float,
+    accel: tuple[float, float, float],
+    gyro_y: float,
+    flags: int,
+    x: FloatArray,
+    P: FloatArray,
+) -> None:
+    """One predict over dt and the updates ``flags`` asks for, into ``x`` and ``P`` (x0, P0 untouched).
+
+    ``p`` = (q_rate, q_bias, r_tilt_rad, r_gyro_rad_s, tilt_accel_gain, g) of
+    ``PitchFilterParams``; the equations of the module docstring.
+    """
+    q_rate, q_bias, r_tilt, r_gyro, tilt_gain, g = p
+    th, thd, b = x0[0], x0[1], x0[2]
+    p00, p01, p02 = P0[0, 0], P0[0, 1], P0[0, 2]
+    p10, p11, p12 = P0[1, 0], P0[1, 1], P0[1, 2]
+    p20, p21, p22 = P0[2, 0], P0[2, 1], P0[2, 2]
+    q = q_rate
+    # predict: x = F x, P = F P F^T + Q with F = [[1, dt, 0], [0, 1, 0], [0, 0, 1]]
+    x[0], x[1], x[2] = th + dt * thd, thd, b
+    P[0, 0] = p00 + dt * (p10 + p01) + dt * dt * p11 + q * dt**3 / 3.0
+    P[0, 1] = p01 + dt * p11 + q * dt**2 / 2.0
+    P[0, 2] = p02 + dt * p12
+    P[1, 0] = p10 + dt * p11 + q * dt**2 / 2.0
+    P[1, 1] = p11 + q * dt
+    P[1, 2] = p12
+    P[2, 0] = p20 + dt * p21
+    P[2, 1] = p21
+    P[2, 2] = p22 + q_bias * dt
+    if flags & _HAS_ACCEL:
+        pitch_pred = x[PITCH]
+        sp, cp = math.sin(pitch_pred), math.cos(pitch_pred)
+        ax, ay, az = accel[0] - cp * a_axle, accel[1], accel[2] - sp * a_axle
+        excess = math.sqrt(ax * ax + ay * ay + az * az) - g
+        r = r_tilt**2 + (tilt_gain * excess) ** 2
+        _scalar_update(x, P, 1.0, 0.0, 0.0, math.atan2(-ax, az), r)
+    if flags & _HAS_GYRO:
+        _scalar_update(x, P, 0.0, 1.0, 1.0, gyro_y, r_gyro**2)
+    for i in range(3):  # symmetrize: the round-off asymmetry the updates leave
+        for j in range(i + 1, 3):
+            P[i, j] = P[j, i] = 0.5 * (P[i, j] + P[j, i])
 
 
 def pitch_filter_step(
@@ -162,34 +234,26 @@ def pitch_filter_step(
     ``axle_accel_m_s2``: the axle's forward acceleration, removed from the tilt (0 if unknown).
     Raises MeasurementError (ValueError) for a non-finite or wrongly shaped vector before
     anything changes; ``state`` itself is never modified. The predict is ``F P F^T + Q``
-    written out for this F (``_process``), the updates ``_scalar_update``, in floats.
+    written out for this F (``_process``), the updates ``_scalar_update``: the arithmetic
+    is ``_pitch_kernel`` (compiled, ``core.estimation.kernel``), into new arrays.
     """
     dt = checked_dt(dt_s)
     a_axle = checked_scalar("axle_accel_m_s2", axle_accel_m_s2)
-    accel = None if accel_m_s2 is None else checked_floats("accel_m_s2", accel_m_s2, 3)
-    gyro = None if gyro_rad_s is None else checked_floats("gyro_rad_s", gyro_rad_s, 3)
-    (p00, p01, p02), (p10, p11, p12), (p20, p21, p22) = state.P.tolist()
-    th, thd, b = state.x.tolist()
-    q = params.q_rate
-    # predict: x = F x, P = F P F^T + Q with F = [[1, dt, 0], [0, 1, 0], [0, 0, 1]]
-    x = [th + dt * thd, thd, b]
-    r0 = [p00 + dt * (p10 + p01) + dt * dt * p11 + q * dt**3 / 3.0, p01 + dt * p11 + q * dt**2 / 2.0, p02 + dt * p12]
-    r1 = [p10 + dt * p11 + q * dt**2 / 2.0, p11 + q * dt, p12]
-    r2 = [p20 + dt * p21, p21, p22 + params.q_bias * dt]
-    P = [r0, r1, r2]
-    if accel is not None:
-        pitch_pred = x[PITCH]
-        sp, cp = math.sin(pitch_pred), math.cos(pitch_pred)
-        ax, ay, az = accel[0] - cp * a_axle, accel[1], accel[2] - sp * a_axle
-        excess = math.sqrt(ax * ax + ay * ay + az * az) - params.g
-        r = params.r_tilt_rad**2 + (params.tilt_accel_gain * excess) ** 2
-        _scalar_update(x, P, (1.0, 0.0, 0.0), math.atan2(-ax, az), r)
-    if gyro is not None:
-        _scalar_update(x, P, (0.0, 1.0, 1.0), gyro[1], params.r_gyro_rad_s**2)
-    for i in range(3):  # symmetrize: the round-off asymmetry the updates leave
-        for j in range(i + 1, 3):
-            P[i][j] = P[j][i] = 0.5 * (P[i][j] + P[j][i])
-    return PitchFilterState(x=np.array(x), P=np.array(P))
+    flags = 0
+    accel = _NO_VECTOR
+    gyro_y = 0.0
+    if accel_m_s2 is not None:
+        accel = checked_floats("accel_m_s2", accel_m_s2, 3)  # type: ignore[assignment]
+        flags |= _HAS_ACCEL
+    if gyro_rad_s is not None:
+        gyro_y = checked_floats("gyro_rad_s", gyro_rad_s, 3)[1]
+        flags |= _HAS_GYRO
+    x, P = np.empty(3), np.empty((3, 3))
+    _pitch_kernel(state.x, state.P, dt, params._packed, a_axle, accel, gyro_y, flags, x, P)
+    return PitchFilterState(x=x, P=P)
+
+
+_NO_VECTOR = (0.0, 0.0, 0.0)
 
 
 # --------------------------------------------------------------------------- odometry
