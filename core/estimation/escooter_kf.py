@@ -57,6 +57,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from functools import lru_cache
 from typing import NamedTuple
 
 import numpy as np
@@ -139,7 +140,8 @@ class EscooterKfParams:
         object.__setattr__(self, "kernel", kernel)
         object.__setattr__(self, "_packed", np.array(kernel, dtype=np.float64))
         # compile (or load from numba's cache) now, not in the first control cycle
-        _ekf_kernel(np.zeros(N_STATES), np.eye(N_STATES), 0.0, 0.01, self._packed, np.zeros(_N_Z), 31)
+        _ekf_kernel(np.zeros(N_STATES), np.eye(N_STATES), 0.0, 0.01, self._packed, (0.0,) * _N_Z, 31,
+                    np.empty(N_STATES), np.empty((N_STATES, N_STATES)))
 
     @classmethod
     def from_config(cls, config: ScooterdeckConfig) -> EscooterKfParams:
@@ -210,10 +212,25 @@ def _opt(name: str, v: object | None) -> float | None:
 def _gnss_checked(meas: EscooterMeasurements) -> tuple[float, float] | None:
     if meas.gnss_lat_lon_deg is None:
         return None
-    ll = checked_vector("gnss_lat_lon_deg", meas.gnss_lat_lon_deg, 2)
-    if abs(ll[0]) > 90.0 or abs(ll[1]) > 180.0:
-        raise MeasurementError(f"gnss_lat_lon_deg: out of range: {ll.tolist()}")
-    return float(ll[0]), float(ll[1])
+    lat, lon = checked_floats("gnss_lat_lon_deg", meas.gnss_lat_lon_deg, 2)
+    if abs(lat) > 90.0 or abs(lon) > 180.0:
+        raise MeasurementError(f"gnss_lat_lon_deg: out of range: {[lat, lon]}")
+    return lat, lon
+
+
+@lru_cache(maxsize=16)
+def _origin_ecef(lat0_deg: float, lon0_deg: float) -> tuple[float, float, float]:
+    """The GNSS origin in ECEF (m): the half of ``pymap3d.geodetic2enu`` that is the same at every fix."""
+    x, y, z = pymap3d.geodetic2ecef(lat0_deg, lon0_deg, 0.0)
+    return x, y, z
+
+
+def _enu_m(lat_deg: float, lon_deg: float, origin_deg: tuple[float, float]) -> tuple[float, float]:
+    """East and north (m) of the origin: ``pymap3d.geodetic2enu``'s own steps, the origin's ECEF cached."""
+    x1, y1, z1 = pymap3d.geodetic2ecef(lat_deg, lon_deg, 0.0)
+    x2, y2, z2 = _origin_ecef(*origin_deg)
+    e, n, _ = pymap3d.uvw2enu(x1 - x2, y1 - y2, z1 - z2, origin_deg[0], origin_deg[1])
+    return float(e), float(n)
 
 
 _DYNAMIC = (IPSI, IPHI, IPHI_DOT, IDELTA, IV)
@@ -496,9 +513,21 @@ _HEADING_INIT_VAR = math.radians(10.0) ** 2
 
 @compiled
 def _ekf_kernel(
-    x0: FloatArray, P0: FloatArray, u: float, dt: float, packed: FloatArray, z: FloatArray, flags: int
-) -> tuple[FloatArray, FloatArray, int]:
-    """One EKF cycle on new arrays (x0, P0 untouched): (x, P, 0), or (x0, P0, 1) if z is not finite.
+    x0: FloatArray,
+    P0: FloatArray,
+    u: float,
+    dt: float,
+    packed: FloatArray,
+    z: tuple[float, ...],
+    flags: int,
+    x: FloatArray,
+    P: FloatArray,
+) -> int:
+    """One EKF cycle into ``x`` and ``P`` (x0, P0 untouched): 0, or 1 (x, P unset) if z is not finite.
+
+    ``x`` (7) and ``P`` (7 x 7) are the caller's new arrays: written here, not returned, so
+    the call does not box new arrays (numba's boxing of a returned array costs more than
+    the caller's ``np.empty``).
 
     The equations of the module docstring. ``z`` holds the measurements ``flags`` says
     arrived, at the ``_Z_*`` places: east/north of the origin (m) and the receiver's
@@ -509,12 +538,11 @@ def _ekf_kernel(
     n = N_STATES
     for i in range(_N_Z):
         if not math.isfinite(z[i]):
-            return x0, P0, 1
+            return 1
     p = _unpack(packed)
 
     # ---- predict: x- = x + dt f, P- = F P F^T + Q dt with F = I + dt df/dx
     f, F = _f_and_jacobian(x0, u, p)
-    x = np.empty(n)
     for i in range(n):
         x[i] = x0[i] + dt * f[i]
         for j in range(n):
@@ -527,7 +555,7 @@ def _ekf_kernel(
             if fik != 0.0:  # F is sparse: I plus the model's 12 derivatives
                 for j in range(n):
                     FP[i, j] += fik * P0[k, j]
-    P = np.zeros((n, n))
+    P[:, :] = 0.0
     for i in range(n):
         for k in range(n):
             fik = F[i, k]
@@ -623,7 +651,7 @@ def _ekf_kernel(
     for i in range(n):  # symmetrize: the round-off asymmetry the update leaves
         for j in range(i + 1, n):
             P[i, j] = P[j, i] = 0.5 * (P[i, j] + P[j, i])
-    return x, P, 0
+    return 0
 
 
 @compiled
@@ -700,8 +728,7 @@ def escooter_kf_step(
         lat, lon = gnss
         if origin is None:
             origin = (lat, lon)
-        e, n, _ = pymap3d.geodetic2enu(lat, lon, 0.0, origin[0], origin[1], 0.0)
-        z[_Z_EAST], z[_Z_NORTH] = float(e), float(n)
+        z[_Z_EAST], z[_Z_NORTH] = _enu_m(lat, lon, origin)
         z[_Z_H_ACC] = h_acc if h_acc is not None else 0.0
         flags |= _HAS_GNSS
         if heading is not None and speed is not None and speed >= 1.0:
@@ -719,8 +746,8 @@ def escooter_kf_step(
     if meas.wheel_speed_rad_s is not None:
         z[_Z_WHEEL] = _float("wheel_speed_rad_s", meas.wheel_speed_rad_s) * params.r_wheel_m
         flags |= _HAS_WHEEL
-    x, P, bad = _ekf_kernel(state.x, state.P, u, dt, params._packed, np.array(z), flags)
-    if bad:
+    x, P = np.empty(N_STATES), np.empty((N_STATES, N_STATES))
+    if _ekf_kernel(state.x, state.P, u, dt, params._packed, tuple(z), flags, x, P):
         raise MeasurementError(f"not finite: {_not_finite(meas)}")
     return EscooterKfState(x=x, P=P, origin_deg=origin)
 

@@ -331,3 +331,14 @@ def test_the_kernels_solve_is_numpys(seed: int, m: int, k: int, indefinite: bool
     X = B.copy()
     kf._solve_spd(S, X)
     np.testing.assert_allclose(S @ X, B, rtol=1e-9, atol=1e-9)
+
+
+@settings(max_examples=200, deadline=None)
+@given(lat0=st.floats(-89.0, 89.0), lon0=st.floats(-179.0, 179.0), dlat=st.floats(-0.05, 0.05),
+       dlon=st.floats(-0.05, 0.05))
+def test_the_fix_to_east_north_is_pymap3ds_bit_for_bit(lat0: float, lon0: float, dlat: float, dlon: float) -> None:
+    """``_enu_m`` (the origin's ECEF cached) is ``pymap3d.geodetic2enu`` step for step: the same floats."""
+    from core.estimation import escooter_kf as kf
+
+    e, n, _ = pymap3d.geodetic2enu(lat0 + dlat, lon0 + dlon, 0.0, lat0, lon0, 0.0)
+    assert kf._enu_m(lat0 + dlat, lon0 + dlon, (lat0, lon0)) == (float(e), float(n))
