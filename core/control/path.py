@@ -295,7 +295,7 @@ def path_tracking(
 
     One vehicle (float states, 0-d errors) in Python floats; many with numpy.
     """
-    if isinstance(speed_m_s, float) and np.ndim(errors.lateral_m) == 0:
+    if isinstance(speed_m_s, float) and (type(errors.lateral_m) is float or np.ndim(errors.lateral_m) == 0):
         return _path_tracking_scalar(errors, roll_rad, roll_rate_rad_s, steer_rad, speed_m_s, tracker)
     delta_ff, phi_ff = tracker.feedforward(errors.curvature_1_m, speed_m_s)
     K = tracker.gain_at(speed_m_s)
@@ -318,10 +318,14 @@ def path_tracking(
 def _path_tracking_scalar(
     errors: PathErrors, roll: Any, roll_rate: Any, steer: Any, speed: float, tracker: PathTracker
 ) -> FloatArray:
-    """``path_tracking`` of one vehicle in Python floats (a numpy float64 as result: 0-d, like the array path)."""
-    K, delta_ff, phi_ff = tracker._scalar(float(errors.curvature_1_m), speed)
-    z = (float(errors.lateral_m), float(errors.heading_rad), roll - phi_ff, roll_rate, steer - delta_ff)
-    ref = phi_ff - sum(k * v for k, v in zip(K, z, strict=True))
+    """``path_tracking`` of one vehicle in Python floats (a float as result: 0-d, like the array path's)."""
+    curvature = float(errors.curvature_1_m)
+    (k0, k1, k2, k3, k4), delta_ff, phi_ff = tracker._scalar(curvature, speed)
+    # phi_ff - K z, z = (e_y, e_psi, phi - phi_ff, phi_dot, delta - delta_ff), summed in z's order
+    ref = phi_ff - (
+        k0 * float(errors.lateral_m) + k1 * float(errors.heading_rad) + k2 * (roll - phi_ff) + k3 * roll_rate
+        + k4 * (steer - delta_ff)
+    )
     if errors.curvature_ahead_1_m is not None and errors.ahead_m is not None:
-        ref += tracker._preview_scalar(float(errors.curvature_1_m), errors.curvature_ahead_1_m, errors.ahead_m, speed)
-    return cast(FloatArray, np.float64(ref))
+        ref += tracker._preview_scalar(curvature, errors.curvature_ahead_1_m, errors.ahead_m, speed)
+    return cast(FloatArray, ref)

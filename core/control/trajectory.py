@@ -220,7 +220,8 @@ def _wrap(a: float) -> float:
 def _analytic_errors_scalar(traj: Trajectory, x: float, y: float, yaw: float) -> PathErrors:
     """``path_errors`` of one vehicle on a circle or a line, in Python floats (the loop's case).
 
-    The fields are 0-d arrays as for array input, so callers see one shape.
+    The fields are Python floats (the index an int): 0-dimensional like the 0-d arrays of
+    array input (``np.ndim`` 0, ``float()`` of each), without making numpy scalars each cycle.
     """
     if traj.kind == "circle":
         r = traj.radius_m
@@ -231,11 +232,11 @@ def _analytic_errors_scalar(traj: Trajectory, x: float, y: float, yaw: float) ->
         path_heading = traj.heading_rad
         lateral, curvature = -math.sin(path_heading) * x + math.cos(path_heading) * y, 0.0
     return PathErrors(
-        lateral_m=np.float64(lateral),  # type: ignore[arg-type]
-        heading_rad=np.float64(_wrap(yaw - path_heading)),  # type: ignore[arg-type]
-        curvature_1_m=np.float64(curvature),  # type: ignore[arg-type]
-        path_heading_rad=np.float64(_wrap(path_heading)),  # type: ignore[arg-type]
-        index=np.int64(0),  # type: ignore[arg-type]
+        lateral_m=lateral,  # type: ignore[arg-type]
+        heading_rad=_wrap(yaw - path_heading),  # type: ignore[arg-type]
+        curvature_1_m=curvature,  # type: ignore[arg-type]
+        path_heading_rad=_wrap(path_heading),  # type: ignore[arg-type]
+        index=0,  # type: ignore[arg-type]
     )
 
 
