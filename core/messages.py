@@ -283,6 +283,13 @@ class LoopStats(Message):
 _M = TypeVar("_M", bound=Message)
 _TEMPLATES: dict[type[Message], tuple[dict[str, Any], frozenset[str], tuple[str, ...]]] = {}
 _REQUIRED = object()
+# BaseModel's own slot descriptors, set directly: what ``object.__setattr__`` finds for each
+# name through the class's MRO on every call (a frozen model refuses plain attribute sets)
+_NEW = object.__new__
+_SET_DICT = BaseModel.__dict__["__dict__"].__set__
+_SET_FIELDS_SET = BaseModel.__dict__["__pydantic_fields_set__"].__set__
+_SET_EXTRA = BaseModel.__dict__["__pydantic_extra__"].__set__
+_SET_PRIVATE = BaseModel.__dict__["__pydantic_private__"].__set__
 
 
 def _template(cls: type[Message]) -> tuple[dict[str, Any], frozenset[str], tuple[str, ...]]:
@@ -317,11 +324,11 @@ def trusted(cls: type[_M], **values: Any) -> _M:
             unknown = sorted(set(values) - set(template))
             missing = sorted(required - values.keys())
             raise TypeError(f"{cls.__name__}: unknown fields {unknown}, missing fields {missing}")
-    message = cls.__new__(cls)
-    object.__setattr__(message, "__dict__", data)
-    object.__setattr__(message, "__pydantic_fields_set__", set(values))
-    object.__setattr__(message, "__pydantic_extra__", None)
-    object.__setattr__(message, "__pydantic_private__", None)
+    message = _NEW(cls)
+    _SET_DICT(message, data)
+    _SET_FIELDS_SET(message, set(values))
+    _SET_EXTRA(message, None)
+    _SET_PRIVATE(message, None)
     return message
 
 

@@ -578,12 +578,14 @@ class Supervisor:
         return check(self, reading)
 
     def _imu_invalid(self, reading: ImuSample) -> str | None:
-        gyro, accel = reading.gyro_rad_s, reading.accel_m_s2
-        if not (all(map(_isfinite, gyro)) and all(map(_isfinite, accel))):
+        gx, gy, gz = reading.gyro_rad_s
+        ax, ay, az = reading.accel_m_s2
+        if not (_isfinite(gx) and _isfinite(gy) and _isfinite(gz) and _isfinite(ax) and _isfinite(ay)
+                and _isfinite(az)):
             return "imu reading not finite"
-        if max(map(abs, gyro)) > MAX_GYRO_RAD_S:
+        if max(abs(gx), abs(gy), abs(gz)) > MAX_GYRO_RAD_S:
             return f"imu gyro beyond {MAX_GYRO_RAD_S:g} rad/s"
-        if max(map(abs, accel)) > MAX_ACCEL_M_S2:
+        if max(abs(ax), abs(ay), abs(az)) > MAX_ACCEL_M_S2:
             return f"imu accelerometer beyond {MAX_ACCEL_M_S2:.0f} m/s^2"
         return None
 
@@ -663,10 +665,12 @@ class Supervisor:
                 trips.append(Trip(S.ESTOP, 1, f"e-stop input driver error: {message}", "driver:estop"))
             else:
                 trips.append(Trip(S.FAULT, 0, f"{role} driver error: {message}", f"driver:{role}"))
+        checks, seen_t_s = _READING_CHECKS, self.readings.seen_t_s
         for role, reading in readings.items():
             if reading is None:
                 continue
-            why = self._invalid(role, reading)
+            check = checks.get(type(reading))  # ``_invalid``'s look-up, without its call
+            why = check(self, reading) if check is not None else self._invalid(role, reading)
             if why is not None:
                 if role == "gnss":
                     trip = self._gnss_problem(t_s, why)
@@ -676,7 +680,7 @@ class Supervisor:
                     trips.append(Trip(S.FAULT, 0, why, f"monitor:{role}"))
                 continue
             valid[role] = reading
-            self.readings.seen_t_s[role] = t_s
+            seen_t_s[role] = t_s
             if role == "gnss" and self._warned:
                 self._warned = {k for k in self._warned if not k.startswith("gnss:")}
             setattr(self.readings, role, reading)
@@ -686,8 +690,9 @@ class Supervisor:
             self._hw_estop_pressed = estop_reading.pressed
             if estop_reading.pressed and not was:
                 trips.append(Trip(S.ESTOP, 1, "hardware e-stop pressed", "estop:hardware"))
-        for trip in sorted(trips, key=lambda tr: tr.category):
-            self.trip(t_s, trip)
+        if trips:
+            for trip in sorted(trips, key=lambda tr: tr.category):
+                self.trip(t_s, trip)
         return valid
 
     def check_output(self, t_s: float, output: PipelineOutput | None, error: str | None = None) -> None:
@@ -844,8 +849,9 @@ class Supervisor:
                 text = "no heartbeat yet" if math.isinf(age) else f"no heartbeat for {age:.2f} s"
                 trips.append(Trip(S.ESTOP, 1, f"operator link lost ({text}, timeout {timeout:g} s)",
                                   "monitor:heartbeat"))
-        for trip in sorted(trips, key=lambda tr: tr.category):
-            self.trip(t_s, trip)
+        if trips:
+            for trip in sorted(trips, key=lambda tr: tr.category):
+                self.trip(t_s, trip)
 
 
     # ------------------------------------------------------------------ drive health (seam 3)
