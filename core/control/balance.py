@@ -96,12 +96,13 @@ def limit_steer_rate(
 ) -> tuple[FloatArray, BoolArray]:
     """(rate, limit_hit): clip to the motor's rate; stop at the angle limit, back toward 0 allowed.
 
-    For a float rate and angle: numpy scalars (computed in Python floats).
+    For a float rate and angle: a Python float and bool (0-dimensional, like the arrays'
+    elements; no numpy scalars made each cycle).
     """
     if isinstance(steer_rate_rad_s, float) and isinstance(steer_rad, float):
         r = clip(steer_rate_rad_s, -limits.max_rate_rad_s, limits.max_rate_rad_s)
         out = (steer_rad >= limits.max_angle_rad and r > 0.0) or (steer_rad <= -limits.max_angle_rad and r < 0.0)
-        return cast(FloatArray, np.float64(0.0 if out else r)), cast(BoolArray, np.bool_(out))
+        return cast(FloatArray, 0.0 if out else r), cast(BoolArray, out)
     rate = clip(steer_rate_rad_s, -limits.max_rate_rad_s, limits.max_rate_rad_s)
     angle = steer_rad
     outward = ((angle >= limits.max_angle_rad) & (rate > 0.0)) | ((angle <= -limits.max_angle_rad) & (rate < 0.0))

@@ -183,9 +183,9 @@ class PathTracker:
     def _scalar(self, curvature: float, speed: float) -> tuple[list[float], float, float]:
         """(K, delta_ff, phi_ff) at one speed and curvature: ``gain_at`` and ``feedforward`` in floats."""
         i, w = self._bracket(abs(speed))
-        lo, hi = self._rows[i], self._rows[i + 1]
-        K = [a + (b - a) * w for a, b in zip(lo, hi, strict=True)]
-        rps = self._rps[i] + (self._rps[i + 1] - self._rps[i]) * w
+        rows, rps_ = self._rows, self._rps
+        K = [a + (b - a) * w for a, b in zip(rows[i], rows[i + 1], strict=True)]
+        rps = rps_[i] + (rps_[i + 1] - rps_[i]) * w
         delta_ff = math.atan(math.tan(math.atan(self.wheelbase_m * curvature)) / self.sin_lambda)
         return K, delta_ff, rps * delta_ff
 
@@ -295,7 +295,7 @@ def path_tracking(
 
     One vehicle (float states, 0-d errors) in Python floats; many with numpy.
     """
-    if isinstance(speed_m_s, float) and (type(errors.lateral_m) is float or np.ndim(errors.lateral_m) == 0):
+    if isinstance(speed_m_s, float) and (isinstance(errors.lateral_m, float) or np.ndim(errors.lateral_m) == 0):
         return _path_tracking_scalar(errors, roll_rad, roll_rate_rad_s, steer_rad, speed_m_s, tracker)
     delta_ff, phi_ff = tracker.feedforward(errors.curvature_1_m, speed_m_s)
     K = tracker.gain_at(speed_m_s)

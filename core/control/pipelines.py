@@ -219,15 +219,9 @@ class _Common:
     ) -> PipelineOutput:
         """The cycle's output: the commands, the estimate and the internals (controller added)."""
         steering, drive, wheels = commands
-        return PipelineOutput(
-            steering=steering,
-            drive=drive,
-            wheels=wheels,
-            estimate=estimate,
-            internals=trusted(ControllerInternals, t_s=estimate.t_s, controller=self.controller, **internals),
-            standstill=standstill,
-            at_catch_speed=at_catch_speed,
-        )
+        internals_msg = trusted(ControllerInternals, t_s=estimate.t_s, controller=self.controller, **internals)
+        # positional: a frozen dataclass's keyword call costs a third more
+        return PipelineOutput(steering, drive, wheels, estimate, internals_msg, standstill, at_catch_speed)
 
 
 # --------------------------------------------------------------------------- lean-steer

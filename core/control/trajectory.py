@@ -231,12 +231,13 @@ def _analytic_errors_scalar(traj: Trajectory, x: float, y: float, yaw: float) ->
     else:
         path_heading = traj.heading_rad
         lateral, curvature = -math.sin(path_heading) * x + math.cos(path_heading) * y, 0.0
+    # positional (lateral, heading, curvature, path heading, index): a third cheaper than by keyword
     return PathErrors(
-        lateral_m=lateral,  # type: ignore[arg-type]
-        heading_rad=_wrap(yaw - path_heading),  # type: ignore[arg-type]
-        curvature_1_m=curvature,  # type: ignore[arg-type]
-        path_heading_rad=_wrap(path_heading),  # type: ignore[arg-type]
-        index=0,  # type: ignore[arg-type]
+        lateral,  # type: ignore[arg-type]
+        _wrap(yaw - path_heading),  # type: ignore[arg-type]
+        curvature,  # type: ignore[arg-type]
+        _wrap(path_heading),  # type: ignore[arg-type]
+        0,  # type: ignore[arg-type]
     )
 
 

@@ -184,9 +184,13 @@ class EscooterKfState:
         return float(self.x[STATE_NAMES.index(name)])
 
 
-@dataclass(frozen=True, slots=True)
-class EscooterMeasurements:
-    """What arrived this cycle (None: nothing new from that device)."""
+class EscooterMeasurements(NamedTuple):
+    """What arrived this cycle (None: nothing new from that device).
+
+    Immutable, as a named tuple rather than a frozen dataclass: one is made every cycle,
+    and a frozen dataclass's ``__init__`` (``object.__setattr__`` per field) costs twice a
+    named tuple's.
+    """
 
     gnss_lat_lon_deg: tuple[float, float] | None = None
     gnss_h_acc_m: float | None = None
@@ -749,7 +753,7 @@ def escooter_kf_step(
     x, P = np.empty(N_STATES), np.empty((N_STATES, N_STATES))
     if _ekf_kernel(state.x, state.P, u, dt, params._packed, tuple(z), flags, x, P):
         raise MeasurementError(f"not finite: {_not_finite(meas)}")
-    return EscooterKfState(x=x, P=P, origin_deg=origin)
+    return EscooterKfState(x, P, origin)
 
 
 def _not_finite(meas: EscooterMeasurements) -> str:
