@@ -342,3 +342,24 @@ def test_the_fix_to_east_north_is_pymap3ds_bit_for_bit(lat0: float, lon0: float,
 
     e, n, _ = pymap3d.geodetic2enu(lat0 + dlat, lon0 + dlon, 0.0, lat0, lon0, 0.0)
     assert kf._enu_m(lat0 + dlat, lon0 + dlon, (lat0, lon0)) == (float(e), float(n))
+
+
+def test_the_compiled_step_never_compiles_in_a_cycle(params: EscooterKfParams) -> None:
+    """Made params compile (or load) the kernel; every measurement a cycle can give then takes
+    that one machine-code signature: tuples, arrays and lists of floats or ints, GNSS or not."""
+    from core.estimation import escooter_kf as kf
+
+    before = list(kf._ekf_kernel.signatures)
+    assert len(before) == 1
+    state = escooter_kf_init(params)
+    for meas in (
+        EscooterMeasurements(gnss_lat_lon_deg=(57.0, 12.0), gnss_h_acc_m=1, gnss_speed_m_s=2, gnss_heading_deg=90,
+                             accel_m_s2=(0, 0, 10), gyro_rad_s=[0, 0, 0], steer_rad=0, wheel_speed_rad_s=10),
+        EscooterMeasurements(accel_m_s2=np.array([0.0, 0.1, 9.8]), gyro_rad_s=(0.0, 0.0, 0.1), steer_rad=0.01),
+        EscooterMeasurements(gnss_lat_lon_deg=np.array([57.00001, 12.00001]), wheel_speed_rad_s=10.5),
+        EscooterMeasurements(),
+    ):
+        state = escooter_kf_step(state, meas, 0.1, 0.01, params)
+        state = escooter_kf_step(state, meas, 0, 1, params)
+    assert list(kf._ekf_kernel.signatures) == before
+    assert np.all(np.isfinite(state.x)) and np.all(np.isfinite(state.P))

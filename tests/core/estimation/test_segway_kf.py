@@ -192,3 +192,20 @@ def test_equals_filterpy_predict_and_update(steps: list[tuple]) -> None:
         x = np.asarray(x).ravel()
         np.testing.assert_allclose(state.x, x, rtol=0, atol=1e-9)
         np.testing.assert_allclose(state.P, P, rtol=0, atol=1e-9)
+
+
+def test_the_compiled_step_never_compiles_in_a_cycle() -> None:
+    """Made params compile (or load) the kernel; every input a cycle can give then takes that
+    one machine-code signature: tuples, arrays and lists of floats or ints, None, an int dt."""
+    from core.estimation import segway_kf
+
+    state = pitch_filter_init(PitchFilterParams(g=9.8, r_gyro_rad_s=0.004))
+    before = list(segway_kf._pitch_kernel.signatures)
+    assert len(before) == 1
+    inputs = [((0.1, 0.0, 9.8), (0.0, 0.01, 0.0)), (np.array([0.1, 0.0, 9.8]), np.array([0.0, 0.01, 0.0])),
+              ([0, 0, 10], [0, 1, 0]), (None, (0.0, 0.01, 0.0)), ((0.1, 0.0, 9.8), None), (None, None)]
+    for accel, gyro in inputs:
+        state = pitch_filter_step(state, accel, gyro, 0.001, PARAMS, 0.5)
+        state = pitch_filter_step(state, accel, gyro, 1, PARAMS, 1)
+    assert list(segway_kf._pitch_kernel.signatures) == before
+    assert np.all(np.isfinite(state.x)) and np.all(np.isfinite(state.P))
