@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import io
 import json
 import math
 import mmap
@@ -297,6 +298,11 @@ class PipeOutbox:
         os.set_blocking(fd, False)
         grow_pipe(fd)
         self._batch: list[tuple[str, str, Fields]] = []
+        # one pickler for every frame, in fast mode: no memo (a batch of plain field values
+        # has no shared or self references), a fifth cheaper than pickle.dumps
+        self._frame = io.BytesIO()
+        self._pickler = pickle.Pickler(self._frame, protocol=pickle.HIGHEST_PROTOCOL)
+        self._pickler.fast = True
         self._pending = bytearray()
         self._link = link
         self.frames = 0
@@ -308,7 +314,11 @@ class PipeOutbox:
 
     def end_cycle(self) -> None:
         if self._batch:
-            payload = pickle.dumps(self._batch, protocol=pickle.HIGHEST_PROTOCOL)
+            frame = self._frame
+            frame.seek(0)
+            frame.truncate()
+            self._pickler.dump(self._batch)
+            payload = frame.getvalue()
             self._batch = []
             if len(self._pending) + len(payload) > MAX_PENDING_BYTES:
                 self.dropped_frames += 1

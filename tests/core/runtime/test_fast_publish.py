@@ -146,3 +146,30 @@ def test_pipe_frames_rebuild_the_same_models_and_bytes() -> None:
         assert type(model) is type(sent) and t_s == sent.t_s
         assert encode(model) == encode(sent)
         assert model.model_dump_json() == sent.model_dump_json()
+
+
+def test_pipe_frames_one_after_another_carry_only_their_own_cycle() -> None:
+    """The outbox reuses one pickler and buffer: a short cycle after a long one holds only its own messages."""
+    import os
+
+    from core.messages import ImuSample, SteeringCommand
+    from core.runtime.link import FrameReader, PipeOutbox, rebuild
+
+    r, w = os.pipe()
+    try:
+        out = PipeOutbox(w)
+        for k in range(20):
+            out.emit("/imu", ImuSample(t_s=k * 0.01, gyro_rad_s=(0.1, 0.2, 0.3), accel_m_s2=(0.0, 0.0, 9.81)))
+        out.end_cycle()
+        out.emit("/cmd/steering", SteeringCommand(t_s=1.0, steer_rate_rad_s=0.5, enabled=True))
+        out.end_cycle()
+        out.end_cycle()  # nothing emitted: no frame
+        frames = FrameReader(r).read()
+    finally:
+        os.close(r)
+        os.close(w)
+    assert frames is not None and [len(f) for f in frames] == [20, 1]
+    assert out.frames == 2
+    assert [rebuild(name, fields)[1] for _, name, fields in frames[0]] == [k * 0.01 for k in range(20)]
+    model, _ = rebuild(frames[1][0][1], frames[1][0][2])
+    assert model == SteeringCommand(t_s=1.0, steer_rate_rad_s=0.5, enabled=True)
