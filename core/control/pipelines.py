@@ -168,8 +168,12 @@ class _Common:
         imu = frame.imu
         if imu is None:
             return None, None
-        if _finite(*imu.accel_m_s2, *imu.gyro_rad_s):
-            return imu.accel_m_s2, imu.gyro_rad_s
+        accel, gyro = imu.accel_m_s2, imu.gyro_rad_s
+        a0, a1, a2 = accel
+        g0, g1, g2 = gyro
+        isfinite = math.isfinite
+        if isfinite(a0) and isfinite(a1) and isfinite(a2) and isfinite(g0) and isfinite(g1) and isfinite(g2):
+            return accel, gyro
         self._reject("imu")
         return None, None
 

@@ -209,10 +209,6 @@ def escooter_kf_init(params: EscooterKfParams, x0: object | None = None) -> Esco
     return EscooterKfState(x=x, P=P)
 
 
-def _opt(name: str, v: object | None) -> float | None:
-    return None if v is None else checked_scalar(name, v)
-
-
 def _gnss_checked(meas: EscooterMeasurements) -> tuple[float, float] | None:
     if meas.gnss_lat_lon_deg is None:
         return None
@@ -724,10 +720,15 @@ def escooter_kf_step(
     z = [0.0] * _N_Z
     flags = 0
     origin = state.origin_deg
-    gnss = _gnss_checked(meas)
-    h_acc = _opt("gnss_h_acc_m", meas.gnss_h_acc_m)
-    speed = _opt("gnss_speed_m_s", meas.gnss_speed_m_s)
-    heading = _opt("gnss_heading_deg", meas.gnss_heading_deg)
+    # every field at once (a named tuple), each checked only when it arrived
+    lat_lon, h_acc, speed, heading, accel, gyro, steer, wheel = meas
+    gnss = None if lat_lon is None else _gnss_checked(meas)
+    if h_acc is not None:
+        h_acc = checked_scalar("gnss_h_acc_m", h_acc)
+    if speed is not None:
+        speed = checked_scalar("gnss_speed_m_s", speed)
+    if heading is not None:
+        heading = checked_scalar("gnss_heading_deg", heading)
     if gnss is not None:
         lat, lon = gnss
         if origin is None:
@@ -738,17 +739,17 @@ def escooter_kf_step(
         if heading is not None and speed is not None and speed >= 1.0:
             z[_Z_YAW] = math.radians(90.0 - heading)
             flags |= _HAS_HEADING
-    if meas.accel_m_s2 is not None or meas.gyro_rad_s is not None:
-        if meas.accel_m_s2 is None or meas.gyro_rad_s is None:
+    if accel is not None or gyro is not None:
+        if accel is None or gyro is None:
             raise MeasurementError("accel_m_s2 and gyro_rad_s come together from one IMU sample")
-        z[_Z_ACCEL : _Z_ACCEL + 3] = _floats3("accel_m_s2", meas.accel_m_s2)
-        z[_Z_GYRO : _Z_GYRO + 3] = _floats3("gyro_rad_s", meas.gyro_rad_s)
+        z[_Z_ACCEL : _Z_ACCEL + 3] = _floats3("accel_m_s2", accel)
+        z[_Z_GYRO : _Z_GYRO + 3] = _floats3("gyro_rad_s", gyro)
         flags |= _HAS_IMU
-    if meas.steer_rad is not None:
-        z[_Z_STEER] = _float("steer_rad", meas.steer_rad)
+    if steer is not None:
+        z[_Z_STEER] = _float("steer_rad", steer)
         flags |= _HAS_STEER
-    if meas.wheel_speed_rad_s is not None:
-        z[_Z_WHEEL] = _float("wheel_speed_rad_s", meas.wheel_speed_rad_s) * params.r_wheel_m
+    if wheel is not None:
+        z[_Z_WHEEL] = _float("wheel_speed_rad_s", wheel) * params.r_wheel_m
         flags |= _HAS_WHEEL
     x, P = np.empty(N_STATES), np.empty((N_STATES, N_STATES))
     if _ekf_kernel(state.x, state.P, u, dt, params._packed, tuple(z), flags, x, P):
