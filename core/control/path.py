@@ -180,11 +180,12 @@ class PathTracker:
         i = bisect.bisect_right(sp, v) - 1
         return i, (v - sp[i]) / (sp[i + 1] - sp[i])
 
-    def _scalar(self, curvature: float, speed: float) -> tuple[list[float], float, float]:
+    def _scalar(self, curvature: float, speed: float) -> tuple[tuple[float, float, float, float, float], float, float]:
         """(K, delta_ff, phi_ff) at one speed and curvature: ``gain_at`` and ``feedforward`` in floats."""
         i, w = self._bracket(abs(speed))
-        rows, rps_ = self._rows, self._rps
-        K = [a + (b - a) * w for a, b in zip(rows[i], rows[i + 1], strict=True)]
+        rps_ = self._rps
+        (a0, a1, a2, a3, a4), (b0, b1, b2, b3, b4) = self._rows[i], self._rows[i + 1]
+        K = (a0 + (b0 - a0) * w, a1 + (b1 - a1) * w, a2 + (b2 - a2) * w, a3 + (b3 - a3) * w, a4 + (b4 - a4) * w)
         rps = rps_[i] + (rps_[i + 1] - rps_[i]) * w
         delta_ff = math.atan(math.tan(math.atan(self.wheelbase_m * curvature)) / self.sin_lambda)
         return K, delta_ff, rps * delta_ff

@@ -52,6 +52,7 @@ loop's thread only, so the state machine needs no locks.
 from __future__ import annotations
 
 import math
+import operator
 import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
@@ -171,16 +172,28 @@ def _finite(*values: float) -> bool:
 _isfinite = math.isfinite
 
 
+_FLOAT_FIELDS: dict[type, Callable[[dict[str, Any]], tuple[float, ...]]] = {}
+"""Per estimate type: the values of its float fields from its ``__dict__``, as one tuple."""
+
+
+def _float_fields(cls: type[LeanSteerEstimate | SegwayEstimate]) -> Callable[[dict[str, Any]], tuple[float, ...]]:
+    names = tuple(n for n, f in cls.model_fields.items() if f.annotation is float)
+    getter: Callable[[dict[str, Any]], tuple[float, ...]] = (
+        operator.itemgetter(*names) if len(names) > 1 else lambda d: tuple(d[n] for n in names)
+    )
+    _FLOAT_FIELDS[cls] = getter
+    return getter
+
+
 def _estimate_finite(est: LeanSteerEstimate | SegwayEstimate) -> bool:
     """Every float field and every covariance entry of an estimate finite.
 
-    Reads the fields where the model keeps them (its ``__dict__``, in declaration order)
-    instead of ``model_dump()``: the same values, without building a dict each cycle.
+    Reads the fields where the model keeps them (its ``__dict__``) instead of
+    ``model_dump()``, the float fields' names found once per estimate type: the same
+    values, without building a dict or testing each value's type every cycle.
     """
-    for value in est.__dict__.values():
-        if isinstance(value, float) and not _isfinite(value):
-            return False
-    return all(map(_isfinite, est.covariance_diag))
+    getter = _FLOAT_FIELDS.get(type(est)) or _float_fields(type(est))
+    return all(map(_isfinite, getter(est.__dict__))) and all(map(_isfinite, est.covariance_diag))
 
 
 class Supervisor:
