@@ -299,10 +299,13 @@ class PipeOutbox:
         grow_pipe(fd)
         self._batch: list[tuple[str, str, Fields]] = []
         # one pickler for every frame, in fast mode: no memo (a batch of plain field values
-        # has no shared or self references), a fifth cheaper than pickle.dumps
+        # has no shared or self references), a fifth cheaper than pickle.dumps. (``fast`` is
+        # documented as deprecated; should it go, the memo cleared before each frame keeps
+        # every frame standalone, as pickle.dumps made them.)
         self._frame = io.BytesIO()
         self._pickler = pickle.Pickler(self._frame, protocol=pickle.HIGHEST_PROTOCOL)
-        self._pickler.fast = True
+        with contextlib.suppress(AttributeError):
+            self._pickler.fast = True
         self._pending = bytearray()
         self._link = link
         self.frames = 0
@@ -317,6 +320,7 @@ class PipeOutbox:
             frame = self._frame
             frame.seek(0)
             frame.truncate()
+            self._pickler.clear_memo()
             self._pickler.dump(self._batch)
             payload = frame.getvalue()
             self._batch = []
