@@ -4,7 +4,8 @@ Run as ``python host_death_helper.py DATA_DIR LOG``: starts a process-isolated r
 the simulated e-scooter whose pipeline never reports standstill (a stop that would not
 end by itself), starts a run, prints ``RUNNING <loop pid>`` and waits to be killed. Every
 drive command and deactivation in the loop process is appended to LOG with the parent
-pid at that moment, so the test can tell what the loop did after its host died.
+pid and the (system-wide) monotonic time at that moment, so the test can tell what the
+loop did after its host died.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ LOG_ENV = "CORESAFE_DRIVE_LOG"
 
 def _log(text: str) -> None:
     with open(os.environ[LOG_ENV], "a", encoding="utf-8") as f:
-        f.write(f"{os.getppid()} {text}\n")
+        f.write(f"{os.getppid()} {time.monotonic():.6f} {text}\n")
 
 
 def logging_drivers(config: ScooterdeckConfig) -> DriverSet:

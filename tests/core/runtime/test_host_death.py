@@ -2,7 +2,7 @@
 
 Before: the orphaned loop began a category 1 stop (braking under power) that nobody was
 left to watch; with a stop that never reaches standstill it kept commanding the drive.
-Now: the first thing it writes to the drive after its parent changed is the release.
+Now: the first thing it writes to the drive after its host died is the release.
 """
 
 from __future__ import annotations
@@ -11,6 +11,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -43,14 +44,21 @@ def test_sigkill_of_the_host_cuts_the_drive_at_once_and_the_loop_exits(tmp_path:
         wait_until(lambda: log.exists() and log.read_text().count("write current") > 20, timeout_s=30,
                    what="the run to command the drive")
     finally:
+        kill_t = time.monotonic()
         host.send_signal(signal.SIGKILL)
         host.wait()
     wait_until(lambda: not _alive(loop_pid), timeout_s=30, what="the orphaned loop process to exit")
-    entries = [ln.split(" ", 1) for ln in log.read_text().splitlines()]
-    before = [what for ppid, what in entries if int(ppid) == host.pid]
-    after = [what for ppid, what in entries if int(ppid) != host.pid]
-    assert any(w.startswith("write current") for w in before)
-    # after the host died: no more powered commands, the drive released and deactivated
-    assert after, "the loop wrote nothing after its host died: the drive was never released"
-    assert not any(w.startswith("write current") for w in after), after[:5]
-    assert after[0].startswith("write release") and "deactivate" in after
+    entries = [(int(ppid), float(t), what) for ppid, t, what in
+               (ln.split(" ", 2) for ln in log.read_text().splitlines())]
+    assert any(what.startswith("write current") for ppid, _, what in entries if ppid == host.pid)
+    # once re-parented: no powered command at all
+    orphaned = [what for ppid, _, what in entries if ppid != host.pid]
+    assert not any(w.startswith("write current") for w in orphaned), orphaned[:5]
+    # after the kill: the release, then no powered command, then the drive deactivated. The
+    # loop may notice before it is re-parented (its telemetry pipe's EPIPE), so the release
+    # can still carry the dead host's pid: the kill time, not the pid, says what came after.
+    after = [what for _, t, what in entries if t >= kill_t]
+    released = next((i for i, w in enumerate(after) if w.startswith("write release")), None)
+    assert released is not None, f"the loop never released the drive after its host died: {after[-4:]}"
+    assert not any(w.startswith("write current") for w in after[released:]), after[released:][:5]
+    assert "deactivate" in after[released:]
