@@ -180,12 +180,13 @@ class PathTracker:
         i = bisect.bisect_right(sp, v) - 1
         return i, (v - sp[i]) / (sp[i + 1] - sp[i])
 
-    def _scalar(self, curvature: float, speed: float) -> tuple[list[float], float, float]:
+    def _scalar(self, curvature: float, speed: float) -> tuple[tuple[float, float, float, float, float], float, float]:
         """(K, delta_ff, phi_ff) at one speed and curvature: ``gain_at`` and ``feedforward`` in floats."""
         i, w = self._bracket(abs(speed))
-        lo, hi = self._rows[i], self._rows[i + 1]
-        K = [a + (b - a) * w for a, b in zip(lo, hi, strict=True)]
-        rps = self._rps[i] + (self._rps[i + 1] - self._rps[i]) * w
+        rps_ = self._rps
+        (a0, a1, a2, a3, a4), (b0, b1, b2, b3, b4) = self._rows[i], self._rows[i + 1]
+        K = (a0 + (b0 - a0) * w, a1 + (b1 - a1) * w, a2 + (b2 - a2) * w, a3 + (b3 - a3) * w, a4 + (b4 - a4) * w)
+        rps = rps_[i] + (rps_[i + 1] - rps_[i]) * w
         delta_ff = math.atan(math.tan(math.atan(self.wheelbase_m * curvature)) / self.sin_lambda)
         return K, delta_ff, rps * delta_ff
 
@@ -295,7 +296,7 @@ def path_tracking(
 
     One vehicle (float states, 0-d errors) in Python floats; many with numpy.
     """
-    if isinstance(speed_m_s, float) and np.ndim(errors.lateral_m) == 0:
+    if isinstance(speed_m_s, float) and (isinstance(errors.lateral_m, float) or np.ndim(errors.lateral_m) == 0):
         return _path_tracking_scalar(errors, roll_rad, roll_rate_rad_s, steer_rad, speed_m_s, tracker)
     delta_ff, phi_ff = tracker.feedforward(errors.curvature_1_m, speed_m_s)
     K = tracker.gain_at(speed_m_s)
@@ -318,10 +319,14 @@ def path_tracking(
 def _path_tracking_scalar(
     errors: PathErrors, roll: Any, roll_rate: Any, steer: Any, speed: float, tracker: PathTracker
 ) -> FloatArray:
-    """``path_tracking`` of one vehicle in Python floats (a numpy float64 as result: 0-d, like the array path)."""
-    K, delta_ff, phi_ff = tracker._scalar(float(errors.curvature_1_m), speed)
-    z = (float(errors.lateral_m), float(errors.heading_rad), roll - phi_ff, roll_rate, steer - delta_ff)
-    ref = phi_ff - sum(k * v for k, v in zip(K, z, strict=True))
+    """``path_tracking`` of one vehicle in Python floats (a float as result: 0-d, like the array path's)."""
+    curvature = float(errors.curvature_1_m)
+    (k0, k1, k2, k3, k4), delta_ff, phi_ff = tracker._scalar(curvature, speed)
+    # phi_ff - K z, z = (e_y, e_psi, phi - phi_ff, phi_dot, delta - delta_ff), summed in z's order
+    ref = phi_ff - (
+        k0 * float(errors.lateral_m) + k1 * float(errors.heading_rad) + k2 * (roll - phi_ff) + k3 * roll_rate
+        + k4 * (steer - delta_ff)
+    )
     if errors.curvature_ahead_1_m is not None and errors.ahead_m is not None:
-        ref += tracker._preview_scalar(float(errors.curvature_1_m), errors.curvature_ahead_1_m, errors.ahead_m, speed)
-    return cast(FloatArray, np.float64(ref))
+        ref += tracker._preview_scalar(curvature, errors.curvature_ahead_1_m, errors.ahead_m, speed)
+    return cast(FloatArray, ref)

@@ -168,8 +168,12 @@ class _Common:
         imu = frame.imu
         if imu is None:
             return None, None
-        if _finite(*imu.accel_m_s2, *imu.gyro_rad_s):
-            return imu.accel_m_s2, imu.gyro_rad_s
+        accel, gyro = imu.accel_m_s2, imu.gyro_rad_s
+        a0, a1, a2 = accel
+        g0, g1, g2 = gyro
+        isfinite = math.isfinite
+        if isfinite(a0) and isfinite(a1) and isfinite(a2) and isfinite(g0) and isfinite(g1) and isfinite(g2):
+            return accel, gyro
         self._reject("imu")
         return None, None
 
@@ -219,15 +223,9 @@ class _Common:
     ) -> PipelineOutput:
         """The cycle's output: the commands, the estimate and the internals (controller added)."""
         steering, drive, wheels = commands
-        return PipelineOutput(
-            steering=steering,
-            drive=drive,
-            wheels=wheels,
-            estimate=estimate,
-            internals=trusted(ControllerInternals, t_s=estimate.t_s, controller=self.controller, **internals),
-            standstill=standstill,
-            at_catch_speed=at_catch_speed,
-        )
+        internals_msg = trusted(ControllerInternals, t_s=estimate.t_s, controller=self.controller, **internals)
+        # positional: a frozen dataclass's keyword call costs a third more
+        return PipelineOutput(steering, drive, wheels, estimate, internals_msg, standstill, at_catch_speed)
 
 
 # --------------------------------------------------------------------------- lean-steer

@@ -52,6 +52,7 @@ loop's thread only, so the state machine needs no locks.
 from __future__ import annotations
 
 import math
+import operator
 import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
@@ -171,16 +172,28 @@ def _finite(*values: float) -> bool:
 _isfinite = math.isfinite
 
 
+_FLOAT_FIELDS: dict[type, Callable[[dict[str, Any]], tuple[float, ...]]] = {}
+"""Per estimate type: the values of its float fields from its ``__dict__``, as one tuple."""
+
+
+def _float_fields(cls: type[LeanSteerEstimate | SegwayEstimate]) -> Callable[[dict[str, Any]], tuple[float, ...]]:
+    names = tuple(n for n, f in cls.model_fields.items() if f.annotation is float)
+    getter: Callable[[dict[str, Any]], tuple[float, ...]] = (
+        operator.itemgetter(*names) if len(names) > 1 else lambda d: tuple(d[n] for n in names)
+    )
+    _FLOAT_FIELDS[cls] = getter
+    return getter
+
+
 def _estimate_finite(est: LeanSteerEstimate | SegwayEstimate) -> bool:
     """Every float field and every covariance entry of an estimate finite.
 
-    Reads the fields where the model keeps them (its ``__dict__``, in declaration order)
-    instead of ``model_dump()``: the same values, without building a dict each cycle.
+    Reads the fields where the model keeps them (its ``__dict__``) instead of
+    ``model_dump()``, the float fields' names found once per estimate type: the same
+    values, without building a dict or testing each value's type every cycle.
     """
-    for value in est.__dict__.values():
-        if isinstance(value, float) and not _isfinite(value):
-            return False
-    return all(map(_isfinite, est.covariance_diag))
+    getter = _FLOAT_FIELDS.get(type(est)) or _float_fields(type(est))
+    return all(map(_isfinite, getter(est.__dict__))) and all(map(_isfinite, est.covariance_diag))
 
 
 class Supervisor:
@@ -578,12 +591,14 @@ class Supervisor:
         return check(self, reading)
 
     def _imu_invalid(self, reading: ImuSample) -> str | None:
-        gyro, accel = reading.gyro_rad_s, reading.accel_m_s2
-        if not (all(map(_isfinite, gyro)) and all(map(_isfinite, accel))):
+        gx, gy, gz = reading.gyro_rad_s
+        ax, ay, az = reading.accel_m_s2
+        if not (_isfinite(gx) and _isfinite(gy) and _isfinite(gz) and _isfinite(ax) and _isfinite(ay)
+                and _isfinite(az)):
             return "imu reading not finite"
-        if max(map(abs, gyro)) > MAX_GYRO_RAD_S:
+        if max(abs(gx), abs(gy), abs(gz)) > MAX_GYRO_RAD_S:
             return f"imu gyro beyond {MAX_GYRO_RAD_S:g} rad/s"
-        if max(map(abs, accel)) > MAX_ACCEL_M_S2:
+        if max(abs(ax), abs(ay), abs(az)) > MAX_ACCEL_M_S2:
             return f"imu accelerometer beyond {MAX_ACCEL_M_S2:.0f} m/s^2"
         return None
 
@@ -663,10 +678,12 @@ class Supervisor:
                 trips.append(Trip(S.ESTOP, 1, f"e-stop input driver error: {message}", "driver:estop"))
             else:
                 trips.append(Trip(S.FAULT, 0, f"{role} driver error: {message}", f"driver:{role}"))
+        checks, seen_t_s = _READING_CHECKS, self.readings.seen_t_s
         for role, reading in readings.items():
             if reading is None:
                 continue
-            why = self._invalid(role, reading)
+            check = checks.get(type(reading))  # ``_invalid``'s look-up, without its call
+            why = check(self, reading) if check is not None else self._invalid(role, reading)
             if why is not None:
                 if role == "gnss":
                     trip = self._gnss_problem(t_s, why)
@@ -676,7 +693,7 @@ class Supervisor:
                     trips.append(Trip(S.FAULT, 0, why, f"monitor:{role}"))
                 continue
             valid[role] = reading
-            self.readings.seen_t_s[role] = t_s
+            seen_t_s[role] = t_s
             if role == "gnss" and self._warned:
                 self._warned = {k for k in self._warned if not k.startswith("gnss:")}
             setattr(self.readings, role, reading)
@@ -686,8 +703,9 @@ class Supervisor:
             self._hw_estop_pressed = estop_reading.pressed
             if estop_reading.pressed and not was:
                 trips.append(Trip(S.ESTOP, 1, "hardware e-stop pressed", "estop:hardware"))
-        for trip in sorted(trips, key=lambda tr: tr.category):
-            self.trip(t_s, trip)
+        if trips:
+            for trip in sorted(trips, key=lambda tr: tr.category):
+                self.trip(t_s, trip)
         return valid
 
     def check_output(self, t_s: float, output: PipelineOutput | None, error: str | None = None) -> None:
@@ -844,8 +862,9 @@ class Supervisor:
                 text = "no heartbeat yet" if math.isinf(age) else f"no heartbeat for {age:.2f} s"
                 trips.append(Trip(S.ESTOP, 1, f"operator link lost ({text}, timeout {timeout:g} s)",
                                   "monitor:heartbeat"))
-        for trip in sorted(trips, key=lambda tr: tr.category):
-            self.trip(t_s, trip)
+        if trips:
+            for trip in sorted(trips, key=lambda tr: tr.category):
+                self.trip(t_s, trip)
 
 
     # ------------------------------------------------------------------ drive health (seam 3)
