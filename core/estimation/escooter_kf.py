@@ -617,10 +617,11 @@ def _ekf_kernel(
         m += 1
 
     if m > 0:
-        # S = H P H^T + R, K = P H^T S^-1, x += K y, P -= K (P H^T)^T. filterpy's ``update``
-        # computes the same P in Joseph form, (I - KH) P (I - KH)^T + K R K^T, equal for
-        # this (optimal) K up to round-off (tests: 1e-6 of P's largest entry) at a third of
-        # the matrix products.
+        # S = H P H^T + R, K = P H^T S^-1, x += K y, and P in Joseph form, as filterpy's
+        # ``update``: P = (I - K H) P (I - K H)^T + K R K^T. For the optimal K it equals
+        # P - K (P H^T)^T, but it stays positive semi-definite under round-off where that
+        # difference does not (a large H P H^T against R, a large lever arm or roll rate:
+        # P lost definiteness and S became singular, found by the config property test).
         PHt = np.empty((n, m))
         Kt = np.empty((m, n))  # (P H^T)^T, then solved in place for K^T = S^-1 (P H^T)^T
         for i in range(n):
@@ -638,6 +639,7 @@ def _ekf_kernel(
                 S[a, b] = acc
             S[a, a] += r[a]
         _solve_spd(S, Kt)
+        A = np.empty((n, n))  # I - K H
         for i in range(n):
             acc = 0.0
             for a in range(m):
@@ -646,8 +648,23 @@ def _ekf_kernel(
             for j in range(n):
                 acc = 0.0
                 for a in range(m):
-                    acc += PHt[i, a] * Kt[a, j]
-                P[i, j] -= acc
+                    acc += Kt[a, i] * H[a, j]
+                A[i, j] = (1.0 if i == j else 0.0) - acc
+        AP = np.empty((n, n))
+        for i in range(n):
+            for j in range(n):
+                acc = 0.0
+                for k in range(n):
+                    acc += A[i, k] * P[k, j]
+                AP[i, j] = acc
+        for i in range(n):
+            for j in range(i + 1):
+                acc = 0.0
+                for k in range(n):
+                    acc += AP[i, k] * A[j, k]
+                for a in range(m):
+                    acc += Kt[a, i] * r[a] * Kt[a, j]
+                P[i, j] = P[j, i] = acc
     for i in range(n):  # symmetrize: the round-off asymmetry the update leaves
         for j in range(i + 1, n):
             P[i, j] = P[j, i] = 0.5 * (P[i, j] + P[j, i])
