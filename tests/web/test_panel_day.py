@@ -248,13 +248,6 @@ def shipped_timeout_console(tmp_path_factory: pytest.TempPathFactory) -> Iterato
 
 
 @pytest.mark.load  # a measurement under load (minutes): `make bench` runs it, the suite does not
-@pytest.mark.xfail(
-    strict=False,
-    reason="issue 12 goal not yet shown to hold: with the server at SCHED_RR (server.app.SERVER_RT_PRIORITY) "
-    "it reads each heartbeat within ~2 ms of its arrival on loopback, and 3 of 4 runs of 180 s had no trip "
-    "(102/h with the server back at nice -10); the fourth tripped in a stall of the whole shared machine "
-    "(the SCHED_FIFO loop itself 105 ms late); docs/runtime.md 'Where the loop runs' has the figures",
-)
 def test_heartbeat_trips_per_hour_under_load(browser: Any, shipped_timeout_console: Console, artifacts: Path) -> None:
     con = shipped_timeout_console
     timeout_s = yaml.safe_load(con.config.read_text())["safety"]["heartbeat_timeout_s"]
