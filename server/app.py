@@ -197,7 +197,7 @@ def create_app(runtime: ServedRuntime, store: ConfigStore, settings: ServerSetti
     web: WebMount | None = None
     # The run's frame for the served reference path (GET /api/trajectory/reference).
     run_frame = RunFrameTracker().attach(runtime.bus)
-    jobs = JobPool()  # (heavyproc) imports, replays, previews: worker processes at normal priority
+    jobs = JobPool()  # imports, replays, previews: worker processes at normal priority (server.jobs)
 
     @asynccontextmanager
     async def lifespan(_: FastAPI) -> AsyncIterator[None]:
