@@ -99,10 +99,12 @@ MAX_PREVIEWS = 8
 MAX_VIEWS = 2
 TRAJECTORY_ID = r"^[0-9a-f]{16}$"
 #: Time limits of the heavy jobs (s): past them the job's worker is killed (504). The panel
-#: waits 120 s for an upload or a replay; a script may wait longer, not for ever.
+#: waits as long, plus the body's transfer (web/lib/files_api.js, from the generated
+#: JOB_TIME_LIMITS_S); a script may wait longer, not for ever.
 IMPORT_TIMEOUT_S = 300.0
 REPLAY_TIMEOUT_S = 300.0
 CHECK_TIMEOUT_S = 60.0  # a LabVIEW preview, a trajectory check: seconds for the largest file
+JOB_TIME_LIMITS_S = {"import": IMPORT_TIMEOUT_S, "replay": REPLAY_TIMEOUT_S, "check": CHECK_TIMEOUT_S}
 JOB_RESPONSES = job_responses()
 _previews: OrderedDict[str, tuple[ScooterdeckConfig, int | None]] = OrderedDict()
 _views: OrderedDict[tuple[str, int, float], RunView] = OrderedDict()

@@ -204,3 +204,26 @@ def test_space_stops_while_the_3d_view_has_focus(page: Any, static_console: Any)
     assert page.evaluate("document.activeElement.id") == "scene-frame"
     page.keyboard.press("Space")
     assert wait_for(lambda: len(static_console.estops) == 1), "Space inside the 3D view did not stop"
+
+
+def test_the_panel_waits_for_a_job_as_long_as_the_server_lets_it_run(page: Any, static_console: Any) -> None:
+    """The panel's wait for an import, a replay or a check is the server's own time limit plus the
+    transfer: a browser that gave up earlier would end a job the server was still running."""
+    from server.autobike_api import JOB_TIME_LIMITS_S
+
+    page.route("**/viser/**", lambda route: route.abort())
+    page.goto(static_console.base_url + "/")
+    waits = page.evaluate(
+        """async () => {
+          const m = await import('/lib/files_api.js');
+          return Object.fromEntries(['import', 'replay', 'check'].map((k) => [k, m.jobTimeoutMs(k)]));
+        }"""
+    )
+    assert set(waits) == set(JOB_TIME_LIMITS_S)
+    for kind, limit_s in JOB_TIME_LIMITS_S.items():
+        assert limit_s * 1000 < waits[kind] <= (limit_s + 120) * 1000, (kind, waits[kind], limit_s)
+    source = (Path(__file__).resolve().parents[2] / "web" / "lib" / "files_api.js").read_text(encoding="utf-8")
+    for call in ("importLog", "replay"):
+        line = next(ln for ln in source.splitlines() if ln.strip().startswith(f"{call}:"))
+        block = source[source.index(line):source.index("),", source.index(line)) + 2]
+        assert "jobTimeoutMs(" in block, f"{call} does not wait for the server's job limit: {block}"

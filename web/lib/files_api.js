@@ -4,6 +4,12 @@
 // through lib/api.js; uploads send the file's bytes as the request body.
 
 import { request } from "./api.js";
+import { JOB_TIME_LIMITS_S } from "./generated/messages.js";
+
+/** What the panel adds to a job's time limit for sending the file's bytes over WiFi (s). */
+const TRANSFER_S = 60;
+/** How long the panel waits for a job of that kind: the server's own limit, then the transfer. */
+export const jobTimeoutMs = (kind) => (JOB_TIME_LIMITS_S[kind] + TRANSFER_S) * 1000;
 
 const q = (params) => Object.entries(params)
   .filter(([, v]) => v != null && v !== "")
@@ -16,7 +22,7 @@ const enc = encodeURIComponent;
  * POST a file's bytes as the body (the server reads raw bodies, no multipart); resolves to
  * the parsed JSON answer, rejects with ApiError (the server's `detail` kept).
  */
-export function upload(path, file, { contentType = "application/octet-stream", timeoutMs = 120000 } = {}) {
+export function upload(path, file, { contentType = "application/octet-stream", timeoutMs = jobTimeoutMs("check") } = {}) {
   return request("POST", path, file, { contentType, timeoutMs });
 }
 
@@ -37,9 +43,9 @@ export const filesApi = {
   // past runs
   runs: () => request("GET", "/api/runs", undefined, { timeoutMs: 30000 }),
   importLog: (file) => upload(`/api/runs/import?${q({ filename: file.name })}`, file, {
-    contentType: /\.zip$/i.test(file.name) ? "application/zip" : "text/csv",
+    contentType: /\.zip$/i.test(file.name) ? "application/zip" : "text/csv", timeoutMs: jobTimeoutMs("import"),
   }),
-  replay: (name) => request("POST", `/api/runs/${enc(name)}/replay`, undefined, { timeoutMs: 120000 }),
+  replay: (name) => request("POST", `/api/runs/${enc(name)}/replay`, undefined, { timeoutMs: jobTimeoutMs("replay") }),
   player: (name) => request("GET", `/api/runs/${enc(name)}/player`, undefined, { timeoutMs: 30000 }),
   series: (name, topic, fields, maxPoints = 2000) =>
     request("GET", `/api/runs/${enc(name)}/series?${q({ topic, fields: fields.join(","), max_points: maxPoints })}`, undefined, { timeoutMs: 30000 }),
