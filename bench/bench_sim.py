@@ -48,24 +48,32 @@ def bench_single_step() -> None:
     plant = world.plant
     plant.set_steering(0.1, True)  # type: ignore[union-attr]
     plant.set_drive("current", 2.0)  # type: ignore[union-attr]
-    n = 5000
-    wall, cpu = _best(lambda: [plant.step(0.0, world.dt_s) for _ in range(n)])
-    physics_us, physics_cpu_us = wall / n * 1e6, cpu / n * 1e6
+    period = config.tasks.control_period_s
+    steps_per_cycle = round(period * config.simulation.physics_rate_hz)
+    n = 500  # control periods of physics, each one advance_to (one compiled call)
+    clock = {"k": 0}
+
+    def advance() -> None:
+        for _ in range(n):
+            clock["k"] += 1
+            world.advance_to(clock["k"] * period)
+
+    wall, cpu = _best(advance)
+    physics_us, physics_cpu_us = wall / (n * steps_per_cycle) * 1e6, cpu / (n * steps_per_cycle) * 1e6
     # the RK4 kernel alone, compiled and as the interpreter runs the same source (the baseline)
+    m = 5000
     args = (*plant.x, 0.1, False, 0.5, 0.0, plant.inv_tau, world.dt_s, plant.constants)  # type: ignore[union-attr]
-    _, kernel_cpu = _best(lambda: [leansteer_rk4(*args) for _ in range(n)])
+    _, kernel_cpu = _best(lambda: [leansteer_rk4(*args) for _ in range(m)])
     with interpreted() as python:
-        _, python_cpu = _best(lambda: [python["leansteer_rk4"](*args) for _ in range(n)], repeat=3)
-    print(f"RK4 step kernel (e-scooter): compiled {kernel_cpu / n * 1e6:6.2f} µs CPU, the same source interpreted "
-          f"{python_cpu / n * 1e6:6.2f} µs: {python_cpu / kernel_cpu:4.1f}x")
+        _, python_cpu = _best(lambda: [python["leansteer_rk4"](*args) for _ in range(m)], repeat=3)
+    print(f"RK4 step kernel (e-scooter): compiled {kernel_cpu / m * 1e6:6.2f} µs CPU, the same source interpreted "
+          f"{python_cpu / m * 1e6:6.2f} µs: {python_cpu / kernel_cpu:4.1f}x")
 
     drivers = build_sim_drivers(config, seed=1, scenario=Scenario(initial_roll_deg=1.0, initial_speed_m_s=3.0))
     for d in drivers.all():
         d.open()
         d.activate()
     assert drivers.gnss and drivers.steering and drivers.drive and drivers.estop and drivers.truth
-    period = config.tasks.control_period_s
-    steps_per_cycle = round(period * config.simulation.physics_rate_hz)
     state = {"k": 0, "roll": 0.0}
 
     def cycle() -> None:
@@ -86,8 +94,9 @@ def bench_single_step() -> None:
     cycles = 300
     wall, cpu = _best(lambda: [cycle() for _ in range(cycles)])
     cycle_us, cycle_cpu_us = wall / cycles * 1e6, cpu / cycles * 1e6
-    print(f"physics step (e-scooter, RK4 at {config.simulation.physics_rate_hz:.0f} Hz): "
-          f"{physics_us:7.1f} µs wall, {physics_cpu_us:7.1f} µs CPU")
+    print(f"physics step (e-scooter, RK4 at {config.simulation.physics_rate_hz:.0f} Hz, advanced "
+          f"{steps_per_cycle} steps a call as per control period): {physics_us:7.2f} µs wall, "
+          f"{physics_cpu_us:7.2f} µs CPU")
     print(f"closed-loop-ready step = one {period * 1e3:.0f} ms control cycle: {steps_per_cycle} physics steps + imu,"
           f" gnss, steering, drive, estop reads, truth, 2 writes: {cycle_us:7.1f} µs wall, {cycle_cpu_us:7.1f} µs CPU"
           f" (devices {cycle_cpu_us - steps_per_cycle * physics_cpu_us:.1f} µs CPU)")

@@ -28,7 +28,7 @@ from contextlib import contextmanager
 from dataclasses import fields
 from operator import itemgetter
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, Protocol, TypeVar, cast
 
 import numba  # type: ignore[import-untyped]
 from numba.core.caching import FunctionCache  # type: ignore[import-untyped]
@@ -245,6 +245,287 @@ def segway_rk4(
     )
 
 
+# -- many steps in one call -------------------------------------------------------------
+# ``SimWorld.advance_to`` steps its plant 10 times per 10 ms control cycle. Done one step per
+# call, the Python around each compiled RK4 step (the drive current and force, the
+# constraints, storing the state) cost several times the step itself; here a whole stretch
+# of steps runs in one compiled call, the per-step inputs computed inside, each step's state
+# and inputs written into the world's ring (what the sensors' snapshots read). What varies
+# with time alone (actuator faults, pushes, the steady side force, the release time) is
+# resolved by the plant for each stretch over which none of it changes (``world.py``:
+# ``LeanSteerPlant.advance``); everything that depends on the state is computed here, step by
+# step, in the order the per-step Python did it.
+
+FALLEN_ROLL_RAD = math.radians(70.0)
+"""A lean-steer vehicle leaning this far lies on the ground."""
+FALLEN_PITCH_RAD = math.radians(50.0)
+"""The segway's platform touches the ground at this pitch (ours)."""
+FALLEN_DECEL_M_S2 = 5.0
+"""A fallen vehicle slides to a stop at this deceleration."""
+CAUGHT_REST_SPEED_M_S = 0.05
+"""A caught scooter is let go (held as at the start) once slower than this (m/s)."""
+CATCH_MAX_ROLL_RAD = math.radians(45.0)
+"""A person catches a slowing vehicle only while it leans less than this."""
+
+DRIVE_RELEASE, DRIVE_CURRENT, DRIVE_RPM, DRIVE_BRAKE, DRIVE_FIXED = 0, 1, 2, 3, 4
+"""The drive's current law in ``leansteer_advance``: the VESC modes, and a fixed current (a
+stuck or saturated drive: ``drive_value`` is the current, A)."""
+
+LeanSteerActuators: Any = _named_floats(
+    "LeanSteerActuators",
+    (
+        "inv_tau", "end_stop_rad", "k_t", "r", "m", "rolling_n", "drag", "max_current_a",
+        "max_brake_current_a", "max_wheel_speed_rad_s", "erpm_per_wheel_rad_s", "rpm_gain",
+        "release_speed_m_s", "catch_below_speed_m_s",
+    ),
+    "The lean-steer plant's actuator and support constants (``LeanSteerPlant.actuators``; a "
+    "scenario's release or catch speed that is None is NaN: no comparison with it holds).",
+)
+
+
+class ActuatorValues(Protocol):
+    """What the lean-steer functions below read of a ``LeanSteerActuators`` (floats, by name)."""
+
+    @property
+    def inv_tau(self) -> float: ...
+    @property
+    def end_stop_rad(self) -> float: ...
+    @property
+    def k_t(self) -> float: ...
+    @property
+    def r(self) -> float: ...
+    @property
+    def m(self) -> float: ...
+    @property
+    def rolling_n(self) -> float: ...
+    @property
+    def drag(self) -> float: ...
+    @property
+    def max_current_a(self) -> float: ...
+    @property
+    def max_brake_current_a(self) -> float: ...
+    @property
+    def max_wheel_speed_rad_s(self) -> float: ...
+    @property
+    def erpm_per_wheel_rad_s(self) -> float: ...
+    @property
+    def rpm_gain(self) -> float: ...
+    @property
+    def release_speed_m_s(self) -> float: ...
+    @property
+    def catch_below_speed_m_s(self) -> float: ...
+
+
+def leansteer_wheel_speed(delta: float, v: float, p: LeanSteerParams, a: ActuatorValues) -> float:
+    """Front wheel spin (rad/s): the front contact moves at vr / cos δf."""
+    t = p._sin_lambda * math.tan(delta)
+    c_beta = 1.0 / math.sqrt(1.0 + p._k * p._k * t * t)
+    return v * c_beta * math.sqrt(1.0 + t * t) / a.r
+
+
+def leansteer_drive_current(code: int, value: float, erpm: float, v: float, a: ActuatorValues) -> float:
+    """Motor current (A) of the drive law ``code`` (``DRIVE_*``) for its set-point ``value``;
+    ``erpm`` is the motor's (rpm mode only), ``v`` the speed (m/s)."""
+    if code == DRIVE_CURRENT:
+        return max(-a.max_current_a, min(a.max_current_a, value))
+    if code == DRIVE_RPM:
+        i = a.rpm_gain * (value - erpm)
+        return max(-a.max_current_a, min(a.max_current_a, i))
+    if code == DRIVE_BRAKE:
+        i = min(abs(value), a.max_brake_current_a)
+        # Braking current opposes the motion and vanishes at standstill.
+        return -math.copysign(i, v) * min(1.0, abs(v) / 0.05)
+    if code == DRIVE_FIXED:
+        return value
+    return 0.0
+
+
+def leansteer_drive_force(current_a: float, v: float, a: ActuatorValues) -> float:
+    """Force at the ground (N) of the motor current, fading with speed when motoring."""
+    force = a.k_t * current_a / a.r
+    if force * v > 0.0:
+        force *= max(0.0, 1.0 - abs(v) / (a.max_wheel_speed_rad_s * a.r))
+    return force
+
+
+def leansteer_accel(f_drive: float, v: float, a: ActuatorValues) -> float:
+    """Longitudinal acceleration (m/s²): drive force less rolling resistance and drag."""
+    return (f_drive - a.rolling_n * math.tanh(v / 0.05) - a.drag * v * abs(v)) / a.m
+
+
+def leansteer_end_stop(delta: float, omega: float, a: ActuatorValues) -> tuple[float, float]:
+    """(δ, ω) after the steering's mechanical end stop."""
+    if abs(delta) > a.end_stop_rad:
+        delta = math.copysign(a.end_stop_rad, delta)
+        if omega * delta > 0.0:
+            omega = 0.0
+    return delta, omega
+
+
+def leansteer_support(
+    phi: float, phi_dot: float, v: float, held: bool, caught: bool, released_once: bool, hold_roll: float,
+    a: ActuatorValues,
+) -> tuple[float, float, bool, bool, bool, float, bool]:
+    """The person's support and the ground after a step: (φ, φ̇, held, caught, released_once,
+    hold_roll, fell)."""
+    if held:
+        phi = hold_roll
+        phi_dot = 0.0
+        if caught:
+            # a caught scooter is held until it has rolled to rest (then as at the start)
+            caught = abs(v) >= CAUGHT_REST_SPEED_M_S
+        elif abs(v) >= a.release_speed_m_s:
+            held = False
+            released_once = True
+    elif released_once and abs(v) < a.catch_below_speed_m_s and abs(phi) < CATCH_MAX_ROLL_RAD:
+        held = True
+        hold_roll = 0.0
+        phi = 0.0
+        phi_dot = 0.0
+    fell = False
+    if abs(phi) >= FALLEN_ROLL_RAD:
+        fell = True
+        held = False
+        phi = math.copysign(FALLEN_ROLL_RAD, phi)
+        phi_dot = 0.0
+    return phi, phi_dot, held, caught, released_once, hold_roll, fell
+
+
+def leansteer_fallen_step(
+    delta: float, v: float, omega: float, w_set: float, jam: bool, h: float, a: ActuatorValues
+) -> tuple[float, float, float]:
+    """(δ, v, ω) of a vehicle lying on the ground after h seconds: it slides to a stop, the
+    steering still turns (roll rate 0)."""
+    dv = min(abs(v), FALLEN_DECEL_M_S2 * h)
+    v = v - math.copysign(dv, v)
+    if not jam:
+        omega = omega + (w_set - omega) * min(1.0, h * a.inv_tau)
+        delta = delta + h * omega
+    delta, omega = _end_stop(delta, omega, a)
+    return delta, v, omega
+
+
+_wheel_speed = _callee(leansteer_wheel_speed)
+_drive_current = _callee(leansteer_drive_current)
+_drive_force = _callee(leansteer_drive_force)
+_accel = _callee(leansteer_accel)
+_end_stop = _callee(leansteer_end_stop)
+_support = _callee(leansteer_support)
+_fallen_step = _callee(leansteer_fallen_step)
+_leansteer_rk4 = _callee(cast(Any, leansteer_rk4).py_func)
+_segway_rk4 = _callee(cast(Any, segway_rk4).py_func)
+
+
+@_kernel
+def leansteer_advance(
+    x0: float, x1: float, x2: float, x3: float, x4: float, x5: float, x6: float, x7: float,
+    n0: int, n1: int, h: float, w_set: float, jam: bool, drive_code: int, drive_value: float, f_side: float,
+    release_due: bool, held: bool, caught: bool, released_once: bool, fallen: bool, hold_roll: float,
+    states: Any, inputs: Any, constants: tuple[float, ...], actuators: tuple[float, ...],
+) -> tuple[Any, ...]:
+    """Physics steps n0 .. n1 - 1 of the lean-steer plant (``LeanSteerPlant.advance``).
+
+    Held over the stretch: the steering set-point ``w_set`` (and ``jam``), the drive law
+    (``drive_code``, ``drive_value``), the side force and whether the release time has
+    passed. Per step: the release, the drive current and force, then the fallen slide or the
+    RK4 step, the end stop and the support; the state after step n and the inputs held over
+    it go to row (n + 1) % len of ``states`` and ``inputs``. Returns the state, held, caught,
+    released_once, fallen, hold_roll, and the last step's motor current and drive force.
+    """
+    p = LeanSteerConstants(*constants)
+    a = LeanSteerActuators(*actuators)
+    size = states.shape[0]
+    jam_f = 1.0 if jam else 0.0
+    current = 0.0
+    f_drive = 0.0
+    for n in range(n0, n1):
+        if held and release_due:
+            held = False
+            released_once = True
+        erpm = _wheel_speed(x5, x6, p, a) * a.erpm_per_wheel_rad_s if drive_code == DRIVE_RPM else 0.0
+        current = _drive_current(drive_code, drive_value, erpm, x6, a)
+        f_drive = _drive_force(current, x6, a)
+        if fallen:
+            x4 = 0.0
+            x5, x6, x7 = _fallen_step(x5, x6, x7, w_set, jam, h, a)
+        else:
+            accel = _accel(f_drive, x6, a)
+            x0, x1, x2, x3, x4, x5, x6, x7 = _leansteer_rk4(
+                x0, x1, x2, x3, x4, x5, x6, x7, w_set, jam, accel, f_side, a.inv_tau, h, constants
+            )
+            x5, x7 = _end_stop(x5, x7, a)
+            x3, x4, held, caught, released_once, hold_roll, fell = _support(
+                x3, x4, x6, held, caught, released_once, hold_roll, a
+            )
+            if fell:
+                fallen = True
+        row = (n + 1) % size
+        states[row, 0] = x0
+        states[row, 1] = x1
+        states[row, 2] = x2
+        states[row, 3] = x3
+        states[row, 4] = x4
+        states[row, 5] = x5
+        states[row, 6] = x6
+        states[row, 7] = x7
+        inputs[row, 0] = w_set
+        inputs[row, 1] = jam_f
+        inputs[row, 2] = f_drive
+        inputs[row, 3] = f_side
+    return x0, x1, x2, x3, x4, x5, x6, x7, held, caught, released_once, fallen, hold_roll, current, f_drive
+
+
+@_kernel
+def segway_advance(
+    x0: float, x1: float, x2: float, x3: float, x4: float, x5: float, x6: float, x7: float,
+    n0: int, n1: int, h: float, left: float, right: float, f: float, yaw_acc: float,
+    release_due: bool, held: bool, fallen: bool, hold_pitch: float,
+    states: Any, inputs: Any, constants: tuple[float, ...], m_x: float,
+) -> tuple[Any, ...]:
+    """Physics steps n0 .. n1 - 1 of the segway (``SegwayPlant.advance``), the wheel torques,
+    push force and yaw acceleration held over the stretch. Per step: the release, then the
+    fallen slide or the RK4 step with the hand's hold and the fall; rows as in
+    ``leansteer_advance``. Returns the state, held and fallen."""
+    size = states.shape[0]
+    c = left + right
+    for n in range(n0, n1):
+        if held and release_due:
+            held = False
+        if fallen:
+            v = x3
+            dv = min(abs(v), FALLEN_DECEL_M_S2 * h)
+            x3 = v - math.copysign(dv, v)
+            x2 += h * x3
+            x6 += h * x3 * math.cos(x4)
+            x7 += h * x3 * math.sin(x4)
+            x5 = 0.0
+        else:
+            x0, x1, x2, x3, x4, x5, x6, x7 = _segway_rk4(
+                x0, x1, x2, x3, x4, x5, x6, x7, c, yaw_acc, f, held, h, constants, m_x
+            )
+            if held:
+                x0 = hold_pitch
+                x1 = 0.0
+            if abs(x0) >= FALLEN_PITCH_RAD:
+                fallen = True
+                held = False
+                x0 = math.copysign(FALLEN_PITCH_RAD, x0)
+                x1 = 0.0
+        row = (n + 1) % size
+        states[row, 0] = x0
+        states[row, 1] = x1
+        states[row, 2] = x2
+        states[row, 3] = x3
+        states[row, 4] = x4
+        states[row, 5] = x5
+        states[row, 6] = x6
+        states[row, 7] = x7
+        inputs[row, 0] = left
+        inputs[row, 1] = right
+        inputs[row, 2] = f
+    return x0, x1, x2, x3, x4, x5, x6, x7, held, fallen
+
+
 @contextmanager
 def interpreted() -> Iterator[dict[str, Callable[..., Any]]]:
     """Within: the kernels' own Python source, calling the model's Python functions (for tests
@@ -252,8 +533,14 @@ def interpreted() -> Iterator[dict[str, Callable[..., Any]]]:
     compiled kernel inside: one compiled there would see the swapped callees."""
     kernels: dict[str, Any] = {
         "leansteer_rk4": leansteer_rk4, "segway_rk4": segway_rk4, "segway_accelerations": segway_accelerations,
+        "leansteer_advance": leansteer_advance, "segway_advance": segway_advance,
     }
-    callees: dict[str, Any] = {"_segway_accelerations": _segway_accelerations, "_segway_rhs": _segway_rhs}
+    callees: dict[str, Any] = {
+        "_segway_accelerations": _segway_accelerations, "_segway_rhs": _segway_rhs,
+        "_wheel_speed": _wheel_speed, "_drive_current": _drive_current, "_drive_force": _drive_force,
+        "_accel": _accel, "_end_stop": _end_stop, "_support": _support, "_fallen_step": _fallen_step,
+        "_leansteer_rk4": _leansteer_rk4, "_segway_rk4": _segway_rk4,
+    }
     swap = {
         "_steer": ls.leansteer_steer_terms, "_roll": ls.leansteer_roll_acceleration,
         "_planar": ls.leansteer_planar_rates, "_segway_terms": sg.segway_terms,
@@ -269,12 +556,32 @@ def interpreted() -> Iterator[dict[str, Callable[..., Any]]]:
 
 
 __all__ = [
+    "CATCH_MAX_ROLL_RAD",
+    "CAUGHT_REST_SPEED_M_S",
+    "DRIVE_BRAKE",
+    "DRIVE_CURRENT",
+    "DRIVE_FIXED",
+    "DRIVE_RELEASE",
+    "DRIVE_RPM",
+    "FALLEN_DECEL_M_S2",
+    "FALLEN_PITCH_RAD",
+    "FALLEN_ROLL_RAD",
+    "LeanSteerActuators",
     "LeanSteerConstants",
     "SegwayConstants",
     "interpreted",
+    "leansteer_accel",
+    "leansteer_advance",
     "leansteer_constants",
+    "leansteer_drive_current",
+    "leansteer_drive_force",
+    "leansteer_end_stop",
+    "leansteer_fallen_step",
     "leansteer_rk4",
+    "leansteer_support",
+    "leansteer_wheel_speed",
     "segway_accelerations",
+    "segway_advance",
     "segway_constants",
     "segway_rk4",
 ]

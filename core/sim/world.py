@@ -31,19 +31,33 @@ Actuator models (parameters from the config; the ones the config lacks are ours,
 from __future__ import annotations
 
 import math
+from bisect import bisect_right
+from collections.abc import Sequence
 from typing import Literal, NamedTuple
+
+import numpy as np
 
 from core.config import LeanSteerVehicle, ScooterdeckConfig, SegwayVehicle
 from core.messages import DriveMode, SimTruth, trusted
 from core.models.leansteer import LeanSteerParams, imu_kinematics, leansteer_rates, rear_contact_acceleration
 from core.models.segway import SegwayParams, body_imu_kinematics, yaw_acceleration
 from core.sim.physics import (
+    DRIVE_BRAKE,
+    DRIVE_CURRENT,
+    DRIVE_FIXED,
+    DRIVE_RELEASE,
+    DRIVE_RPM,
+    LeanSteerActuators,
+    leansteer_accel,
+    leansteer_advance,
     leansteer_constants,
-    leansteer_rk4,
+    leansteer_wheel_speed,
     segway_accelerations,
+    segway_advance,
     segway_constants,
-    segway_rk4,
 )
+from core.sim.physics import FALLEN_PITCH_RAD as FALLEN_PITCH_RAD  # where they were defined before
+from core.sim.physics import FALLEN_ROLL_RAD as FALLEN_ROLL_RAD
 from core.sim.scenarios import ActuatorFault, Scenario
 
 Vec3 = tuple[float, float, float]
@@ -57,12 +71,6 @@ DRAG_AREA_M2 = 0.3
 AIR_DENSITY_KG_M3 = 1.2
 VESC_SPEED_LOOP_S = 0.2
 """Time constant of the VESC's rpm mode on the simulated vehicle (ours)."""
-FALLEN_ROLL_RAD = math.radians(70.0)
-"""A lean-steer vehicle leaning this far lies on the ground."""
-FALLEN_PITCH_RAD = math.radians(50.0)
-"""The segway's platform touches the ground at this pitch (ours)."""
-FALLEN_DECEL_M_S2 = 5.0
-"""A fallen vehicle slides to a stop at this deceleration."""
 SEGWAY_IMU_HEIGHT_ABOVE_AXLE_M = 0.0
 """The segway's IMU sits on the platform at the axle (on the pitch axis)."""
 
@@ -72,8 +80,8 @@ class Snapshot(NamedTuple):
 
     tick: int
     t_s: float
-    state: tuple[float, ...]
-    inputs: tuple[float, ...]
+    state: Sequence[float]
+    inputs: Sequence[float]
 
 
 class _Sampler:
@@ -89,6 +97,33 @@ def _fault_at(faults: tuple[ActuatorFault, ...], t_s: float) -> ActuatorFault | 
         if f.active(t_s):
             return f
     return None
+
+
+def _first_step_at(t_s: float, h: float) -> int:
+    """The first step n >= 0 whose time n * h is at or after t_s (as the steps compute their time)."""
+    n = max(0, math.ceil(t_s / h))
+    while n > 0 and (n - 1) * h >= t_s:
+        n -= 1
+    while n * h < t_s:
+        n += 1
+    return n
+
+
+def _edge_steps(scenario: Scenario, faults: Sequence[ActuatorFault], h: float) -> list[int]:
+    """The steps (> 0) at which something the plant takes from the time alone changes: a fault
+    window, a push, the steady side force or the release time begins or ends (each is a test
+    ``t >= edge`` on the step's time t = n * h). Between two such steps all of it is constant."""
+    s = scenario
+    edges: list[float] = [s.side_force_start_s]
+    if s.release_s is not None:
+        edges.append(s.release_s)
+    for push in s.pushes:
+        edges += [push.t_s, push.t_s + push.duration_s]
+    for fault in faults:
+        edges.append(fault.start_s)
+        if fault.end_s is not None:
+            edges.append(fault.end_s)
+    return sorted({_first_step_at(e, h) for e in edges if math.isfinite(e)} - {0})
 
 
 class LeanSteerPlant:
@@ -124,6 +159,15 @@ class LeanSteerPlant:
         # P gain (A per erpm) giving the VESC speed loop its time constant on this vehicle.
         self.rpm_gain = self.m * self.r / (VESC_SPEED_LOOP_S * self.k_t * self.erpm_per_wheel_rad_s / self.r)
         s = scenario
+        # What the compiled steps read (``core.sim.physics.leansteer_advance``), as floats.
+        self.actuators: tuple[float, ...] = tuple(float(v) for v in (
+            self.inv_tau, self.end_stop_rad, self.k_t, self.r, self.m, self.rolling_n, self.drag,
+            drive.max_current_a, drive.max_brake_current_a, drive.max_wheel_speed_rad_s,
+            self.erpm_per_wheel_rad_s, self.rpm_gain,
+            math.nan if s.release_speed_m_s is None else s.release_speed_m_s,
+            math.nan if s.catch_below_speed_m_s is None else s.catch_below_speed_m_s,
+        ))
+        self._named = LeanSteerActuators(*self.actuators)
         self.x: list[float] = [
             0.0, 0.0, math.radians(s.initial_yaw_deg), math.radians(s.initial_roll_deg),
             math.radians(s.initial_roll_rate_deg_s), math.radians(s.initial_steer_deg),
@@ -144,7 +188,8 @@ class LeanSteerPlant:
         self.current_a = 0.0
         self._steer_faults = s.actuator_faults("steering")
         self._drive_faults = s.actuator_faults("drive")
-        # Inputs of the step in progress: (ω set-point, jammed 0/1, drive force N, side force N).
+        self._edges: tuple[float, list[int]] | None = None  # (h, _edge_steps)
+        # Inputs of the latest step: (ω set-point, jammed 0/1, drive force N, side force N).
         self.inputs: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)
 
     # -- commands -----------------------------------------------------------------
@@ -159,40 +204,18 @@ class LeanSteerPlant:
         self.drive_value = value if math.isfinite(value) else 0.0
 
     # -- physics ------------------------------------------------------------------
-    def wheel_speed_rad_s(self, x: tuple[float, ...] | list[float]) -> float:
+    def wheel_speed_rad_s(self, x: Sequence[float]) -> float:
         """Front wheel spin (rad/s): the front contact moves at vr / cos δf."""
-        p = self.params
-        t = p._sin_lambda * math.tan(x[5])
-        c_beta = 1.0 / math.sqrt(1.0 + p._k * p._k * t * t)
-        return x[6] * c_beta * math.sqrt(1.0 + t * t) / self.r
+        return leansteer_wheel_speed(x[5], x[6], self.params, self._named)
 
-    def _drive_current(self, t_s: float) -> float:
-        cfg = self.drive_cfg
+    def _drive_law(self, t_s: float) -> tuple[int, float]:
+        """The drive's current law at t_s: (``DRIVE_*`` code, its set-point), faults applied."""
         fault = _fault_at(self._drive_faults, t_s)
         if fault is not None and fault.kind == "stuck":
-            return self.current_a
+            return DRIVE_FIXED, self.current_a
         if fault is not None and fault.kind == "saturated":
-            return math.copysign(cfg.max_current_a, 1.0 if fault.value is None else fault.value)
-        mode, value = self.drive_mode, self.drive_value
-        if mode == "current":
-            return max(-cfg.max_current_a, min(cfg.max_current_a, value))
-        if mode == "rpm":
-            erpm = self.wheel_speed_rad_s(self.x) * self.erpm_per_wheel_rad_s
-            i = self.rpm_gain * (value - erpm)
-            return max(-cfg.max_current_a, min(cfg.max_current_a, i))
-        if mode == "brake":
-            v = self.x[6]
-            i = min(abs(value), cfg.max_brake_current_a)
-            # Braking current opposes the motion and vanishes at standstill.
-            return -math.copysign(i, v) * min(1.0, abs(v) / 0.05)
-        return 0.0
-
-    def _drive_force(self, current_a: float, v: float) -> float:
-        """Force at the ground (N) of the motor current, fading with speed when motoring."""
-        force = self.k_t * current_a / self.r
-        if force * v > 0.0:
-            force *= max(0.0, 1.0 - abs(v) / (self.drive_cfg.max_wheel_speed_rad_s * self.r))
-        return force
+            return DRIVE_FIXED, math.copysign(self.drive_cfg.max_current_a, 1.0 if fault.value is None else fault.value)
+        return _DRIVE_LAWS.get(self.drive_mode, DRIVE_RELEASE), float(self.drive_value)
 
     def side_force(self, t_s: float) -> float:
         s = self.scenario
@@ -202,50 +225,45 @@ class LeanSteerPlant:
                 f += push.impulse_n_s / push.duration_s
         return f
 
-    def _accel(self, f_drive: float, v: float) -> float:
-        """Longitudinal acceleration (m/s²): drive force less rolling resistance and drag."""
-        return (f_drive - self.rolling_n * math.tanh(v / 0.05) - self.drag * v * abs(v)) / self.m
-
-    def step(self, t_s: float, h: float) -> None:
-        """Advance one physics step of h seconds from time t_s (RK4, compiled: ``core.sim.physics``).
+    def advance(self, n0: int, n1: int, h: float, states: np.ndarray, inputs: np.ndarray) -> None:
+        """Physics steps n0 .. n1 - 1 of h seconds each (step n from time n h), compiled:
+        ``core.sim.physics.leansteer_advance``, one call for each stretch over which nothing
+        taken from the time alone changes (faults, pushes, side force, release time). Each
+        step's state and inputs go to row (n + 1) % len of ``states`` and ``inputs``.
 
         The steering set-point, the drive force and the longitudinal acceleration are held
-        over the step (zero-order hold at the physics rate); the steering axis rate ω is a
+        over each step (zero-order hold at the physics rate); the steering axis rate ω is a
         state, so the lagging steering enters the roll dynamics inside the RK4 stages.
         """
+        if self._edges is None or self._edges[0] != h:
+            self._edges = (h, _edge_steps(self.scenario, self._steer_faults + self._drive_faults, h))
+        edges = self._edges[1]
         s = self.scenario
-        if self.held and s.release_s is not None and t_s >= s.release_s:
-            self._release()
-        fault = _fault_at(self._steer_faults, t_s) if self._steer_faults else None
-        jam = fault is not None and fault.kind == "stuck"
-        if fault is not None and fault.kind == "saturated":
-            w_set = math.copysign(self.max_rate, 1.0 if fault.value is None else fault.value)
-        elif self.steer_enabled:
-            w_set = max(-self.max_rate, min(self.max_rate, self.steer_cmd))
-        else:
-            w_set = 0.0
-        self.current_a = self._drive_current(t_s)
         x = self.x
-        f_drive = self._drive_force(self.current_a, x[6])
-        f_side = self.side_force(t_s) if (s.pushes or s.side_force_n) else 0.0
-        self.inputs = (w_set, 1.0 if jam else 0.0, f_drive, f_side)
-        if self.fallen:
-            self._step_fallen(h, w_set, jam)
-            return
-        accel = self._accel(f_drive, x[6])
-        x[:] = leansteer_rk4(*x, w_set, jam, accel, f_side, self.inv_tau, h, self.constants)
-        self._constraints()
-
-    def _step_fallen(self, h: float, w_set: float, jam: bool) -> None:
-        x = self.x
-        v = x[6]
-        dv = min(abs(v), FALLEN_DECEL_M_S2 * h)
-        x[6] = v - math.copysign(dv, v)
-        x[4] = 0.0
-        if not jam:
-            x[7] += (w_set - x[7]) * min(1.0, h * self.inv_tau)
-            x[5] += h * x[7]
-        self._end_stop()
+        while n0 < n1:
+            i = bisect_right(edges, n0)
+            n = n1 if i == len(edges) else min(n1, edges[i])
+            t_s = n0 * h
+            fault = _fault_at(self._steer_faults, t_s) if self._steer_faults else None
+            jam = fault is not None and fault.kind == "stuck"
+            if fault is not None and fault.kind == "saturated":
+                w_set = math.copysign(self.max_rate, 1.0 if fault.value is None else fault.value)
+            elif self.steer_enabled:
+                w_set = max(-self.max_rate, min(self.max_rate, self.steer_cmd))
+            else:
+                w_set = 0.0
+            code, value = self._drive_law(t_s)
+            f_side = self.side_force(t_s) if (s.pushes or s.side_force_n) else 0.0
+            r = leansteer_advance(
+                *x, n0, n, h, float(w_set), jam, code, float(value), float(f_side),
+                s.release_s is not None and t_s >= s.release_s,
+                self.held, self.caught, self.released_once, self.fallen, float(self.hold_roll),
+                states, inputs, self.constants, self.actuators,
+            )
+            x[:] = r[:8]
+            self.held, self.caught, self.released_once, self.fallen, self.hold_roll, self.current_a = r[8:14]
+            self.inputs = (w_set, 1.0 if jam else 0.0, r[14], f_side)
+            n0 = n
 
     def stand_up(self) -> None:
         """Stand the scooter up where it is, at rest and held, as a person at the track would."""
@@ -271,45 +289,10 @@ class LeanSteerPlant:
         self.caught = True
         self.hold_roll = 0.0
 
-    def _end_stop(self) -> None:
-        x = self.x
-        if abs(x[5]) > self.end_stop_rad:
-            x[5] = math.copysign(self.end_stop_rad, x[5])
-            if x[7] * x[5] > 0.0:
-                x[7] = 0.0
-
     def _release(self) -> None:
         if self.held:
             self.held = False
             self.released_once = True
-
-    def _constraints(self) -> None:
-        x = self.x
-        self._end_stop()
-        s = self.scenario
-        if self.held:
-            x[3] = self.hold_roll
-            x[4] = 0.0
-            if self.caught:
-                # a caught scooter is held until it has rolled to rest (then as at the start)
-                self.caught = abs(x[6]) >= CAUGHT_REST_SPEED_M_S
-            elif s.release_speed_m_s is not None and abs(x[6]) >= s.release_speed_m_s:
-                self._release()
-        elif (
-            self.released_once
-            and s.catch_below_speed_m_s is not None
-            and abs(x[6]) < s.catch_below_speed_m_s
-            and abs(x[3]) < math.radians(45.0)
-        ):
-            self.held = True
-            self.hold_roll = 0.0
-            x[3] = 0.0
-            x[4] = 0.0
-        if abs(x[3]) >= FALLEN_ROLL_RAD:
-            self.fallen = True
-            self.held = False
-            x[3] = math.copysign(FALLEN_ROLL_RAD, x[3])
-            x[4] = 0.0
 
     # -- what the sensors see -------------------------------------------------------
     def imu_truth(self, snap: Snapshot, offset_m: Vec3) -> tuple[Vec3, Vec3]:
@@ -317,7 +300,7 @@ class LeanSteerPlant:
         x = snap.state
         _, jam, f_drive, f_side = snap.inputs
         v = x[6]
-        accel = self._accel(f_drive, v)
+        accel = leansteer_accel(f_drive, v, self._named)
         rate = 0.0 if jam else x[7]
         _, _, psi_dot, phi_ddot, psi_ddot, v_r = leansteer_rates(
             x[2], x[3], x[5], v, rate, accel, f_side, self.params
@@ -330,7 +313,7 @@ class LeanSteerPlant:
             self.params.lr_m + offset_m[0], offset_m[1], offset_m[2], self.params.g_m_s2,
         )
 
-    def course_rad(self, x: tuple[float, ...] | list[float]) -> float:
+    def course_rad(self, x: Sequence[float]) -> float:
         """Direction of the CoM's velocity (rad, counter-clockwise from east)."""
         p = self.params
         return x[2] + math.atan(p._k * p._sin_lambda * math.tan(x[5]))
@@ -348,8 +331,7 @@ class LeanSteerPlant:
         return self.x[0], self.x[1], self.x[2]
 
 
-CAUGHT_REST_SPEED_M_S = 0.05
-"""A caught scooter is let go (held as at the start) once slower than this (m/s)."""
+_DRIVE_LAWS: dict[str, int] = {"current": DRIVE_CURRENT, "rpm": DRIVE_RPM, "brake": DRIVE_BRAKE}
 
 # A runtime segway whose motors are cut near standstill and upright rests on its stand.
 STAND_MAX_PITCH_RAD = math.radians(15.0)
@@ -388,7 +370,8 @@ class SegwayPlant:
         self.released = True
         self.torques = (0.0, 0.0)
         self._faults = s.actuator_faults("wheels")
-        # Inputs of the step in progress: (C_L, C_R, push force).
+        self._edges: tuple[float, list[int]] | None = None  # (h, _edge_steps)
+        # Inputs of the latest step: (C_L, C_R, push force).
         self.inputs: tuple[float, ...] = (0.0, 0.0, 0.0)
 
     def stand_up(self) -> None:
@@ -446,35 +429,30 @@ class SegwayPlant:
         """(θ̈, ẍ); held, the hand takes the body's reaction: θ̈ = 0, ẍ = (C/R + F) / m_x."""
         return segway_accelerations(theta, theta_dot, c, f, self.held, self.constants, self.m_x)  # type: ignore[no-any-return]
 
-    def step(self, t_s: float, h: float) -> None:
-        """Advance one physics step of h seconds from t_s (RK4, compiled: ``core.sim.physics``; torques held)."""
+    def advance(self, n0: int, n1: int, h: float, states: np.ndarray, inputs: np.ndarray) -> None:
+        """Physics steps n0 .. n1 - 1 of h seconds each, compiled (``core.sim.physics.segway_advance``),
+        torques held over each step; one call per stretch as in ``LeanSteerPlant.advance``."""
+        if self._edges is None or self._edges[0] != h:
+            self._edges = (h, _edge_steps(self.scenario, self._faults, h))
+        edges = self._edges[1]
         s = self.scenario
-        if self.held and s.release_s is not None and t_s >= s.release_s:
-            self.held = False
-        self.torques = self._torques(t_s)
-        left, right = self.torques
-        f = self.side_force(t_s)
-        self.inputs = (left, right, f)
         x = self.x
-        if self.fallen:
-            v = x[3]
-            dv = min(abs(v), FALLEN_DECEL_M_S2 * h)
-            x[3] = v - math.copysign(dv, v)
-            x[2] += h * x[3]
-            x[6] += h * x[3] * math.cos(x[4])
-            x[7] += h * x[3] * math.sin(x[4])
-            x[5] = 0.0
-            return
-        yaw_acc = float(yaw_acceleration(left, right, self.params))
-        x[:] = segway_rk4(*x, left + right, yaw_acc, f, self.held, h, self.constants, self.m_x)
-        if self.held:
-            x[0] = self.hold_pitch
-            x[1] = 0.0
-        if abs(x[0]) >= FALLEN_PITCH_RAD:
-            self.fallen = True
-            self.held = False
-            x[0] = math.copysign(FALLEN_PITCH_RAD, x[0])
-            x[1] = 0.0
+        while n0 < n1:
+            i = bisect_right(edges, n0)
+            n = n1 if i == len(edges) else min(n1, edges[i])
+            t_s = n0 * h
+            self.torques = self._torques(t_s)
+            left, right = float(self.torques[0]), float(self.torques[1])
+            f = float(self.side_force(t_s))
+            r = segway_advance(
+                *x, n0, n, h, left, right, f, float(yaw_acceleration(left, right, self.params)),
+                s.release_s is not None and t_s >= s.release_s, self.held, self.fallen, float(self.hold_pitch),
+                states, inputs, self.constants, self.m_x,
+            )
+            x[:] = r[:8]
+            self.held, self.fallen = r[8], r[9]
+            self.inputs = (left, right, f)
+            n0 = n
 
     def imu_truth(self, snap: Snapshot, height_above_axle_m: float) -> tuple[Vec3, Vec3]:
         """True gyro (rad/s) and specific force (m/s²) in body axes at the snapshot."""
@@ -488,19 +466,19 @@ class SegwayPlant:
             x[0], x[1], theta_ddot, x_ddot, x[3], x[5], psi_ddot, height_above_axle_m, self.params.g
         )
 
-    def wheel_relative_angles(self, x: tuple[float, ...] | list[float]) -> tuple[float, float]:
+    def wheel_relative_angles(self, x: Sequence[float]) -> tuple[float, float]:
         """Wheel angles relative to the body (rad): x_i / R − θ, what a Hall sensor on the stator sees."""
         p = self.params
         half = 0.5 * p.D * x[4]
         return (x[2] - half) / p.R - x[0], (x[2] + half) / p.R - x[0]
 
-    def wheel_relative_speeds(self, x: tuple[float, ...] | list[float]) -> tuple[float, float]:
+    def wheel_relative_speeds(self, x: Sequence[float]) -> tuple[float, float]:
         """Wheel spin relative to the body (rad/s): ẋ_i / R − θ̇."""
         p = self.params
         half = 0.5 * p.D * x[5]
         return (x[3] - half) / p.R - x[1], (x[3] + half) / p.R - x[1]
 
-    def course_rad(self, x: tuple[float, ...] | list[float]) -> float:
+    def course_rad(self, x: Sequence[float]) -> float:
         return x[4]
 
     def truth(self, t_s: float) -> SimTruth:
@@ -545,9 +523,12 @@ class SimWorld:
             )
         self._n = 0
         self._samplers: list[_Sampler] = []
-        # The state after each of the last few steps (and the inputs held over that step),
-        # from which the sensors take the sample of their newest tick when read.
-        self._ring: list[tuple[tuple[float, ...], tuple[float, ...]]] = [(tuple(self.plant.x), self.plant.inputs)] * 2
+        # The state after each of the last few steps (row n % len: after step n - 1) and the
+        # inputs held over that step, from which the sensors take the sample of their newest
+        # tick when read; the compiled steps write them (``plant.advance``).
+        self._states = np.empty((2, len(self.plant.x)))
+        self._inputs = np.empty((2, len(self.plant.inputs)))
+        self._fill_ring()
         self.estop_override: bool | None = None
 
     @property
@@ -564,11 +545,18 @@ class SimWorld:
         sampler = _Sampler(rate_hz, self.dt_s)
         self._samplers.append(sampler)
         needed = math.ceil(sampler.steps_per_tick) + 2
-        if needed > len(self._ring):
+        size = len(self._states)
+        if needed > size:
             # The ring must reach back one tick of the slowest sensor.
-            latest = self._ring[self._n % len(self._ring)]
-            self._ring = [latest] * needed
+            latest = self._n % size
+            self._states = np.repeat(self._states[latest:latest + 1], needed, axis=0)
+            self._inputs = np.repeat(self._inputs[latest:latest + 1], needed, axis=0)
         return len(self._samplers) - 1
+
+    def _fill_ring(self) -> None:
+        """Every row of the ring: the plant's present state and inputs (nothing before them counts)."""
+        self._states[:] = self.plant.x
+        self._inputs[:] = self.plant.inputs
 
     def snapshot(self, sampler_id: int) -> Snapshot:
         """That sensor's newest sample point: its newest tick at or before the world's time, and the
@@ -576,25 +564,16 @@ class SimWorld:
         sampler = self._samplers[sampler_id]
         k = math.floor(self._n / sampler.steps_per_tick + 1e-9)
         n_k = max(0, math.ceil(k * sampler.steps_per_tick - 1e-9))
-        state, inputs = self._ring[n_k % len(self._ring)]
-        return Snapshot(k, k * sampler.period_s, state, inputs)
+        row = n_k % len(self._states)
+        return Snapshot(k, k * sampler.period_s, self._states[row].tolist(), self._inputs[row].tolist())
 
     def advance_to(self, t_s: float) -> None:
         """Step the physics until the world's time reaches t_s (s); earlier or equal t_s: no-op."""
         n_target = math.floor(t_s * self.rate_hz + 1e-6)
-        n = self._n
-        if n_target <= n:
+        if n_target <= self._n:
             return
-        plant, h = self.plant, self.dt_s
-        ring = self._ring
-        size = len(ring)
-        x = plant.x
-        step = plant.step
-        while n < n_target:
-            step(n * h, h)
-            n += 1
-            ring[n % size] = (tuple(x), plant.inputs)
-        self._n = n
+        self.plant.advance(self._n, n_target, self.dt_s, self._states, self._inputs)
+        self._n = n_target
 
     def start_at(self, t_s: float) -> None:
         """Begin the world's time at t_s (s) instead of 0, before its first step.
@@ -606,17 +585,17 @@ class SimWorld:
         if self._n != 0:
             raise ValueError("the world has already stepped")
         self._n = max(0, math.floor(t_s * self.rate_hz + 1e-6))
-        self._ring = [(tuple(self.plant.x), self.plant.inputs)] * len(self._ring)
+        self._fill_ring()
 
     def stand_up(self) -> None:
         """Put a fallen or tilted vehicle back upright at rest (the simulator's "pick it up")."""
         self.plant.stand_up()
-        self._ring = [(tuple(self.plant.x), self.plant.inputs)] * len(self._ring)
+        self._fill_ring()
 
     def catch(self) -> None:
         """The operator's catch of a stop (``ControlLoop`` on ``catch``): the vehicle is held upright."""
         self.plant.catch()
-        self._ring = [(tuple(self.plant.x), self.plant.inputs)] * len(self._ring)
+        self._fill_ring()
 
     def truth(self, t_s: float | None = None) -> SimTruth:
         """Ground truth at t_s (advancing the world first), or at the present time."""

@@ -14,7 +14,8 @@ from core.models import leansteer as ls
 from core.models import segway as sg
 from core.models.leansteer import LeanSteerParams
 from core.models.segway import SegwayParams
-from core.sim import physics
+from core.sim import Scenario, physics
+from core.sim.world import LeanSteerPlant
 
 CONFIGS = Path(__file__).resolve().parents[3] / "configs"
 N = 400
@@ -60,6 +61,75 @@ def test_segway_step_is_bit_identical_to_python() -> None:
             python["segway_accelerations"](c[0], c[1], c[8], c[10], c[11], constants, m_x) for c in cases
         ]
     assert accelerations[1] == sg.segway_terms(cases[1][0], cases[1][1], cases[1][8], cases[1][10], params)
+
+
+@pytest.mark.parametrize("config_name", ["escooter", "bicycle-red"])
+def test_leansteer_advance_is_bit_identical_to_python(config_name: str) -> None:
+    """Many steps in one compiled call (drive laws, the fallen slide, end stop, support, the
+    ring rows) give exactly what the interpreter computes from the same source; random states,
+    commands and support flags, with and without the scenario's release and catch speeds."""
+    config = load_config(CONFIGS / f"{config_name}.yaml")
+    plants = [
+        LeanSteerPlant(config, Scenario(release_speed_m_s=2.0, catch_below_speed_m_s=1.0)),
+        LeanSteerPlant(config, Scenario()),  # None: NaN in the actuators, no comparison holds
+    ]
+    assert np.isnan(plants[1].actuators[-2:]).all()
+    rng = np.random.default_rng(7)
+    cases = []
+    for k in range(N):
+        plant = plants[k % 2]
+        x = [float(v) for v in rng.uniform(-1, 1, 8) * (50, 50, 3, 1.3, 3, 0.7, 8, 3)]
+        n0 = int(rng.integers(0, 1000))
+        flags = [bool(b) for b in rng.integers(0, 2, 5)]  # release_due, held, caught, released_once, fallen
+        cases.append((
+            *x, n0, n0 + int(rng.integers(1, 16)), 1e-3, float(rng.normal() * 3), k % 7 == 0, k % 5,
+            float(rng.normal() * (300.0 if k % 5 == physics.DRIVE_RPM else 10.0)),
+            0.0 if k % 2 == 0 else float(rng.normal() * 50), *flags, float(rng.normal() * 0.1),
+            np.zeros((7, 8)), np.zeros((7, 4)), plant.constants, plant.actuators,
+        ))
+
+    def run(kernel: Any) -> list[tuple[Any, ...]]:
+        out = []
+        for c in cases:
+            states, inputs = c[22].copy(), c[23].copy()
+            out.append((kernel(*c[:22], states, inputs, *c[24:]), states.tolist(), inputs.tolist()))
+        return out
+
+    compiled = run(physics.leansteer_advance)
+    with physics.interpreted() as python:
+        interpreted = run(python["leansteer_advance"])
+    assert compiled == interpreted
+    results = [r[0] for r in compiled]
+    assert {r[11] for r in results} == {True, False}  # some fell, some did not
+    assert len({(c[17], r[8]) for c, r in zip(cases, results, strict=True)}) == 4  # held: kept, let go, caught
+    assert len({r[13] for r in results}) > N // 2  # motor currents from every law
+
+
+def test_segway_advance_is_bit_identical_to_python() -> None:
+    params = SegwayParams.from_config(load_config(CONFIGS / "segway.yaml"))
+    constants = physics.segway_constants(params)
+    m_x = 2.0 * params.M_W + params.M_B + 2.0 * params.I_W / params.R**2
+    rng = np.random.default_rng(8)
+    cases = []
+    for _ in range(N):
+        x = [float(v) for v in rng.uniform(-1, 1, 8) * (0.9, 3, 10, 3, 3, 2, 10, 10)]
+        n0 = int(rng.integers(0, 1000))
+        left, right, f, yaw_acc = (float(v) for v in rng.normal(size=4) * (10, 10, 30, 5))
+        flags = [bool(b) for b in rng.integers(0, 2, 3)]  # release_due, held, fallen
+        cases.append((*x, n0, n0 + int(rng.integers(1, 12)), 1e-3, left, right, f, yaw_acc, *flags,
+                      float(rng.normal() * 0.1), np.zeros((5, 8)), np.zeros((5, 3)), constants, m_x))
+
+    def run(kernel: Any) -> list[tuple[Any, ...]]:
+        out = []
+        for c in cases:
+            states, inputs = c[19].copy(), c[20].copy()
+            out.append((kernel(*c[:19], states, inputs, *c[21:]), states.tolist(), inputs.tolist()))
+        return out
+
+    compiled = run(physics.segway_advance)
+    with physics.interpreted() as python:
+        assert compiled == run(python["segway_advance"])
+    assert {r[0][9] for r in compiled} == {True, False}
 
 
 def test_constants_carry_the_model_parameters() -> None:

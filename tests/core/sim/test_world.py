@@ -11,7 +11,7 @@ import pytest
 from core.config import ScooterdeckConfig, load_config
 from core.messages import DriveCommand, SteeringCommand, WheelsCommand
 from core.models.segway import SegwayParams, segway_energy
-from core.sim import Push, Scenario, SimWorld, build_sim_drivers
+from core.sim import ActuatorFault, Push, Scenario, SimWorld, build_sim_drivers
 from core.sim.world import FALLEN_ROLL_RAD
 
 CONFIGS = Path(__file__).resolve().parents[3] / "configs"
@@ -107,6 +107,56 @@ def test_a_wall_clock_and_a_virtual_clock_give_the_same_physics(escooter: Scoote
         t = min(0.4, t + float(rng.uniform(0.0001, 0.02)))
         irregular.advance_to(t)
     assert regular.truth() == irregular.truth()
+
+
+@pytest.mark.parametrize("vehicle", ["escooter", "segway"])
+def test_stretches_of_steps_give_what_single_steps_give(
+    escooter: ScooterdeckConfig, segway: ScooterdeckConfig, vehicle: str
+) -> None:
+    """The compiled stretches break where a push, the side force, the release time or an
+    actuator fault begins or ends (at odd times here, inside control periods): advancing a
+    whole period at a time gives, bit for bit, the world advanced one physics step at a time."""
+    config = escooter if vehicle == "escooter" else segway
+    role = "steering" if vehicle == "escooter" else "wheels"
+    scenario = Scenario(
+        initial_roll_deg=1.0, initial_pitch_deg=1.0, initial_speed_m_s=3.0 if vehicle == "escooter" else 0.0,
+        held=True, release_s=0.0333,
+        pushes=(Push(t_s=0.1017, impulse_n_s=3.0, duration_s=0.0333), Push(t_s=0.12, impulse_n_s=-2.0)),
+        side_force_n=2.0, side_force_start_s=0.2229,
+        faults=(
+            ActuatorFault(role=role, kind="stuck", start_s=0.0417, end_s=0.0891),
+            ActuatorFault(role=role, kind="saturated", start_s=0.1503, end_s=0.1577, value=-1.0),
+            ActuatorFault(role="drive", kind="stuck", start_s=0.0551, end_s=0.0707),
+        ),
+    )
+
+    def run(sub_steps: int) -> list[object]:
+        world = SimWorld(config, scenario=scenario)
+        sampler = world.add_sampler(952.0)
+        plant = world.plant
+        out: list[object] = []
+        for k in range(1, 31):
+            for j in range(1, sub_steps + 1):
+                world.advance_to((k - 1 + j / sub_steps) * 0.01)
+            out += [list(plant.x), plant.inputs, world.snapshot(sampler), plant.held]
+            x = plant.x
+            if vehicle == "escooter":
+                plant.set_steering(-(2.0 * x[3] + 0.3 * x[4]), True)  # type: ignore[union-attr]
+                plant.set_drive("rpm" if k % 2 else "current", 900.0 if k % 2 else 3.0)  # type: ignore[union-attr]
+                out.append(plant.current_a)  # type: ignore[union-attr]
+            else:
+                torque = -(40.0 * x[0] + 5.0 * x[1])
+                plant.set_wheels(torque, torque + 0.5, released=False)  # type: ignore[union-attr]
+                out.append(plant.torques)  # type: ignore[union-attr]
+        return out
+
+    whole, single = run(1), run(10)
+    assert world_steps_taken(whole) and whole == single
+
+
+def world_steps_taken(out: list[object]) -> bool:
+    """The runs moved (the comparison is not one of two resting worlds)."""
+    return out[0] != out[-5]
 
 
 def test_physics_rate_follows_the_config(escooter: ScooterdeckConfig) -> None:
