@@ -249,8 +249,8 @@ class SimImu(_SimSensor):
 
     def read(self, t_s: float) -> ImuSample | None:
         fault = self._begin_read(t_s)
-        snap = self.world.snapshot(self._sampler)
-        if snap.tick <= self._last_tick:
+        snap = self.world.snapshot_after(self._sampler, self._last_tick)
+        if snap is None:
             return None
         self._last_tick = snap.tick
         dt = 0.0 if self._last_t is None else max(snap.t_s - self._last_t, 0.0)  # None: first read
@@ -287,14 +287,15 @@ class SimImu(_SimSensor):
         if fault.kind == "stuck":
             held = self._stuck or sample
             self._stuck = held
-            return ImuSample(t_s=snap.t_s, gyro_rad_s=held.gyro_rad_s, accel_m_s2=held.accel_m_s2)
+            return trusted(ImuSample, t_s=float(snap.t_s), gyro_rad_s=held.gyro_rad_s, accel_m_s2=held.accel_m_s2)
         if fault.kind == "nan":
             nan3 = (math.nan, math.nan, math.nan)
-            return ImuSample(t_s=snap.t_s, gyro_rad_s=nan3, accel_m_s2=nan3)
+            return trusted(ImuSample, t_s=float(snap.t_s), gyro_rad_s=nan3, accel_m_s2=nan3)
         if fault.kind == "spike" and self._spike_now(fault):
-            m = fault.magnitude
-            return ImuSample(
-                t_s=snap.t_s,
+            m = float(fault.magnitude)
+            return trusted(
+                ImuSample,
+                t_s=float(snap.t_s),
                 gyro_rad_s=(gyro[0] + m, gyro[1] + m, gyro[2] + m),
                 accel_m_s2=(accel[0] + m, accel[1] + m, accel[2] + m),
             )
@@ -326,8 +327,8 @@ class SimGnss(_SimSensor):
 
     def read(self, t_s: float) -> GnssFix | None:
         fault = self._begin_read(t_s)
-        snap = self.world.snapshot(self._sampler)
-        if snap.tick <= self._last_tick:
+        snap = self.world.snapshot_after(self._sampler, self._last_tick)
+        if snap is None:
             return None
         self._last_tick = snap.tick
         if fault is not None and fault.kind == "dropout":
@@ -374,9 +375,9 @@ class SimGnss(_SimSensor):
             )
         # no_fix: the receiver keeps reporting, without a solution.
         last = self._stuck or fix
-        return GnssFix(
-            t_s=snap.t_s, fix_type=0, carr_soln=0, num_sv=3, lat_deg=last.lat_deg, lon_deg=last.lon_deg,
-            h_acc_m=50.0, speed_m_s=0.0, heading_deg=0.0,
+        return trusted(
+            GnssFix, t_s=float(snap.t_s), fix_type=0, carr_soln=0, num_sv=3, lat_deg=last.lat_deg,
+            lon_deg=last.lon_deg, h_acc_m=50.0, speed_m_s=0.0, heading_deg=0.0,
         )
 
     def _to_geodetic(self, east_m: float, north_m: float) -> tuple[float, float]:
@@ -470,6 +471,16 @@ class SimDrive(_Polled):
         self._noise = noise
         self._stuck: DriveReading | None = None
         self._write_errors = _write_errors(world, "drive")
+        # Read once (the config and the scenario are frozen), not at every reading.
+        self._wheel_scale = world.config.sensors.wheel_speed_scale  # (logs) what the drive reports per wheel rad/s
+        self._cond = cond = world.scenario.drive
+        self._volts_sigma = noise.battery_voltage_v * world.noise_scale
+        # Without drain or heating the resting voltage and the temperatures never change.
+        self._rest_v = max(0.0, cond.battery_v - 0.0) if cond.battery_drain_v_s == 0.0 else None
+        self._temps = (
+            (float(round(cond.fet_temp_c + 0.0, 1)), float(round(cond.motor_temp_c + 0.0, 1)))
+            if cond.temp_rise_c_s == 0.0 else None
+        )
 
     def _describe(self) -> str:
         return "simulated VESC 6 in current / rpm / brake mode"
@@ -484,24 +495,25 @@ class SimDrive(_Polled):
         if fault is not None and fault.kind == "spike" and self._spike_now(fault):
             wheel += fault.magnitude
         per = plant.erpm_per_wheel_rad_s
-        scale = self.world.config.sensors.wheel_speed_scale  # (logs) what the drive reports per wheel rad/s
+        scale = self._wheel_scale
         erpm = float(round(wheel / scale * per))
         current = plant.current_a
-        cond = self.world.scenario.drive
+        cond = self._cond
         elapsed = max(0.0, self.world.t_s)
-        volts = (
-            max(0.0, cond.battery_v - cond.battery_drain_v_s * elapsed)
-            - 0.02 * current
-            + self._noise.battery_voltage_v * self.world.noise_scale * self._normal()[0]
-        )
+        rest_v = self._rest_v
+        if rest_v is None:
+            rest_v = max(0.0, cond.battery_v - cond.battery_drain_v_s * elapsed)
+        volts = rest_v - 0.02 * current + self._volts_sigma * self._normal()[0]
         # battery current ~ motor current x duty; duty ~ wheel speed / the configured maximum
         duty = min(1.0, abs(wheel) / plant.drive_cfg.max_wheel_speed_rad_s)
-        heat = cond.temp_rise_c_s * elapsed
+        temps = self._temps
+        if temps is None:
+            heat = cond.temp_rise_c_s * elapsed
+            temps = float(round(cond.fet_temp_c + heat, 1)), float(round(cond.motor_temp_c + heat, 1))
         reading = trusted(
             DriveReading, t_s=float(t), erpm=erpm, wheel_speed_rad_s=float(erpm / per * scale),
             motor_current_a=float(round(current, 2)), input_voltage_v=float(round(max(0.0, volts), 1)), fault_code=0,
-            input_current_a=float(round(current * duty, 2)),
-            fet_temp_c=float(round(cond.fet_temp_c + heat, 1)), motor_temp_c=float(round(cond.motor_temp_c + heat, 1)),
+            input_current_a=float(round(current * duty, 2)), fet_temp_c=temps[0], motor_temp_c=temps[1],
         )
         if fault is None or fault.kind == "spike":
             self._stuck = reading
@@ -570,8 +582,9 @@ class SimWheels(_Polled):
             self._stuck = held
             return held.model_copy(update={"t_s": t})
         nan = math.nan
-        return WheelsReading(
-            t_s=t, left_speed_rad_s=nan, right_speed_rad_s=nan, left_angle_rad=nan, right_angle_rad=nan
+        return trusted(
+            WheelsReading, t_s=float(t), left_speed_rad_s=nan, right_speed_rad_s=nan, left_angle_rad=nan,
+            right_angle_rad=nan,
         )
 
     def write(self, command: WheelsCommand) -> None:

@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any, Protocol, TypeVar, cast
 
 import numba  # type: ignore[import-untyped]
+import numpy as np
 from numba.core.caching import FunctionCache  # type: ignore[import-untyped]
 
 from core.models import leansteer as ls
@@ -112,6 +113,16 @@ SegwayConstants: Any = _named_floats(
     ("M_W", "M_B", "R", "L", "D", "g", "I_W", "body_pitch_inertia"),
     "The ``SegwayParams`` values ``segway_terms`` reads, ``body_pitch_inertia`` resolved.",
 )
+
+
+def _reader(cls: Any, offset: int) -> Callable[[Any], Any]:
+    """A function building ``cls`` from the floats ``c[offset:offset + len(cls._fields)]`` of an
+    array: a kernel takes its constants as one float array (numba types an array argument at
+    a fraction of the cost of a tuple of floats, element by element, on every call)."""
+    args = ", ".join(f"float(c[{offset + i}])" for i in range(len(cls._fields)))
+    namespace: dict[str, Any] = {"cls": cls}
+    exec(f"def read(c):\n    return cls({args})\n", namespace)
+    return _callee(namespace["read"])
 
 
 def leansteer_constants(p: LeanSteerParams) -> tuple[float, ...]:
@@ -414,6 +425,20 @@ _support = _callee(leansteer_support)
 _fallen_step = _callee(leansteer_fallen_step)
 _leansteer_rk4 = _callee(cast(Any, leansteer_rk4).py_func)
 _segway_rk4 = _callee(cast(Any, segway_rk4).py_func)
+_leansteer_params = _reader(LeanSteerConstants, 0)
+_leansteer_actuators = _reader(LeanSteerActuators, len(LeanSteerConstants._fields))
+_segway_params = _reader(SegwayConstants, 0)
+_SEGWAY_M_X = len(SegwayConstants._fields)
+
+
+def leansteer_advance_constants(constants: tuple[float, ...], actuators: tuple[float, ...]) -> np.ndarray:
+    """What ``leansteer_advance`` takes as ``c``: the model's constants, then the actuators'."""
+    return np.array(constants + actuators, dtype=np.float64)
+
+
+def segway_advance_constants(constants: tuple[float, ...], m_x: float) -> np.ndarray:
+    """What ``segway_advance`` takes as ``c``: the model's constants, then m_x."""
+    return np.array((*constants, m_x), dtype=np.float64)
 
 
 @_kernel
@@ -421,7 +446,7 @@ def leansteer_advance(
     x0: float, x1: float, x2: float, x3: float, x4: float, x5: float, x6: float, x7: float,
     n0: int, n1: int, h: float, w_set: float, jam: bool, drive_code: int, drive_value: float, f_side: float,
     release_due: bool, held: bool, caught: bool, released_once: bool, fallen: bool, hold_roll: float,
-    states: Any, inputs: Any, constants: tuple[float, ...], actuators: tuple[float, ...],
+    states: Any, inputs: Any, c: Any,
 ) -> tuple[Any, ...]:
     """Physics steps n0 .. n1 - 1 of the lean-steer plant (``LeanSteerPlant.advance``).
 
@@ -429,11 +454,12 @@ def leansteer_advance(
     (``drive_code``, ``drive_value``), the side force and whether the release time has
     passed. Per step: the release, the drive current and force, then the fallen slide or the
     RK4 step, the end stop and the support; the state after step n and the inputs held over
-    it go to row (n + 1) % len of ``states`` and ``inputs``. Returns the state, held, caught,
-    released_once, fallen, hold_roll, and the last step's motor current and drive force.
+    it go to row (n + 1) % len of ``states`` and ``inputs``; ``c`` holds the constants
+    (``leansteer_advance_constants``). Returns the state, held, caught, released_once,
+    fallen, hold_roll, and the last step's motor current and drive force.
     """
-    p = LeanSteerConstants(*constants)
-    a = LeanSteerActuators(*actuators)
+    p = _leansteer_params(c)
+    a = _leansteer_actuators(c)
     size = states.shape[0]
     jam_f = 1.0 if jam else 0.0
     current = 0.0
@@ -451,7 +477,7 @@ def leansteer_advance(
         else:
             accel = _accel(f_drive, x6, a)
             x0, x1, x2, x3, x4, x5, x6, x7 = _leansteer_rk4(
-                x0, x1, x2, x3, x4, x5, x6, x7, w_set, jam, accel, f_side, a.inv_tau, h, constants
+                x0, x1, x2, x3, x4, x5, x6, x7, w_set, jam, accel, f_side, a.inv_tau, h, p
             )
             x5, x7 = _end_stop(x5, x7, a)
             x3, x4, held, caught, released_once, hold_roll, fell = _support(
@@ -479,15 +505,17 @@ def leansteer_advance(
 def segway_advance(
     x0: float, x1: float, x2: float, x3: float, x4: float, x5: float, x6: float, x7: float,
     n0: int, n1: int, h: float, left: float, right: float, f: float, yaw_acc: float,
-    release_due: bool, held: bool, fallen: bool, hold_pitch: float,
-    states: Any, inputs: Any, constants: tuple[float, ...], m_x: float,
+    release_due: bool, held: bool, fallen: bool, hold_pitch: float, states: Any, inputs: Any, c: Any,
 ) -> tuple[Any, ...]:
     """Physics steps n0 .. n1 - 1 of the segway (``SegwayPlant.advance``), the wheel torques,
     push force and yaw acceleration held over the stretch. Per step: the release, then the
     fallen slide or the RK4 step with the hand's hold and the fall; rows as in
-    ``leansteer_advance``. Returns the state, held and fallen."""
+    ``leansteer_advance``; ``c`` from ``segway_advance_constants``. Returns the state, held
+    and fallen."""
+    p = _segway_params(c)
+    m_x = float(c[_SEGWAY_M_X])
     size = states.shape[0]
-    c = left + right
+    torque = left + right
     for n in range(n0, n1):
         if held and release_due:
             held = False
@@ -501,7 +529,7 @@ def segway_advance(
             x5 = 0.0
         else:
             x0, x1, x2, x3, x4, x5, x6, x7 = _segway_rk4(
-                x0, x1, x2, x3, x4, x5, x6, x7, c, yaw_acc, f, held, h, constants, m_x
+                x0, x1, x2, x3, x4, x5, x6, x7, torque, yaw_acc, f, held, h, p, m_x
             )
             if held:
                 x0 = hold_pitch
@@ -540,6 +568,8 @@ def interpreted() -> Iterator[dict[str, Callable[..., Any]]]:
         "_wheel_speed": _wheel_speed, "_drive_current": _drive_current, "_drive_force": _drive_force,
         "_accel": _accel, "_end_stop": _end_stop, "_support": _support, "_fallen_step": _fallen_step,
         "_leansteer_rk4": _leansteer_rk4, "_segway_rk4": _segway_rk4,
+        "_leansteer_params": _leansteer_params, "_leansteer_actuators": _leansteer_actuators,
+        "_segway_params": _segway_params,
     }
     swap = {
         "_steer": ls.leansteer_steer_terms, "_roll": ls.leansteer_roll_acceleration,
@@ -572,6 +602,7 @@ __all__ = [
     "interpreted",
     "leansteer_accel",
     "leansteer_advance",
+    "leansteer_advance_constants",
     "leansteer_constants",
     "leansteer_drive_current",
     "leansteer_drive_force",
@@ -582,6 +613,7 @@ __all__ = [
     "leansteer_wheel_speed",
     "segway_accelerations",
     "segway_advance",
+    "segway_advance_constants",
     "segway_constants",
     "segway_rk4",
 ]

@@ -39,7 +39,13 @@ import numpy as np
 
 from core.config import LeanSteerVehicle, ScooterdeckConfig, SegwayVehicle
 from core.messages import DriveMode, SimTruth, trusted
-from core.models.leansteer import LeanSteerParams, imu_kinematics, leansteer_rates, rear_contact_acceleration
+from core.models.leansteer import (
+    LeanSteerParams,
+    imu_kinematics,
+    leansteer_roll_acceleration,
+    leansteer_steer_terms,
+    rear_contact_acceleration,
+)
 from core.models.segway import SegwayParams, body_imu_kinematics, yaw_acceleration
 from core.sim.physics import (
     DRIVE_BRAKE,
@@ -50,10 +56,12 @@ from core.sim.physics import (
     LeanSteerActuators,
     leansteer_accel,
     leansteer_advance,
+    leansteer_advance_constants,
     leansteer_constants,
     leansteer_wheel_speed,
     segway_accelerations,
     segway_advance,
+    segway_advance_constants,
     segway_constants,
 )
 from core.sim.physics import FALLEN_PITCH_RAD as FALLEN_PITCH_RAD  # where they were defined before
@@ -168,6 +176,7 @@ class LeanSteerPlant:
             math.nan if s.catch_below_speed_m_s is None else s.catch_below_speed_m_s,
         ))
         self._named = LeanSteerActuators(*self.actuators)
+        self._advance_constants = leansteer_advance_constants(self.constants, self.actuators)
         self.x: list[float] = [
             0.0, 0.0, math.radians(s.initial_yaw_deg), math.radians(s.initial_roll_deg),
             math.radians(s.initial_roll_rate_deg_s), math.radians(s.initial_steer_deg),
@@ -258,7 +267,7 @@ class LeanSteerPlant:
                 *x, n0, n, h, float(w_set), jam, code, float(value), float(f_side),
                 s.release_s is not None and t_s >= s.release_s,
                 self.held, self.caught, self.released_once, self.fallen, float(self.hold_roll),
-                states, inputs, self.constants, self.actuators,
+                states, inputs, self._advance_constants,
             )
             x[:] = r[:8]
             self.held, self.caught, self.released_once, self.fallen, self.hold_roll, self.current_a = r[8:14]
@@ -302,11 +311,10 @@ class LeanSteerPlant:
         v = x[6]
         accel = leansteer_accel(f_drive, v, self._named)
         rate = 0.0 if jam else x[7]
-        _, _, psi_dot, phi_ddot, psi_ddot, v_r = leansteer_rates(
-            x[2], x[3], x[5], v, rate, accel, f_side, self.params
-        )
-        if self.fallen or self.held:
-            phi_ddot = 0.0
+        # leansteer_rates without the planar rates (Ẋ, Ẏ), which the IMU does not see
+        steer = leansteer_steer_terms(x[5], v, rate, accel, self.params)
+        psi_dot, psi_ddot, v_r = steer[2], steer[3], steer[1]
+        phi_ddot = 0.0 if self.fallen or self.held else leansteer_roll_acceleration(x[3], steer, f_side, self.params)
         return imu_kinematics(
             x[3], x[4], phi_ddot, psi_dot, psi_ddot, v_r,
             rear_contact_acceleration(x[5], v, rate, accel, self.params),
@@ -321,9 +329,10 @@ class LeanSteerPlant:
     def truth(self, t_s: float) -> SimTruth:
         x = self.x
         # the state list holds Python floats: built without validation (core.messages.trusted)
+        # every field, in declaration order (the pitch ones at their defaults): trusted's fast path
         return trusted(
             SimTruth, t_s=float(t_s), x_m=x[0], y_m=x[1], yaw_rad=x[2], roll_rad=x[3], roll_rate_rad_s=x[4],
-            steer_rad=x[5], speed_m_s=x[6], fallen=self.fallen,
+            steer_rad=x[5], pitch_rad=0.0, pitch_rate_rad_s=0.0, speed_m_s=x[6], fallen=self.fallen,
         )
 
     def position(self) -> tuple[float, float, float]:
@@ -355,6 +364,7 @@ class SegwayPlant:
         self.max_torque = wheels.torque_constant_nm_a * wheels.max_current_a * wheels.gear_ratio
         p = self.params
         self.m_x = 2.0 * p.M_W + p.M_B + 2.0 * p.I_W / p.R**2  # mass felt along x with the pitch held
+        self._advance_constants = segway_advance_constants(self.constants, self.m_x)
         s = scenario
         self.x: list[float] = [
             math.radians(s.initial_pitch_deg), math.radians(s.initial_pitch_rate_deg_s),
@@ -447,7 +457,7 @@ class SegwayPlant:
             r = segway_advance(
                 *x, n0, n, h, left, right, f, float(yaw_acceleration(left, right, self.params)),
                 s.release_s is not None and t_s >= s.release_s, self.held, self.fallen, float(self.hold_pitch),
-                states, inputs, self.constants, self.m_x,
+                states, inputs, self._advance_constants,
             )
             x[:] = r[:8]
             self.held, self.fallen = r[8], r[9]
@@ -484,8 +494,8 @@ class SegwayPlant:
     def truth(self, t_s: float) -> SimTruth:
         x = self.x
         return trusted(
-            SimTruth, t_s=float(t_s), x_m=x[6], y_m=x[7], yaw_rad=x[4], pitch_rad=x[0], pitch_rate_rad_s=x[1],
-            speed_m_s=x[3], fallen=self.fallen,
+            SimTruth, t_s=float(t_s), x_m=x[6], y_m=x[7], yaw_rad=x[4], roll_rad=0.0, roll_rate_rad_s=0.0,
+            steer_rad=0.0, pitch_rad=x[0], pitch_rate_rad_s=x[1], speed_m_s=x[3], fallen=self.fallen,
         )
 
     def position(self) -> tuple[float, float, float]:
@@ -561,8 +571,17 @@ class SimWorld:
     def snapshot(self, sampler_id: int) -> Snapshot:
         """That sensor's newest sample point: its newest tick at or before the world's time, and the
         state at the first physics step at or after that tick (with the inputs that led to it)."""
+        snap = self.snapshot_after(sampler_id, -1)
+        assert snap is not None  # ticks count from 0
+        return snap
+
+    def snapshot_after(self, sampler_id: int, tick: int) -> Snapshot | None:
+        """``snapshot`` if the sensor's newest tick is later than ``tick``, else None (nothing is
+        copied out of the ring for a sensor that has no new sample)."""
         sampler = self._samplers[sampler_id]
         k = math.floor(self._n / sampler.steps_per_tick + 1e-9)
+        if k <= tick:
+            return None
         n_k = max(0, math.ceil(k * sampler.steps_per_tick - 1e-9))
         row = n_k % len(self._states)
         return Snapshot(k, k * sampler.period_s, self._states[row].tolist(), self._inputs[row].tolist())

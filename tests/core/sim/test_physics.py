@@ -85,7 +85,7 @@ def test_leansteer_advance_is_bit_identical_to_python(config_name: str) -> None:
             *x, n0, n0 + int(rng.integers(1, 16)), 1e-3, float(rng.normal() * 3), k % 7 == 0, k % 5,
             float(rng.normal() * (300.0 if k % 5 == physics.DRIVE_RPM else 10.0)),
             0.0 if k % 2 == 0 else float(rng.normal() * 50), *flags, float(rng.normal() * 0.1),
-            np.zeros((7, 8)), np.zeros((7, 4)), plant.constants, plant.actuators,
+            np.zeros((7, 8)), np.zeros((7, 4)), physics.leansteer_advance_constants(plant.constants, plant.actuators),
         ))
 
     def run(kernel: Any) -> list[tuple[Any, ...]]:
@@ -117,7 +117,8 @@ def test_segway_advance_is_bit_identical_to_python() -> None:
         left, right, f, yaw_acc = (float(v) for v in rng.normal(size=4) * (10, 10, 30, 5))
         flags = [bool(b) for b in rng.integers(0, 2, 3)]  # release_due, held, fallen
         cases.append((*x, n0, n0 + int(rng.integers(1, 12)), 1e-3, left, right, f, yaw_acc, *flags,
-                      float(rng.normal() * 0.1), np.zeros((5, 8)), np.zeros((5, 3)), constants, m_x))
+                      float(rng.normal() * 0.1), np.zeros((5, 8)), np.zeros((5, 3)),
+                      physics.segway_advance_constants(constants, m_x)))
 
     def run(kernel: Any) -> list[tuple[Any, ...]]:
         out = []
