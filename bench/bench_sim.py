@@ -213,12 +213,49 @@ class _TimedPipeline:
         return getattr(self._inner, name)
 
 
+class _DeviceTimer:
+    """Adds up the wall time inside the simulated drivers' ``read``/``write`` and the truth source
+    (``time.perf_counter``: ``process_time`` is a system call of about a microsecond here, more
+    than some of the reads it would time)."""
+
+    def __init__(self) -> None:
+        self.wall_s = 0.0
+
+    def _timed(self, fn: Callable[..., Any]) -> Callable[..., Any]:
+        def timed(*args: Any) -> Any:
+            w0 = time.perf_counter()
+            try:
+                return fn(*args)
+            finally:
+                self.wall_s += time.perf_counter() - w0
+
+        return timed
+
+    def wrap(self, drivers: Any) -> Any:
+        for d in drivers.all():
+            d.read = self._timed(d.read)
+            if hasattr(d, "write"):
+                d.write = self._timed(d.write)
+        if drivers.truth is not None:
+            drivers.truth.truth = self._timed(drivers.truth.truth)
+        return drivers
+
+
+def _physics_alone(config: Any, sim_s: float) -> None:
+    world = SimWorld(config, scenario=Scenario(initial_speed_m_s=3.0, held=True))
+    period = config.tasks.control_period_s
+    for k in range(1, round(sim_s / period) + 1):
+        world.advance_to(k * period)
+
+
 def bench_full_cycle_factor() -> None:
     """``scooterdeck sim``: the simulated devices and the whole pipeline (estimator, controller) per cycle.
 
     Split, in CPU time of the same runs: the pipeline's ``step`` (estimator + controller,
     timed around each call), the physics (the same seconds of a world alone) and the rest
-    (simulated devices, supervisor, bus and derived views, the offline runner).
+    (simulated devices, supervisor, bus and derived views, the offline runner). Then one
+    more run with the simulated drivers timed (wall time inside their calls, physics
+    included): their share of that run's wall time and their cost per control cycle.
     """
     import core.closedloop as closedloop
 
@@ -240,16 +277,31 @@ def bench_full_cycle_factor() -> None:
                 closedloop.run_closed_loop(config, duration_s=sim_s, seed=3)
                 runs.append((time.perf_counter() - w0, time.process_time() - c0, timed[-1].cpu_s))
             wall, cpu, pipeline_cpu = min(runs, key=lambda r: r[1])
-            # the same seconds of physics alone (RK4 steps, no devices, no cycle), in the same run
-            _, physics_cpu = _best(lambda c=config: SimWorld(c, scenario=Scenario(initial_speed_m_s=3.0, held=True))
-                                   .advance_to(sim_s), repeat=2)
+            # the same seconds of physics alone (RK4 steps, no devices, no cycle), advanced one
+            # control period at a time as in the run, in the same process
+            _, physics_cpu = _best(lambda c=config: _physics_alone(c, sim_s), repeat=2)
             rest = cpu - pipeline_cpu - physics_cpu
+            devices = _DeviceTimer()
+            build = closedloop.build_sim_drivers
+            closedloop.build_sim_drivers = (  # type: ignore[assignment]
+                lambda *a, _d=devices, _b=build, **k: _d.wrap(_b(*a, **k))
+            )
+            try:
+                w0 = time.perf_counter()
+                closedloop.run_closed_loop(config, duration_s=sim_s, seed=3)
+                timed_wall = time.perf_counter() - w0
+            finally:
+                closedloop.build_sim_drivers = build
             print(f"{name}: sim (simulated devices + the pipeline, {1 / config.tasks.control_period_s:.0f} Hz "
                   f"control, {config.simulation.physics_rate_hz:.0f} Hz physics): {sim_s / wall:5.0f}x real time by "
                   f"the wall clock, {sim_s / cpu:5.0f}x by CPU time (goal >= 100x); of its CPU: pipeline.step "
                   f"{100 * pipeline_cpu / cpu:.0f} %, physics {100 * physics_cpu / cpu:.0f} % "
                   f"({sim_s / physics_cpu:.0f}x real time alone), the rest {100 * rest / cpu:.0f} % "
                   f"(devices, supervisor, bus, runner: {sim_s / max(rest, 1e-9):.0f}x real time)")
+            cycles = sim_s / config.tasks.control_period_s
+            print(f"  {name}: the simulated devices (reads, writes, truth; physics included) in a run of their "
+                  f"own: {100 * devices.wall_s / timed_wall:.0f} % of its wall time, "
+                  f"{devices.wall_s / cycles * 1e6:.1f} µs a control cycle")
     finally:
         closedloop.make_pipeline = make
 

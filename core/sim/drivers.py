@@ -57,6 +57,7 @@ from core.messages import (
     WheelsReading,
     trusted,
 )
+from core.sim.physics import ImuConstants, imu_measure
 from core.sim.scenarios import ActuatorFault, DriveCondition, Scenario, SensorFault
 from core.sim.world import SEGWAY_IMU_HEIGHT_ABOVE_AXLE_M, LeanSteerPlant, SegwayPlant, SimWorld, Vec3
 
@@ -152,16 +153,6 @@ def _write_errors(world: SimWorld, role: str) -> tuple[ActuatorFault, ...]:
     return tuple(f for f in world.scenario.actuator_faults(role) if f.kind == "error")
 
 
-def _quantize(value: float, lsb: float) -> float:
-    """The int16 reading of a value (LSB counts, clipped to the register's range) back in SI units."""
-    counts = round(value / lsb)
-    if counts > 32767:
-        counts = 32767
-    elif counts < -32768:
-        counts = -32768
-    return counts * lsb
-
-
 class _SimSensor(BaseDriver):
     """Fault handling shared by the simulated sensors."""
 
@@ -214,21 +205,29 @@ class SimImu(_SimSensor):
         self._rng = _rng(world.seed, 1)
         self._noise = noise
         self._scale = scale
-        self._bias = [float(b) for b in self._rng.standard_normal(3) * noise.gyro_bias_rad_s * scale]
+        # the bias walks (``imu_measure`` steps it in place); the offsets stay
+        self._bias = np.array([float(b) for b in self._rng.standard_normal(3) * noise.gyro_bias_rad_s * scale])
         self._accel_offset = [
             float(b) for b in self._rng.standard_normal(3) * noise.accel_offset_m_s2 * scale
         ]
         cal = config.calibration
-        self._cal_bias = (cal.gyro.bias_x_rad_s, cal.gyro.bias_y_rad_s, cal.gyro.bias_z_rad_s)
-        self._cal_offset = (cal.accel.offset_x_m_s2, cal.accel.offset_y_m_s2, cal.accel.offset_z_m_s2)
         self._sampler = world.add_sampler(IMU_ODR_HZ)
         self._last_tick = -1
         self._last_t: float | None = None
         self._stuck: ImuSample | None = None
-        self._gyro_sigma = noise.gyro_noise_rad_s * scale
-        self._accel_sigma = noise.accel_noise_m_s2 * scale
         self._walk = noise.gyro_bias_walk_rad_s_sqrt_s * scale
-        self._normals = _Normals(self._rng, 9).next  # after the bias and offsets: the same stream
+        # What imu_measure takes (ImuConstants' fields, in order), as one float array.
+        self._constants = np.array([float(v) for v in (
+            GYRO_LSB_RAD_S, ACCEL_LSB_M_S2, noise.gyro_noise_rad_s * scale, noise.accel_noise_m_s2 * scale,
+            *self._accel_offset,
+            cal.gyro.bias_x_rad_s, cal.gyro.bias_y_rad_s, cal.gyro.bias_z_rad_s,
+            cal.accel.offset_x_m_s2, cal.accel.offset_y_m_s2, cal.accel.offset_z_m_s2,
+        )])
+        assert len(self._constants) == len(ImuConstants._fields)
+        # 9 standard normals a reading (gyro 3, accel 3, bias walk 3), drawn _Normals.BLOCK readings
+        # at a time after the bias and offsets: the stream a draw per reading would give.
+        self._z = np.empty((0, 9))
+        self._z_row = 0
         vehicle = config.vehicle
         if isinstance(vehicle, LeanSteerVehicle):
             self._offset: Vec3 = (vehicle.imu_offset_x_m, vehicle.imu_offset_y_m, vehicle.imu_height_m)
@@ -238,7 +237,8 @@ class SimImu(_SimSensor):
     @property
     def true_gyro_bias_rad_s(self) -> tuple[float, float, float]:
         """The simulated gyro's present bias (rad/s), before calibration: for tests."""
-        return self._bias[0], self._bias[1], self._bias[2]
+        b = self._bias.tolist()
+        return b[0], b[1], b[2]
 
     @property
     def true_accel_offset_m_s2(self) -> tuple[float, float, float]:
@@ -262,23 +262,18 @@ class SimImu(_SimSensor):
             gyro_true, accel_true = plant.imu_truth(snap, self._offset)
         else:
             gyro_true, accel_true = plant.imu_truth(snap, self._offset[2])
-        z = self._normals()
-        bias, off, cal_b, cal_o = self._bias, self._accel_offset, self._cal_bias, self._cal_offset
-        walk = self._walk * math.sqrt(dt)
-        bias[0] += walk * z[6]
-        bias[1] += walk * z[7]
-        bias[2] += walk * z[8]
-        sg, sa = self._gyro_sigma, self._accel_sigma
-        gyro = (
-            _quantize(gyro_true[0] + bias[0] + sg * z[0], GYRO_LSB_RAD_S) - cal_b[0],
-            _quantize(gyro_true[1] + bias[1] + sg * z[1], GYRO_LSB_RAD_S) - cal_b[1],
-            _quantize(gyro_true[2] + bias[2] + sg * z[2], GYRO_LSB_RAD_S) - cal_b[2],
+        if self._z_row == len(self._z):
+            self._z = self._rng.standard_normal((_Normals.BLOCK, 9))
+            self._z_row = 0
+        g0, g1, g2, a0, a1, a2 = imu_measure(
+            *gyro_true, *accel_true, self._z, self._z_row, self._walk * math.sqrt(dt), self._bias, self._constants
         )
-        accel = (
-            _quantize(accel_true[0] + off[0] + sa * z[3], ACCEL_LSB_M_S2) - cal_o[0],
-            _quantize(accel_true[1] + off[1] + sa * z[4], ACCEL_LSB_M_S2) - cal_o[1],
-            _quantize(accel_true[2] + off[2] + sa * z[5], ACCEL_LSB_M_S2) - cal_o[2],
-        )
+        self._z_row += 1
+        if g0 != g0 or g1 != g1 or g2 != g2 or a0 != a0 or a1 != a1 or a2 != a2:
+            raise ValueError(f"simulated IMU at t = {snap.t_s} s: the true motion is not finite "
+                             f"(gyro {gyro_true}, specific force {accel_true})")
+        gyro = (g0, g1, g2)
+        accel = (a0, a1, a2)
         # Python floats computed here: built without validation (core.messages.trusted)
         sample = trusted(ImuSample, t_s=float(snap.t_s), gyro_rad_s=gyro, accel_m_s2=accel)
         if fault is None:

@@ -1,4 +1,4 @@
-"""The plants' RK4 physics steps, compiled with numba from the model functions of ``core.models``.
+"""The plants' physics, compiled with numba from the model functions of ``core.models``.
 
 ``SimWorld`` steps its plant 1000 times per simulated second; in pure Python the RK4 stages
 (20 model evaluations, each a handful of ``math`` calls) were the largest share of an
@@ -10,9 +10,18 @@ code does the same IEEE double operations in the same order (no fast-math), call
 same libm functions, so a world gives the same numbers, bit for bit, as the Python step
 did (tests/core/sim/test_physics.py compares the two on random states).
 
+Two levels: one RK4 step (``leansteer_rk4``, ``segway_rk4``), and a stretch of steps in
+one call (``leansteer_advance``, ``segway_advance``: the drive current and force, the fallen
+slide, the end stop, the person's support, each step's state and inputs into the world's
+ring), which is what ``SimWorld.advance_to`` runs; the plant-side functions they compose
+(``leansteer_drive_current``, ``leansteer_support``, ...) are defined here once, in Python,
+and compiled. Model functions that square or cube with ``**`` (the IMU kinematics) are not
+compiled: numba multiplies where CPython calls ``pow``, which can differ in the last bit.
+
 The model functions read their parameters as attributes (``p._sin_lambda``, ``p.M_B``);
 numba cannot take the frozen dataclasses, so the kernels get the same values in a tuple
-type whose fields carry those names (``leansteer_constants``, ``segway_constants``).
+type whose fields carry those names (``leansteer_constants``, ``segway_constants``; the
+stretch kernels take them as one float array, named inside).
 Compiled once per checkout (about 2 s): the machine code is kept beside the sources
 (``__pycache__``, numba's ``cache=True``) for the next process, keyed on a hash of the model
 sources as well (``MODEL_STAMP``: numba alone would not see an edit of the model files).
@@ -554,6 +563,61 @@ def segway_advance(
     return x0, x1, x2, x3, x4, x5, x6, x7, held, fallen
 
 
+# -- what the IMU reads of the truth ------------------------------------------------------
+ImuConstants: Any = _named_floats(
+    "ImuConstants",
+    (
+        "gyro_lsb", "accel_lsb", "gyro_sigma", "accel_sigma",
+        "accel_offset_x", "accel_offset_y", "accel_offset_z",
+        "cal_bias_x", "cal_bias_y", "cal_bias_z", "cal_offset_x", "cal_offset_y", "cal_offset_z",
+    ),
+    "A simulated IMU's constants (``SimImu``): LSB sizes, noise sigmas, its accelerometer offsets, "
+    "the configured calibration it subtracts.",
+)
+
+
+def quantize_int16(value: float, lsb: float) -> float:
+    """The int16 reading of a value (LSB counts rounded half to even, clipped to the register's
+    range) back in SI units; NaN for a value that is not finite (no reading: the driver raises)."""
+    q = value / lsb
+    if not math.isfinite(q):
+        return math.nan
+    if q >= 32767.0:
+        return 32767 * lsb
+    if q <= -32768.0:
+        return -32768 * lsb
+    return round(q) * lsb
+
+
+_quantize = _callee(quantize_int16)
+_imu_constants = _reader(ImuConstants, 0)
+
+
+@_kernel
+def imu_measure(
+    g0: float, g1: float, g2: float, a0: float, a1: float, a2: float,
+    z: Any, row: int, walk: float, bias: Any, c: Any,
+) -> tuple[float, float, float, float, float, float]:
+    """What the simulated LSM9DS1 reads of the true gyro (g, rad/s) and specific force (a, m/s²):
+    the gyro bias takes its random-walk step (``walk`` × the normals 6-8 of ``z[row]``, into
+    ``bias`` in place), then bias or offset and white noise (normals 0-5) are added, the sum
+    quantized to int16 counts and the configured calibration subtracted (``c``: ``ImuConstants``).
+    NaN where the truth is not finite."""
+    m = _imu_constants(c)
+    bias[0] += walk * z[row, 6]
+    bias[1] += walk * z[row, 7]
+    bias[2] += walk * z[row, 8]
+    sg, sa = m.gyro_sigma, m.accel_sigma
+    return (
+        _quantize(g0 + bias[0] + sg * z[row, 0], m.gyro_lsb) - m.cal_bias_x,
+        _quantize(g1 + bias[1] + sg * z[row, 1], m.gyro_lsb) - m.cal_bias_y,
+        _quantize(g2 + bias[2] + sg * z[row, 2], m.gyro_lsb) - m.cal_bias_z,
+        _quantize(a0 + m.accel_offset_x + sa * z[row, 3], m.accel_lsb) - m.cal_offset_x,
+        _quantize(a1 + m.accel_offset_y + sa * z[row, 4], m.accel_lsb) - m.cal_offset_y,
+        _quantize(a2 + m.accel_offset_z + sa * z[row, 5], m.accel_lsb) - m.cal_offset_z,
+    )
+
+
 @contextmanager
 def interpreted() -> Iterator[dict[str, Callable[..., Any]]]:
     """Within: the kernels' own Python source, calling the model's Python functions (for tests
@@ -561,7 +625,7 @@ def interpreted() -> Iterator[dict[str, Callable[..., Any]]]:
     compiled kernel inside: one compiled there would see the swapped callees."""
     kernels: dict[str, Any] = {
         "leansteer_rk4": leansteer_rk4, "segway_rk4": segway_rk4, "segway_accelerations": segway_accelerations,
-        "leansteer_advance": leansteer_advance, "segway_advance": segway_advance,
+        "leansteer_advance": leansteer_advance, "segway_advance": segway_advance, "imu_measure": imu_measure,
     }
     callees: dict[str, Any] = {
         "_segway_accelerations": _segway_accelerations, "_segway_rhs": _segway_rhs,
@@ -569,7 +633,7 @@ def interpreted() -> Iterator[dict[str, Callable[..., Any]]]:
         "_accel": _accel, "_end_stop": _end_stop, "_support": _support, "_fallen_step": _fallen_step,
         "_leansteer_rk4": _leansteer_rk4, "_segway_rk4": _segway_rk4,
         "_leansteer_params": _leansteer_params, "_leansteer_actuators": _leansteer_actuators,
-        "_segway_params": _segway_params,
+        "_segway_params": _segway_params, "_quantize": _quantize, "_imu_constants": _imu_constants,
     }
     swap = {
         "_steer": ls.leansteer_steer_terms, "_roll": ls.leansteer_roll_acceleration,
@@ -596,9 +660,11 @@ __all__ = [
     "FALLEN_DECEL_M_S2",
     "FALLEN_PITCH_RAD",
     "FALLEN_ROLL_RAD",
+    "ImuConstants",
     "LeanSteerActuators",
     "LeanSteerConstants",
     "SegwayConstants",
+    "imu_measure",
     "interpreted",
     "leansteer_accel",
     "leansteer_advance",
@@ -611,6 +677,7 @@ __all__ = [
     "leansteer_rk4",
     "leansteer_support",
     "leansteer_wheel_speed",
+    "quantize_int16",
     "segway_accelerations",
     "segway_advance",
     "segway_advance_constants",

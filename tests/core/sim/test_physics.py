@@ -133,6 +133,45 @@ def test_segway_advance_is_bit_identical_to_python() -> None:
     assert {r[0][9] for r in compiled} == {True, False}
 
 
+def test_imu_measure_is_bit_identical_to_python() -> None:
+    """The IMU's noise, bias walk, int16 quantization (halves to even, the register's clip) and
+    calibration, compiled, give the interpreter's floats; a truth that is not finite gives NaN."""
+    rng = np.random.default_rng(9)
+    lsb_g, lsb_a = 17.5e-3 * np.pi / 180.0, 0.122e-3 * 9.80665
+    c = np.array([lsb_g, lsb_a, 0.01, 0.04, 0.05, -0.03, 0.02, 0.001, -0.002, 0.003, 0.01, 0.02, -0.01])
+    z = rng.standard_normal((16, 9))
+    cases = []
+    for k in range(N):
+        scale = (10.0, 10.0, 10.0, 40.0, 40.0, 40.0) if k % 4 else (600.0, 600.0, 600.0, 2000.0, 2000.0, 2000.0)
+        truth = [float(v) for v in rng.normal(size=6) * scale]  # some past the registers' range
+        if k % 50 == 1:
+            truth[k % 6] = [np.inf, -np.inf, np.nan][k % 3]
+        if k % 7 == 2:  # exactly half a count off the grid: ties go to even counts
+            truth[0] = (round(truth[0] / lsb_g) + 0.5) * lsb_g
+        cases.append((*truth, k % 16, float(rng.uniform(0, 1e-3))))
+
+    def run(kernel: Any) -> list[tuple[list[float], list[float]]]:
+        bias = np.array([0.01, -0.02, 0.005])
+        out = []
+        for case in cases:
+            r = kernel(*case[:6], z, case[6], case[7], bias, c)
+            out.append(([float(v) for v in r], bias.tolist()))
+        return out
+
+    compiled = run(physics.imu_measure)
+    with physics.interpreted() as python:
+        interpreted = run(python["imu_measure"])
+    assert repr(compiled) == repr(interpreted)  # repr: NaN equal to NaN, -0.0 apart from 0.0
+    assert any(np.isnan(r[0]).any() for r in compiled) and not np.isnan(compiled[0][0]).any()
+    assert max(r[0][0] for r in compiled if not np.isnan(r[0][0])) == pytest.approx(32767 * lsb_g - 0.001)
+    # the definition: round() to counts (halves to even), clipped to int16; the clip is decided
+    # on the quotient first so that no count beyond int64 is ever formed
+    values = [*(rng.normal(size=2000) * 40000.0 * lsb_g), 2.5 * lsb_g, 32766.5 * lsb_g, 32767.5 * lsb_g,
+              -32768.5 * lsb_g, -32767.5 * lsb_g, 1e300, -1e300]
+    for v in values:
+        assert physics.quantize_int16(float(v), lsb_g) == max(-32768, min(32767, round(v / lsb_g))) * lsb_g
+
+
 def test_constants_carry_the_model_parameters() -> None:
     params = LeanSteerParams.from_config(load_config(CONFIGS / "escooter.yaml"))
     named = physics.LeanSteerConstants(*physics.leansteer_constants(params))
