@@ -5,8 +5,10 @@ state (steering motor speed loop, drive motor current, wheel torques), the scena
 disturbances and the support of a person holding the vehicle. Time is an integer count of
 physics steps, so a world advanced to the same times always computes the same numbers.
 ``advance_to(t_s)`` steps until the world's time reaches t_s (a no-op for t_s at or
-before the present): the simulated drivers call it from ``read(t_s)``, whether t_s comes
-from the wall clock or from a virtual clock that advances as fast as the CPU allows.
+before the present), all the steps in compiled stretches (``LeanSteerPlant.advance``,
+``core.sim.physics.leansteer_advance``): the simulated drivers call it from ``read(t_s)``,
+whether t_s comes from the wall clock or from a virtual clock that advances as fast as the
+CPU allows.
 
 Sensors sample the world at their own rates: for a sampler registered with ``add_sampler``,
 ``snapshot`` gives the state at the first physics step at or after its newest tick (the
