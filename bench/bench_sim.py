@@ -48,24 +48,32 @@ def bench_single_step() -> None:
     plant = world.plant
     plant.set_steering(0.1, True)  # type: ignore[union-attr]
     plant.set_drive("current", 2.0)  # type: ignore[union-attr]
-    n = 5000
-    wall, cpu = _best(lambda: [plant.step(0.0, world.dt_s) for _ in range(n)])
-    physics_us, physics_cpu_us = wall / n * 1e6, cpu / n * 1e6
+    period = config.tasks.control_period_s
+    steps_per_cycle = round(period * config.simulation.physics_rate_hz)
+    n = 500  # control periods of physics, each one advance_to (one compiled call)
+    clock = {"k": 0}
+
+    def advance() -> None:
+        for _ in range(n):
+            clock["k"] += 1
+            world.advance_to(clock["k"] * period)
+
+    wall, cpu = _best(advance)
+    physics_us, physics_cpu_us = wall / (n * steps_per_cycle) * 1e6, cpu / (n * steps_per_cycle) * 1e6
     # the RK4 kernel alone, compiled and as the interpreter runs the same source (the baseline)
+    m = 5000
     args = (*plant.x, 0.1, False, 0.5, 0.0, plant.inv_tau, world.dt_s, plant.constants)  # type: ignore[union-attr]
-    _, kernel_cpu = _best(lambda: [leansteer_rk4(*args) for _ in range(n)])
+    _, kernel_cpu = _best(lambda: [leansteer_rk4(*args) for _ in range(m)])
     with interpreted() as python:
-        _, python_cpu = _best(lambda: [python["leansteer_rk4"](*args) for _ in range(n)], repeat=3)
-    print(f"RK4 step kernel (e-scooter): compiled {kernel_cpu / n * 1e6:6.2f} µs CPU, the same source interpreted "
-          f"{python_cpu / n * 1e6:6.2f} µs: {python_cpu / kernel_cpu:4.1f}x")
+        _, python_cpu = _best(lambda: [python["leansteer_rk4"](*args) for _ in range(m)], repeat=3)
+    print(f"RK4 step kernel (e-scooter): compiled {kernel_cpu / m * 1e6:6.2f} µs CPU, the same source interpreted "
+          f"{python_cpu / m * 1e6:6.2f} µs: {python_cpu / kernel_cpu:4.1f}x")
 
     drivers = build_sim_drivers(config, seed=1, scenario=Scenario(initial_roll_deg=1.0, initial_speed_m_s=3.0))
     for d in drivers.all():
         d.open()
         d.activate()
     assert drivers.gnss and drivers.steering and drivers.drive and drivers.estop and drivers.truth
-    period = config.tasks.control_period_s
-    steps_per_cycle = round(period * config.simulation.physics_rate_hz)
     state = {"k": 0, "roll": 0.0}
 
     def cycle() -> None:
@@ -86,8 +94,9 @@ def bench_single_step() -> None:
     cycles = 300
     wall, cpu = _best(lambda: [cycle() for _ in range(cycles)])
     cycle_us, cycle_cpu_us = wall / cycles * 1e6, cpu / cycles * 1e6
-    print(f"physics step (e-scooter, RK4 at {config.simulation.physics_rate_hz:.0f} Hz): "
-          f"{physics_us:7.1f} µs wall, {physics_cpu_us:7.1f} µs CPU")
+    print(f"physics step (e-scooter, RK4 at {config.simulation.physics_rate_hz:.0f} Hz, advanced "
+          f"{steps_per_cycle} steps a call as per control period): {physics_us:7.2f} µs wall, "
+          f"{physics_cpu_us:7.2f} µs CPU")
     print(f"closed-loop-ready step = one {period * 1e3:.0f} ms control cycle: {steps_per_cycle} physics steps + imu,"
           f" gnss, steering, drive, estop reads, truth, 2 writes: {cycle_us:7.1f} µs wall, {cycle_cpu_us:7.1f} µs CPU"
           f" (devices {cycle_cpu_us - steps_per_cycle * physics_cpu_us:.1f} µs CPU)")
@@ -204,12 +213,49 @@ class _TimedPipeline:
         return getattr(self._inner, name)
 
 
+class _DeviceTimer:
+    """Adds up the wall time inside the simulated drivers' ``read``/``write`` and the truth source
+    (``time.perf_counter``: ``process_time`` is a system call of about a microsecond here, more
+    than some of the reads it would time)."""
+
+    def __init__(self) -> None:
+        self.wall_s = 0.0
+
+    def _timed(self, fn: Callable[..., Any]) -> Callable[..., Any]:
+        def timed(*args: Any) -> Any:
+            w0 = time.perf_counter()
+            try:
+                return fn(*args)
+            finally:
+                self.wall_s += time.perf_counter() - w0
+
+        return timed
+
+    def wrap(self, drivers: Any) -> Any:
+        for d in drivers.all():
+            d.read = self._timed(d.read)
+            if hasattr(d, "write"):
+                d.write = self._timed(d.write)
+        if drivers.truth is not None:
+            drivers.truth.truth = self._timed(drivers.truth.truth)
+        return drivers
+
+
+def _physics_alone(config: Any, sim_s: float) -> None:
+    world = SimWorld(config, scenario=Scenario(initial_speed_m_s=3.0, held=True))
+    period = config.tasks.control_period_s
+    for k in range(1, round(sim_s / period) + 1):
+        world.advance_to(k * period)
+
+
 def bench_full_cycle_factor() -> None:
     """``scooterdeck sim``: the simulated devices and the whole pipeline (estimator, controller) per cycle.
 
     Split, in CPU time of the same runs: the pipeline's ``step`` (estimator + controller,
     timed around each call), the physics (the same seconds of a world alone) and the rest
-    (simulated devices, supervisor, bus and derived views, the offline runner).
+    (simulated devices, supervisor, bus and derived views, the offline runner). Then one
+    more run with the simulated drivers timed (wall time inside their calls, physics
+    included): their share of that run's wall time and their cost per control cycle.
     """
     import core.closedloop as closedloop
 
@@ -231,16 +277,31 @@ def bench_full_cycle_factor() -> None:
                 closedloop.run_closed_loop(config, duration_s=sim_s, seed=3)
                 runs.append((time.perf_counter() - w0, time.process_time() - c0, timed[-1].cpu_s))
             wall, cpu, pipeline_cpu = min(runs, key=lambda r: r[1])
-            # the same seconds of physics alone (RK4 steps, no devices, no cycle), in the same run
-            _, physics_cpu = _best(lambda c=config: SimWorld(c, scenario=Scenario(initial_speed_m_s=3.0, held=True))
-                                   .advance_to(sim_s), repeat=2)
+            # the same seconds of physics alone (RK4 steps, no devices, no cycle), advanced one
+            # control period at a time as in the run, in the same process
+            _, physics_cpu = _best(lambda c=config: _physics_alone(c, sim_s), repeat=2)
             rest = cpu - pipeline_cpu - physics_cpu
+            devices = _DeviceTimer()
+            build = closedloop.build_sim_drivers
+            closedloop.build_sim_drivers = (  # type: ignore[assignment]
+                lambda *a, _d=devices, _b=build, **k: _d.wrap(_b(*a, **k))
+            )
+            try:
+                w0 = time.perf_counter()
+                closedloop.run_closed_loop(config, duration_s=sim_s, seed=3)
+                timed_wall = time.perf_counter() - w0
+            finally:
+                closedloop.build_sim_drivers = build
             print(f"{name}: sim (simulated devices + the pipeline, {1 / config.tasks.control_period_s:.0f} Hz "
                   f"control, {config.simulation.physics_rate_hz:.0f} Hz physics): {sim_s / wall:5.0f}x real time by "
                   f"the wall clock, {sim_s / cpu:5.0f}x by CPU time (goal >= 100x); of its CPU: pipeline.step "
                   f"{100 * pipeline_cpu / cpu:.0f} %, physics {100 * physics_cpu / cpu:.0f} % "
                   f"({sim_s / physics_cpu:.0f}x real time alone), the rest {100 * rest / cpu:.0f} % "
                   f"(devices, supervisor, bus, runner: {sim_s / max(rest, 1e-9):.0f}x real time)")
+            cycles = sim_s / config.tasks.control_period_s
+            print(f"  {name}: the simulated devices (reads, writes, truth; physics included) in a run of their "
+                  f"own: {100 * devices.wall_s / timed_wall:.0f} % of its wall time, "
+                  f"{devices.wall_s / cycles * 1e6:.1f} µs a control cycle")
     finally:
         closedloop.make_pipeline = make
 

@@ -57,6 +57,7 @@ from core.messages import (
     WheelsReading,
     trusted,
 )
+from core.sim.physics import ImuConstants, imu_measure
 from core.sim.scenarios import ActuatorFault, DriveCondition, Scenario, SensorFault
 from core.sim.world import SEGWAY_IMU_HEIGHT_ABOVE_AXLE_M, LeanSteerPlant, SegwayPlant, SimWorld, Vec3
 
@@ -152,16 +153,6 @@ def _write_errors(world: SimWorld, role: str) -> tuple[ActuatorFault, ...]:
     return tuple(f for f in world.scenario.actuator_faults(role) if f.kind == "error")
 
 
-def _quantize(value: float, lsb: float) -> float:
-    """The int16 reading of a value (LSB counts, clipped to the register's range) back in SI units."""
-    counts = round(value / lsb)
-    if counts > 32767:
-        counts = 32767
-    elif counts < -32768:
-        counts = -32768
-    return counts * lsb
-
-
 class _SimSensor(BaseDriver):
     """Fault handling shared by the simulated sensors."""
 
@@ -214,21 +205,29 @@ class SimImu(_SimSensor):
         self._rng = _rng(world.seed, 1)
         self._noise = noise
         self._scale = scale
-        self._bias = [float(b) for b in self._rng.standard_normal(3) * noise.gyro_bias_rad_s * scale]
+        # the bias walks (``imu_measure`` steps it in place); the offsets stay
+        self._bias = np.array([float(b) for b in self._rng.standard_normal(3) * noise.gyro_bias_rad_s * scale])
         self._accel_offset = [
             float(b) for b in self._rng.standard_normal(3) * noise.accel_offset_m_s2 * scale
         ]
         cal = config.calibration
-        self._cal_bias = (cal.gyro.bias_x_rad_s, cal.gyro.bias_y_rad_s, cal.gyro.bias_z_rad_s)
-        self._cal_offset = (cal.accel.offset_x_m_s2, cal.accel.offset_y_m_s2, cal.accel.offset_z_m_s2)
         self._sampler = world.add_sampler(IMU_ODR_HZ)
         self._last_tick = -1
         self._last_t: float | None = None
         self._stuck: ImuSample | None = None
-        self._gyro_sigma = noise.gyro_noise_rad_s * scale
-        self._accel_sigma = noise.accel_noise_m_s2 * scale
         self._walk = noise.gyro_bias_walk_rad_s_sqrt_s * scale
-        self._normals = _Normals(self._rng, 9).next  # after the bias and offsets: the same stream
+        # What imu_measure takes (ImuConstants' fields, in order), as one float array.
+        self._constants = np.array([float(v) for v in (
+            GYRO_LSB_RAD_S, ACCEL_LSB_M_S2, noise.gyro_noise_rad_s * scale, noise.accel_noise_m_s2 * scale,
+            *self._accel_offset,
+            cal.gyro.bias_x_rad_s, cal.gyro.bias_y_rad_s, cal.gyro.bias_z_rad_s,
+            cal.accel.offset_x_m_s2, cal.accel.offset_y_m_s2, cal.accel.offset_z_m_s2,
+        )])
+        assert len(self._constants) == len(ImuConstants._fields)
+        # 9 standard normals a reading (gyro 3, accel 3, bias walk 3), drawn _Normals.BLOCK readings
+        # at a time after the bias and offsets: the stream a draw per reading would give.
+        self._z = np.empty((0, 9))
+        self._z_row = 0
         vehicle = config.vehicle
         if isinstance(vehicle, LeanSteerVehicle):
             self._offset: Vec3 = (vehicle.imu_offset_x_m, vehicle.imu_offset_y_m, vehicle.imu_height_m)
@@ -238,7 +237,8 @@ class SimImu(_SimSensor):
     @property
     def true_gyro_bias_rad_s(self) -> tuple[float, float, float]:
         """The simulated gyro's present bias (rad/s), before calibration: for tests."""
-        return self._bias[0], self._bias[1], self._bias[2]
+        b = self._bias.tolist()
+        return b[0], b[1], b[2]
 
     @property
     def true_accel_offset_m_s2(self) -> tuple[float, float, float]:
@@ -249,8 +249,8 @@ class SimImu(_SimSensor):
 
     def read(self, t_s: float) -> ImuSample | None:
         fault = self._begin_read(t_s)
-        snap = self.world.snapshot(self._sampler)
-        if snap.tick <= self._last_tick:
+        snap = self.world.snapshot_after(self._sampler, self._last_tick)
+        if snap is None:
             return None
         self._last_tick = snap.tick
         dt = 0.0 if self._last_t is None else max(snap.t_s - self._last_t, 0.0)  # None: first read
@@ -262,23 +262,18 @@ class SimImu(_SimSensor):
             gyro_true, accel_true = plant.imu_truth(snap, self._offset)
         else:
             gyro_true, accel_true = plant.imu_truth(snap, self._offset[2])
-        z = self._normals()
-        bias, off, cal_b, cal_o = self._bias, self._accel_offset, self._cal_bias, self._cal_offset
-        walk = self._walk * math.sqrt(dt)
-        bias[0] += walk * z[6]
-        bias[1] += walk * z[7]
-        bias[2] += walk * z[8]
-        sg, sa = self._gyro_sigma, self._accel_sigma
-        gyro = (
-            _quantize(gyro_true[0] + bias[0] + sg * z[0], GYRO_LSB_RAD_S) - cal_b[0],
-            _quantize(gyro_true[1] + bias[1] + sg * z[1], GYRO_LSB_RAD_S) - cal_b[1],
-            _quantize(gyro_true[2] + bias[2] + sg * z[2], GYRO_LSB_RAD_S) - cal_b[2],
+        if self._z_row == len(self._z):
+            self._z = self._rng.standard_normal((_Normals.BLOCK, 9))
+            self._z_row = 0
+        g0, g1, g2, a0, a1, a2 = imu_measure(
+            *gyro_true, *accel_true, self._z, self._z_row, self._walk * math.sqrt(dt), self._bias, self._constants
         )
-        accel = (
-            _quantize(accel_true[0] + off[0] + sa * z[3], ACCEL_LSB_M_S2) - cal_o[0],
-            _quantize(accel_true[1] + off[1] + sa * z[4], ACCEL_LSB_M_S2) - cal_o[1],
-            _quantize(accel_true[2] + off[2] + sa * z[5], ACCEL_LSB_M_S2) - cal_o[2],
-        )
+        self._z_row += 1
+        if g0 != g0 or g1 != g1 or g2 != g2 or a0 != a0 or a1 != a1 or a2 != a2:
+            raise ValueError(f"simulated IMU at t = {snap.t_s} s: the true motion is not finite "
+                             f"(gyro {gyro_true}, specific force {accel_true})")
+        gyro = (g0, g1, g2)
+        accel = (a0, a1, a2)
         # Python floats computed here: built without validation (core.messages.trusted)
         sample = trusted(ImuSample, t_s=float(snap.t_s), gyro_rad_s=gyro, accel_m_s2=accel)
         if fault is None:
@@ -287,14 +282,15 @@ class SimImu(_SimSensor):
         if fault.kind == "stuck":
             held = self._stuck or sample
             self._stuck = held
-            return ImuSample(t_s=snap.t_s, gyro_rad_s=held.gyro_rad_s, accel_m_s2=held.accel_m_s2)
+            return trusted(ImuSample, t_s=float(snap.t_s), gyro_rad_s=held.gyro_rad_s, accel_m_s2=held.accel_m_s2)
         if fault.kind == "nan":
             nan3 = (math.nan, math.nan, math.nan)
-            return ImuSample(t_s=snap.t_s, gyro_rad_s=nan3, accel_m_s2=nan3)
+            return trusted(ImuSample, t_s=float(snap.t_s), gyro_rad_s=nan3, accel_m_s2=nan3)
         if fault.kind == "spike" and self._spike_now(fault):
-            m = fault.magnitude
-            return ImuSample(
-                t_s=snap.t_s,
+            m = float(fault.magnitude)
+            return trusted(
+                ImuSample,
+                t_s=float(snap.t_s),
                 gyro_rad_s=(gyro[0] + m, gyro[1] + m, gyro[2] + m),
                 accel_m_s2=(accel[0] + m, accel[1] + m, accel[2] + m),
             )
@@ -326,8 +322,8 @@ class SimGnss(_SimSensor):
 
     def read(self, t_s: float) -> GnssFix | None:
         fault = self._begin_read(t_s)
-        snap = self.world.snapshot(self._sampler)
-        if snap.tick <= self._last_tick:
+        snap = self.world.snapshot_after(self._sampler, self._last_tick)
+        if snap is None:
             return None
         self._last_tick = snap.tick
         if fault is not None and fault.kind == "dropout":
@@ -374,9 +370,9 @@ class SimGnss(_SimSensor):
             )
         # no_fix: the receiver keeps reporting, without a solution.
         last = self._stuck or fix
-        return GnssFix(
-            t_s=snap.t_s, fix_type=0, carr_soln=0, num_sv=3, lat_deg=last.lat_deg, lon_deg=last.lon_deg,
-            h_acc_m=50.0, speed_m_s=0.0, heading_deg=0.0,
+        return trusted(
+            GnssFix, t_s=float(snap.t_s), fix_type=0, carr_soln=0, num_sv=3, lat_deg=last.lat_deg,
+            lon_deg=last.lon_deg, h_acc_m=50.0, speed_m_s=0.0, heading_deg=0.0,
         )
 
     def _to_geodetic(self, east_m: float, north_m: float) -> tuple[float, float]:
@@ -470,6 +466,16 @@ class SimDrive(_Polled):
         self._noise = noise
         self._stuck: DriveReading | None = None
         self._write_errors = _write_errors(world, "drive")
+        # Read once (the config and the scenario are frozen), not at every reading.
+        self._wheel_scale = world.config.sensors.wheel_speed_scale  # (logs) what the drive reports per wheel rad/s
+        self._cond = cond = world.scenario.drive
+        self._volts_sigma = noise.battery_voltage_v * world.noise_scale
+        # Without drain or heating the resting voltage and the temperatures never change.
+        self._rest_v = max(0.0, cond.battery_v - 0.0) if cond.battery_drain_v_s == 0.0 else None
+        self._temps = (
+            (float(round(cond.fet_temp_c + 0.0, 1)), float(round(cond.motor_temp_c + 0.0, 1)))
+            if cond.temp_rise_c_s == 0.0 else None
+        )
 
     def _describe(self) -> str:
         return "simulated VESC 6 in current / rpm / brake mode"
@@ -484,24 +490,25 @@ class SimDrive(_Polled):
         if fault is not None and fault.kind == "spike" and self._spike_now(fault):
             wheel += fault.magnitude
         per = plant.erpm_per_wheel_rad_s
-        scale = self.world.config.sensors.wheel_speed_scale  # (logs) what the drive reports per wheel rad/s
+        scale = self._wheel_scale
         erpm = float(round(wheel / scale * per))
         current = plant.current_a
-        cond = self.world.scenario.drive
+        cond = self._cond
         elapsed = max(0.0, self.world.t_s)
-        volts = (
-            max(0.0, cond.battery_v - cond.battery_drain_v_s * elapsed)
-            - 0.02 * current
-            + self._noise.battery_voltage_v * self.world.noise_scale * self._normal()[0]
-        )
+        rest_v = self._rest_v
+        if rest_v is None:
+            rest_v = max(0.0, cond.battery_v - cond.battery_drain_v_s * elapsed)
+        volts = rest_v - 0.02 * current + self._volts_sigma * self._normal()[0]
         # battery current ~ motor current x duty; duty ~ wheel speed / the configured maximum
         duty = min(1.0, abs(wheel) / plant.drive_cfg.max_wheel_speed_rad_s)
-        heat = cond.temp_rise_c_s * elapsed
+        temps = self._temps
+        if temps is None:
+            heat = cond.temp_rise_c_s * elapsed
+            temps = float(round(cond.fet_temp_c + heat, 1)), float(round(cond.motor_temp_c + heat, 1))
         reading = trusted(
             DriveReading, t_s=float(t), erpm=erpm, wheel_speed_rad_s=float(erpm / per * scale),
             motor_current_a=float(round(current, 2)), input_voltage_v=float(round(max(0.0, volts), 1)), fault_code=0,
-            input_current_a=float(round(current * duty, 2)),
-            fet_temp_c=float(round(cond.fet_temp_c + heat, 1)), motor_temp_c=float(round(cond.motor_temp_c + heat, 1)),
+            input_current_a=float(round(current * duty, 2)), fet_temp_c=temps[0], motor_temp_c=temps[1],
         )
         if fault is None or fault.kind == "spike":
             self._stuck = reading
@@ -570,8 +577,9 @@ class SimWheels(_Polled):
             self._stuck = held
             return held.model_copy(update={"t_s": t})
         nan = math.nan
-        return WheelsReading(
-            t_s=t, left_speed_rad_s=nan, right_speed_rad_s=nan, left_angle_rad=nan, right_angle_rad=nan
+        return trusted(
+            WheelsReading, t_s=float(t), left_speed_rad_s=nan, right_speed_rad_s=nan, left_angle_rad=nan,
+            right_angle_rad=nan,
         )
 
     def write(self, command: WheelsCommand) -> None:

@@ -14,7 +14,8 @@ from core.models import leansteer as ls
 from core.models import segway as sg
 from core.models.leansteer import LeanSteerParams
 from core.models.segway import SegwayParams
-from core.sim import physics
+from core.sim import Scenario, physics
+from core.sim.world import LeanSteerPlant
 
 CONFIGS = Path(__file__).resolve().parents[3] / "configs"
 N = 400
@@ -60,6 +61,115 @@ def test_segway_step_is_bit_identical_to_python() -> None:
             python["segway_accelerations"](c[0], c[1], c[8], c[10], c[11], constants, m_x) for c in cases
         ]
     assert accelerations[1] == sg.segway_terms(cases[1][0], cases[1][1], cases[1][8], cases[1][10], params)
+
+
+@pytest.mark.parametrize("config_name", ["escooter", "bicycle-red"])
+def test_leansteer_advance_is_bit_identical_to_python(config_name: str) -> None:
+    """Many steps in one compiled call (drive laws, the fallen slide, end stop, support, the
+    ring rows) give exactly what the interpreter computes from the same source; random states,
+    commands and support flags, with and without the scenario's release and catch speeds."""
+    config = load_config(CONFIGS / f"{config_name}.yaml")
+    plants = [
+        LeanSteerPlant(config, Scenario(release_speed_m_s=2.0, catch_below_speed_m_s=1.0)),
+        LeanSteerPlant(config, Scenario()),  # None: NaN in the actuators, no comparison holds
+    ]
+    assert np.isnan(plants[1].actuators[-2:]).all()
+    rng = np.random.default_rng(7)
+    cases = []
+    for k in range(N):
+        plant = plants[k % 2]
+        x = [float(v) for v in rng.uniform(-1, 1, 8) * (50, 50, 3, 1.3, 3, 0.7, 8, 3)]
+        n0 = int(rng.integers(0, 1000))
+        flags = [bool(b) for b in rng.integers(0, 2, 5)]  # release_due, held, caught, released_once, fallen
+        cases.append((
+            *x, n0, n0 + int(rng.integers(1, 16)), 1e-3, float(rng.normal() * 3), k % 7 == 0, k % 5,
+            float(rng.normal() * (300.0 if k % 5 == physics.DRIVE_RPM else 10.0)),
+            0.0 if k % 2 == 0 else float(rng.normal() * 50), *flags, float(rng.normal() * 0.1),
+            np.zeros((7, 8)), np.zeros((7, 4)), physics.leansteer_advance_constants(plant.constants, plant.actuators),
+        ))
+
+    def run(kernel: Any) -> list[tuple[Any, ...]]:
+        out = []
+        for c in cases:
+            states, inputs = c[22].copy(), c[23].copy()
+            out.append((kernel(*c[:22], states, inputs, *c[24:]), states.tolist(), inputs.tolist()))
+        return out
+
+    compiled = run(physics.leansteer_advance)
+    with physics.interpreted() as python:
+        interpreted = run(python["leansteer_advance"])
+    assert compiled == interpreted
+    results = [r[0] for r in compiled]
+    assert {r[11] for r in results} == {True, False}  # some fell, some did not
+    assert len({(c[17], r[8]) for c, r in zip(cases, results, strict=True)}) == 4  # held: kept, let go, caught
+    assert len({r[13] for r in results}) > N // 2  # motor currents from every law
+
+
+def test_segway_advance_is_bit_identical_to_python() -> None:
+    params = SegwayParams.from_config(load_config(CONFIGS / "segway.yaml"))
+    constants = physics.segway_constants(params)
+    m_x = 2.0 * params.M_W + params.M_B + 2.0 * params.I_W / params.R**2
+    rng = np.random.default_rng(8)
+    cases = []
+    for _ in range(N):
+        x = [float(v) for v in rng.uniform(-1, 1, 8) * (0.9, 3, 10, 3, 3, 2, 10, 10)]
+        n0 = int(rng.integers(0, 1000))
+        left, right, f, yaw_acc = (float(v) for v in rng.normal(size=4) * (10, 10, 30, 5))
+        flags = [bool(b) for b in rng.integers(0, 2, 3)]  # release_due, held, fallen
+        cases.append((*x, n0, n0 + int(rng.integers(1, 12)), 1e-3, left, right, f, yaw_acc, *flags,
+                      float(rng.normal() * 0.1), np.zeros((5, 8)), np.zeros((5, 3)),
+                      physics.segway_advance_constants(constants, m_x)))
+
+    def run(kernel: Any) -> list[tuple[Any, ...]]:
+        out = []
+        for c in cases:
+            states, inputs = c[19].copy(), c[20].copy()
+            out.append((kernel(*c[:19], states, inputs, *c[21:]), states.tolist(), inputs.tolist()))
+        return out
+
+    compiled = run(physics.segway_advance)
+    with physics.interpreted() as python:
+        assert compiled == run(python["segway_advance"])
+    assert {r[0][9] for r in compiled} == {True, False}
+
+
+def test_imu_measure_is_bit_identical_to_python() -> None:
+    """The IMU's noise, bias walk, int16 quantization (halves to even, the register's clip) and
+    calibration, compiled, give the interpreter's floats; a truth that is not finite gives NaN."""
+    rng = np.random.default_rng(9)
+    lsb_g, lsb_a = 17.5e-3 * np.pi / 180.0, 0.122e-3 * 9.80665
+    c = np.array([lsb_g, lsb_a, 0.01, 0.04, 0.05, -0.03, 0.02, 0.001, -0.002, 0.003, 0.01, 0.02, -0.01])
+    z = rng.standard_normal((16, 9))
+    cases = []
+    for k in range(N):
+        scale = (10.0, 10.0, 10.0, 40.0, 40.0, 40.0) if k % 4 else (600.0, 600.0, 600.0, 2000.0, 2000.0, 2000.0)
+        truth = [float(v) for v in rng.normal(size=6) * scale]  # some past the registers' range
+        if k % 50 == 1:
+            truth[k % 6] = [np.inf, -np.inf, np.nan][k % 3]
+        if k % 7 == 2:  # exactly half a count off the grid: ties go to even counts
+            truth[0] = (round(truth[0] / lsb_g) + 0.5) * lsb_g
+        cases.append((*truth, k % 16, float(rng.uniform(0, 1e-3))))
+
+    def run(kernel: Any) -> list[tuple[list[float], list[float]]]:
+        bias = np.array([0.01, -0.02, 0.005])
+        out = []
+        for case in cases:
+            r = kernel(*case[:6], z, case[6], case[7], bias, c)
+            out.append(([float(v) for v in r], bias.tolist()))
+        return out
+
+    compiled = run(physics.imu_measure)
+    with physics.interpreted() as python:
+        interpreted = run(python["imu_measure"])
+    assert repr(compiled) == repr(interpreted)  # repr: NaN equal to NaN, -0.0 apart from 0.0
+    assert any(np.isnan(r[0]).any() for r in compiled) and not np.isnan(compiled[0][0]).any()
+    assert max(r[0][0] for r in compiled if not np.isnan(r[0][0])) == pytest.approx(32767 * lsb_g - 0.001)
+    # the definition: round() to counts (halves to even), clipped to int16; the clip is decided
+    # on the quotient first so that no count beyond int64 is ever formed
+    values = [*(rng.normal(size=2000) * 40000.0 * lsb_g), 2.5 * lsb_g, 32766.5 * lsb_g, 32767.5 * lsb_g,
+              -32768.5 * lsb_g, -32767.5 * lsb_g, 1e300, -1e300]
+    for v in values:
+        assert physics.quantize_int16(float(v), lsb_g) == max(-32768, min(32767, round(v / lsb_g))) * lsb_g
 
 
 def test_constants_carry_the_model_parameters() -> None:
