@@ -17,6 +17,8 @@ from core.estimation import MeasurementError
 from core.estimation.escooter_kf import (
     IDELTA,
     IPHI,
+    IPHI_DOT,
+    IPSI,
     IV,
     IX,
     IY,
@@ -331,6 +333,133 @@ def test_the_kernels_solve_is_numpys(seed: int, m: int, k: int, indefinite: bool
     X = B.copy()
     kf._solve_spd(S, X)
     np.testing.assert_allclose(S @ X, B, rtol=1e-9, atol=1e-9)
+
+
+# --------------------------------------------------------------------------- the update over H's columns
+
+# the columns each measurement's rows of H touch (``_ekf_kernel``): the shapes the update sees
+_H_PATTERN = {
+    "gnss": ((IX, IPSI), (IY, IPSI)),
+    "imu": ((IPHI, IPHI_DOT, IDELTA, IV),) * 3,
+    "steer": ((IDELTA,),),
+    "wheel": ((IDELTA, IV),),
+}
+
+
+def _random_h(rng: np.random.Generator, sets: tuple[str, ...], scale: tuple[float, float] = (-1.0, 1.0)) -> np.ndarray:
+    """Rows of H in the kernel's order for the measurement sets, random values where each can be non-zero."""
+    rows = []
+    for name in ("gnss", "imu", "steer", "wheel"):
+        if name in sets:
+            for cols in _H_PATTERN[name]:
+                h = np.zeros(7)
+                h[list(cols)] = rng.normal(size=len(cols)) * 10.0 ** rng.uniform(*scale, size=len(cols))
+                rows.append(h)
+    return np.array(rows)
+
+
+def _kernel_update(x: np.ndarray, P: np.ndarray, H: np.ndarray, y: np.ndarray, r: np.ndarray) -> None:
+    """``_joseph_update`` as the kernel calls it: H, y, r laid out in ``_MAX_ROWS`` rows, the first m used."""
+    from core.estimation import escooter_kf as kf
+
+    m = len(H)
+    pad = kf._MAX_ROWS - m
+    kf._joseph_update(x, P, np.vstack([H, np.zeros((pad, 7))]), np.concatenate([y, np.zeros(pad)]),
+                      np.concatenate([r, np.ones(pad)]), m)
+
+
+def _dense_joseph(x: np.ndarray, P: np.ndarray, H: np.ndarray, y: np.ndarray, r: np.ndarray) -> tuple:
+    """The plain dense Joseph form (filterpy's ``update``), numpy on the whole matrices.
+
+    K from the kernel's own solve (``_solve_spd``, tested against numpy's above), so that
+    what is compared is the update's products, not two solves' round-off (cond(S) eps)."""
+    from core.estimation import escooter_kf as kf
+
+    R = np.diag(r)
+    Kt = np.ascontiguousarray(H @ P)
+    kf._solve_spd(H @ P @ H.T + R, Kt)
+    K = Kt.T
+    A = np.eye(7) - K @ H
+    return x + K @ y, A @ P @ A.T + K @ R @ K.T
+
+
+_SETS = st.lists(st.sampled_from(("gnss", "imu", "steer", "wheel")), min_size=1, max_size=4, unique=True)
+
+
+@settings(max_examples=300, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), sets=_SETS, zeros=st.booleans())
+def test_the_update_over_hs_columns_is_the_dense_joseph_form(seed: int, sets: list[str], zeros: bool) -> None:
+    """``_joseph_update`` (products over the columns H touches only) equals the dense Joseph form
+    on random covariances, H of every measurement set's shape (some of its entries zero by
+    value when ``zeros``, as the IMU's omega_x row is) and noise: P to 1e-12 of its scale and
+    exactly symmetric. x = x + K y to 1e-12, or cond(S) 1e-14 where S is ill-conditioned:
+    S's sums in another order differ by eps, K by cond(S) eps, and x is first order in K's
+    error where the Joseph form's P is second order (seen: P within 5e-15, x within
+    cond(S) 1e-15, over 3000 draws)."""
+    rng = np.random.default_rng(seed)
+    B = rng.normal(size=(7, 7)) * 10.0 ** rng.uniform(-1.0, 1.0, size=7)
+    P = B @ B.T + np.diag(10.0 ** rng.uniform(-3.0, 0.0, size=7))
+    H = _random_h(rng, tuple(sets))
+    if zeros:
+        H[rng.random(H.shape) < 0.3] = 0.0
+    r = 10.0 ** rng.uniform(-3.0, 0.0, size=len(H))
+    x, y = rng.normal(size=7), rng.normal(size=len(H))
+    x_ref, P_ref = _dense_joseph(x, P, H, y, r)
+    x_new, P_new = x.copy(), P.copy()
+    _kernel_update(x_new, P_new, H, y, r)
+    scale = float(np.max(np.abs(P)))
+    np.testing.assert_allclose(P_new, P_ref, rtol=0, atol=1e-12 * scale)
+    cond = float(np.linalg.cond(H @ P @ H.T + np.diag(r)))
+    x_tol = max(1e-12, 1e-14 * cond) * max(1.0, float(np.max(np.abs(x_ref))))
+    np.testing.assert_allclose(x_new, x_ref, rtol=0, atol=x_tol)
+    assert np.array_equal(P_new, P_new.T)
+
+
+def _short_form(P: np.ndarray, H: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """P - K (P H^T)^T, symmetrized: equal to the Joseph form for the optimal K in exact arithmetic."""
+    K = np.linalg.solve(H @ P @ H.T + np.diag(r), H @ P).T
+    P = P - K @ (P @ H.T).T
+    return 0.5 * (P + P.T)
+
+
+def _psd_failure(P: np.ndarray) -> str | None:
+    """Why P is no longer a covariance (an eigenvalue below -1e-9 of the largest), or None."""
+    e = np.linalg.eigvalsh(P)
+    if not np.all(np.isfinite(e)) or e[0] < -1e-9 * max(float(e[-1]), 1e-300):
+        return f"eigenvalue {e[0]:.3g} of at most {e[-1]:.3g}"
+    return None
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_update_keeps_p_a_covariance_where_the_short_form_loses_it(seed: int) -> None:
+    """A long random run of predicts and stacked updates (H of the shapes used, measurement
+    variances 1e-14..1e-10 against P up to 1e4: H P H^T / R up to ~1e16): the Joseph form of
+    ``_joseph_update`` keeps P symmetric and positive semi-definite (S positive definite every
+    time), the short form ``P - K (P H^T)^T`` on the same sequence loses definiteness. The
+    variances are far below any sensor's; that is what it takes for round-off to show in 7
+    states (the short form holds at 1e-10..1e-6, which is why the failure once seen in the
+    config property test could not be made to come again with the filter's own noise)."""
+    rng = np.random.default_rng(seed)
+    sets = (("imu",), ("imu", "steer"), ("imu", "steer", "wheel"), ("gnss", "imu", "steer", "wheel"))
+    P_short = P_joseph = np.diag(10.0 ** rng.uniform(-2.0, 4.0, size=7))
+    short_failed = None
+    for k in range(1000):
+        F = np.eye(7) + 0.01 * rng.normal(size=(7, 7)) * (rng.random((7, 7)) < 0.3)
+        Q = np.diag(10.0 ** rng.uniform(-8.0, 2.0, size=7))
+        H = _random_h(rng, sets[rng.integers(len(sets))])
+        r = 10.0 ** rng.uniform(-14.0, -10.0, size=len(H))
+        P_joseph = F @ P_joseph @ F.T + Q
+        P_joseph = 0.5 * (P_joseph + P_joseph.T)
+        np.linalg.cholesky(H @ P_joseph @ H.T + np.diag(r))  # S positive definite: LinAlgError if not
+        x = np.zeros(7)
+        _kernel_update(x, P_joseph, H, np.zeros(len(H)), r)
+        assert np.array_equal(P_joseph, P_joseph.T)
+        assert _psd_failure(P_joseph) is None, f"Joseph form, step {k}: {_psd_failure(P_joseph)}"
+        if short_failed is None:
+            P_short = F @ P_short @ F.T + Q
+            P_short = _short_form(0.5 * (P_short + P_short.T), H, r)
+            short_failed = _psd_failure(P_short)
+    assert short_failed is not None, "the short form kept P a covariance: the run does not tell the forms apart"
 
 
 @settings(max_examples=200, deadline=None)
