@@ -21,7 +21,7 @@ overrides of ``PipelineOverrides`` (research runs; none in normal operation).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal, Protocol
+from typing import Literal, NamedTuple, Protocol
 
 from core.config import ScooterdeckConfig
 from core.messages import (
@@ -50,9 +50,11 @@ class PipelineOverrides:
     """Segway backstepping: track this pitch (rad) in ``run`` instead of the outer loop's (S0 figs. 10-11)."""
 
 
-@dataclass(frozen=True, slots=True)
-class SensorFrame:
-    """Readings that arrived during one control cycle (None: nothing new from that device)."""
+class SensorFrame(NamedTuple):
+    """Readings that arrived during one control cycle (None: nothing new from that device).
+
+    A named tuple, as ``PipelineOutput``: the loop makes one every cycle.
+    """
 
     t_s: float
     imu: ImuSample | None = None
@@ -62,8 +64,14 @@ class SensorFrame:
     wheels: WheelsReading | None = None
 
 
-@dataclass(frozen=True, slots=True)
-class PipelineOutput:
+class PipelineOutput(NamedTuple):
+    """What a pipeline's step gives the loop: the commands, the estimate, the internals, the stop's progress.
+
+    Immutable, as a named tuple rather than a frozen dataclass: one is made every cycle,
+    and a frozen dataclass's ``__init__`` (``object.__setattr__`` per field) costs three
+    times a named tuple's.
+    """
+
     steering: SteeringCommand | None
     drive: DriveCommand | None
     wheels: WheelsCommand | None

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -69,6 +70,7 @@ from core.estimation.escooter_kf import (
     IDELTA,
     IPHI,
     IPHI_DOT,
+    IPSI,
     IV,
     IX,
     IY,
@@ -77,7 +79,7 @@ from core.estimation.escooter_kf import (
     EscooterMeasurements,
     escooter_kf_init,
     escooter_kf_step,
-    wrapped_yaw,
+    wrap_yaw,
 )
 from core.estimation.segway_kf import (
     OdometryParams,
@@ -121,6 +123,12 @@ CENTRE_GAIN_1_S = 3.0
 """``catch``: steer rate (rad/s) per rad of steer angle that brings the bar back to centre (ours)."""
 CENTRED_RAD = math.radians(1.0)
 """``catch``: the bar counts as centred within this angle (four encoder steps of the e-scooter)."""
+
+
+_INTERNALS: dict[str, Any] = {
+    name: f.default for name, f in ControllerInternals.model_fields.items() if not f.is_required()
+}
+"""``ControllerInternals``' defaults: what an internal a controller does not have reports."""
 
 
 def _finite(*values: float) -> bool:
@@ -215,17 +223,47 @@ class _Common:
 
     def _output(
         self,
-        commands: tuple[SteeringCommand | None, DriveCommand | None, WheelsCommand | None],
+        steering: SteeringCommand | None,
+        drive: DriveCommand | None,
+        wheels: WheelsCommand | None,
         estimate: LeanSteerEstimate | SegwayEstimate,
         standstill: bool,
         at_catch_speed: bool = False,
-        **internals: float | bool,
+        *,
+        roll_ref_rad: float = _INTERNALS["roll_ref_rad"],
+        pitch_ref_rad: float = _INTERNALS["pitch_ref_rad"],
+        lateral_error_m: float = _INTERNALS["lateral_error_m"],
+        heading_error_rad: float = _INTERNALS["heading_error_rad"],
+        speed_ref_m_s: float = _INTERNALS["speed_ref_m_s"],
+        steer_rate_cmd_rad_s: float = _INTERNALS["steer_rate_cmd_rad_s"],
+        drive_current_a: float = _INTERNALS["drive_current_a"],
+        torque_nm: float = _INTERNALS["torque_nm"],
+        turn_torque_nm: float = _INTERNALS["turn_torque_nm"],
+        steer_limit_hit: bool = _INTERNALS["steer_limit_hit"],
     ) -> PipelineOutput:
-        """The cycle's output: the commands, the estimate and the internals (controller added)."""
-        steering, drive, wheels = commands
-        internals_msg = trusted(ControllerInternals, t_s=estimate.t_s, controller=self.controller, **internals)
-        # positional: a frozen dataclass's keyword call costs a third more
-        return PipelineOutput(steering, drive, wheels, estimate, internals_msg, standstill, at_catch_speed)
+        """The cycle's output: the commands, the estimate and the internals (controller added).
+
+        The internals are named parameters (the defaults are ``ControllerInternals``'
+        own), passed on as every field in declaration order: ``trusted`` then takes the
+        call's dict as the model's (no copy of a template), and no ``**kwargs`` dict is
+        built twice.
+        """
+        internals = trusted(
+            ControllerInternals,
+            t_s=estimate.t_s,
+            controller=self.controller,
+            roll_ref_rad=roll_ref_rad,
+            pitch_ref_rad=pitch_ref_rad,
+            lateral_error_m=lateral_error_m,
+            heading_error_rad=heading_error_rad,
+            speed_ref_m_s=speed_ref_m_s,
+            steer_rate_cmd_rad_s=steer_rate_cmd_rad_s,
+            drive_current_a=drive_current_a,
+            torque_nm=torque_nm,
+            turn_torque_nm=turn_torque_nm,
+            steer_limit_hit=steer_limit_hit,
+        )
+        return PipelineOutput(steering, drive, wheels, estimate, internals, standstill, at_catch_speed)
 
 
 # --------------------------------------------------------------------------- lean-steer
@@ -287,11 +325,18 @@ class LeanSteerPipeline(_Common):
         self.trajectory = trajectory
         self.tracker = tracker
         self.steer_tau_s = steering.time_constant_s
+        self._lag_dt_s, self._lag = math.nan, math.nan  # _lag_gain's, for this time constant
         self.catch_speed_m_s = config.safety.catch_speed_m_s
 
     def reset(self) -> None:
         self.state = _LeanSteerState(kf=escooter_kf_init(self.kf_params))
         self.rejected = {}
+
+    def _lag_gain(self, dt_s: float) -> float:
+        """1 - exp(-dt / tau) of the steering motor's lag, computed once per period length."""
+        if dt_s != self._lag_dt_s:
+            self._lag_dt_s, self._lag = dt_s, 1.0 - math.exp(-dt_s / self.steer_tau_s)
+        return self._lag
 
     def _near_start(self, x_m: float, y_m: float) -> bool:
         """Within START_RADIUS_M of the path's first point."""
@@ -322,16 +367,9 @@ class LeanSteerPipeline(_Common):
                 wheel = frame.drive.wheel_speed_rad_s
             else:
                 self._reject("drive")
-        return EscooterMeasurements(
-            gnss_lat_lon_deg=gnss,
-            gnss_h_acc_m=h_acc,
-            gnss_speed_m_s=speed,
-            gnss_heading_deg=heading,
-            accel_m_s2=imu_accel,
-            gyro_rad_s=imu_gyro,
-            steer_rad=steer,
-            wheel_speed_rad_s=wheel,
-        )
+        # positional (gnss_lat_lon_deg, gnss_h_acc_m, gnss_speed_m_s, gnss_heading_deg, accel_m_s2,
+        # gyro_rad_s, steer_rad, wheel_speed_rad_s): half the keyword call's cost
+        return EscooterMeasurements(gnss, h_acc, speed, heading, imu_accel, imu_gyro, steer, wheel)
 
     # -- one cycle ------------------------------------------------------------------
     def step(self, frame: SensorFrame, command: OperatorCommand, mode: PipelineMode, dt_s: float) -> PipelineOutput:
@@ -341,7 +379,7 @@ class LeanSteerPipeline(_Common):
         # the steering motor's speed loop lags the command (first order, time_constant_s):
         # the estimator's input is the mean rate it applied over the period
         before = st.applied_rate_rad_s
-        st.applied_rate_rad_s += (st.last_rate_rad_s - before) * (1.0 - math.exp(-dt_s / self.steer_tau_s))
+        st.applied_rate_rad_s += (st.last_rate_rad_s - before) * self._lag_gain(dt_s)
         u = 0.5 * (before + st.applied_rate_rad_s)
         try:
             kf = escooter_kf_step(st.kf, meas, u, dt_s, self.kf_params)
@@ -350,8 +388,9 @@ class LeanSteerPipeline(_Common):
             self._reject("estimator")
             kf = escooter_kf_step(st.kf, EscooterMeasurements(), u, dt_s, self.kf_params)
         st.kf = kf
-        x, yaw = kf.x.tolist(), wrapped_yaw(kf)
-        roll, roll_rate, steer, speed = x[IPHI], x[IPHI_DOT], x[IDELTA], x[IV]
+        x = kf.x.tolist()  # Python floats from here on
+        yaw = wrap_yaw(x[IPSI])
+        x_m, y_m, roll, roll_rate, steer, speed = x[IX], x[IY], x[IPHI], x[IPHI_DOT], x[IDELTA], x[IV]
         if not st.started:
             st.speed_ref_m_s = speed
             st.started = True
@@ -369,11 +408,11 @@ class LeanSteerPipeline(_Common):
         lateral = heading_err = 0.0
         follow = self.controller == "path" or (command.follow_trajectory and mode == "run")
         if follow:
-            if st.path_index is None and self._near_start(float(x[IX]), float(x[IY])):
+            if st.path_index is None and self._near_start(x_m, y_m):
                 # (logs) a path that passes its start again (a rosette) is followed from its
                 # first segment, not from whichever pass through the start is nearest
                 st.path_index = 0
-            errs = path_errors(self.trajectory, float(x[IX]), float(x[IY]), yaw, st.path_index)
+            errs = path_errors(self.trajectory, x_m, y_m, yaw, st.path_index)
             st.path_index = int(errs.index)
             lateral, heading_err = float(errs.lateral_m), float(errs.heading_rad)
             roll_ref = float(path_tracking(errs, roll, roll_rate, steer, speed, self.tracker))
@@ -408,14 +447,15 @@ class LeanSteerPipeline(_Common):
         else:
             st.integral_a, current = speed_pi_step(st.integral_a, ref, speed, dt_s, self.speed_pi)
             steer_cmd = trusted(SteeringCommand, t_s=t, steer_rate_rad_s=rate, enabled=True)
-            drive_cmd = trusted(DriveCommand, t_s=t, mode="current", value=float(current))
+            current = float(current)
+            drive_cmd = trusted(DriveCommand, t_s=t, mode="current", value=current)
         st.last_rate_rad_s = rate
 
         estimate = trusted(
             LeanSteerEstimate,
             t_s=t,
-            x_m=x[IX],
-            y_m=x[IY],
+            x_m=x_m,
+            y_m=y_m,
             yaw_rad=yaw,
             roll_rad=roll,
             roll_rate_rad_s=roll_rate,
@@ -424,7 +464,9 @@ class LeanSteerPipeline(_Common):
             covariance_diag=tuple(kf.P.diagonal().tolist()),
         )
         return self._output(
-            (steer_cmd, drive_cmd, None),
+            steer_cmd,
+            drive_cmd,
+            None,
             estimate,
             standstill,
             at_catch,
@@ -433,7 +475,7 @@ class LeanSteerPipeline(_Common):
             heading_error_rad=heading_err,
             speed_ref_m_s=ref,
             steer_rate_cmd_rad_s=rate,
-            drive_current_a=float(current),
+            drive_current_a=current,
             steer_limit_hit=bool(limit_hit),
         )
 
@@ -507,9 +549,8 @@ class SegwayPipeline(_Common):
             angles = (w.left_angle_rad, w.right_angle_rad)
             if _finite(*speeds, *angles):
                 try:
-                    st.odo = odometry_step(
-                        st.odo, speeds, angles, st.pitch.pitch_rad, st.pitch.pitch_rate_rad_s, self.odo_params
-                    )
+                    pitch, pitch_rate, _ = st.pitch.x.tolist()
+                    st.odo = odometry_step(st.odo, speeds, angles, pitch, pitch_rate, self.odo_params)
                 except MeasurementError:
                     self._reject("wheels")
                 else:
@@ -566,7 +607,7 @@ class SegwayPipeline(_Common):
         if waiting:
             torque = 0.0
         turn = command.turn if mode == "run" else 0.0
-        left, right, diff = (float(v) for v in wheel_torques(torque, turn, odo.yaw_rate_rad_s, self.turn))
+        left, right, diff = wheel_torques(torque, turn, odo.yaw_rate_rad_s, self.turn)  # floats in, floats out
         standstill = self._standstill("hold" if holding else mode, ref, speed)
         if holding:
             wheels_cmd = released_commands(t)[2]
@@ -587,7 +628,9 @@ class SegwayPipeline(_Common):
             covariance_diag=tuple(st.pitch.P.diagonal().tolist()),
         )
         return self._output(
-            (None, None, wheels_cmd),
+            None,
+            None,
+            wheels_cmd,
             estimate,
             standstill,
             pitch_ref_rad=pitch_ref,

@@ -57,7 +57,7 @@ with density ``q_speed``. Latitude/longitude become local east/north through pym
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import NamedTuple
 
@@ -173,9 +173,11 @@ class EscooterKfParams:
         )
 
 
-@dataclass(frozen=True, slots=True)
-class EscooterKfState:
-    """Estimate, covariance and the GNSS origin (lat, lon in degrees; None before the first fix)."""
+class EscooterKfState(NamedTuple):
+    """Estimate, covariance and the GNSS origin (lat, lon in degrees; None before the first fix).
+
+    Immutable, a named tuple: one is made every cycle (as ``EscooterMeasurements``).
+    """
 
     x: FloatArray
     P: FloatArray
@@ -832,9 +834,14 @@ def _not_finite(meas: EscooterMeasurements) -> str:
     return ", ".join(names) or "wheel speed times the wheel radius"
 
 
+def wrap_yaw(yaw_rad: float) -> float:
+    """A yaw (rad) wrapped to [-pi, pi] (the filter keeps it continuous)."""
+    return math.remainder(yaw_rad, 2.0 * math.pi)
+
+
 def wrapped_yaw(state: EscooterKfState) -> float:
     """The yaw estimate wrapped to [-pi, pi] (the filter keeps it continuous)."""
-    return math.remainder(float(state.x[IPSI]), 2.0 * math.pi)
+    return wrap_yaw(float(state.x[IPSI]))
 
 
 def with_state(state: EscooterKfState, **values: float) -> EscooterKfState:
@@ -842,7 +849,7 @@ def with_state(state: EscooterKfState, **values: float) -> EscooterKfState:
     x = state.x.copy()
     for k, v in values.items():
         x[STATE_NAMES.index(k)] = v
-    return replace(state, x=x)
+    return state._replace(x=x)
 
 
 __all__ = [
@@ -860,5 +867,6 @@ __all__ = [
     "escooter_kf_init",
     "escooter_kf_step",
     "with_state",
+    "wrap_yaw",
     "wrapped_yaw",
 ]

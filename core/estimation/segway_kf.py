@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -89,9 +90,12 @@ class PitchFilterParams:
         return cls(g=g, r_gyro_rad_s=r_gyro)
 
 
-@dataclass(frozen=True, slots=True)
-class PitchFilterState:
-    """Estimate x = [theta, theta_dot, b] and its covariance P (3 x 3)."""
+class PitchFilterState(NamedTuple):
+    """Estimate x = [theta, theta_dot, b] and its covariance P (3 x 3).
+
+    Immutable, a named tuple: one is made every cycle, and a frozen dataclass's
+    ``__init__`` (``object.__setattr__`` per field) costs twice a named tuple's.
+    """
 
     x: FloatArray
     P: FloatArray
@@ -250,7 +254,7 @@ def pitch_filter_step(
         flags |= _HAS_GYRO
     x, P = np.empty(3), np.empty((3, 3))
     _pitch_kernel(state.x, state.P, dt, params._packed, a_axle, accel, gyro_y, flags, x, P)
-    return PitchFilterState(x=x, P=P)
+    return PitchFilterState(x, P)
 
 
 _NO_VECTOR = (0.0, 0.0, 0.0)
@@ -272,9 +276,11 @@ class OdometryParams:
         return cls(wheel_radius_m=v.R, track_width_m=v.D)
 
 
-@dataclass(frozen=True, slots=True)
-class OdometryState:
-    """Dead-reckoned pose; ``last_*`` hold the previous wheel angles (None before the first)."""
+class OdometryState(NamedTuple):
+    """Dead-reckoned pose; ``last_*`` hold the previous wheel angles (None before the first).
+
+    A named tuple, as ``PitchFilterState`` (one per wheels reading).
+    """
 
     position_m: float = 0.0
     speed_m_s: float = 0.0
@@ -282,7 +288,7 @@ class OdometryState:
     yaw_rate_rad_s: float = 0.0
     x_m: float = 0.0
     y_m: float = 0.0
-    last_angles_rad: tuple[float, float] | None = field(default=None)
+    last_angles_rad: tuple[float, float] | None = None
     last_pitch_rad: float = 0.0
 
 
@@ -308,30 +314,18 @@ def odometry_step(
     R, D = params.wheel_radius_m, params.track_width_m
     speed = R * (0.5 * (w[0] + w[1]) + pitch_rate_rad_s)
     yaw_rate = R * (w[1] - w[0]) / D
-    if state.last_angles_rad is None:
-        return OdometryState(
-            position_m=state.position_m,
-            speed_m_s=speed,
-            yaw_rad=state.yaw_rad,
-            yaw_rate_rad_s=yaw_rate,
-            x_m=state.x_m,
-            y_m=state.y_m,
-            last_angles_rad=(a[0], a[1]),
-            last_pitch_rad=pitch_rad,
-        )
-    dl = a[0] - state.last_angles_rad[0]
-    dr = a[1] - state.last_angles_rad[1]
-    dpitch = pitch_rad - state.last_pitch_rad
+    position, _, yaw, _, x, y, last, last_pitch = state
+    angles = (a[0], a[1])
+    # positional, in the field order (position, speed, yaw, yaw rate, x, y, angles, pitch)
+    if last is None:
+        return OdometryState(position, speed, yaw, yaw_rate, x, y, angles, pitch_rad)
+    dl = a[0] - last[0]
+    dr = a[1] - last[1]
+    dpitch = pitch_rad - last_pitch
     ds = R * (0.5 * (dl + dr) + dpitch)
     dyaw = R * (dr - dl) / D
-    mid = state.yaw_rad + 0.5 * dyaw
+    mid = yaw + 0.5 * dyaw
     return OdometryState(
-        position_m=state.position_m + ds,
-        speed_m_s=speed,
-        yaw_rad=math.remainder(state.yaw_rad + dyaw, 2 * math.pi),
-        yaw_rate_rad_s=yaw_rate,
-        x_m=state.x_m + ds * math.cos(mid),
-        y_m=state.y_m + ds * math.sin(mid),
-        last_angles_rad=(a[0], a[1]),
-        last_pitch_rad=pitch_rad,
+        position + ds, speed, math.remainder(yaw + dyaw, 2 * math.pi), yaw_rate,
+        x + ds * math.cos(mid), y + ds * math.sin(mid), angles, pitch_rad,
     )
