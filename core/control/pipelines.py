@@ -355,16 +355,16 @@ class LeanSteerPipeline(_Common):
                     speed, heading = fix.speed_m_s, fix.heading_deg
             else:
                 self._reject("gnss")
-        steer = None
-        if frame.steering is not None:
-            if _finite(frame.steering.angle_rad):
-                steer = frame.steering.angle_rad
+        steer = wheel = None
+        steering, drive = frame.steering, frame.drive
+        if steering is not None:
+            if math.isfinite(steering.angle_rad):
+                steer = steering.angle_rad
             else:
                 self._reject("steering")
-        wheel = None
-        if frame.drive is not None:
-            if _finite(frame.drive.wheel_speed_rad_s):
-                wheel = frame.drive.wheel_speed_rad_s
+        if drive is not None:
+            if math.isfinite(drive.wheel_speed_rad_s):
+                wheel = drive.wheel_speed_rad_s
             else:
                 self._reject("drive")
         # positional (gnss_lat_lon_deg, gnss_h_acc_m, gnss_speed_m_s, gnss_heading_deg, accel_m_s2,

@@ -753,6 +753,9 @@ def _solve_spd(S: FloatArray, B: FloatArray) -> None:
             B[i, c] = acc / L[i, i]
 
 
+_ZERO3 = (0.0, 0.0, 0.0)
+
+
 def _float(name: str, value: object) -> float:
     """A measurement as a float: a Python float passes as it is (the kernel checks it is finite)."""
     return value if type(value) is float else checked_scalar(name, value)
@@ -782,7 +785,10 @@ def escooter_kf_step(
     """
     dt = checked_dt(dt_s)
     u = checked_scalar("steer_rate_rad_s", steer_rate_rad_s)
-    z = [0.0] * _N_Z
+    # the measurement vector z (``_Z_*`` order) as locals, made one tuple for the kernel
+    east = north = h_acc_z = yaw_z = steer_z = wheel_z = 0.0
+    accel_z: tuple[float, ...] = _ZERO3
+    gyro_z: tuple[float, ...] = _ZERO3
     flags = 0
     origin = state.origin_deg
     # every field at once (a named tuple), each checked only when it arrived
@@ -798,26 +804,27 @@ def escooter_kf_step(
         lat, lon = gnss
         if origin is None:
             origin = (lat, lon)
-        z[_Z_EAST], z[_Z_NORTH] = _enu_m(lat, lon, origin)
-        z[_Z_H_ACC] = h_acc if h_acc is not None else 0.0
+        east, north = _enu_m(lat, lon, origin)
+        h_acc_z = h_acc if h_acc is not None else 0.0
         flags |= _HAS_GNSS
         if heading is not None and speed is not None and speed >= 1.0:
-            z[_Z_YAW] = math.radians(90.0 - heading)
+            yaw_z = math.radians(90.0 - heading)
             flags |= _HAS_HEADING
     if accel is not None or gyro is not None:
         if accel is None or gyro is None:
             raise MeasurementError("accel_m_s2 and gyro_rad_s come together from one IMU sample")
-        z[_Z_ACCEL : _Z_ACCEL + 3] = _floats3("accel_m_s2", accel)
-        z[_Z_GYRO : _Z_GYRO + 3] = _floats3("gyro_rad_s", gyro)
+        accel_z = _floats3("accel_m_s2", accel)
+        gyro_z = _floats3("gyro_rad_s", gyro)
         flags |= _HAS_IMU
     if steer is not None:
-        z[_Z_STEER] = _float("steer_rad", steer)
+        steer_z = _float("steer_rad", steer)
         flags |= _HAS_STEER
     if wheel is not None:
-        z[_Z_WHEEL] = _float("wheel_speed_rad_s", wheel) * params.r_wheel_m
+        wheel_z = _float("wheel_speed_rad_s", wheel) * params.r_wheel_m
         flags |= _HAS_WHEEL
+    z = (east, north, h_acc_z, yaw_z, *accel_z, *gyro_z, steer_z, wheel_z)
     x, P = np.empty(N_STATES), np.empty((N_STATES, N_STATES))
-    if _ekf_kernel(state.x, state.P, u, dt, params._packed, tuple(z), flags, x, P):
+    if _ekf_kernel(state.x, state.P, u, dt, params._packed, z, flags, x, P):
         raise MeasurementError(f"not finite: {_not_finite(meas)}")
     return EscooterKfState(x, P, origin)
 

@@ -212,3 +212,23 @@ def test_catch_cuts_the_drive_and_centres_the_steering() -> None:
     assert right.steering is not None and right.steering.steer_rate_rad_s > 0.0
     centred = p.step(lean_frame(0.02, steer=0.005), OperatorCommand(t_s=0.0), "catch", 0.01)
     assert centred.standstill  # within CENTRED_RAD: the supervisor ends the stop
+
+
+def test_the_speed_pis_float_path_is_its_array_path_bit_for_bit() -> None:
+    """``speed_pi_step`` on one vehicle's floats (written out, no ``where``/``clip`` calls) gives
+    the very floats its array path gives element by element: saturated both ways, inside, at the
+    limits, zero error, NaN."""
+    from core.control.speed import SpeedPiGains, speed_pi_step
+
+    rng = np.random.default_rng(11)
+    gains = SpeedPiGains(kp_a_s_m=8.0, ki_a_m=2.0, integral_limit_a=15.0, max_current_a=30.0)
+    n = 4000
+    integral = rng.uniform(-20.0, 20.0, n)
+    ref = rng.uniform(-6.0, 6.0, n)
+    speed = np.where(rng.random(n) < 0.1, ref, rng.uniform(-6.0, 6.0, n))  # some with zero error
+    integral[:4] = (15.0, -15.0, 30.0, math.nan)
+    new_i, current = speed_pi_step(integral, ref, speed, 0.01, gains)
+    for k in range(n):
+        one = speed_pi_step(float(integral[k]), float(ref[k]), float(speed[k]), 0.01, gains)
+        assert type(one[0]) is float and type(one[1]) is float
+        assert np.array_equal(np.array(one), np.array([new_i[k], current[k]]), equal_nan=True), k
