@@ -232,3 +232,24 @@ def test_the_speed_pis_float_path_is_its_array_path_bit_for_bit() -> None:
         one = speed_pi_step(float(integral[k]), float(ref[k]), float(speed[k]), 0.01, gains)
         assert type(one[0]) is float and type(one[1]) is float
         assert np.array_equal(np.array(one), np.array([new_i[k], current[k]]), equal_nan=True), k
+
+
+def test_the_wheel_split_float_path_is_its_array_path_bit_for_bit() -> None:
+    """``wheel_torques`` on one segway's floats gives the very floats of its array path: turns
+    beyond +-1, a torque that leaves no room for the difference, the wheel limit. (A NaN torque
+    is not compared: there np.clip's NaN bounds and Python's comparisons differ, in the float
+    path before as now; the supervisor stops on it.)"""
+    from core.control.segway import TurnParams, wheel_torques
+
+    rng = np.random.default_rng(12)
+    tp = TurnParams(k_yaw_nm_s=3.0, max_yaw_rate_rad_s=1.5, max_wheel_torque_nm=20.0)
+    n = 4000
+    torque = rng.uniform(-50.0, 50.0, n)
+    turn = rng.uniform(-1.5, 1.5, n)
+    yaw_rate = rng.uniform(-3.0, 3.0, n)
+    torque[:2] = (40.0, -40.0)
+    left, right, diff = wheel_torques(torque, turn, yaw_rate, tp)
+    for k in range(n):
+        one = wheel_torques(float(torque[k]), float(turn[k]), float(yaw_rate[k]), tp)
+        assert all(type(v) is float for v in one)
+        assert np.array_equal(np.array(one), np.array([left[k], right[k], diff[k]]), equal_nan=True), k
