@@ -64,12 +64,14 @@ class SensorFrame(NamedTuple):
     wheels: WheelsReading | None = None
 
 
-class PipelineOutput(NamedTuple):
+@dataclass(slots=True)
+class PipelineOutput:
     """What a pipeline's step gives the loop: the commands, the estimate, the internals, the stop's progress.
 
-    Immutable, as a named tuple rather than a frozen dataclass: one is made every cycle,
-    and a frozen dataclass's ``__init__`` (``object.__setattr__`` per field) costs three
-    times a named tuple's.
+    One is made every cycle and only read after: not frozen, because a frozen
+    dataclass's ``__init__`` (``object.__setattr__`` per field) costs four times a plain
+    one's (1.2 against 0.3 µs here). Treat it as read-only; ``dataclasses.replace``
+    makes a changed copy.
     """
 
     steering: SteeringCommand | None
