@@ -23,8 +23,8 @@ every step (EKF), so the gain follows the speed and the heading:
               P- = F P F^T + Q dt,  F = I + dt df/dx
     update    y = z - h(x-), H = dh/dx, one stacked update of whatever arrived:
               S = H P- H^T + R, K = P- H^T S^-1 (Cholesky), x = x- + K y,
-              P = (I - K H) P- (I - K H)^T + K R K^T (Joseph form, as filterpy's;
-              written symmetric, over the few states H selects: ``_joseph_update``).
+              P = (I - K H) P- (I - K H)^T + K R K^T (Joseph form, as filterpy's:
+              ``_joseph_update``), then P symmetrized.
 
 df/dx and dh/dx are analytic (``_rolling``, ``_f_and_jacobian``, ``_imu_and_jacobian``,
 ``_wheel_and_jacobian``: the model is), computed once per evaluation point together with
@@ -73,7 +73,7 @@ from core.estimation import (
     checked_scalar,
     checked_vector,
 )
-from core.estimation.kernel import compiled, inlined
+from core.estimation.kernel import compiled
 from core.models.leansteer import (
     IDELTA,
     IPHI,
@@ -621,10 +621,9 @@ def _ekf_kernel(
 
     if m > 0:
         _joseph_update(x, P, H, y, r, m)
-    else:  # predict only: the round-off asymmetry of F P F^T (the update writes P symmetric)
-        for i in range(n):
-            for j in range(i + 1, n):
-                P[i, j] = P[j, i] = 0.5 * (P[i, j] + P[j, i])
+    for i in range(n):  # symmetrize: the round-off asymmetry the update leaves
+        for j in range(i + 1, n):
+            P[i, j] = P[j, i] = 0.5 * (P[i, j] + P[j, i])
     return 0
 
 
@@ -633,41 +632,13 @@ def _joseph_update(x: FloatArray, P: FloatArray, H: FloatArray, y: FloatArray, r
     """The stacked update of the first ``m`` rows of ``H``, in place: x += K y and P in Joseph form.
 
     S = H P H^T + R (R = diag r), K = P H^T S^-1 (``_solve_spd``), x += K y and
-    P := (I - K H) P (I - K H)^T + K R K^T, as filterpy's ``update``, written symmetric
-    (the lower half, mirrored). For the optimal K that equals P - K (P H^T)^T, but the
-    Joseph form keeps P positive semi-definite under round-off where the difference does
-    not (a large H P H^T against R: P lost definiteness and S became singular, found by
-    the config property test; tests/core/estimation/test_escooter_kf.py makes the short
-    form fail where this one holds), and it is second order in K's round-off.
-
-    H selects few states: the IMU's rows touch (phi, phi_dot, delta, v), the steer
-    encoder's delta, the wheel's (delta, v), the GNSS's (X, Y, psi). K H has non-zero
-    columns only where H has, so in a cycle without a fix (nine in ten) every product is
-    taken over the states from phi on alone (``_JOSEPH_TAIL``): P H^T and H P H^T over
-    them, (I - K H) P = P - (K H)_t P_t, ((I - K H) P)(I - K H)^T = AP - AP_t (K H)_t^T;
-    with a fix, over all seven. The same sums as the dense form less terms that are zero
-    (tested equal to the dense form to 1e-12 of P).
-    """
-    for j in range(_JOSEPH_TAIL):
-        for a in range(m):
-            if H[a, j] != 0.0:
-                _joseph_from(x, P, H, y, r, m, 0)
-                return
-    _joseph_from(x, P, H, y, r, m, _JOSEPH_TAIL)
-
-
-_JOSEPH_TAIL = IPHI
-"""The first state the IMU, steering and wheel rows of H touch: the update without a fix starts there."""
-
-
-@inlined
-def _joseph_from(x: FloatArray, P: FloatArray, H: FloatArray, y: FloatArray, r: FloatArray, m: int,
-                 lo: int) -> None:
-    """``_joseph_update`` over the columns lo..n-1 of H (those before lo are zero).
-
-    Inlined where it is called with a constant ``lo``, so that every loop has a bound known
-    when compiled (an index list of the non-zero columns instead cost more than the dense
-    products it saved: the loops of 7 were no longer unrolled).
+    P := (I - K H) P (I - K H)^T + K R K^T, as filterpy's ``update`` (the lower half,
+    mirrored). For the optimal K that equals P - K (P H^T)^T, but the Joseph form keeps P
+    positive semi-definite under round-off where the difference does not (a large H P H^T
+    against R: P lost definiteness and S became singular once in the config property test;
+    tests/core/estimation/test_escooter_kf.py makes the short form fail where this holds).
+    H selects few states, but products over only those were no cheaper here: the whole
+    update is about a microsecond of a ~75 µs step.
     """
     n = N_STATES
     PHt = np.empty((n, m))
@@ -675,41 +646,41 @@ def _joseph_from(x: FloatArray, P: FloatArray, H: FloatArray, y: FloatArray, r: 
     for i in range(n):
         for a in range(m):
             acc = 0.0
-            for j in range(lo, n):
+            for j in range(n):
                 acc += P[i, j] * H[a, j]
             PHt[i, a] = Kt[a, i] = acc
     S = np.empty((m, m))
     for a in range(m):
         for b in range(m):
             acc = 0.0
-            for j in range(lo, n):
+            for j in range(n):
                 acc += H[a, j] * PHt[j, b]
             S[a, b] = acc
         S[a, a] += r[a]
     _solve_spd(S, Kt)
-    KH = np.empty((n, n))  # K H, its columns lo..n-1
+    A = np.empty((n, n))  # I - K H
     for i in range(n):
         acc = 0.0
         for a in range(m):
             acc += y[a] * Kt[a, i]
         x[i] += acc
-        for j in range(lo, n):
+        for j in range(n):
             acc = 0.0
             for a in range(m):
                 acc += Kt[a, i] * H[a, j]
-            KH[i, j] = acc
-    AP = np.empty((n, n))  # (I - K H) P
+            A[i, j] = (1.0 if i == j else 0.0) - acc
+    AP = np.empty((n, n))
     for i in range(n):
         for j in range(n):
-            acc = P[i, j]
-            for k in range(lo, n):
-                acc -= KH[i, k] * P[k, j]
+            acc = 0.0
+            for k in range(n):
+                acc += A[i, k] * P[k, j]
             AP[i, j] = acc
-    for i in range(n):  # AP (I - K H)^T + K R K^T, the lower half, mirrored
+    for i in range(n):
         for j in range(i + 1):
-            acc = AP[i, j]
-            for k in range(lo, n):
-                acc -= AP[i, k] * KH[j, k]
+            acc = 0.0
+            for k in range(n):
+                acc += AP[i, k] * A[j, k]
             for a in range(m):
                 acc += Kt[a, i] * r[a] * Kt[a, j]
             P[i, j] = P[j, i] = acc

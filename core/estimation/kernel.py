@@ -36,10 +36,3 @@ _F = TypeVar("_F", bound=Callable[..., Any])
 def compiled(fn: _F) -> _F:
     """``fn`` compiled by numba in nopython mode, cached on disk, with its own signature for mypy."""
     return cast(_F, numba.njit(cache=True, nogil=True)(fn))
-
-
-def inlined(fn: _F) -> _F:
-    """``compiled``, and inlined into each compiled caller (numba IR inlining): constant
-    arguments at a call site become constants of the inlined body, so its loops get fixed
-    bounds (the EKF's update over the states its H touches)."""
-    return cast(_F, numba.njit(cache=True, nogil=True, inline="always")(fn))

@@ -335,7 +335,7 @@ def test_the_kernels_solve_is_numpys(seed: int, m: int, k: int, indefinite: bool
     np.testing.assert_allclose(S @ X, B, rtol=1e-9, atol=1e-9)
 
 
-# --------------------------------------------------------------------------- the update over H's columns
+# --------------------------------------------------------------------------- the Joseph update
 
 # the columns each measurement's rows of H touch (``_ekf_kernel``): the shapes the update sees
 _H_PATTERN = {
@@ -388,8 +388,8 @@ _SETS = st.lists(st.sampled_from(("gnss", "imu", "steer", "wheel")), min_size=1,
 
 @settings(max_examples=300, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), sets=_SETS, zeros=st.booleans())
-def test_the_update_over_hs_columns_is_the_dense_joseph_form(seed: int, sets: list[str], zeros: bool) -> None:
-    """``_joseph_update`` (products over the columns H touches only) equals the dense Joseph form
+def test_the_kernels_update_is_the_dense_joseph_form(seed: int, sets: list[str], zeros: bool) -> None:
+    """``_joseph_update`` (the kernel's loops) equals the dense Joseph form in numpy
     on random covariances, H of every measurement set's shape (some of its entries zero by
     value when ``zeros``, as the IMU's omega_x row is) and noise: P to 1e-12 of its scale and
     exactly symmetric. x = x + K y to 1e-12, or cond(S) 1e-14 where S is ill-conditioned:
