@@ -203,8 +203,6 @@ def wheel_torques(
     ``turn`` -1 (full left) .. 1 (full right); the difference is bounded so that it never
     takes more than the torque the balance leaves to the wheel.
     """
-    if type(total_torque_nm) is float and type(turn) is float and type(yaw_rate_rad_s) is float:
-        return _wheel_torques_floats(total_torque_nm, turn, yaw_rate_rad_s, tp)
     c: Any = total_torque_nm
     rate_ref = -clip(turn, -1.0, 1.0) * tp.max_yaw_rate_rad_s
     diff = tp.k_yaw_nm_s * (rate_ref - yaw_rate_rad_s)
@@ -214,23 +212,6 @@ def wheel_torques(
     left: Any = clip(0.5 * (c - diff), -lim, lim)
     right: Any = clip(0.5 * (c + diff), -lim, lim)
     return left, right, cast(Num, diff)
-
-
-def _wheel_torques_floats(c: float, turn: float, yaw_rate_rad_s: float, tp: TurnParams) -> tuple[float, float, float]:
-    """``wheel_torques`` for one vehicle in Python floats: the same operations in the same
-    order, each ``clip`` written out (lo if v < lo else hi if v > hi else v)."""
-    turn = -1.0 if turn < -1.0 else 1.0 if turn > 1.0 else turn
-    rate_ref = -turn * tp.max_yaw_rate_rad_s
-    diff = tp.k_yaw_nm_s * (rate_ref - yaw_rate_rad_s)
-    lim = tp.max_wheel_torque_nm
-    room = 2.0 * lim - abs(c)
-    room = 0.0 if room < 0.0 else room  # clip(room, 0, inf)
-    diff = -room if diff < -room else room if diff > room else diff
-    left = 0.5 * (c - diff)
-    right = 0.5 * (c + diff)
-    left = -lim if left < -lim else lim if left > lim else left
-    right = -lim if right < -lim else lim if right > lim else right
-    return left, right, diff
 
 
 def settle_time_constant(poles: list[complex]) -> float:

@@ -40,8 +40,6 @@ def speed_pi_step(
     integral_a: Num, speed_ref_m_s: ArrayLike, speed_m_s: ArrayLike, dt_s: float, gains: SpeedPiGains
 ) -> tuple[Num, Num]:
     """(new integral (A), current set-point (A)) of one PI step of dt_s seconds."""
-    if type(integral_a) is float and type(speed_ref_m_s) is float and type(speed_m_s) is float:
-        return _speed_pi_floats(integral_a, speed_ref_m_s, speed_m_s, dt_s, gains)
     e = speed_ref_m_s - speed_m_s
     integral = integral_a
     raw = gains.kp_a_s_m * e + integral
@@ -50,22 +48,6 @@ def speed_pi_step(
     new_integral = clip(grown, -gains.integral_limit_a, gains.integral_limit_a)
     current = clip(gains.kp_a_s_m * e + new_integral, -gains.max_current_a, gains.max_current_a)
     return new_integral, current
-
-
-def _speed_pi_floats(
-    integral_a: float, speed_ref_m_s: float, speed_m_s: float, dt_s: float, gains: SpeedPiGains
-) -> tuple[float, float]:
-    """``speed_pi_step`` for one vehicle, in Python floats: the same operations in the same
-    order (``where`` and ``clip`` written out), without their calls."""
-    e = speed_ref_m_s - speed_m_s
-    raw = gains.kp_a_s_m * e + integral_a
-    i_max = gains.max_current_a
-    saturated_same_way = (raw >= i_max and e > 0) or (raw <= -i_max and e < 0)
-    grown = integral_a if saturated_same_way else integral_a + gains.ki_a_m * e * dt_s
-    lim = gains.integral_limit_a
-    new_integral = -lim if grown < -lim else lim if grown > lim else grown
-    out = gains.kp_a_s_m * e + new_integral
-    return new_integral, (-i_max if out < -i_max else i_max if out > i_max else out)
 
 
 def ramp_toward(value: Num, target: ArrayLike, max_rate: float, dt_s: float) -> Num:

@@ -215,8 +215,8 @@ def test_catch_cuts_the_drive_and_centres_the_steering() -> None:
 
 
 def test_the_speed_pis_float_path_is_its_array_path_bit_for_bit() -> None:
-    """``speed_pi_step`` on one vehicle's floats (written out, no ``where``/``clip`` calls) gives
-    the very floats its array path gives element by element: saturated both ways, inside, at the
+    """``speed_pi_step`` on one vehicle's floats (``where``/``clip`` in Python floats) gives
+    Python floats, the very floats its array path gives element by element: saturated both ways, inside, at the
     limits, zero error, NaN."""
     from core.control.speed import SpeedPiGains, speed_pi_step
 
@@ -235,7 +235,7 @@ def test_the_speed_pis_float_path_is_its_array_path_bit_for_bit() -> None:
 
 
 def test_the_wheel_split_float_path_is_its_array_path_bit_for_bit() -> None:
-    """``wheel_torques`` on one segway's floats gives the very floats of its array path: turns
+    """``wheel_torques`` on one segway's floats gives Python floats, the very floats of its array path: turns
     beyond +-1, a torque that leaves no room for the difference, the wheel limit. (A NaN torque
     is not compared: there np.clip's NaN bounds and Python's comparisons differ, in the float
     path before as now; the supervisor stops on it.)"""
