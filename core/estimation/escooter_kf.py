@@ -23,7 +23,8 @@ every step (EKF), so the gain follows the speed and the heading:
               P- = F P F^T + Q dt,  F = I + dt df/dx
     update    y = z - h(x-), H = dh/dx, one stacked update of whatever arrived:
               S = H P- H^T + R, K = P- H^T S^-1 (Cholesky), x = x- + K y,
-              P = P- - K (P- H^T)^T, then P symmetrized.
+              P = (I - K H) P- (I - K H)^T + K R K^T (Joseph form, as filterpy's:
+              ``_joseph_update``), then P symmetrized.
 
 df/dx and dh/dx are analytic (``_rolling``, ``_f_and_jacobian``, ``_imu_and_jacobian``,
 ``_wheel_and_jacobian``: the model is), computed once per evaluation point together with
@@ -56,7 +57,7 @@ with density ``q_speed``. Latitude/longitude become local east/north through pym
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import NamedTuple
 
@@ -172,9 +173,11 @@ class EscooterKfParams:
         )
 
 
-@dataclass(frozen=True, slots=True)
-class EscooterKfState:
-    """Estimate, covariance and the GNSS origin (lat, lon in degrees; None before the first fix)."""
+class EscooterKfState(NamedTuple):
+    """Estimate, covariance and the GNSS origin (lat, lon in degrees; None before the first fix).
+
+    Immutable, a named tuple: one is made every cycle (as ``EscooterMeasurements``).
+    """
 
     x: FloatArray
     P: FloatArray
@@ -617,58 +620,70 @@ def _ekf_kernel(
         m += 1
 
     if m > 0:
-        # S = H P H^T + R, K = P H^T S^-1, x += K y, and P in Joseph form, as filterpy's
-        # ``update``: P = (I - K H) P (I - K H)^T + K R K^T. For the optimal K it equals
-        # P - K (P H^T)^T, but it stays positive semi-definite under round-off where that
-        # difference does not (a large H P H^T against R, a large lever arm or roll rate:
-        # P lost definiteness and S became singular, found by the config property test).
-        PHt = np.empty((n, m))
-        Kt = np.empty((m, n))  # (P H^T)^T, then solved in place for K^T = S^-1 (P H^T)^T
-        for i in range(n):
-            for a in range(m):
-                acc = 0.0
-                for j in range(n):
-                    acc += P[i, j] * H[a, j]
-                PHt[i, a] = Kt[a, i] = acc
-        S = np.empty((m, m))
-        for a in range(m):
-            for b in range(m):
-                acc = 0.0
-                for j in range(n):
-                    acc += H[a, j] * PHt[j, b]
-                S[a, b] = acc
-            S[a, a] += r[a]
-        _solve_spd(S, Kt)
-        A = np.empty((n, n))  # I - K H
-        for i in range(n):
-            acc = 0.0
-            for a in range(m):
-                acc += y[a] * Kt[a, i]
-            x[i] += acc
-            for j in range(n):
-                acc = 0.0
-                for a in range(m):
-                    acc += Kt[a, i] * H[a, j]
-                A[i, j] = (1.0 if i == j else 0.0) - acc
-        AP = np.empty((n, n))
-        for i in range(n):
-            for j in range(n):
-                acc = 0.0
-                for k in range(n):
-                    acc += A[i, k] * P[k, j]
-                AP[i, j] = acc
-        for i in range(n):
-            for j in range(i + 1):
-                acc = 0.0
-                for k in range(n):
-                    acc += AP[i, k] * A[j, k]
-                for a in range(m):
-                    acc += Kt[a, i] * r[a] * Kt[a, j]
-                P[i, j] = P[j, i] = acc
+        _joseph_update(x, P, H, y, r, m)
     for i in range(n):  # symmetrize: the round-off asymmetry the update leaves
         for j in range(i + 1, n):
             P[i, j] = P[j, i] = 0.5 * (P[i, j] + P[j, i])
     return 0
+
+
+@compiled
+def _joseph_update(x: FloatArray, P: FloatArray, H: FloatArray, y: FloatArray, r: FloatArray, m: int) -> None:
+    """The stacked update of the first ``m`` rows of ``H``, in place: x += K y and P in Joseph form.
+
+    S = H P H^T + R (R = diag r), K = P H^T S^-1 (``_solve_spd``), x += K y and
+    P := (I - K H) P (I - K H)^T + K R K^T, as filterpy's ``update`` (the lower half,
+    mirrored). For the optimal K that equals P - K (P H^T)^T, but the Joseph form keeps P
+    positive semi-definite under round-off where the difference does not (a large H P H^T
+    against R: P lost definiteness and S became singular once in the config property test;
+    tests/core/estimation/test_escooter_kf.py makes the short form fail where this holds).
+    H selects few states, but products over only those were no cheaper here: the whole
+    update is about a microsecond of a ~75 µs step.
+    """
+    n = N_STATES
+    PHt = np.empty((n, m))
+    Kt = np.empty((m, n))  # (P H^T)^T, then solved in place for K^T = S^-1 (P H^T)^T
+    for i in range(n):
+        for a in range(m):
+            acc = 0.0
+            for j in range(n):
+                acc += P[i, j] * H[a, j]
+            PHt[i, a] = Kt[a, i] = acc
+    S = np.empty((m, m))
+    for a in range(m):
+        for b in range(m):
+            acc = 0.0
+            for j in range(n):
+                acc += H[a, j] * PHt[j, b]
+            S[a, b] = acc
+        S[a, a] += r[a]
+    _solve_spd(S, Kt)
+    A = np.empty((n, n))  # I - K H
+    for i in range(n):
+        acc = 0.0
+        for a in range(m):
+            acc += y[a] * Kt[a, i]
+        x[i] += acc
+        for j in range(n):
+            acc = 0.0
+            for a in range(m):
+                acc += Kt[a, i] * H[a, j]
+            A[i, j] = (1.0 if i == j else 0.0) - acc
+    AP = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            acc = 0.0
+            for k in range(n):
+                acc += A[i, k] * P[k, j]
+            AP[i, j] = acc
+    for i in range(n):
+        for j in range(i + 1):
+            acc = 0.0
+            for k in range(n):
+                acc += AP[i, k] * A[j, k]
+            for a in range(m):
+                acc += Kt[a, i] * r[a] * Kt[a, j]
+            P[i, j] = P[j, i] = acc
 
 
 @compiled
@@ -692,17 +707,24 @@ def _solve_spd(S: FloatArray, B: FloatArray) -> None:
                 L[i, i] = math.sqrt(acc)
             else:
                 L[i, j] = acc / L[j, j]
-    for c in range(k):  # L L^T X = B: forward, then back substitution
-        for i in range(m):
+    # L L^T X = B: forward, then back substitution, the k columns side by side (each
+    # column's substitution is a chain of dependent divisions; interleaved, the chains
+    # overlap: half the time of one column after the other, the same operations)
+    for i in range(m):
+        for c in range(k):
             acc = B[i, c]
             for t in range(i):
                 acc -= L[i, t] * B[t, c]
             B[i, c] = acc / L[i, i]
-        for i in range(m - 1, -1, -1):
+    for i in range(m - 1, -1, -1):
+        for c in range(k):
             acc = B[i, c]
             for t in range(i + 1, m):
                 acc -= L[t, i] * B[t, c]
             B[i, c] = acc / L[i, i]
+
+
+_ZERO3 = (0.0, 0.0, 0.0)
 
 
 def _float(name: str, value: object) -> float:
@@ -734,7 +756,10 @@ def escooter_kf_step(
     """
     dt = checked_dt(dt_s)
     u = checked_scalar("steer_rate_rad_s", steer_rate_rad_s)
-    z = [0.0] * _N_Z
+    # the measurement vector z (``_Z_*`` order) as locals, made one tuple for the kernel
+    east = north = h_acc_z = yaw_z = steer_z = wheel_z = 0.0
+    accel_z: tuple[float, ...] = _ZERO3
+    gyro_z: tuple[float, ...] = _ZERO3
     flags = 0
     origin = state.origin_deg
     # every field at once (a named tuple), each checked only when it arrived
@@ -750,26 +775,27 @@ def escooter_kf_step(
         lat, lon = gnss
         if origin is None:
             origin = (lat, lon)
-        z[_Z_EAST], z[_Z_NORTH] = _enu_m(lat, lon, origin)
-        z[_Z_H_ACC] = h_acc if h_acc is not None else 0.0
+        east, north = _enu_m(lat, lon, origin)
+        h_acc_z = h_acc if h_acc is not None else 0.0
         flags |= _HAS_GNSS
         if heading is not None and speed is not None and speed >= 1.0:
-            z[_Z_YAW] = math.radians(90.0 - heading)
+            yaw_z = math.radians(90.0 - heading)
             flags |= _HAS_HEADING
     if accel is not None or gyro is not None:
         if accel is None or gyro is None:
             raise MeasurementError("accel_m_s2 and gyro_rad_s come together from one IMU sample")
-        z[_Z_ACCEL : _Z_ACCEL + 3] = _floats3("accel_m_s2", accel)
-        z[_Z_GYRO : _Z_GYRO + 3] = _floats3("gyro_rad_s", gyro)
+        accel_z = _floats3("accel_m_s2", accel)
+        gyro_z = _floats3("gyro_rad_s", gyro)
         flags |= _HAS_IMU
     if steer is not None:
-        z[_Z_STEER] = _float("steer_rad", steer)
+        steer_z = _float("steer_rad", steer)
         flags |= _HAS_STEER
     if wheel is not None:
-        z[_Z_WHEEL] = _float("wheel_speed_rad_s", wheel) * params.r_wheel_m
+        wheel_z = _float("wheel_speed_rad_s", wheel) * params.r_wheel_m
         flags |= _HAS_WHEEL
+    z = (east, north, h_acc_z, yaw_z, *accel_z, *gyro_z, steer_z, wheel_z)
     x, P = np.empty(N_STATES), np.empty((N_STATES, N_STATES))
-    if _ekf_kernel(state.x, state.P, u, dt, params._packed, tuple(z), flags, x, P):
+    if _ekf_kernel(state.x, state.P, u, dt, params._packed, z, flags, x, P):
         raise MeasurementError(f"not finite: {_not_finite(meas)}")
     return EscooterKfState(x, P, origin)
 
@@ -786,9 +812,14 @@ def _not_finite(meas: EscooterMeasurements) -> str:
     return ", ".join(names) or "wheel speed times the wheel radius"
 
 
+def wrap_yaw(yaw_rad: float) -> float:
+    """A yaw (rad) wrapped to [-pi, pi] (the filter keeps it continuous)."""
+    return math.remainder(yaw_rad, 2.0 * math.pi)
+
+
 def wrapped_yaw(state: EscooterKfState) -> float:
     """The yaw estimate wrapped to [-pi, pi] (the filter keeps it continuous)."""
-    return math.remainder(float(state.x[IPSI]), 2.0 * math.pi)
+    return wrap_yaw(float(state.x[IPSI]))
 
 
 def with_state(state: EscooterKfState, **values: float) -> EscooterKfState:
@@ -796,7 +827,7 @@ def with_state(state: EscooterKfState, **values: float) -> EscooterKfState:
     x = state.x.copy()
     for k, v in values.items():
         x[STATE_NAMES.index(k)] = v
-    return replace(state, x=x)
+    return state._replace(x=x)
 
 
 __all__ = [
@@ -814,5 +845,6 @@ __all__ = [
     "escooter_kf_init",
     "escooter_kf_step",
     "with_state",
+    "wrap_yaw",
     "wrapped_yaw",
 ]
