@@ -26,7 +26,7 @@ import contextlib
 import itertools
 import threading
 from collections import deque
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from typing import Any
 
 from pydantic import BaseModel
@@ -78,6 +78,12 @@ class Envelope:
         return f"Envelope({self.topic!r}, t_s={self.t_s:.6f}, seq={self.seq}, {self.model_name})"
 
 
+_Take = Callable[["Envelope"], None]
+"""How the bus hands one envelope to a subscription or tap that takes its topic."""
+_Held = tuple[BaseModel, float, int]
+"""A topic's newest message when nobody took it: (model, t_s, seq), an ``Envelope`` once asked for."""
+
+
 class Subscription:
     """What one consumer receives: the newest message per topic and queued events."""
 
@@ -111,17 +117,24 @@ class Subscription:
         self._wake_scheduled = False
 
     # -- publisher side (any thread, never blocks) -------------------------------
-    def _deliver(self, env: Envelope, spec: Topic | None) -> None:
-        if self.topics is not None and env.topic not in self.topics:
-            return
-        if spec is not None and spec.keep == "all":
-            if len(self._events) >= self._event_depth:
-                self.dropped += 1
-            self._events.append(env)
-        else:
-            if env.topic in self._latest:
-                self.dropped += 1
-            self._latest[env.topic] = env
+    # The bus routes each topic to the subscriptions that take it (``TopicBus._routes``):
+    # these are called only with their own topics, a topic of the registry's ``keep``.
+    def _take_latest(self, env: Envelope) -> None:
+        latest = self._latest
+        if env.topic in latest:
+            self.dropped += 1
+        latest[env.topic] = env
+        if self._thread_waiters or self._aloop is not None:
+            self._wake()
+
+    def _take_event(self, env: Envelope) -> None:
+        if len(self._events) >= self._event_depth:
+            self.dropped += 1
+        self._events.append(env)
+        if self._thread_waiters or self._aloop is not None:
+            self._wake()
+
+    def _wake(self) -> None:
         if self._thread_waiters:
             self._thread_event.set()
         aloop = self._aloop
@@ -235,12 +248,11 @@ class Tap:
         self._queue: deque[Envelope] = deque(maxlen=maxlen)
         self.dropped = 0
 
-    def _deliver(self, env: Envelope, spec: Topic | None) -> None:
-        if self.topics is not None and env.topic not in self.topics:
-            return
-        if len(self._queue) >= self.maxlen:
+    def _take(self, env: Envelope) -> None:  # called by the bus with this tap's topics only
+        q = self._queue
+        if len(q) >= self.maxlen:
             self.dropped += 1
-        self._queue.append(env)
+        q.append(env)
 
     def drain(self, limit: int | None = None) -> list[Envelope]:
         out: list[Envelope] = []
@@ -253,6 +265,24 @@ class Tap:
                 break
         return out
 
+    def each(self, callback: Callable[[Envelope], None]) -> int:
+        """Give every queued message to ``callback``, oldest first, until the queue is empty; how many.
+
+        ``drain()`` without the lists, for a consumer that takes each message in the
+        thread that publishes (an offline run's subscribers, after each step).
+        """
+        q = self._queue
+        pop = q.popleft
+        n = 0
+        while q:
+            try:
+                env = pop()
+            except IndexError:
+                break
+            callback(env)
+            n += 1
+        return n
+
     def __len__(self) -> int:
         return len(self._queue)
 
@@ -261,12 +291,22 @@ class Tap:
 
 
 class TopicBus:
-    """In-process publish/subscribe over the topic registry; thread-safe, publish never blocks."""
+    """In-process publish/subscribe over the topic registry; thread-safe, publish never blocks.
+
+    Publishing costs what its subscribers need: the bus keeps, per topic, the subscriptions
+    and taps that take it (``_routes``, remade when one comes or goes), so a message goes
+    straight to those, and a message nobody takes is only counted and kept as the topic's
+    newest (its ``Envelope`` is made if ``latest`` asks for it). Every publish takes the
+    next sequence number either way: what a subscriber receives does not depend on who
+    else listens.
+    """
 
     def __init__(self, *, strict: bool = True) -> None:
         self._subscribers: tuple[Subscription | Tap, ...] = ()
         self._listened: frozenset[str] | None = frozenset()  # topics someone takes; None: all
-        self._latest: dict[str, Envelope] = {}
+        self._routes: dict[str, tuple[_Take, ...]] = {name: () for name in TOPIC_BY_NAME}
+        self._route_any: tuple[_Take, ...] = ()  # a topic outside the registry (strict=False)
+        self._latest: dict[str, Envelope | _Held] = {}
         self._counts: dict[str, int] = {}
         self._seq = itertools.count(1)
         self._strict = strict
@@ -275,35 +315,65 @@ class TopicBus:
     # -- publishing -----------------------------------------------------------------
     def publish(self, topic: str, message: BaseModel, t_s: float | None = None) -> Envelope:
         """Publish a model; ``t_s`` defaults to the message's own ``t_s``."""
+        env = self._publish(topic, message, t_s, True)
+        assert env is not None
+        return env
+
+    def put(self, topic: str, message: BaseModel, t_s: float | None = None) -> None:
+        """``publish`` without handing back the envelope (the loop's outbox): what nobody takes costs
+        a sequence number, a count and the topic's newest slot."""
+        self._publish(topic, message, t_s, False)
+
+    def _publish(self, topic: str, message: BaseModel, t_s: float | None, want: bool) -> Envelope | None:
         if t_s is None:
             t_s = float(getattr(message, "t_s", 0.0))
-        env = Envelope(topic, t_s, next(self._seq), message=message)
-        self._fan_out(env)
+        seq = next(self._seq)
+        route = self._routes.get(topic)
+        if route is None:
+            route = self._unknown(topic)
+        counts = self._counts
+        counts[topic] = counts.get(topic, 0) + 1
+        if not (route or want):
+            self._latest[topic] = (message, t_s, seq)
+            return None
+        env = Envelope(topic, t_s, seq, message=message)
+        self._latest[topic] = env
+        for take in route:
+            take(env)
         return env
 
     def publish_json(self, topic: str, model_name: str, data: bytes, t_s: float) -> Envelope:
         """Publish a message already encoded as JSON (from the process-isolated loop)."""
         env = Envelope(topic, t_s, next(self._seq), json=data, model_name=model_name)
-        self._fan_out(env)
+        route = self._routes.get(topic)
+        if route is None:
+            route = self._unknown(topic)
+        self._latest[topic] = env
+        self._counts[topic] = self._counts.get(topic, 0) + 1
+        for take in route:
+            take(env)
         return env
 
-    def _fan_out(self, env: Envelope) -> None:
-        spec = TOPIC_BY_NAME.get(env.topic)
-        if spec is None and self._strict:
-            raise KeyError(f"unknown topic {env.topic!r}")
-        self._latest[env.topic] = env
-        self._counts[env.topic] = self._counts.get(env.topic, 0) + 1
-        for sub in self._subscribers:
-            sub._deliver(env, spec)
+    def _unknown(self, topic: str) -> tuple[_Take, ...]:
+        """The route of a topic outside the registry: refused by a strict bus, else to every catch-all."""
+        if self._strict:
+            raise KeyError(f"unknown topic {topic!r}")
+        return self._route_any
 
     # -- reading -----------------------------------------------------------------------
     def latest(self, topic: str) -> Envelope | None:
         """The newest message published on a topic, if any."""
-        return self._latest.get(topic)
+        held = self._latest.get(topic)
+        if held is None or isinstance(held, Envelope):
+            return held
+        message, t_s, seq = held  # published while nobody took the topic: its envelope now
+        return Envelope(topic, t_s, seq, message=message)
 
     def latest_message(self, topic: str) -> Any:
-        env = self._latest.get(topic)
-        return None if env is None else env.message
+        held = self._latest.get(topic)
+        if held is None:
+            return None
+        return held.message if isinstance(held, Envelope) else held[0]
 
     def counts(self) -> dict[str, int]:
         """Messages published per topic since the bus was made."""
@@ -349,13 +419,22 @@ class TopicBus:
             self._update_listened()
 
     def _update_listened(self) -> None:
-        topics: set[str] = set()
-        for sub in self._subscribers:
-            if sub.topics is None:
-                self._listened = None
-                return
-            topics |= sub.topics
-        self._listened = frozenset(topics)
+        """Remake who takes what (under ``_sub_lock``): the topics listened to and each topic's route."""
+        subs = self._subscribers
+        names = set(TOPIC_BY_NAME)
+        for sub in subs:
+            if sub.topics is not None:
+                names |= sub.topics  # a non-strict bus may be asked for topics outside the registry
+        routes: dict[str, tuple[_Take, ...]] = {}
+        for name in names:
+            spec = TOPIC_BY_NAME.get(name)
+            routes[name] = tuple(_take_of(sub, spec) for sub in subs if sub.topics is None or name in sub.topics)
+        self._route_any = tuple(_take_of(sub, None) for sub in subs if sub.topics is None)
+        self._routes = routes
+        if any(sub.topics is None for sub in subs):
+            self._listened = None
+        else:
+            self._listened = frozenset(name for sub in subs if sub.topics is not None for name in sub.topics)
 
     def listened(self, topic: str) -> bool:
         """Does any subscription or tap take ``topic`` (one taking every topic counts)?
@@ -369,3 +448,10 @@ class TopicBus:
     @property
     def subscriber_count(self) -> int:
         return len(self._subscribers)
+
+
+def _take_of(sub: Subscription | Tap, spec: Topic | None) -> _Take:
+    """What the bus calls to give ``sub`` one message of a topic with registry entry ``spec``."""
+    if isinstance(sub, Tap):
+        return sub._take
+    return sub._take_event if spec is not None and spec.keep == "all" else sub._take_latest

@@ -98,15 +98,18 @@ class BusOutbox:
         self._last_view: dict[str, float] = {}
 
     def emit(self, topic: str, message: BaseModel) -> None:
-        env = self.bus.publish(topic, message)
+        bus = self.bus
         view = DERIVED_VIEWS.get(topic)
-        if view is not None and self.bus.listened(view):  # a view nobody takes is not made
-            min_interval = self.view_min_interval_s.get(topic, 0.0)
-            if env.t_s - self._last_view.get(topic, -math.inf) < min_interval:
-                return
-            self._last_view[topic] = env.t_s
-            for name, derived in derive(topic, message, self.epoch_ns):
-                self.bus.publish(name, derived, t_s=env.t_s)
+        if view is None or not bus.listened(view):  # a view nobody takes is not made
+            bus.put(topic, message)  # and a message nobody takes costs next to nothing (TopicBus)
+            return
+        env = bus.publish(topic, message)
+        min_interval = self.view_min_interval_s.get(topic, 0.0)
+        if env.t_s - self._last_view.get(topic, -math.inf) < min_interval:
+            return
+        self._last_view[topic] = env.t_s
+        for name, derived in derive(topic, message, self.epoch_ns):
+            bus.put(name, derived, t_s=env.t_s)
 
     def end_cycle(self) -> None:
         pass

@@ -379,6 +379,9 @@ def _cut_commands(t_s: float) -> tuple[SteeringCommand, DriveCommand, WheelsComm
 
 
 _HARDWARE_SECTIONS = ("vehicle", "motors", "calibration", "drivers", "simulation")
+_CONTROL_READS = (("steering", "/steering"), ("drive", "/drive"), ("wheels", "/wheels"), ("estop", "/estop_input"))
+"""The sensors the control cycle reads, in order, and the topic of each one's readings."""
+_COMMAND_TOPICS = {"steering": "/cmd/steering", "drive": "/cmd/drive", "wheels": "/cmd/wheels"}
 
 
 class ControlLoop:
@@ -449,6 +452,8 @@ class ControlLoop:
         self._drive_health_src: DriveReading | None = None  # newest drive reading, faulted or not
         self._drive_health_t = -math.inf
         self._due: dict[str, float] = {}
+        self._plan_tasks: object = None  # the TasksConfig that ``_plan`` was made of
+        self._plan: tuple[tuple[str, float], ...] = ()  # (task, period s) in the order a step runs them
         self.schedule(0.0)
 
     @staticmethod
@@ -541,12 +546,12 @@ class ControlLoop:
         self._active = False
 
     def _wrote(self, role: str, cmd: BaseModel) -> None:
-        self.outbox.emit(f"/cmd/{role}", cmd)
+        self.outbox.emit(_COMMAND_TOPICS[role], cmd)
         if self.on_actuator_write is not None:
             self.on_actuator_write(role, cmd)
 
-    def _read(self, role: str, t_s: float, errors: dict[str, str]) -> Any:
-        d = getattr(self.drivers, role)
+    def _read(self, role: str, t_s: float, errors: dict[str, str], d: Any) -> Any:
+        """The new reading of driver ``d`` in ``role`` (None: none, or an error kept in ``errors``)."""
         if d is None or getattr(d, "lifecycle", None) == Lifecycle.FAULT:
             return None
         try:
@@ -764,7 +769,7 @@ class ControlLoop:
     # ---------------------------------------------------------------- tasks
     def _imu_task(self, t_s: float) -> None:
         errors: dict[str, str] = {}
-        sample = self._read("imu", t_s, errors)
+        sample = self._read("imu", t_s, errors, self.drivers.imu)
         valid = self.supervisor.check_readings(t_s, {"imu": sample}, errors)
         good = valid.get("imu")
         if sample is not None:
@@ -778,7 +783,7 @@ class ControlLoop:
         if self.drivers.gnss is None:
             return
         errors: dict[str, str] = {}
-        fix = self._read("gnss", t_s, errors)
+        fix = self._read("gnss", t_s, errors, self.drivers.gnss)
         valid = self.supervisor.check_readings(t_s, {"gnss": fix}, errors)
         if fix is not None:
             self.outbox.emit("/gnss", fix)
@@ -792,10 +797,14 @@ class ControlLoop:
         sup.service_estop(t_s)
         # 2. the other sensors
         errors: dict[str, str] = {}
-        raw = {role: self._read(role, t_s, errors) for role in ("steering", "drive", "wheels", "estop")}
-        for role, reading in raw.items():
+        raw: dict[str, Any] = {}
+        emit = self.outbox.emit
+        drivers = self.drivers
+        for role, topic in _CONTROL_READS:
+            reading = self._read(role, t_s, errors, getattr(drivers, role))
+            raw[role] = reading
             if reading is not None:
-                self.outbox.emit("/estop_input" if role == "estop" else f"/{role}", reading)
+                emit(topic, reading)
         valid = sup.check_readings(t_s, raw, errors)
         drive_raw = raw.get("drive")
         if isinstance(drive_raw, DriveReading):  # battery and temperature limits (seam 3)
@@ -879,8 +888,12 @@ class ControlLoop:
         self.outbox.end_cycle()
 
     def _write(self, t_s: float, output: PipelineOutput) -> None:
-        for role, cmd in (("steering", output.steering), ("drive", output.drive), ("wheels", output.wheels)):
-            d = getattr(self.drivers, role)
+        drivers = self.drivers
+        writes: tuple[tuple[str, Any, BaseModel | None], ...] = (
+            ("steering", drivers.steering, output.steering), ("drive", drivers.drive, output.drive),
+            ("wheels", drivers.wheels, output.wheels),
+        )
+        for role, d, cmd in writes:
             if d is None or cmd is None:
                 continue
             try:
@@ -896,16 +909,18 @@ class ControlLoop:
         comp = sorted(self._win_compute)
         self.outbox.emit(
             "/loop",
-            LoopStats(
-                t_s=t_s,
+            # the loop's own numbers: built without validation (core.messages.trusted)
+            trusted(
+                LoopStats,
+                t_s=float(t_s),
                 cycles=len(lat),
-                period_s=self.config.tasks.control_period_s,
+                period_s=float(self.config.tasks.control_period_s),
                 lateness_p50_s=percentile(lat, 50),
                 lateness_p99_s=percentile(lat, 99),
-                lateness_max_s=lat[-1] if lat else 0.0,
+                lateness_max_s=float(lat[-1]) if lat else 0.0,
                 compute_p99_s=percentile(comp, 99),
-                overruns=self._win_overruns,
-                consecutive_overruns=self.consecutive_overruns,
+                overruns=int(self._win_overruns),
+                consecutive_overruns=int(self.consecutive_overruns),
             ),
         )
         self._win_lateness.clear()
@@ -991,24 +1006,28 @@ class ControlLoop:
         ``run()`` paces this in real time; ``core.runtime.offline`` calls it on a
         ``SteppedClock`` as fast as the CPU allows. Call ``schedule()`` first.
         """
-        config_tasks = self.config.tasks
-        period = {
-            "imu": config_tasks.imu_period_s,
-            "gnss": config_tasks.gnss_period_s,
-            "control": config_tasks.control_period_s,
-            "telemetry": config_tasks.telemetry_period_s,
-        }
+        tasks = self.config.tasks
+        if tasks is not self._plan_tasks:  # (a config applied in the control task takes effect next step)
+            self._plan_tasks = tasks
+            self._plan = (
+                ("imu", tasks.imu_period_s),
+                ("gnss", tasks.gnss_period_s),
+                ("control", tasks.control_period_s),
+                ("telemetry", tasks.telemetry_period_s),
+            )
         due = self._due
-        for name in ("imu", "gnss", "control", "telemetry"):
-            if due[name] > now + DUE_EPS_S:
+        clock = self.clock
+        for name, period in self._plan:
+            due_s = due[name]
+            if due_s > now + DUE_EPS_S:
                 continue
             try:
-                if name == "imu":
+                if name == "control":
+                    self._control_task(now, due_s, period)
+                elif name == "imu":
                     self._imu_task(now)
                 elif name == "gnss":
                     self._gnss_task(now)
-                elif name == "control":
-                    self._control_task(now, due[name], period[name])
                 else:
                     self._telemetry_task(now)
             except Exception as exc:  # never let a bug leave the actuators as they were
@@ -1017,14 +1036,14 @@ class ControlLoop:
                 self.warnings.append(tb)
                 if self._active:
                     self._cut(now)
-            next_due = due[name] + period[name]
-            after = self.clock.now()
+            next_due = due_s + period
+            after = clock.now()
             if next_due <= after:
-                skipped = math.floor((after - next_due) / period[name]) + 1
+                skipped = math.floor((after - next_due) / period) + 1
                 if name == "control":
                     self.missed += skipped
                     self._missed_before += skipped
-                next_due += skipped * period[name]
+                next_due += skipped * period
             due[name] = next_due
 
     def finish(self, t_s: float) -> None:

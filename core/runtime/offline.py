@@ -182,15 +182,6 @@ def first_stop(events: Iterable[SupervisorEvent]) -> SupervisorEvent | None:
     return None
 
 
-def _drain(tap: Tap, callback: Callable[[Envelope], None]) -> None:
-    while True:
-        batch = tap.drain(10_000)
-        if not batch:
-            return
-        for env in batch:
-            callback(env)
-
-
 def _open(loop: ControlLoop) -> None:
     """Open the drivers as the runtime does: a failure is a FAULT with its reason, not an exception."""
     try:
@@ -274,9 +265,9 @@ def run_offline(
             events.append(msg)
 
     def dispatch() -> None:
-        _drain(events_tap, collect_event)
+        events_tap.each(collect_event)
         for tap, callback in taps:
-            _drain(tap, callback)
+            tap.each(callback)
         if rec_tap is not None and recorder is not None and len(rec_tap) > RECORDER_BACKLOG:
             # let the recorder's thread catch up: nothing is dropped offline
             waited_since, backlog = time.monotonic(), len(rec_tap)
@@ -297,6 +288,8 @@ def run_offline(
         t0 = clock.now()
         end = t0 + duration_s
         loop.schedule(t0)
+        replies = link.replies
+        answered = 0  # replies already looked at for a refusal that ends the run
         while True:
             t_next = loop.next_due_s()
             if t_next > end + DUE_EPS_S:
@@ -306,8 +299,12 @@ def run_offline(
             dispatch()
             if progress is not None:
                 progress(clock.now())
-            if loop.stop_requested or any(stop_kinds is None or r.kind in stop_kinds for r in link.refused):
+            if loop.stop_requested:
                 break
+            if len(replies) > answered:
+                new_replies, answered = replies[answered:], len(replies)
+                if any(not r.ok and (stop_kinds is None or r.kind in stop_kinds) for r in new_replies):
+                    break
             if until is not None and until(loop):
                 break
         loop.finish(clock.now())

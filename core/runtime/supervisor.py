@@ -78,6 +78,7 @@ from core.messages import (
     SupervisorStatus,
     WheelsCommand,
     WheelsReading,
+    trusted,
 )
 from core.runtime.api import Refused
 
@@ -283,8 +284,10 @@ class Supervisor:
         return self.mode != "hold"
 
     def status(self, t_s: float) -> SupervisorStatus:
-        return SupervisorStatus(
-            t_s=t_s, state=self.state, reason=self.reason, stop_category=self.stop_category,
+        # the supervisor's own values, of the fields' types: built without validation (``trusted``)
+        return trusted(
+            SupervisorStatus,
+            t_s=float(t_s), state=self.state, reason=self.reason, stop_category=self.stop_category,
             first_cause=self.first_cause, first_cause_source=self.first_cause_source, chain=tuple(self.chain),
             awaiting_catch=self.awaiting_catch,
         )
@@ -910,12 +913,17 @@ class Supervisor:
                                     "monitor:battery"))
         else:
             self._battery_low_since = None
+        warned = self._drive_warned
+        # each warning's text is made only when it is given (formatting it every cycle cost
+        # more than the checks); a figure back past its hysteresis allows the warning again
         if start is not None:
-            self._drive_warn(
-                "battery", v < start, v > start + BATTERY_HYSTERESIS_V,
-                f"battery low: input voltage {v:.1f} V below the cut-off start {start:g} V "
-                "(the VESC is limiting current)",
-            )
+            if v < start:
+                if "battery" not in warned:
+                    self._drive_warn("battery",
+                                     f"battery low: input voltage {v:.1f} V below the cut-off start {start:g} V "
+                                     "(the VESC is limiting current)")
+            elif v > start + BATTERY_HYSTERESIS_V:
+                warned.discard("battery")
         for key, what, temp, t_start, t_end in (
             ("fet", "FET", reading.fet_temp_c, d.fet_temp_start_c, d.fet_temp_end_c),
             ("motor", "motor", reading.motor_temp_c, d.motor_temp_start_c, d.motor_temp_end_c),
@@ -923,23 +931,23 @@ class Supervisor:
             if temp is None or not math.isfinite(temp):
                 continue
             if t_start is not None:
-                self._drive_warn(
-                    key, temp > t_start, temp < t_start - TEMP_HYSTERESIS_C,
-                    f"{what} temperature {temp:.1f} degC past its limit start {t_start:g} degC "
-                    "(the VESC is limiting current)",
-                )
+                if temp > t_start:
+                    if key not in warned:
+                        self._drive_warn(key,
+                                         f"{what} temperature {temp:.1f} degC past its limit start {t_start:g} degC "
+                                         "(the VESC is limiting current)")
+                elif temp < t_start - TEMP_HYSTERESIS_C:
+                    warned.discard(key)
             if t_end is not None and temp >= t_end and self.state == S.RUNNING:
                 self.trip(t_s, Trip(S.STOPPING, 2,
                                     f"temperature: {what} {temp:.1f} degC at its limit end {t_end:g} degC "
                                     "(the VESC allows no current)",
                                     f"monitor:{key}_temperature"))
 
-    def _drive_warn(self, key: str, bad: bool, recovered: bool, text: str) -> None:
-        if bad and key not in self._drive_warned:
-            self._drive_warned.add(key)
-            self._warn(text)
-        elif recovered:
-            self._drive_warned.discard(key)
+    def _drive_warn(self, key: str, text: str) -> None:
+        """Give a drive health warning once per excursion (``check_drive_limits`` says when)."""
+        self._drive_warned.add(key)
+        self._warn(text)
 
 
 def _no_check(sup: Supervisor, reading: object) -> str | None:
