@@ -80,8 +80,8 @@ class Envelope:
 
 _Take = Callable[["Envelope"], None]
 """How the bus hands one envelope to a subscription or tap that takes its topic."""
-_Held = tuple[BaseModel, float, int]
-"""A topic's newest message when nobody took it: (model, t_s, seq), an ``Envelope`` once asked for."""
+_Held = tuple[BaseModel, float | None, int]
+"""A topic's newest message nobody took: (model, t_s or None for its own, seq); an ``Envelope`` when asked."""
 
 
 class Subscription:
@@ -322,7 +322,13 @@ class TopicBus:
     def put(self, topic: str, message: BaseModel, t_s: float | None = None) -> None:
         """``publish`` without handing back the envelope (the loop's outbox): what nobody takes costs
         a sequence number, a count and the topic's newest slot."""
-        self._publish(topic, message, t_s, False)
+        route = self._routes.get(topic)
+        if route is None or route:
+            self._publish(topic, message, t_s, False)
+            return
+        counts = self._counts
+        counts[topic] = counts.get(topic, 0) + 1
+        self._latest[topic] = (message, t_s, next(self._seq))
 
     def _publish(self, topic: str, message: BaseModel, t_s: float | None, want: bool) -> Envelope | None:
         if t_s is None:
@@ -334,7 +340,7 @@ class TopicBus:
         counts = self._counts
         counts[topic] = counts.get(topic, 0) + 1
         if not (route or want):
-            self._latest[topic] = (message, t_s, seq)
+            self._latest[topic] = (message, t_s, seq)  # (``put`` keeps this case to itself)
             return None
         env = Envelope(topic, t_s, seq, message=message)
         self._latest[topic] = env
@@ -367,6 +373,8 @@ class TopicBus:
         if held is None or isinstance(held, Envelope):
             return held
         message, t_s, seq = held  # published while nobody took the topic: its envelope now
+        if t_s is None:
+            t_s = float(getattr(message, "t_s", 0.0))
         return Envelope(topic, t_s, seq, message=message)
 
     def latest_message(self, topic: str) -> Any:

@@ -53,7 +53,7 @@ from core.messages import Message, trusted
 from core.runtime.bus import TopicBus
 from core.runtime.loop import Request
 from core.runtime.supervisor import LocalEstopLatch
-from core.runtime.topics import DERIVED_VIEWS, MODEL_BY_NAME, derive
+from core.runtime.topics import DERIVED_FROM, DERIVED_VIEWS, MODEL_BY_NAME, derive
 
 FRAME_HEADER = struct.Struct("<I")
 MAX_PENDING_BYTES = 8 * 1024 * 1024
@@ -99,9 +99,8 @@ class BusOutbox:
 
     def emit(self, topic: str, message: BaseModel) -> None:
         bus = self.bus
-        view = DERIVED_VIEWS.get(topic)
-        if view is None or not bus.listened(view):  # a view nobody takes is not made
-            bus.put(topic, message)  # and a message nobody takes costs next to nothing (TopicBus)
+        if topic not in DERIVED_FROM or not bus.listened(DERIVED_VIEWS[topic]):  # a view nobody takes is not made
+            bus.put(topic, message)  # and a message nobody takes costs next to nothing (TopicBus.put)
             return
         env = bus.publish(topic, message)
         min_interval = self.view_min_interval_s.get(topic, 0.0)

@@ -379,6 +379,7 @@ def _cut_commands(t_s: float) -> tuple[SteeringCommand, DriveCommand, WheelsComm
 
 
 _HARDWARE_SECTIONS = ("vehicle", "motors", "calibration", "drivers", "simulation")
+_ROLES = ("imu", "gnss", "steering", "drive", "wheels", "estop")
 _CONTROL_READS = (("steering", "/steering"), ("drive", "/drive"), ("wheels", "/wheels"), ("estop", "/estop_input"))
 """The sensors the control cycle reads, in order, and the topic of each one's readings."""
 _COMMAND_TOPICS = {"steering": "/cmd/steering", "drive": "/cmd/drive", "wheels": "/cmd/wheels"}
@@ -458,7 +459,7 @@ class ControlLoop:
 
     @staticmethod
     def _roles(drivers: DriverSet) -> list[str]:
-        return [r for r in ("imu", "gnss", "steering", "drive", "wheels", "estop") if getattr(drivers, r) is not None]
+        return [r for r in _ROLES if getattr(drivers, r) is not None]
 
     # ---------------------------------------------------------------- publishing helpers
     def _on_event(self, event: SupervisorEvent) -> None:
@@ -472,9 +473,11 @@ class ControlLoop:
     # ---------------------------------------------------------------- driver helpers
     def _driver_states(self) -> dict[str, str]:
         out = {}
-        for role in self._roles(self.drivers):
-            d = getattr(self.drivers, role)
-            out[role] = f"{getattr(d, 'kind', '?')} ({getattr(d, 'lifecycle', '?')})"
+        drivers = self.drivers
+        for role in _ROLES:
+            d = getattr(drivers, role)
+            if d is not None:
+                out[role] = f"{getattr(d, 'kind', '?')} ({getattr(d, 'lifecycle', '?')})"
         return out
 
     def _faulted(self) -> list[str]:

@@ -194,7 +194,12 @@ def _estimate_finite(est: LeanSteerEstimate | SegwayEstimate) -> bool:
     values, without building a dict or testing each value's type every cycle.
     """
     getter = _FLOAT_FIELDS.get(type(est)) or _float_fields(type(est))
-    return all(map(_isfinite, getter(est.__dict__))) and all(map(_isfinite, est.covariance_diag))
+    values, cov = getter(est.__dict__), est.covariance_diag
+    # A finite sum has only finite terms (NaN and inf carry into a sum); only a sum that is
+    # not finite, which finite values may also give by overflowing, needs each value tested.
+    if _isfinite(sum(values)) and _isfinite(sum(cov)):
+        return True
+    return all(map(_isfinite, values)) and all(map(_isfinite, cov))
 
 
 class Supervisor:
@@ -225,6 +230,8 @@ class Supervisor:
         self._warn = warn or (lambda m: None)
         self.roles = tuple(roles) if roles is not None else self._configured_roles(config)
         self._staleness_cache: tuple[object, tuple[str, ...], tuple[tuple[str, float], ...]] | None = None
+        self._wheel_limit_of: object = None  # the config ``_wheel_limit`` was found in
+        self._wheel_limit = math.inf
         self.state = S.IDLE
         self.reason = "starting"
         self.stop_category: StopCategory | None = None
@@ -596,6 +603,10 @@ class Supervisor:
     def _imu_invalid(self, reading: ImuSample) -> str | None:
         gx, gy, gz = reading.gyro_rad_s
         ax, ay, az = reading.accel_m_s2
+        g, a = MAX_GYRO_RAD_S, MAX_ACCEL_M_S2
+        # a plausible reading in one pass (NaN and inf fail every comparison); the verdict below
+        if -g <= gx <= g and -g <= gy <= g and -g <= gz <= g and -a <= ax <= a and -a <= ay <= a and -a <= az <= a:
+            return None
         if not (_isfinite(gx) and _isfinite(gy) and _isfinite(gz) and _isfinite(ax) and _isfinite(ay)
                 and _isfinite(az)):
             return "imu reading not finite"
@@ -618,7 +629,7 @@ class Supervisor:
         if not (_isfinite(reading.erpm) and _isfinite(speed) and _isfinite(reading.motor_current_a)
                 and _isfinite(volts)):
             return "drive reading not finite"
-        if abs(speed) > self._max_wheel_speed_rad_s:
+        if abs(speed) > self._max_wheel_speed():
             return f"drive wheel speed {speed:.1f} rad/s out of range"
         if not (0.0 <= volts <= MAX_INPUT_VOLTAGE_V):
             return f"drive input voltage {volts:.1f} V out of range"
@@ -626,10 +637,14 @@ class Supervisor:
             return f"drive controller fault code {reading.fault_code} ({fault_name(reading.fault_code)})"
         return None
 
-    @property
-    def _max_wheel_speed_rad_s(self) -> float:
-        drive = self.config.motors.drive
-        return (drive.max_wheel_speed_rad_s if drive else 100.0) * MAX_WHEEL_SPEED_FACTOR
+    def _max_wheel_speed(self) -> float:
+        """The drive wheel speed beyond which a reading is implausible (rad/s), looked up once per config."""
+        config = self.config
+        if config is not self._wheel_limit_of:
+            drive = config.motors.drive
+            self._wheel_limit = (drive.max_wheel_speed_rad_s if drive else 100.0) * MAX_WHEEL_SPEED_FACTOR
+            self._wheel_limit_of = config
+        return self._wheel_limit
 
     def _wheels_invalid(self, reading: WheelsReading) -> str | None:
         left, right = reading.left_speed_rad_s, reading.right_speed_rad_s

@@ -48,6 +48,7 @@ from core.messages import (
     SupervisorStatus,
     WheelsCommand,
     WheelsReading,
+    trusted,
 )
 from core.runtime import foxglove
 from core.runtime.api import CalibrationProgress
@@ -315,13 +316,16 @@ def drive_health(reading: DriveReading, t_s: float | None = None) -> DriveHealth
                reading.fet_temp_c, reading.motor_temp_c)
     if not all(v is None or math.isfinite(v) for v in figures):
         return None
-    return DriveHealth(
-        t_s=reading.t_s if t_s is None else t_s,
-        input_voltage_v=reading.input_voltage_v,
-        input_current_a=reading.input_current_a if reading.input_current_a is not None else 0.0,
-        motor_current_a=reading.motor_current_a,
-        fet_temp_c=reading.fet_temp_c,
-        motor_temp_c=reading.motor_temp_c,
-        fault_code=reading.fault_code,
+    # a reading's own values (validated by its driver), of the fields' types: built ``trusted``
+    fet, motor = reading.fet_temp_c, reading.motor_temp_c
+    return trusted(
+        DriveHealth,
+        t_s=float(reading.t_s if t_s is None else t_s),
+        input_voltage_v=float(reading.input_voltage_v),
+        input_current_a=float(reading.input_current_a) if reading.input_current_a is not None else 0.0,
+        motor_current_a=float(reading.motor_current_a),
+        fet_temp_c=None if fet is None else float(fet),
+        motor_temp_c=None if motor is None else float(motor),
+        fault_code=int(reading.fault_code),
         fault_name=fault_name(reading.fault_code),
     )

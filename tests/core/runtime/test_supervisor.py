@@ -470,6 +470,27 @@ def test_a_finite_estimate_passes_and_is_kept() -> None:
     assert sup.state == S.RUNNING and sup.last_estimate is out.estimate
 
 
+@pytest.mark.parametrize("values", [
+    (1e308, 1e308, -1e308, 1.0),  # finite values whose sum overflows: still finite
+    (math.inf, -math.inf, 0.0, 0.0),  # not finite terms whose sum is NaN
+    (math.nan, 0.0, 0.0, 0.0),
+    (1e308, 1e308, math.inf, 0.0),
+    (0.1, -2.0, 3.0, 1e-300),
+])
+@pytest.mark.parametrize("where", ["fields", "covariance"])
+def test_estimate_finite_is_each_value_finite(values: tuple[float, ...], where: str) -> None:
+    """The check sums first (one C call); its verdict is each value's ``math.isfinite``, overflow or not."""
+    from core.messages import trusted
+    from core.runtime.supervisor import _estimate_finite
+
+    fields = dict(zip(("x_m", "y_m", "roll_rad", "speed_m_s"), values, strict=True)) if where == "fields" else {}
+    cov = (0.1,) * 3 + values if where == "covariance" else (0.1,) * 7
+    base: dict[str, object] = {"t_s": 0.05, "x_m": 0.0, "y_m": 0.0, "yaw_rad": 0.0, "roll_rad": 0.0,
+                               "roll_rate_rad_s": 0.0, "steer_rad": 0.0, "speed_m_s": 1.0, "covariance_diag": cov}
+    est = trusted(LeanSteerEstimate, **{**base, **fields})  # type: ignore[arg-type]
+    assert _estimate_finite(est) == all(math.isfinite(v) for v in values)
+
+
 def test_staleness_follows_a_new_config_and_new_roles() -> None:
     sup, _ = running()
     cfg = sup.config
