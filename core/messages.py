@@ -314,10 +314,12 @@ def trusted(cls: type[_M], **values: Any) -> _M:
     same but costs more than the validation it skips (pydantic 2 builds it in Python).
     """
     entry = _TEMPLATES.get(cls)
-    template, required, names = entry if entry is not None else _template(cls)
-    if len(values) == len(names) and tuple(values) == names:
+    if entry is None:
+        entry = _template(cls)
+    if tuple(values) == entry[2]:
         data = values  # every field, in declaration order: the call's own kwargs dict is the field dict
     else:
+        template, required, _ = entry
         data = dict(template)  # field order, which the serializer keeps
         data.update(values)  # an existing key keeps its place
         if len(data) != len(template) or not required <= values.keys():

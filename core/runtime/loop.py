@@ -837,7 +837,7 @@ class ControlLoop:
         dt = period_s if self._last_control_t is None else max(1e-6, t_s - self._last_control_t)
         self._last_control_t = t_s
         mode = sup.mode
-        command = self.command if mode == "run" else OperatorCommand(t_s=t_s)
+        command = self.command if mode == "run" else trusted(OperatorCommand, t_s=float(t_s))  # nothing commanded
         output: PipelineOutput | None = None
         try:
             output = self.pipeline.step(frame, command, mode, dt)

@@ -94,11 +94,13 @@ class _ScriptedLatch(LocalEstopLatch):
         self._estops = deque(sorted(estops, key=lambda s: s.t_s))
 
     def pending(self) -> bool:
-        now = self._clock.now()
-        while self._estops and self._estops[0].t_s <= now + DUE_EPS_S:
-            e = self._estops.popleft()
-            self.request(str(e.args.get("reason", "scripted e-stop")), str(e.args.get("source", "estop:script")))
-        return super().pending()
+        estops = self._estops
+        if estops:
+            now = self._clock.now()
+            while estops and estops[0].t_s <= now + DUE_EPS_S:
+                e = estops.popleft()
+                self.request(str(e.args.get("reason", "scripted e-stop")), str(e.args.get("source", "estop:script")))
+        return LocalEstopLatch.pending(self)
 
 
 class ScriptedLink:

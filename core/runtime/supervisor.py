@@ -783,9 +783,8 @@ class Supervisor:
         row while moving is a category 1 stop. (Scattered single misses lower the rate a
         little; the longest blind stretch is what lets a vehicle fall.)
         """
-        moving = self.state in (S.RUNNING, S.STOPPING) or (self.state == S.ESTOP and self._braking)
         limit = self.config.safety.max_missed_deadlines
-        if moving and missed > limit:
+        if missed > limit and (self.state in (S.RUNNING, S.STOPPING) or (self.state == S.ESTOP and self._braking)):
             period = self.config.tasks.control_period_s
             self.trip(t_s, Trip(
                 S.ESTOP, 1,
