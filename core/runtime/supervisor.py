@@ -231,6 +231,8 @@ class Supervisor:
         self.roles = tuple(roles) if roles is not None else self._configured_roles(config)
         self._staleness_cache: tuple[object, tuple[str, ...], tuple[tuple[str, float], ...]] | None = None
         self._wheel_limit_of: object = None  # the config ``_wheel_limit`` was found in
+        self._drive_limits_of: object = None  # the config ``_drive_limits_cache`` was found in
+        self._drive_limits_cache: tuple[float | None, ...] | None = None
         self._wheel_limit = math.inf
         self.state = S.IDLE
         self.reason = "starting"
@@ -697,6 +699,7 @@ class Supervisor:
             else:
                 trips.append(Trip(S.FAULT, 0, f"{role} driver error: {message}", f"driver:{role}"))
         checks, seen_t_s = _READING_CHECKS, self.readings.seen_t_s
+        newest = vars(self.readings)  # a plain dataclass's attributes: setattr without its call
         for role, reading in readings.items():
             if reading is None:
                 continue
@@ -714,7 +717,7 @@ class Supervisor:
             seen_t_s[role] = t_s
             if role == "gnss" and self._warned:
                 self._warned = {k for k in self._warned if not k.startswith("gnss:")}
-            setattr(self.readings, role, reading)
+            newest[role] = reading
         estop_reading = valid.get("estop")
         if isinstance(estop_reading, EstopReading):
             was = self._hw_estop_pressed
@@ -911,13 +914,13 @@ class Supervisor:
         current) it stops a run with the reason "temperature: ...". Each warning is given
         once per excursion.
         """
-        d = self.config.motors.drive
-        if d is None:
+        limits = self._drive_limits()
+        if limits is None:
             return
         v = reading.input_voltage_v
         if not math.isfinite(v):
             return  # the plausibility monitor (check_readings) already acted on it
-        start, end = d.battery_cut_start_v, d.battery_cut_end_v
+        start, end, fet_start, fet_end, motor_start, motor_end = limits
         if end is not None and v < end:
             if self._battery_low_since is None:
                 self._battery_low_since = t_s
@@ -939,8 +942,8 @@ class Supervisor:
             elif v > start + BATTERY_HYSTERESIS_V:
                 warned.discard("battery")
         for key, what, temp, t_start, t_end in (
-            ("fet", "FET", reading.fet_temp_c, d.fet_temp_start_c, d.fet_temp_end_c),
-            ("motor", "motor", reading.motor_temp_c, d.motor_temp_start_c, d.motor_temp_end_c),
+            ("fet", "FET", reading.fet_temp_c, fet_start, fet_end),
+            ("motor", "motor", reading.motor_temp_c, motor_start, motor_end),
         ):
             if temp is None or not math.isfinite(temp):
                 continue
@@ -957,6 +960,19 @@ class Supervisor:
                                     f"temperature: {what} {temp:.1f} degC at its limit end {t_end:g} degC "
                                     "(the VESC allows no current)",
                                     f"monitor:{key}_temperature"))
+
+    def _drive_limits(self) -> tuple[float | None, ...] | None:
+        """``motors.drive``'s battery cut-off start and end (V), FET and motor temperature start and end
+        (degC), looked up once per config; None without a drive motor."""
+        config = self.config
+        if config is not self._drive_limits_of:
+            d = config.motors.drive
+            self._drive_limits_cache = None if d is None else (
+                d.battery_cut_start_v, d.battery_cut_end_v, d.fet_temp_start_c, d.fet_temp_end_c,
+                d.motor_temp_start_c, d.motor_temp_end_c,
+            )
+            self._drive_limits_of = config
+        return self._drive_limits_cache
 
     def _drive_warn(self, key: str, text: str) -> None:
         """Give a drive health warning once per excursion (``check_drive_limits`` says when)."""
