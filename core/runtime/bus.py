@@ -340,7 +340,7 @@ class TopicBus:
         counts = self._counts
         counts[topic] = counts.get(topic, 0) + 1
         if not (route or want):
-            self._latest[topic] = (message, t_s, seq)  # (``put`` keeps this case to itself)
+            self._latest[topic] = (message, t_s, seq)  # a lax bus's unknown topic nobody takes
             return None
         env = Envelope(topic, t_s, seq, message=message)
         self._latest[topic] = env
