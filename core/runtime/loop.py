@@ -414,6 +414,8 @@ sensor_frame = _sensor_frame_builder()
 
 _HARDWARE_SECTIONS = ("vehicle", "motors", "calibration", "drivers", "simulation")
 _ROLES = ("imu", "gnss", "steering", "drive", "wheels", "estop")
+_STATE_TEXTS: dict[tuple[Any, Any], str] = {}
+"""``"sim (active)"`` by (driver kind, lifecycle): the few texts ``/runtime/drivers`` carries, made once."""
 _CONTROL_READS = (("steering", "/steering"), ("drive", "/drive"), ("wheels", "/wheels"), ("estop", "/estop_input"))
 """The sensors the control cycle reads, in order, and the topic of each one's readings."""
 _COMMAND_TOPICS = {"steering": "/cmd/steering", "drive": "/cmd/drive", "wheels": "/cmd/wheels"}
@@ -511,7 +513,14 @@ class ControlLoop:
         for role in _ROLES:
             d = getattr(drivers, role)
             if d is not None:
-                out[role] = f"{getattr(d, 'kind', '?')} ({getattr(d, 'lifecycle', '?')})"
+                key = (getattr(d, "kind", "?"), getattr(d, "lifecycle", "?"))
+                try:
+                    text = _STATE_TEXTS.get(key)
+                except TypeError:  # a driver's odd, unhashable kind or lifecycle: just formatted
+                    text = f"{key[0]} ({key[1]})"
+                if text is None:  # formatting the lifecycle enum goes through Python's enum module
+                    text = _STATE_TEXTS[key] = f"{key[0]} ({key[1]})"
+                out[role] = text
         return out
 
     def _faulted(self) -> list[str]:
