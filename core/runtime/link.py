@@ -53,7 +53,7 @@ from core.messages import Message, trusted
 from core.runtime.bus import TopicBus
 from core.runtime.loop import Request
 from core.runtime.supervisor import LocalEstopLatch
-from core.runtime.topics import DERIVED_VIEWS, MODEL_BY_NAME, derive
+from core.runtime.topics import DERIVED_FROM, DERIVED_VIEWS, MODEL_BY_NAME, derive
 
 FRAME_HEADER = struct.Struct("<I")
 MAX_PENDING_BYTES = 8 * 1024 * 1024
@@ -98,15 +98,17 @@ class BusOutbox:
         self._last_view: dict[str, float] = {}
 
     def emit(self, topic: str, message: BaseModel) -> None:
-        env = self.bus.publish(topic, message)
-        view = DERIVED_VIEWS.get(topic)
-        if view is not None and self.bus.listened(view):  # a view nobody takes is not made
-            min_interval = self.view_min_interval_s.get(topic, 0.0)
-            if env.t_s - self._last_view.get(topic, -math.inf) < min_interval:
-                return
-            self._last_view[topic] = env.t_s
-            for name, derived in derive(topic, message, self.epoch_ns):
-                self.bus.publish(name, derived, t_s=env.t_s)
+        bus = self.bus
+        if topic not in DERIVED_FROM or not bus.listened(DERIVED_VIEWS[topic]):  # a view nobody takes is not made
+            bus.put(topic, message)  # and a message nobody takes costs next to nothing (TopicBus.put)
+            return
+        env = bus.publish(topic, message)
+        min_interval = self.view_min_interval_s.get(topic, 0.0)
+        if env.t_s - self._last_view.get(topic, -math.inf) < min_interval:
+            return
+        self._last_view[topic] = env.t_s
+        for name, derived in derive(topic, message, self.epoch_ns):
+            bus.put(name, derived, t_s=env.t_s)
 
     def end_cycle(self) -> None:
         pass

@@ -35,6 +35,7 @@ the CPU allows) or ``ScaledClock`` (virtual time at a multiple of real time).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import select
 import statistics
@@ -378,7 +379,46 @@ def _cut_commands(t_s: float) -> tuple[SteeringCommand, DriveCommand, WheelsComm
     )
 
 
+def _sensor_frame_builder() -> Callable[..., SensorFrame]:
+    """``SensorFrame`` from its six fields positionally, without the frozen dataclass's ``__init__``.
+
+    A frozen dataclass sets each field through ``object.__setattr__`` looked up again per
+    field, which took as long as the estimator's kernel call; its slots' own descriptors
+    set the same values directly (the frame is equal, tests/core/runtime/test_loop_parts.py).
+    A change of its fields falls back to the constructor.
+    """
+    names = ("t_s", "imu", "gnss", "steering", "drive", "wheels")
+    slots = [SensorFrame.__dict__.get(name) for name in names]
+    if tuple(f.name for f in dataclasses.fields(SensorFrame)) != names or not all(
+        type(slot).__name__ == "member_descriptor" for slot in slots
+    ):
+        return SensorFrame
+    new = object.__new__
+    st, si, sg, ss, sd, sw = (slot.__set__ for slot in slots)  # type: ignore[union-attr]
+
+    def build(t_s: float, imu: Any, gnss: Any, steering: Any, drive: Any, wheels: Any) -> SensorFrame:
+        frame = new(SensorFrame)
+        st(frame, t_s)
+        si(frame, imu)
+        sg(frame, gnss)
+        ss(frame, steering)
+        sd(frame, drive)
+        sw(frame, wheels)
+        return frame
+
+    return build
+
+
+sensor_frame = _sensor_frame_builder()
+"""``sensor_frame(t_s, imu, gnss, steering, drive, wheels)``: the control cycle's ``SensorFrame``."""
+
 _HARDWARE_SECTIONS = ("vehicle", "motors", "calibration", "drivers", "simulation")
+_ROLES = ("imu", "gnss", "steering", "drive", "wheels", "estop")
+_STATE_TEXTS: dict[tuple[Any, Any], str] = {}
+"""``"sim (active)"`` by (driver kind, lifecycle): the few texts ``/runtime/drivers`` carries, made once."""
+_CONTROL_READS = (("steering", "/steering"), ("drive", "/drive"), ("wheels", "/wheels"), ("estop", "/estop_input"))
+"""The sensors the control cycle reads, in order, and the topic of each one's readings."""
+_COMMAND_TOPICS = {"steering": "/cmd/steering", "drive": "/cmd/drive", "wheels": "/cmd/wheels"}
 
 
 class ControlLoop:
@@ -449,11 +489,13 @@ class ControlLoop:
         self._drive_health_src: DriveReading | None = None  # newest drive reading, faulted or not
         self._drive_health_t = -math.inf
         self._due: dict[str, float] = {}
+        self._plan_tasks: object = None  # the TasksConfig that ``_plan`` was made of
+        self._plan: tuple[tuple[str, float], ...] = ()  # (task, period s) in the order a step runs them
         self.schedule(0.0)
 
     @staticmethod
     def _roles(drivers: DriverSet) -> list[str]:
-        return [r for r in ("imu", "gnss", "steering", "drive", "wheels", "estop") if getattr(drivers, r) is not None]
+        return [r for r in _ROLES if getattr(drivers, r) is not None]
 
     # ---------------------------------------------------------------- publishing helpers
     def _on_event(self, event: SupervisorEvent) -> None:
@@ -467,9 +509,18 @@ class ControlLoop:
     # ---------------------------------------------------------------- driver helpers
     def _driver_states(self) -> dict[str, str]:
         out = {}
-        for role in self._roles(self.drivers):
-            d = getattr(self.drivers, role)
-            out[role] = f"{getattr(d, 'kind', '?')} ({getattr(d, 'lifecycle', '?')})"
+        drivers = self.drivers
+        for role in _ROLES:
+            d = getattr(drivers, role)
+            if d is not None:
+                key = (getattr(d, "kind", "?"), getattr(d, "lifecycle", "?"))
+                try:
+                    text = _STATE_TEXTS.get(key)
+                except TypeError:  # a driver's odd, unhashable kind or lifecycle: just formatted
+                    text = f"{key[0]} ({key[1]})"
+                if text is None:  # formatting the lifecycle enum goes through Python's enum module
+                    text = _STATE_TEXTS[key] = f"{key[0]} ({key[1]})"
+                out[role] = text
         return out
 
     def _faulted(self) -> list[str]:
@@ -541,12 +592,12 @@ class ControlLoop:
         self._active = False
 
     def _wrote(self, role: str, cmd: BaseModel) -> None:
-        self.outbox.emit(f"/cmd/{role}", cmd)
+        self.outbox.emit(_COMMAND_TOPICS[role], cmd)
         if self.on_actuator_write is not None:
             self.on_actuator_write(role, cmd)
 
-    def _read(self, role: str, t_s: float, errors: dict[str, str]) -> Any:
-        d = getattr(self.drivers, role)
+    def _read(self, role: str, t_s: float, errors: dict[str, str], d: Any) -> Any:
+        """The new reading of driver ``d`` in ``role`` (None: none, or an error kept in ``errors``)."""
         if d is None or getattr(d, "lifecycle", None) == Lifecycle.FAULT:
             return None
         try:
@@ -764,7 +815,7 @@ class ControlLoop:
     # ---------------------------------------------------------------- tasks
     def _imu_task(self, t_s: float) -> None:
         errors: dict[str, str] = {}
-        sample = self._read("imu", t_s, errors)
+        sample = self._read("imu", t_s, errors, self.drivers.imu)
         valid = self.supervisor.check_readings(t_s, {"imu": sample}, errors)
         good = valid.get("imu")
         if sample is not None:
@@ -778,7 +829,7 @@ class ControlLoop:
         if self.drivers.gnss is None:
             return
         errors: dict[str, str] = {}
-        fix = self._read("gnss", t_s, errors)
+        fix = self._read("gnss", t_s, errors, self.drivers.gnss)
         valid = self.supervisor.check_readings(t_s, {"gnss": fix}, errors)
         if fix is not None:
             self.outbox.emit("/gnss", fix)
@@ -792,10 +843,14 @@ class ControlLoop:
         sup.service_estop(t_s)
         # 2. the other sensors
         errors: dict[str, str] = {}
-        raw = {role: self._read(role, t_s, errors) for role in ("steering", "drive", "wheels", "estop")}
-        for role, reading in raw.items():
+        raw: dict[str, Any] = {}
+        emit = self.outbox.emit
+        drivers = self.drivers
+        for role, topic in _CONTROL_READS:
+            reading = self._read(role, t_s, errors, getattr(drivers, role))
+            raw[role] = reading
             if reading is not None:
-                self.outbox.emit("/estop_input" if role == "estop" else f"/{role}", reading)
+                emit(topic, reading)
         valid = sup.check_readings(t_s, raw, errors)
         drive_raw = raw.get("drive")
         if isinstance(drive_raw, DriveReading):  # battery and temperature limits (seam 3)
@@ -812,20 +867,14 @@ class ControlLoop:
         sup.check_cycle(t_s, self.consecutive_overruns)
         sup.check_deadlines(t_s, self._missed_before)
         # 4. estimator + controller
-        frame = SensorFrame(
-            t_s=t_s,
-            imu=self._imu_new,
-            gnss=self._gnss_new,
-            steering=valid.get("steering"),  # type: ignore[arg-type]
-            drive=valid.get("drive"),  # type: ignore[arg-type]
-            wheels=valid.get("wheels"),  # type: ignore[arg-type]
-        )
+        frame = sensor_frame(t_s, self._imu_new, self._gnss_new, valid.get("steering"), valid.get("drive"),
+                             valid.get("wheels"))
         self._imu_new = None
         self._gnss_new = None
         dt = period_s if self._last_control_t is None else max(1e-6, t_s - self._last_control_t)
         self._last_control_t = t_s
         mode = sup.mode
-        command = self.command if mode == "run" else OperatorCommand(t_s=t_s)
+        command = self.command if mode == "run" else trusted(OperatorCommand, t_s=float(t_s))  # nothing commanded
         output: PipelineOutput | None = None
         try:
             output = self.pipeline.step(frame, command, mode, dt)
@@ -879,8 +928,12 @@ class ControlLoop:
         self.outbox.end_cycle()
 
     def _write(self, t_s: float, output: PipelineOutput) -> None:
-        for role, cmd in (("steering", output.steering), ("drive", output.drive), ("wheels", output.wheels)):
-            d = getattr(self.drivers, role)
+        drivers = self.drivers
+        writes: tuple[tuple[str, Any, BaseModel | None], ...] = (
+            ("steering", drivers.steering, output.steering), ("drive", drivers.drive, output.drive),
+            ("wheels", drivers.wheels, output.wheels),
+        )
+        for role, d, cmd in writes:
             if d is None or cmd is None:
                 continue
             try:
@@ -896,16 +949,18 @@ class ControlLoop:
         comp = sorted(self._win_compute)
         self.outbox.emit(
             "/loop",
-            LoopStats(
-                t_s=t_s,
+            # the loop's own numbers: built without validation (core.messages.trusted)
+            trusted(
+                LoopStats,
+                t_s=float(t_s),
                 cycles=len(lat),
-                period_s=self.config.tasks.control_period_s,
+                period_s=float(self.config.tasks.control_period_s),
                 lateness_p50_s=percentile(lat, 50),
                 lateness_p99_s=percentile(lat, 99),
-                lateness_max_s=lat[-1] if lat else 0.0,
+                lateness_max_s=float(lat[-1]) if lat else 0.0,
                 compute_p99_s=percentile(comp, 99),
-                overruns=self._win_overruns,
-                consecutive_overruns=self.consecutive_overruns,
+                overruns=int(self._win_overruns),
+                consecutive_overruns=int(self.consecutive_overruns),
             ),
         )
         self._win_lateness.clear()
@@ -991,24 +1046,28 @@ class ControlLoop:
         ``run()`` paces this in real time; ``core.runtime.offline`` calls it on a
         ``SteppedClock`` as fast as the CPU allows. Call ``schedule()`` first.
         """
-        config_tasks = self.config.tasks
-        period = {
-            "imu": config_tasks.imu_period_s,
-            "gnss": config_tasks.gnss_period_s,
-            "control": config_tasks.control_period_s,
-            "telemetry": config_tasks.telemetry_period_s,
-        }
+        tasks = self.config.tasks
+        if tasks is not self._plan_tasks:  # (a config applied in the control task takes effect next step)
+            self._plan_tasks = tasks
+            self._plan = (
+                ("imu", tasks.imu_period_s),
+                ("gnss", tasks.gnss_period_s),
+                ("control", tasks.control_period_s),
+                ("telemetry", tasks.telemetry_period_s),
+            )
         due = self._due
-        for name in ("imu", "gnss", "control", "telemetry"):
-            if due[name] > now + DUE_EPS_S:
+        clock = self.clock
+        for name, period in self._plan:
+            due_s = due[name]
+            if due_s > now + DUE_EPS_S:
                 continue
             try:
-                if name == "imu":
+                if name == "control":
+                    self._control_task(now, due_s, period)
+                elif name == "imu":
                     self._imu_task(now)
                 elif name == "gnss":
                     self._gnss_task(now)
-                elif name == "control":
-                    self._control_task(now, due[name], period[name])
                 else:
                     self._telemetry_task(now)
             except Exception as exc:  # never let a bug leave the actuators as they were
@@ -1017,14 +1076,14 @@ class ControlLoop:
                 self.warnings.append(tb)
                 if self._active:
                     self._cut(now)
-            next_due = due[name] + period[name]
-            after = self.clock.now()
+            next_due = due_s + period
+            after = clock.now()
             if next_due <= after:
-                skipped = math.floor((after - next_due) / period[name]) + 1
+                skipped = math.floor((after - next_due) / period) + 1
                 if name == "control":
                     self.missed += skipped
                     self._missed_before += skipped
-                next_due += skipped * period[name]
+                next_due += skipped * period
             due[name] = next_due
 
     def finish(self, t_s: float) -> None:

@@ -94,11 +94,13 @@ class _ScriptedLatch(LocalEstopLatch):
         self._estops = deque(sorted(estops, key=lambda s: s.t_s))
 
     def pending(self) -> bool:
-        now = self._clock.now()
-        while self._estops and self._estops[0].t_s <= now + DUE_EPS_S:
-            e = self._estops.popleft()
-            self.request(str(e.args.get("reason", "scripted e-stop")), str(e.args.get("source", "estop:script")))
-        return super().pending()
+        estops = self._estops
+        if estops:
+            now = self._clock.now()
+            while estops and estops[0].t_s <= now + DUE_EPS_S:
+                e = estops.popleft()
+                self.request(str(e.args.get("reason", "scripted e-stop")), str(e.args.get("source", "estop:script")))
+        return LocalEstopLatch.pending(self)
 
 
 class ScriptedLink:
@@ -180,15 +182,6 @@ def first_stop(events: Iterable[SupervisorEvent]) -> SupervisorEvent | None:
         if e.previous == S.RUNNING and e.state != S.RUNNING:
             return e
     return None
-
-
-def _drain(tap: Tap, callback: Callable[[Envelope], None]) -> None:
-    while True:
-        batch = tap.drain(10_000)
-        if not batch:
-            return
-        for env in batch:
-            callback(env)
 
 
 def _open(loop: ControlLoop) -> None:
@@ -274,9 +267,9 @@ def run_offline(
             events.append(msg)
 
     def dispatch() -> None:
-        _drain(events_tap, collect_event)
+        events_tap.each(collect_event)
         for tap, callback in taps:
-            _drain(tap, callback)
+            tap.each(callback)
         if rec_tap is not None and recorder is not None and len(rec_tap) > RECORDER_BACKLOG:
             # let the recorder's thread catch up: nothing is dropped offline
             waited_since, backlog = time.monotonic(), len(rec_tap)
@@ -297,6 +290,8 @@ def run_offline(
         t0 = clock.now()
         end = t0 + duration_s
         loop.schedule(t0)
+        replies = link.replies
+        answered = 0  # replies already looked at for a refusal that ends the run
         while True:
             t_next = loop.next_due_s()
             if t_next > end + DUE_EPS_S:
@@ -306,8 +301,12 @@ def run_offline(
             dispatch()
             if progress is not None:
                 progress(clock.now())
-            if loop.stop_requested or any(stop_kinds is None or r.kind in stop_kinds for r in link.refused):
+            if loop.stop_requested:
                 break
+            if len(replies) > answered:
+                new_replies, answered = replies[answered:], len(replies)
+                if any(not r.ok and (stop_kinds is None or r.kind in stop_kinds) for r in new_replies):
+                    break
             if until is not None and until(loop):
                 break
         loop.finish(clock.now())

@@ -78,6 +78,7 @@ from core.messages import (
     SupervisorStatus,
     WheelsCommand,
     WheelsReading,
+    trusted,
 )
 from core.runtime.api import Refused
 
@@ -193,7 +194,12 @@ def _estimate_finite(est: LeanSteerEstimate | SegwayEstimate) -> bool:
     values, without building a dict or testing each value's type every cycle.
     """
     getter = _FLOAT_FIELDS.get(type(est)) or _float_fields(type(est))
-    return all(map(_isfinite, getter(est.__dict__))) and all(map(_isfinite, est.covariance_diag))
+    values, cov = getter(est.__dict__), est.covariance_diag
+    # A finite sum has only finite terms (NaN and inf carry into a sum); only a sum that is
+    # not finite, which finite values may also give by overflowing, needs each value tested.
+    if _isfinite(sum(values)) and _isfinite(sum(cov)):
+        return True
+    return all(map(_isfinite, values)) and all(map(_isfinite, cov))
 
 
 class Supervisor:
@@ -224,6 +230,10 @@ class Supervisor:
         self._warn = warn or (lambda m: None)
         self.roles = tuple(roles) if roles is not None else self._configured_roles(config)
         self._staleness_cache: tuple[object, tuple[str, ...], tuple[tuple[str, float], ...]] | None = None
+        self._wheel_limit_of: object = None  # the config ``_wheel_limit`` was found in
+        self._drive_limits_of: object = None  # the config ``_drive_limits_cache`` was found in
+        self._drive_limits_cache: tuple[float | None, ...] | None = None
+        self._wheel_limit = math.inf
         self.state = S.IDLE
         self.reason = "starting"
         self.stop_category: StopCategory | None = None
@@ -283,8 +293,10 @@ class Supervisor:
         return self.mode != "hold"
 
     def status(self, t_s: float) -> SupervisorStatus:
-        return SupervisorStatus(
-            t_s=t_s, state=self.state, reason=self.reason, stop_category=self.stop_category,
+        # the supervisor's own values, of the fields' types: built without validation (``trusted``)
+        return trusted(
+            SupervisorStatus,
+            t_s=float(t_s), state=self.state, reason=self.reason, stop_category=self.stop_category,
             first_cause=self.first_cause, first_cause_source=self.first_cause_source, chain=tuple(self.chain),
             awaiting_catch=self.awaiting_catch,
         )
@@ -593,6 +605,10 @@ class Supervisor:
     def _imu_invalid(self, reading: ImuSample) -> str | None:
         gx, gy, gz = reading.gyro_rad_s
         ax, ay, az = reading.accel_m_s2
+        g, a = MAX_GYRO_RAD_S, MAX_ACCEL_M_S2
+        # a plausible reading in one pass (NaN and inf fail every comparison); the verdict below
+        if -g <= gx <= g and -g <= gy <= g and -g <= gz <= g and -a <= ax <= a and -a <= ay <= a and -a <= az <= a:
+            return None
         if not (_isfinite(gx) and _isfinite(gy) and _isfinite(gz) and _isfinite(ax) and _isfinite(ay)
                 and _isfinite(az)):
             return "imu reading not finite"
@@ -615,7 +631,7 @@ class Supervisor:
         if not (_isfinite(reading.erpm) and _isfinite(speed) and _isfinite(reading.motor_current_a)
                 and _isfinite(volts)):
             return "drive reading not finite"
-        if abs(speed) > self._max_wheel_speed_rad_s:
+        if abs(speed) > self._max_wheel_speed():
             return f"drive wheel speed {speed:.1f} rad/s out of range"
         if not (0.0 <= volts <= MAX_INPUT_VOLTAGE_V):
             return f"drive input voltage {volts:.1f} V out of range"
@@ -623,10 +639,14 @@ class Supervisor:
             return f"drive controller fault code {reading.fault_code} ({fault_name(reading.fault_code)})"
         return None
 
-    @property
-    def _max_wheel_speed_rad_s(self) -> float:
-        drive = self.config.motors.drive
-        return (drive.max_wheel_speed_rad_s if drive else 100.0) * MAX_WHEEL_SPEED_FACTOR
+    def _max_wheel_speed(self) -> float:
+        """The drive wheel speed beyond which a reading is implausible (rad/s), looked up once per config."""
+        config = self.config
+        if config is not self._wheel_limit_of:
+            drive = config.motors.drive
+            self._wheel_limit = (drive.max_wheel_speed_rad_s if drive else 100.0) * MAX_WHEEL_SPEED_FACTOR
+            self._wheel_limit_of = config
+        return self._wheel_limit
 
     def _wheels_invalid(self, reading: WheelsReading) -> str | None:
         left, right = reading.left_speed_rad_s, reading.right_speed_rad_s
@@ -679,6 +699,7 @@ class Supervisor:
             else:
                 trips.append(Trip(S.FAULT, 0, f"{role} driver error: {message}", f"driver:{role}"))
         checks, seen_t_s = _READING_CHECKS, self.readings.seen_t_s
+        newest = vars(self.readings)  # a plain dataclass's attributes: setattr without its call
         for role, reading in readings.items():
             if reading is None:
                 continue
@@ -696,7 +717,7 @@ class Supervisor:
             seen_t_s[role] = t_s
             if role == "gnss" and self._warned:
                 self._warned = {k for k in self._warned if not k.startswith("gnss:")}
-            setattr(self.readings, role, reading)
+            newest[role] = reading
         estop_reading = valid.get("estop")
         if isinstance(estop_reading, EstopReading):
             was = self._hw_estop_pressed
@@ -765,9 +786,8 @@ class Supervisor:
         row while moving is a category 1 stop. (Scattered single misses lower the rate a
         little; the longest blind stretch is what lets a vehicle fall.)
         """
-        moving = self.state in (S.RUNNING, S.STOPPING) or (self.state == S.ESTOP and self._braking)
         limit = self.config.safety.max_missed_deadlines
-        if moving and missed > limit:
+        if missed > limit and (self.state in (S.RUNNING, S.STOPPING) or (self.state == S.ESTOP and self._braking)):
             period = self.config.tasks.control_period_s
             self.trip(t_s, Trip(
                 S.ESTOP, 1,
@@ -894,13 +914,13 @@ class Supervisor:
         current) it stops a run with the reason "temperature: ...". Each warning is given
         once per excursion.
         """
-        d = self.config.motors.drive
-        if d is None:
+        limits = self._drive_limits()
+        if limits is None:
             return
         v = reading.input_voltage_v
         if not math.isfinite(v):
             return  # the plausibility monitor (check_readings) already acted on it
-        start, end = d.battery_cut_start_v, d.battery_cut_end_v
+        start, end, fet_start, fet_end, motor_start, motor_end = limits
         if end is not None and v < end:
             if self._battery_low_since is None:
                 self._battery_low_since = t_s
@@ -910,36 +930,54 @@ class Supervisor:
                                     "monitor:battery"))
         else:
             self._battery_low_since = None
+        warned = self._drive_warned
+        # each warning's text is made only when it is given (formatting it every cycle cost
+        # more than the checks); a figure back past its hysteresis allows the warning again
         if start is not None:
-            self._drive_warn(
-                "battery", v < start, v > start + BATTERY_HYSTERESIS_V,
-                f"battery low: input voltage {v:.1f} V below the cut-off start {start:g} V "
-                "(the VESC is limiting current)",
-            )
+            if v < start:
+                if "battery" not in warned:
+                    self._drive_warn("battery",
+                                     f"battery low: input voltage {v:.1f} V below the cut-off start {start:g} V "
+                                     "(the VESC is limiting current)")
+            elif v > start + BATTERY_HYSTERESIS_V:
+                warned.discard("battery")
         for key, what, temp, t_start, t_end in (
-            ("fet", "FET", reading.fet_temp_c, d.fet_temp_start_c, d.fet_temp_end_c),
-            ("motor", "motor", reading.motor_temp_c, d.motor_temp_start_c, d.motor_temp_end_c),
+            ("fet", "FET", reading.fet_temp_c, fet_start, fet_end),
+            ("motor", "motor", reading.motor_temp_c, motor_start, motor_end),
         ):
             if temp is None or not math.isfinite(temp):
                 continue
             if t_start is not None:
-                self._drive_warn(
-                    key, temp > t_start, temp < t_start - TEMP_HYSTERESIS_C,
-                    f"{what} temperature {temp:.1f} degC past its limit start {t_start:g} degC "
-                    "(the VESC is limiting current)",
-                )
+                if temp > t_start:
+                    if key not in warned:
+                        self._drive_warn(key,
+                                         f"{what} temperature {temp:.1f} degC past its limit start {t_start:g} degC "
+                                         "(the VESC is limiting current)")
+                elif temp < t_start - TEMP_HYSTERESIS_C:
+                    warned.discard(key)
             if t_end is not None and temp >= t_end and self.state == S.RUNNING:
                 self.trip(t_s, Trip(S.STOPPING, 2,
                                     f"temperature: {what} {temp:.1f} degC at its limit end {t_end:g} degC "
                                     "(the VESC allows no current)",
                                     f"monitor:{key}_temperature"))
 
-    def _drive_warn(self, key: str, bad: bool, recovered: bool, text: str) -> None:
-        if bad and key not in self._drive_warned:
-            self._drive_warned.add(key)
-            self._warn(text)
-        elif recovered:
-            self._drive_warned.discard(key)
+    def _drive_limits(self) -> tuple[float | None, ...] | None:
+        """``motors.drive``'s battery cut-off start and end (V), FET and motor temperature start and end
+        (degC), looked up once per config; None without a drive motor."""
+        config = self.config
+        if config is not self._drive_limits_of:
+            d = config.motors.drive
+            self._drive_limits_cache = None if d is None else (
+                d.battery_cut_start_v, d.battery_cut_end_v, d.fet_temp_start_c, d.fet_temp_end_c,
+                d.motor_temp_start_c, d.motor_temp_end_c,
+            )
+            self._drive_limits_of = config
+        return self._drive_limits_cache
+
+    def _drive_warn(self, key: str, text: str) -> None:
+        """Give a drive health warning once per excursion (``check_drive_limits`` says when)."""
+        self._drive_warned.add(key)
+        self._warn(text)
 
 
 def _no_check(sup: Supervisor, reading: object) -> str | None:
