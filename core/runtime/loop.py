@@ -35,7 +35,6 @@ the CPU allows) or ``ScaledClock`` (virtual time at a multiple of real time).
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import math
 import select
 import statistics
@@ -378,39 +377,6 @@ def _cut_commands(t_s: float) -> tuple[SteeringCommand, DriveCommand, WheelsComm
         WheelsCommand(t_s=t_s, left_torque_nm=0.0, right_torque_nm=0.0, released=True),
     )
 
-
-def _sensor_frame_builder() -> Callable[..., SensorFrame]:
-    """``SensorFrame`` from its six fields positionally, without the frozen dataclass's ``__init__``.
-
-    A frozen dataclass sets each field through ``object.__setattr__`` looked up again per
-    field, which took as long as the estimator's kernel call; its slots' own descriptors
-    set the same values directly (the frame is equal, tests/core/runtime/test_loop_parts.py).
-    A change of its fields falls back to the constructor.
-    """
-    names = ("t_s", "imu", "gnss", "steering", "drive", "wheels")
-    slots = [SensorFrame.__dict__.get(name) for name in names]
-    if tuple(f.name for f in dataclasses.fields(SensorFrame)) != names or not all(
-        type(slot).__name__ == "member_descriptor" for slot in slots
-    ):
-        return SensorFrame
-    new = object.__new__
-    st, si, sg, ss, sd, sw = (slot.__set__ for slot in slots)  # type: ignore[union-attr]
-
-    def build(t_s: float, imu: Any, gnss: Any, steering: Any, drive: Any, wheels: Any) -> SensorFrame:
-        frame = new(SensorFrame)
-        st(frame, t_s)
-        si(frame, imu)
-        sg(frame, gnss)
-        ss(frame, steering)
-        sd(frame, drive)
-        sw(frame, wheels)
-        return frame
-
-    return build
-
-
-sensor_frame = _sensor_frame_builder()
-"""``sensor_frame(t_s, imu, gnss, steering, drive, wheels)``: the control cycle's ``SensorFrame``."""
 
 _HARDWARE_SECTIONS = ("vehicle", "motors", "calibration", "drivers", "simulation")
 _ROLES = ("imu", "gnss", "steering", "drive", "wheels", "estop")
@@ -867,8 +833,9 @@ class ControlLoop:
         sup.check_cycle(t_s, self.consecutive_overruns)
         sup.check_deadlines(t_s, self._missed_before)
         # 4. estimator + controller
-        frame = sensor_frame(t_s, self._imu_new, self._gnss_new, valid.get("steering"), valid.get("drive"),
-                             valid.get("wheels"))
+        # positional (t_s, imu, gnss, steering, drive, wheels): a named tuple, made every cycle
+        frame = SensorFrame(t_s, self._imu_new, self._gnss_new, valid.get("steering"),  # type: ignore[arg-type]
+                            valid.get("drive"), valid.get("wheels"))  # type: ignore[arg-type]
         self._imu_new = None
         self._gnss_new = None
         dt = period_s if self._last_control_t is None else max(1e-6, t_s - self._last_control_t)

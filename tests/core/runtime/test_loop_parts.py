@@ -2,14 +2,10 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import pytest
 
-from core.control.pipeline import SensorFrame
 from core.messages import ImuSample, SteeringReading, SupervisorEvent, SupervisorState
 from core.runtime.bus import Envelope, TopicBus
-from core.runtime.loop import sensor_frame
 
 
 def imu(t: float) -> ImuSample:
@@ -98,13 +94,3 @@ def test_tap_each_gives_every_message_in_order_and_empties_the_queue() -> None:
     got: list[float] = []
     assert tap.each(lambda env: got.append(env.t_s)) == 4
     assert got == [0.0, 0.01, 0.02, 0.03] and len(tap) == 0 and tap.each(got.append) == 0  # type: ignore[arg-type]
-
-
-def test_the_fast_sensor_frame_is_the_frame() -> None:
-    reading = SteeringReading(t_s=0.1, counts=3, angle_rad=0.01)
-    values = (0.1, imu(0.1), None, reading, None, None)
-    fast, plain = sensor_frame(*values), SensorFrame(*values)
-    assert fast == plain and type(fast) is SensorFrame
-    assert dataclasses.astuple(fast) == dataclasses.astuple(plain)
-    with pytest.raises(dataclasses.FrozenInstanceError):
-        fast.t_s = 1.0  # type: ignore[misc]
