@@ -134,7 +134,12 @@ class SessionStore:
 
 
 def _new_token() -> str:
-    return secrets.token_urlsafe(32)
+    """A random token (256 bits, URL-safe) that does not begin with ``-``: one that did was read
+    as an option by every command line it was given to (``--token -x...``: argparse refuses it)."""
+    while True:
+        token = secrets.token_urlsafe(32)
+        if not token.startswith("-"):
+            return token
 
 
 def load_tokens(

@@ -292,3 +292,17 @@ def test_request_lines_are_redacted_in_logs(served: Served) -> None:
     assert OPERATOR not in text and VIEWER not in text
     assert "token=***&x=1" in text
     assert any(isinstance(f, RedactTokens) for f in logger.filters)
+
+
+def test_a_generated_token_never_reads_as_an_option(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A token that begins with '-' is taken for an option by a command line (`--token -x...`:
+    the examples' argparse refuses it); one in 64 random URL-safe tokens did."""
+    import secrets
+
+    import server.auth as auth
+
+    draws = iter(["-leading-dash-token", "_fine-token"])
+    monkeypatch.setattr(secrets, "token_urlsafe", lambda n: next(draws))
+    assert auth._new_token() == "_fine-token"
+    monkeypatch.undo()
+    assert not any(auth._new_token().startswith("-") for _ in range(2000))
