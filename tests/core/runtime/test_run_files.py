@@ -34,8 +34,8 @@ def _start(rt: Runtime) -> None:
         try:
             rt.start_run(speed_m_s=0.0)
             return
-        except Refused:
-            assert time.monotonic() < deadline, "the segway never became startable"
+        except Refused as exc:
+            assert time.monotonic() < deadline, f"the segway never became startable: {exc}"
             time.sleep(0.05)
 
 
