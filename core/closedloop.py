@@ -411,12 +411,11 @@ def _metrics(
     settling, overshoot = settling_and_overshoot(t, angle - ref)
     rms_lat = 0.0
     if lean and traj is not None:
+        # the whole run at once, every segment searched (no hint: the closest pass), without
+        # the preview's lists of curvature ahead
         xs, ys, yaws = trace.array("x_m"), trace.array("y_m"), trace.array("yaw_rad")
-        lat = [
-            path_errors(traj, xs[i : i + 256], ys[i : i + 256], yaws[i : i + 256]).lateral_m
-            for i in range(0, len(xs), 256)
-        ]
-        rms_lat = float(np.sqrt(np.mean(np.square(np.concatenate(lat))))) if lat else 0.0
+        lat = path_errors(traj, xs, ys, yaws, preview=False).lateral_m
+        rms_lat = float(np.sqrt(np.mean(np.square(lat)))) if len(lat) else 0.0
     return ClosedLoopMetrics(
         vehicle_kind=config.vehicle.kind,
         controller=config.control.active,

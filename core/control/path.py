@@ -61,6 +61,7 @@ from core.config import PathLQR
 from core.control import linear as control  # python-control's lqr without its 2 s import
 from core.control.balance import ArrayLike, FloatArray, PdGains
 from core.control.trajectory import PathErrors
+from core.estimation.kernel import compiled
 from core.models.leansteer import LeanSteerParams, roll_coefficients
 
 SCHEDULE_SPEEDS_M_S = np.round(np.arange(0.5, 15.0001, 0.25), 6)
@@ -206,7 +207,7 @@ class PathTracker:
                 for v, lqr in zip(SCHEDULE_SPEEDS_M_S, solved, strict=True)
             ]
         )
-        return cls(
+        tracker = cls(
             speeds_m_s=SCHEDULE_SPEEDS_M_S.astype(np.float64),
             gains=gains,
             roll_per_steer=rps,
@@ -214,6 +215,9 @@ class PathTracker:
             sin_lambda=math.sin(params.lambda_rad),
             preview=preview,
         )
+        # load (or compile) the preview's kernel now, where a pipeline is made, not in a control cycle
+        tracker._preview_scalar(0.0, np.array([0.1]), np.array([1.0]), 1.0)
+        return tracker
 
     def gain_at(self, speed_m_s: ArrayLike) -> FloatArray:
         """K interpolated at |v|, shape (..., 5)."""
@@ -258,25 +262,63 @@ class PathTracker:
         return np.asarray(np.sum(k * d_ff, axis=-1), dtype=np.float64)
 
     def _preview_scalar(self, curvature: float, ahead: FloatArray, ahead_m: FloatArray, speed: float) -> float:
-        """``preview_term`` of one vehicle: only the changes there are (a table's arcs have none inside)."""
-        kappa = np.concatenate(([curvature], ahead))
-        nz = np.flatnonzero(kappa[1:] != kappa[:-1])
-        if nz.size == 0:
-            return 0.0
+        """``preview_term`` of one vehicle: only the changes there are (a table's arcs have none inside).
+
+        The terms come from the compiled ``_preview_terms``; their sum is numpy's dot product
+        (as it was before the terms were compiled: its order of summation is the BLAS one).
+        """
         v = max(abs(speed), 1e-6)
-        last = self.preview.shape[1] - 1
-        pos = np.maximum(ahead_m[nz], 0.0) * (1.0 / (v * PREVIEW_DT_S))
-        keep = pos < last
-        pos, nz = pos[keep], nz[keep]
-        scale = self.wheelbase_m / self.sin_lambda
-        d = np.arctan(kappa[nz + 1] * scale) - np.arctan(kappa[nz] * scale)
-        j = pos.astype(np.int64)
-        f = pos - j
         i, w = self._bracket(v)
-        lo, hi = self.preview[i], self.preview[i + 1]
-        k_lo = lo[j] + (lo[j + 1] - lo[j]) * f
-        k_hi = hi[j] + (hi[j + 1] - hi[j]) * f
-        return float((k_lo + (k_hi - k_lo) * w) @ d)
+        k, d = np.empty(len(ahead)), np.empty(len(ahead))
+        n = _preview_terms(
+            float(curvature), ahead, ahead_m, 1.0 / (v * PREVIEW_DT_S), self.preview, i, w,
+            self.wheelbase_m / self.sin_lambda, k, d,
+        )
+        return float(k[:n] @ d[:n]) if n else 0.0
+
+
+@compiled
+def _preview_terms(
+    curvature: float,
+    ahead: FloatArray,
+    ahead_m: FloatArray,
+    per_sample: float,
+    preview: FloatArray,
+    i: int,
+    w: float,
+    scale: float,
+    k: FloatArray,
+    d: FloatArray,
+) -> int:
+    """The preview's terms of one vehicle: n, with k[:n] the kernel at each curvature change
+    ahead and d[:n] its change of delta_ff (``preview_term``'s sum is k[:n] @ d[:n]).
+
+    The changes in order along the path: where the curvature differs from the one before
+    (``curvature`` here, then ``ahead``), ``ahead_m`` ahead, at kernel sample
+    ``max(ahead_m, 0) * per_sample`` (per_sample = 1 / (v PREVIEW_DT_S)), kept if before the
+    kernel's last sample. The kernel: rows ``i``, ``i + 1`` of ``preview`` (the schedule's
+    speeds around v) linear between samples, then between the rows at fraction ``w``;
+    d = atan(scale kappa_after) - atan(scale kappa_before), scale = b / sin(lambda).
+    """
+    last = preview.shape[1] - 1
+    n = 0
+    before = curvature
+    for m in range(ahead.shape[0]):
+        after = ahead[m]
+        if after != before:
+            a = ahead_m[m]
+            pos = (a if (a >= 0.0 or a != a) else 0.0) * per_sample  # np.maximum(a, 0.0): NaN stays
+            if pos < last:
+                j = int(pos)
+                f = pos - j
+                lo0, lo1, hi0, hi1 = preview[i, j], preview[i, j + 1], preview[i + 1, j], preview[i + 1, j + 1]
+                k_lo = lo0 + (lo1 - lo0) * f
+                k_hi = hi0 + (hi1 - hi0) * f
+                k[n] = k_lo + (k_hi - k_lo) * w
+                d[n] = math.atan(after * scale) - math.atan(before * scale)
+                n += 1
+        before = after
+    return n
 
 
 @lru_cache(maxsize=64)

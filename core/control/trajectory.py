@@ -45,6 +45,7 @@ from core.config import (
     TableTrajectory,
     TrajectoryShape,
 )
+from core.estimation.kernel import compiled
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -110,6 +111,10 @@ class Trajectory:
     arc_m: FloatArray | None = None  # polylines: arc length at each point (m)
     hint_window: int = 0  # polylines: most segments starting within HINT_WINDOW_M of one segment's start
     preview_segments: int = 0  # polylines: most segments starting within PREVIEW_LENGTH_M after one segment's start
+    segments: FloatArray | None = None
+    """Polylines, per segment (M - 1, 8): start x, y (m), direction dx, dy (m), squared length
+    (m^2, at least 1e-18), length (m), and the path heading (rad) at its start and at its end
+    (its own heading turned halfway to its neighbours'): what the closest-point search reads."""
 
     @property
     def start(self) -> tuple[float, float, float]:
@@ -160,10 +165,24 @@ def _polyline(kind: str, pts: FloatArray) -> Trajectory:
     starts = arc[:-1]
     reach = np.searchsorted(starts, starts + HINT_WINDOW_M, side="right") - np.arange(len(starts))
     ahead = np.searchsorted(starts, starts + PREVIEW_LENGTH_M, side="right") - np.arange(len(starts))
-    return Trajectory(
-        kind=kind, points=pts, start_heading_rad=float(heading[0]), curvature=seg_k, arc_m=arc,
-        hint_window=int(reach.max()), preview_segments=int(ahead.max()),
+    # the heading turns linearly along each segment, from the mean of its neighbours' at
+    # one vertex to the next: a polyline's own headings step at every vertex (3.5 deg every
+    # 0.3 m on the rosette's petals), a sawtooth in e_psi that the tracker steers with
+    nseg = len(d)
+    idx = np.arange(nseg)
+    start_h = heading + 0.5 * wrap_angle(heading[np.maximum(idx - 1, 0)] - heading)
+    end_h = heading + 0.5 * wrap_angle(heading[np.minimum(idx + 1, nseg - 1)] - heading)
+    len2 = np.maximum(np.einsum("ij,ij->i", d, d), 1e-18)
+    segments = np.ascontiguousarray(
+        np.column_stack([pts[:-1], d, len2, np.sqrt(len2), start_h, end_h]), dtype=np.float64
     )
+    traj = Trajectory(
+        kind=kind, points=pts, start_heading_rad=float(heading[0]), curvature=seg_k, arc_m=arc,
+        hint_window=int(reach.max()), preview_segments=int(ahead.max()), segments=segments,
+    )
+    # load (or compile) the one-vehicle kernel now, where a pipeline is made, not in a control cycle
+    _polyline_errors_scalar(traj, float(pts[0, 0]), float(pts[0, 1]), float(heading[0]), 0, None)
+    return traj
 
 
 def path_errors(
@@ -173,16 +192,23 @@ def path_errors(
     yaw_rad: FloatArray | float,
     hint_index: IntArray | int | None = None,
     window: int | None = None,
+    *,
+    preview: bool = True,
 ) -> PathErrors:
     """Closest point, lateral and heading error and curvature for vehicles at (x, y, yaw).
 
     ``hint_index`` (polylines): search only near it (the previous closest segment), so a
     path that crosses itself is followed in order and a long table stays cheap: segments
     within ``window`` segments of it, or by default within ``HINT_WINDOW_M`` of arc length;
-    None searches every segment.
+    None searches every segment. ``preview=False`` leaves out the curvature ahead (arrays
+    input: a whole run's errors, for its metrics). Python floats (and an int or None hint)
+    are one vehicle, the loop's case: the fields come back as Python floats, 0-dimensional.
     """
-    if traj.kind in ("circle", "line") and type(x_m) is float and type(y_m) is float and type(yaw_rad) is float:
-        return _analytic_errors_scalar(traj, x_m, y_m, yaw_rad)
+    if type(x_m) is float and type(y_m) is float and type(yaw_rad) is float:
+        if traj.kind in ("circle", "line"):
+            return _analytic_errors_scalar(traj, x_m, y_m, yaw_rad)
+        if hint_index is None or isinstance(hint_index, int | np.integer):
+            return _polyline_errors_scalar(traj, x_m, y_m, yaw_rad, hint_index, window, preview)
     x = np.asarray(x_m, dtype=np.float64)
     y = np.asarray(y_m, dtype=np.float64)
     yaw = np.asarray(yaw_rad, dtype=np.float64)
@@ -209,7 +235,7 @@ def path_errors(
             path_heading_rad=np.full(np.shape(x), float(wrap_angle(h))),
             index=np.zeros(np.shape(x), dtype=np.int64),
         )
-    return _polyline_errors(traj, x, y, yaw, hint_index, window)
+    return _polyline_errors(traj, x, y, yaw, hint_index, window, preview)
 
 
 def _wrap(a: float) -> float:
@@ -241,6 +267,154 @@ def _analytic_errors_scalar(traj: Trajectory, x: float, y: float, yaw: float) ->
     )
 
 
+# The polyline's closest-segment rule, compiled (numba, ``core.estimation.kernel.compiled``:
+# no fast-math, so the same IEEE double operations in the same order as written, and the
+# machine code cached on disk beside this file, keyed on its time stamp and size; these
+# kernels call nothing outside this file). One vehicle per call of ``_polyline_vehicle``:
+# the loop's case calls it directly, a batch (sweeps' ``--ideal``, a run's metrics) calls it
+# per vehicle from ``_polyline_batch``. Each step is the one of the vectorized numpy search
+# it replaced (clip and argmin with numpy's rules for NaN), so the results are the same bit
+# for bit (tests/core/control/test_trajectory_path.py compares them).
+
+
+@compiled
+def _clip(t: float, lo: float, hi: float) -> float:
+    """``np.clip`` of one float: NaN stays NaN, otherwise max with lo, then min with hi."""
+    if t != t:
+        return t
+    if not t > lo:
+        t = lo
+    if not t < hi:
+        t = hi
+    return t
+
+
+@compiled
+def _wrap_compiled(a: float) -> float:
+    """``wrap_angle`` of one float (the same formula; numba's float % is Python's and numpy's)."""
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+@compiled
+def _polyline_vehicle(
+    segments: FloatArray,
+    arc: FloatArray,
+    curvature: FloatArray,
+    px: float,
+    py: float,
+    yaw: float,
+    hinted: bool,
+    hint: int,
+    w: int,
+    by_arc: bool,
+    ahead: FloatArray,
+    ahead_m: FloatArray,
+) -> tuple[int, float, float, float, float]:
+    """(segment, lateral, heading error, curvature, path heading) of one vehicle at (px, py, yaw).
+
+    The candidates: every segment, or (``hinted``) the ``2 w + 1`` segments around ``hint``
+    (clamped to the path), and with ``by_arc`` only those starting within ``HINT_WINDOW_M``
+    of arc of the hint's start. On each, the closest point's parameter t (clamped to the
+    segment, the first and last extended beyond the path's ends); the closest candidate
+    wins, the first of equals (and the first NaN: numpy's argmin). Writes the curvature of
+    the ``len(ahead)`` next segments into ``ahead`` and the arc length to their starts into
+    ``ahead_m`` (past the path's end, its last segment again).
+    """
+    nseg = segments.shape[0]
+    lo, m, h_start = 0, nseg, 0.0
+    if hinted:
+        h = min(max(hint, 0), nseg - 1)
+        lo = min(max(h - w, 0), max(nseg - 2 * w - 1, 0))
+        m = min(2 * w + 1, nseg)
+        h_start = arc[h]
+    best, best_d2, best_t = -1, 0.0, 0.0
+    for k in range(lo, lo + m):
+        ax, ay, dx, dy = segments[k, 0], segments[k, 1], segments[k, 2], segments[k, 3]
+        t = ((px - ax) * dx + (py - ay) * dy) / segments[k, 4]
+        t = _clip(t, -math.inf if k == 0 else 0.0, math.inf if k == nseg - 1 else 1.0)
+        qx = ax + t * dx - px
+        qy = ay + t * dy - py
+        d2 = qx * qx + qy * qy
+        if hinted and by_arc and abs(arc[k] - h_start) > HINT_WINDOW_M:
+            d2 = math.inf
+        if best < 0 or d2 < best_d2 or (d2 != d2 and best_d2 == best_d2):
+            best, best_d2, best_t = k, d2, t
+    k = best
+    t = _clip(best_t, 0.0, 1.0)
+    ax, ay, dx, dy, norm = segments[k, 0], segments[k, 1], segments[k, 2], segments[k, 3], segments[k, 5]
+    lateral = (dx * (py - ay) - dy * (px - ax)) / norm
+    h0, h1 = segments[k, 6], segments[k, 7]
+    path_heading = _wrap_compiled(h0 + t * (h1 - h0))
+    here = arc[k] + t * norm
+    for j in range(ahead.shape[0]):
+        nxt = min(k + 1 + j, nseg - 1)
+        ahead[j] = curvature[nxt]
+        ahead_m[j] = arc[nxt] - here
+    return k, lateral, _wrap_compiled(yaw - path_heading), curvature[k], path_heading
+
+
+@compiled
+def _polyline_batch(
+    segments: FloatArray,
+    arc: FloatArray,
+    curvature: FloatArray,
+    px: FloatArray,
+    py: FloatArray,
+    yaw: FloatArray,
+    hinted: bool,
+    hints: IntArray,
+    w: int,
+    by_arc: bool,
+    index: IntArray,
+    out: FloatArray,
+    ahead: FloatArray,
+    ahead_m: FloatArray,
+) -> None:
+    """``_polyline_vehicle`` for each of N vehicles: index (N,), out (4, N) (lateral, heading
+    error, curvature, path heading), ahead and ahead_m (N, M)."""
+    for i in range(px.shape[0]):
+        k, lateral, heading, curv, path_heading = _polyline_vehicle(
+            segments, arc, curvature, px[i], py[i], yaw[i], hinted, hints[i], w, by_arc, ahead[i], ahead_m[i]
+        )
+        index[i] = k
+        out[0, i] = lateral
+        out[1, i] = heading
+        out[2, i] = curv
+        out[3, i] = path_heading
+
+
+def _search_width(traj: Trajectory, window: int | None) -> tuple[int, bool]:
+    """(w, by_arc): the candidates around a hint (see ``path_errors``)."""
+    if window is not None and window < 0:
+        raise ValueError(f"path_errors: window must be a number of segments >= 0, not {window}")
+    by_arc = window is None
+    return (traj.hint_window if by_arc else window) or 1, by_arc
+
+
+def _polyline_errors_scalar(
+    traj: Trajectory, x: float, y: float, yaw: float, hint: int | None, window: int | None, preview: bool = True
+) -> PathErrors:
+    """``path_errors`` of one vehicle on a polyline (the loop's case): the errors as Python floats
+    (the index an int), as ``_analytic_errors_scalar``'s; the preview lists as arrays (M,)."""
+    assert traj.segments is not None and traj.arc_m is not None and traj.curvature is not None
+    w, by_arc = _search_width(traj, window)
+    n_ahead = traj.preview_segments if preview else 0
+    ahead, ahead_m = np.empty(n_ahead), np.empty(n_ahead)
+    k, lateral, heading, curvature, path_heading = _polyline_vehicle(
+        traj.segments, traj.arc_m, traj.curvature, x, y, yaw, hint is not None, 0 if hint is None else int(hint),
+        w, by_arc, ahead, ahead_m,
+    )
+    return PathErrors(
+        lateral,  # type: ignore[arg-type]
+        heading,  # type: ignore[arg-type]
+        curvature,  # type: ignore[arg-type]
+        path_heading,  # type: ignore[arg-type]
+        k,  # type: ignore[arg-type]
+        ahead if n_ahead else None,
+        ahead_m if n_ahead else None,
+    )
+
+
 def _polyline_errors(
     traj: Trajectory,
     x: FloatArray,
@@ -248,76 +422,35 @@ def _polyline_errors(
     yaw: FloatArray,
     hint_index: IntArray | int | None,
     window: int | None,
+    preview: bool,
 ) -> PathErrors:
-    pts = traj.points
-    a = pts[:-1]
-    d = pts[1:] - a
-    nseg = len(d)
-    seg_len2 = np.maximum(np.einsum("ij,ij->i", d, d), 1e-18)
+    """``path_errors`` of N vehicles (arrays of any shape) on a polyline: ``_polyline_vehicle`` each."""
+    assert traj.segments is not None and traj.arc_m is not None and traj.curvature is not None
     shape = np.shape(x)
-    px = np.atleast_1d(x).ravel()
-    py = np.atleast_1d(y).ravel()
+    px = np.ascontiguousarray(np.ravel(x), dtype=np.float64)
     n = len(px)
-    outside: npt.NDArray[np.bool_] | None = None
-    if hint_index is None:
-        cand = np.broadcast_to(np.arange(nseg), (n, nseg))
-    else:
-        hint = np.broadcast_to(np.atleast_1d(np.asarray(hint_index, dtype=np.int64)).ravel(), (n,))
-        hint = np.clip(hint, 0, nseg - 1)
-        by_arc = window is None and traj.arc_m is not None
-        w = (traj.hint_window if by_arc else window) or 1
-        lo = np.clip(hint - w, 0, max(nseg - 2 * w - 1, 0))
-        cand = np.clip(lo[:, None] + np.arange(min(2 * w + 1, nseg))[None, :], 0, nseg - 1)
-        if by_arc:
-            assert traj.arc_m is not None
-            starts = traj.arc_m[:-1]
-            outside = np.abs(starts[cand] - starts[hint][:, None]) > HINT_WINDOW_M
-    ax = a[cand, 0]
-    ay = a[cand, 1]
-    dx = d[cand, 0]
-    dy = d[cand, 1]
-    t = ((px[:, None] - ax) * dx + (py[:, None] - ay) * dy) / seg_len2[cand]
-    # the first and last segments extend beyond the path's ends
-    lo_t = np.where(cand == 0, -np.inf, 0.0)
-    hi_t = np.where(cand == nseg - 1, np.inf, 1.0)
-    t = np.clip(t, lo_t, hi_t)
-    qx = ax + t * dx - px[:, None]
-    qy = ay + t * dy - py[:, None]
-    dist2 = qx * qx + qy * qy
-    if outside is not None:
-        dist2 = np.where(outside, np.inf, dist2)
-    best = np.argmin(dist2, axis=1)
-    rows = np.arange(n)
-    seg = cand[rows, best]
-    sdx, sdy = d[seg, 0], d[seg, 1]
-    norm = np.sqrt(seg_len2[seg])
-    cross = (sdx * (py - a[seg, 1]) - sdy * (px - a[seg, 0])) / norm
-    # the heading turns linearly along each segment, from the mean of its neighbours' at
-    # one vertex to the next: a polyline's own headings step at every vertex (3.5 deg every
-    # 0.3 m on the rosette's petals), a sawtooth in e_psi that the tracker steers with
-    seg_heading = np.arctan2(sdy, sdx)
-    tb = np.clip(t[rows, best], 0.0, 1.0)
-    prev_h = np.arctan2(d[np.maximum(seg - 1, 0), 1], d[np.maximum(seg - 1, 0), 0])
-    next_h = np.arctan2(d[np.minimum(seg + 1, nseg - 1), 1], d[np.minimum(seg + 1, nseg - 1), 0])
-    start_h = seg_heading + 0.5 * wrap_angle(prev_h - seg_heading)
-    end_h = seg_heading + 0.5 * wrap_angle(next_h - seg_heading)
-    path_heading = wrap_angle(start_h + tb * (end_h - start_h))
-    curv = traj.curvature[seg] if traj.curvature is not None else np.zeros(n)
-    ahead = ahead_m = None
-    if traj.curvature is not None and traj.arc_m is not None and traj.preview_segments > 0:
-        # the curvature changes ahead, for the tracker's preview: the curvature is constant
-        # along each segment (``_polyline``), so they are the next segments' starts
-        nxt = np.minimum(seg[:, None] + 1 + np.arange(traj.preview_segments)[None, :], nseg - 1)
-        here = traj.arc_m[seg] + tb * norm
-        ahead = np.asarray(traj.curvature[nxt].reshape(*shape, -1), dtype=np.float64)
-        ahead_m = np.asarray((traj.arc_m[nxt] - here[:, None]).reshape(*shape, -1), dtype=np.float64)
-    yaw_flat = np.broadcast_to(np.atleast_1d(yaw).ravel(), (n,))
+    py = np.ascontiguousarray(np.broadcast_to(np.ravel(y), (n,)), dtype=np.float64)
+    yaw_flat = np.ascontiguousarray(np.broadcast_to(np.ravel(yaw), (n,)), dtype=np.float64)
+    w, by_arc = _search_width(traj, window)
+    hinted = hint_index is not None
+    hints = (
+        np.ascontiguousarray(np.broadcast_to(np.ravel(np.asarray(hint_index, dtype=np.int64)), (n,)))
+        if hinted else np.zeros(n, dtype=np.int64)
+    )
+    n_ahead = traj.preview_segments if preview else 0
+    index = np.empty(n, dtype=np.int64)
+    out = np.empty((4, n))
+    ahead, ahead_m = np.empty((n, n_ahead)), np.empty((n, n_ahead))
+    _polyline_batch(
+        traj.segments, traj.arc_m, traj.curvature, px, py, yaw_flat, hinted, hints, w, by_arc, index, out, ahead,
+        ahead_m,
+    )
     return PathErrors(
-        lateral_m=np.asarray(cross.reshape(shape), dtype=np.float64),
-        heading_rad=wrap_angle(yaw_flat - path_heading).reshape(shape),
-        curvature_1_m=np.asarray(curv.reshape(shape), dtype=np.float64),
-        path_heading_rad=np.asarray(path_heading.reshape(shape), dtype=np.float64),
-        index=np.asarray(seg.reshape(shape), dtype=np.int64),
-        curvature_ahead_1_m=ahead,
-        ahead_m=ahead_m,
+        lateral_m=out[0].reshape(shape),
+        heading_rad=out[1].reshape(shape),
+        curvature_1_m=out[2].reshape(shape),
+        path_heading_rad=out[3].reshape(shape),
+        index=index.reshape(shape),
+        curvature_ahead_1_m=ahead.reshape(*shape, n_ahead) if n_ahead else None,
+        ahead_m=ahead_m.reshape(*shape, n_ahead) if n_ahead else None,
     )

@@ -18,7 +18,7 @@ from core.config import (
 )
 from core.control.balance import PdGains
 from core.control.path import PathTracker, path_lqr_gain, path_tracking, tracking_model
-from core.control.trajectory import make_trajectory, path_errors
+from core.control.trajectory import PathErrors, Trajectory, make_trajectory, path_errors
 from core.models.leansteer import LeanSteerParams
 
 CONFIGS = Path(__file__).parents[3] / "configs"
@@ -252,3 +252,173 @@ def test_the_escooter_falls_starting_in_its_circle_but_follows_it_ramped_into(pa
     upright, ramp = (sweep(c, [1.75], ideal=True)[0] for c in (cfg, ramped))
     assert upright.fell
     assert not ramp.fell and ramp.stable
+
+
+def _numpy_search(
+    traj: Trajectory, x: np.ndarray, y: np.ndarray, yaw: np.ndarray, hint: np.ndarray | None, window: int | None
+) -> tuple[np.ndarray, ...]:
+    """The closest-segment search as it was written before it was compiled (vectorized numpy
+    over a window of candidates per vehicle), kept as the compiled search's oracle: the
+    same results, bit for bit, is what the golden runs hold it to."""
+    from core.control.trajectory import HINT_WINDOW_M, wrap_angle
+
+    pts = traj.points
+    a, d = pts[:-1], pts[1:] - pts[:-1]
+    nseg = len(d)
+    seg_len2 = np.maximum(np.einsum("ij,ij->i", d, d), 1e-18)
+    px, py, n = x, y, len(x)
+    outside = None
+    if hint is None:
+        cand = np.broadcast_to(np.arange(nseg), (n, nseg))
+    else:
+        h = np.clip(hint, 0, nseg - 1)
+        w = (traj.hint_window if window is None else window) or 1
+        lo = np.clip(h - w, 0, max(nseg - 2 * w - 1, 0))
+        cand = np.clip(lo[:, None] + np.arange(min(2 * w + 1, nseg))[None, :], 0, nseg - 1)
+        if window is None:
+            assert traj.arc_m is not None
+            starts = traj.arc_m[:-1]
+            outside = np.abs(starts[cand] - starts[h][:, None]) > HINT_WINDOW_M
+    ax, ay, dx, dy = a[cand, 0], a[cand, 1], d[cand, 0], d[cand, 1]
+    t = ((px[:, None] - ax) * dx + (py[:, None] - ay) * dy) / seg_len2[cand]
+    t = np.clip(t, np.where(cand == 0, -np.inf, 0.0), np.where(cand == nseg - 1, np.inf, 1.0))
+    qx, qy = ax + t * dx - px[:, None], ay + t * dy - py[:, None]
+    dist2 = qx * qx + qy * qy
+    if outside is not None:
+        dist2 = np.where(outside, np.inf, dist2)
+    best = np.argmin(dist2, axis=1)
+    rows = np.arange(n)
+    seg = cand[rows, best]
+    sdx, sdy = d[seg, 0], d[seg, 1]
+    norm = np.sqrt(seg_len2[seg])
+    cross = (sdx * (py - a[seg, 1]) - sdy * (px - a[seg, 0])) / norm
+    seg_heading = np.arctan2(sdy, sdx)
+    tb = np.clip(t[rows, best], 0.0, 1.0)
+    prev_h = np.arctan2(d[np.maximum(seg - 1, 0), 1], d[np.maximum(seg - 1, 0), 0])
+    next_h = np.arctan2(d[np.minimum(seg + 1, nseg - 1), 1], d[np.minimum(seg + 1, nseg - 1), 0])
+    start_h = seg_heading + 0.5 * wrap_angle(prev_h - seg_heading)
+    end_h = seg_heading + 0.5 * wrap_angle(next_h - seg_heading)
+    path_heading = wrap_angle(start_h + tb * (end_h - start_h))
+    assert traj.curvature is not None and traj.arc_m is not None
+    nxt = np.minimum(seg[:, None] + 1 + np.arange(traj.preview_segments)[None, :], nseg - 1)
+    here = traj.arc_m[seg] + tb * norm
+    return (seg, cross, wrap_angle(yaw - path_heading), traj.curvature[seg], path_heading, traj.curvature[nxt],
+            traj.arc_m[nxt] - here[:, None])
+
+
+def _fields(e: PathErrors) -> tuple[np.ndarray, ...]:
+    assert e.curvature_ahead_1_m is not None and e.ahead_m is not None
+    return tuple(np.asarray(f) for f in (e.index, e.lateral_m, e.heading_rad, e.curvature_1_m, e.path_heading_rad,
+                                         e.curvature_ahead_1_m, e.ahead_m))
+
+
+def _same_bits(got: tuple[np.ndarray, ...], want: tuple[np.ndarray, ...], what: str) -> None:
+    names = ("index", "lateral", "heading", "curvature", "path heading", "curvature ahead", "ahead_m")
+    for name, g, w in zip(names, got, want, strict=True):
+        assert g.shape == w.shape, (what, name)
+        assert g.dtype == w.dtype, (what, name)
+        assert g.tobytes() == w.tobytes(), f"{what}: {name} differs at {np.flatnonzero(g.ravel() != w.ravel())[:5]}"
+
+
+def _polylines(rng: np.random.Generator) -> list[tuple[str, Trajectory]]:
+    """Random tables: walks, a self-crossing figure eight, a line run out and back along itself
+    (every point equidistant from both passes), a V whose bisector is equidistant from its legs,
+    short ones (one, two segments), the shipped ascending sine."""
+    out = []
+    for i in range(4):
+        steps = rng.normal(size=(int(rng.integers(3, 300)), 2)) * rng.uniform(0.05, 2.0)
+        out.append((f"walk {i}", np.cumsum(steps, axis=0)))
+    t = np.linspace(0, 2 * math.pi, 500)[:-1]
+    out.append(("figure eight", np.column_stack([10 * np.sin(t), 5 * np.sin(2 * t)])))
+    out.append(("out and back", np.concatenate([np.column_stack([np.arange(0.0, 20.0, 0.5), np.zeros(40)]),
+                                                np.column_stack([np.arange(19.75, -0.1, -0.5), np.zeros(40)])])))
+    out.append(("V", np.array([[0.0, 0.0], [1.0, 1.0], [2.0, 0.0]])))
+    out.append(("one segment", np.array([[0.0, 0.0], [3.0, 4.0]])))
+    out.append(("two segments", np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0]])))
+    trajs = [(name, make_trajectory(TableTrajectory(kind="table", points=tuple(map(tuple, p))))) for name, p in out]
+    shape = AscendingSineTrajectory(kind="ascending_sine", amplitude_m=2.0, wavelength_m=30.0, length_m=100.0)
+    return [*trajs, ("ascending sine", make_trajectory(shape))]
+
+
+def test_one_vehicle_and_many_get_the_same_errors_bit_for_bit() -> None:
+    """The loop's case (Python floats, one hint) and a batch (arrays) run the one compiled
+    search; both equal, bit for bit, the vectorized numpy search it replaced, on random
+    points, at the vertices, on ties (equidistant from two segments) and far off the path."""
+    rng = np.random.default_rng(11)
+    for name, traj in _polylines(rng):
+        p = traj.points
+        lo, hi = p.min(axis=0) - 3.0, p.max(axis=0) + 3.0
+        n = 120
+        xy = np.concatenate([rng.uniform(lo, hi, size=(n, 2)), p, 0.5 * (p[:-1] + p[1:]),  # vertices, midpoints
+                             p[:1] + np.array([[-50.0, 20.0]]), p[-1:] + np.array([[1e4, -1e4]])])  # beyond both ends
+        x, y = xy[:, 0].copy(), xy[:, 1].copy()
+        yaw = rng.uniform(-4.0, 4.0, size=len(x))
+        nseg = len(p) - 1
+        hints = rng.integers(-3, nseg + 3, size=len(x))  # clamped to the path
+        for hint, window in ((None, None), (hints, None), (hints, 3), (hints, 0)):
+            want = _numpy_search(traj, x, y, yaw, hint, window)
+            many = path_errors(traj, x, y, yaw, hint, window)
+            _same_bits(_fields(many), want, f"{name}, hint {hint is not None}, window {window}: array")
+            ones = [path_errors(traj, float(x[i]), float(y[i]), float(yaw[i]),
+                                None if hint is None else int(hint[i]), window) for i in range(len(x))]
+            assert all(type(e.lateral_m) is float and type(e.index) is int for e in ones)
+            got = tuple(np.array([f[i] for f in map(_fields, ones)]) for i in range(7))
+            _same_bits(got, want, f"{name}, hint {hint is not None}, window {window}: one at a time")
+        # a (2, K) grid of vehicles keeps its shape, the preview lists a last axis
+        grid = path_errors(traj, x[:40].reshape(2, 20), y[:40].reshape(2, 20), 0.3)
+        assert grid.lateral_m.shape == (2, 20) and grid.index.shape == (2, 20)
+        assert grid.ahead_m is not None and grid.ahead_m.shape == (2, 20, traj.preview_segments)
+        flat = path_errors(traj, x[:40], y[:40], np.full(40, 0.3))
+        np.testing.assert_array_equal(grid.lateral_m.ravel(), flat.lateral_m)
+
+
+def test_ties_go_to_the_first_segment_and_the_hint_keeps_its_pass() -> None:
+    v = make_trajectory(TableTrajectory(kind="table", points=((0.0, 0.0), (1.0, 1.0), (2.0, 0.0))))
+    # (1, 0) is 0.5 m^2 from both legs of the V: the first segment
+    e = path_errors(v, 1.0, 0.0, 0.0)
+    assert int(e.index) == 0 and float(e.lateral_m) == pytest.approx(-math.sqrt(0.5))
+    # a line run out (segments 0-9, 1 m each) and back (11-20, x from 10.5 down to 0.5): without
+    # a hint the outbound pass; hinted on the way back, the way back
+    points = [(float(i), 0.0) for i in range(11)] + [(10.5 - i, 0.0) for i in range(11)]
+    back = make_trajectory(TableTrajectory(kind="table", points=tuple(points)))
+    e = path_errors(back, 5.2, 0.1, 0.0)
+    assert int(e.index) == 5 and float(e.lateral_m) == pytest.approx(0.1)
+    e = path_errors(back, 5.2, 0.1, math.pi, hint_index=16, window=1)  # 16: from 5.5 to 4.5
+    assert int(e.index) == 16 and float(e.lateral_m) == pytest.approx(-0.1) and abs(float(e.heading_rad)) < 1e-12
+    assert int(path_errors(back, 5.2, 0.1, math.pi, hint_index=16).index) == 16  # by arc, 5 m either side
+
+
+def test_a_nan_position_gives_nan_errors_the_same_way_one_or_many() -> None:
+    traj = make_trajectory(TableTrajectory(kind="table", points=_straight_then_arc()))
+    one = path_errors(traj, math.nan, 0.0, 0.0, 10)
+    many = path_errors(traj, np.array([math.nan, 5.0]), np.array([0.0, 0.0]), np.zeros(2), np.array([10, 10]))
+    assert math.isnan(float(one.lateral_m)) and int(one.index) == int(many.index[0])
+    assert math.isnan(float(many.lateral_m[0])) and float(many.lateral_m[1]) == 0.0
+
+
+def test_bad_window_is_refused() -> None:
+    traj = make_trajectory(TableTrajectory(kind="table", points=_straight_then_arc()))
+    with pytest.raises(ValueError, match="window"):
+        path_errors(traj, 1.0, 0.0, 0.0, 3, -2)
+
+
+def test_the_compiled_search_and_preview_never_compile_in_a_cycle(params: LeanSteerParams) -> None:
+    """Making a trajectory and a tracker loads (or compiles) the one-vehicle kernels; what a
+    pipeline's cycle passes (floats, an int hint or None, its speed) then takes that signature."""
+    from core.control import path as path_module
+    from core.control import trajectory as trajectory_module
+
+    traj = make_trajectory(TableTrajectory(kind="table", points=_straight_then_arc()))
+    tracker = PathTracker.build(params, PathLQR(q_lateral=1.0, q_heading=1.0, r=1.0), PdGains(1.0, 3.0))
+    search, preview = trajectory_module._polyline_vehicle, path_module._preview_terms
+    before = (list(search.signatures), list(preview.signatures))
+    assert len(before[0]) >= 1 and len(before[1]) == 1
+    hint: int | None = None
+    for x in (0.0, 12.5, 29.9, 31.0, 33.5):
+        e = path_errors(traj, x, 0.1, 0.05, hint)
+        hint = int(e.index)
+        path_tracking(e, 0.01, 0.0, 0.02, 2.5, tracker)
+        path_tracking(e, 0.01, 0.0, 0.02, 0.0, tracker)
+    e = path_errors(traj, 5.0, 0.0, 0.0, np.int64(3))
+    path_tracking(e, 0.0, 0.0, 0.0, 1.0, tracker)
+    assert (list(search.signatures), list(preview.signatures)) == before
