@@ -28,6 +28,14 @@ previous closest segment, the search looks only at segments within ``HINT_WINDOW
 arc length of it. Searched over all segments, the closest point at a crossing can be on
 another pass (another petal, or the same line run the other way: a heading error of 90 or
 180 deg), and the tracker then steers for it.
+
+The polyline search is one compiled function of one vehicle (``_polyline_vehicle``, numba,
+no fast-math): the control loop calls it with Python floats (its case: one vehicle, a hint,
+a window of ~100 segments, a few microseconds), a batch of N vehicles (sweeps' ``--ideal``,
+a run's metrics) calls it per vehicle from a compiled loop. The segments' geometry (start,
+direction, length, the headings at their ends) is computed once with the trajectory
+(``Trajectory.segments``). The results are those of the vectorized numpy search it
+replaced, bit for bit.
 """
 
 from __future__ import annotations
@@ -56,6 +64,10 @@ tracker's preview. Its kernel (``core.control.path``) is below 1 % of its peak a
 2.7 s (red bike) and 5.7 s (e-scooter) at every speed: 40 m covers it at any speed of the
 schedule for the red bike (34 m at 15 m/s) and to 8 m/s for the e-scooter (whose hub
 motor tops out at 6 m/s); beyond, the kernel is cut at 40 m."""
+
+BOX_SEGMENTS = 32
+"""Segments per bounding box of ``Trajectory.boxes``: the search skips a box's segments when
+none can be closer than the closest so far (a whole-path search looks into a few boxes)."""
 
 HINT_WINDOW_M = 5.0
 """Arc length (m) either side of the previous closest segment that the next search covers:
@@ -115,6 +127,10 @@ class Trajectory:
     """Polylines, per segment (M - 1, 8): start x, y (m), direction dx, dy (m), squared length
     (m^2, at least 1e-18), length (m), and the path heading (rad) at its start and at its end
     (its own heading turned halfway to its neighbours'): what the closest-point search reads."""
+    boxes: FloatArray | None = None
+    """Polylines: x min, x max, y min, y max (m) of each run of ``BOX_SEGMENTS`` segments, over
+    their ends as the search computes them (start, start + direction); unbounded for the
+    runs with the first or the last segment, which extend beyond the path's ends."""
 
     @property
     def start(self) -> tuple[float, float, float]:
@@ -179,10 +195,25 @@ def _polyline(kind: str, pts: FloatArray) -> Trajectory:
     traj = Trajectory(
         kind=kind, points=pts, start_heading_rad=float(heading[0]), curvature=seg_k, arc_m=arc,
         hint_window=int(reach.max()), preview_segments=int(ahead.max()), segments=segments,
+        boxes=_boxes(segments),
     )
     # load (or compile) the one-vehicle kernel now, where a pipeline is made, not in a control cycle
     _polyline_errors_scalar(traj, float(pts[0, 0]), float(pts[0, 1]), float(heading[0]), 0, None)
     return traj
+
+
+def _boxes(segments: FloatArray) -> FloatArray:
+    """``Trajectory.boxes`` of a polyline's ``segments``."""
+    nseg = len(segments)
+    ends_x = np.column_stack([segments[:, 0], segments[:, 0] + segments[:, 2]])
+    ends_y = np.column_stack([segments[:, 1], segments[:, 1] + segments[:, 3]])
+    starts = np.arange(0, nseg, BOX_SEGMENTS)
+    boxes = np.column_stack([
+        np.minimum.reduceat(ends_x.min(axis=1), starts), np.maximum.reduceat(ends_x.max(axis=1), starts),
+        np.minimum.reduceat(ends_y.min(axis=1), starts), np.maximum.reduceat(ends_y.max(axis=1), starts),
+    ])
+    boxes[[0, -1]] = [-np.inf, np.inf, -np.inf, np.inf]
+    return np.ascontiguousarray(boxes, dtype=np.float64)
 
 
 def path_errors(
@@ -296,8 +327,21 @@ def _wrap_compiled(a: float) -> float:
 
 
 @compiled
+def _segment_d2(segments: FloatArray, k: int, px: float, py: float) -> tuple[float, float]:
+    """(squared distance, t) from (px, py) to segment k's closest point."""
+    nseg = segments.shape[0]
+    ax, ay, dx, dy = segments[k, 0], segments[k, 1], segments[k, 2], segments[k, 3]
+    t = ((px - ax) * dx + (py - ay) * dy) / segments[k, 4]
+    t = _clip(t, -math.inf if k == 0 else 0.0, math.inf if k == nseg - 1 else 1.0)
+    qx = ax + t * dx - px
+    qy = ay + t * dy - py
+    return qx * qx + qy * qy, t
+
+
+@compiled
 def _polyline_vehicle(
     segments: FloatArray,
+    boxes: FloatArray,
     arc: FloatArray,
     curvature: FloatArray,
     px: float,
@@ -307,6 +351,7 @@ def _polyline_vehicle(
     hint: int,
     w: int,
     by_arc: bool,
+    seed: int,
     ahead: FloatArray,
     ahead_m: FloatArray,
 ) -> tuple[int, float, float, float, float]:
@@ -319,6 +364,14 @@ def _polyline_vehicle(
     wins, the first of equals (and the first NaN: numpy's argmin). Writes the curvature of
     the ``len(ahead)`` next segments into ``ahead`` and the arc length to their starts into
     ``ahead_m`` (past the path's end, its last segment again).
+
+    Faster, same result: the candidates of a box (``Trajectory.boxes``) whose distance from
+    the point exceeds a candidate's already known (the closest so far, or candidate ``seed``
+    measured first: the hint, or a batch's previous vehicle's segment) are skipped. A
+    segment's closest point, as computed, lies in its box (its ends are the box's, as
+    computed, and rounding is monotonic), so the box's distance, computed with the same
+    operations, is no more than the segment's: a skipped candidate is farther than the
+    winner, never equal to it.
     """
     nseg = segments.shape[0]
     lo, m, h_start = 0, nseg, 0.0
@@ -327,18 +380,36 @@ def _polyline_vehicle(
         lo = min(max(h - w, 0), max(nseg - 2 * w - 1, 0))
         m = min(2 * w + 1, nseg)
         h_start = arc[h]
+    end = lo + m
+    bound = math.inf  # a candidate's squared distance: nothing farther can win
+    if lo <= seed < end and not (hinted and by_arc and abs(arc[seed] - h_start) > HINT_WINDOW_M):
+        bound = _segment_d2(segments, seed, px, py)[0]
     best, best_d2, best_t = -1, 0.0, 0.0
-    for k in range(lo, lo + m):
-        ax, ay, dx, dy = segments[k, 0], segments[k, 1], segments[k, 2], segments[k, 3]
-        t = ((px - ax) * dx + (py - ay) * dy) / segments[k, 4]
-        t = _clip(t, -math.inf if k == 0 else 0.0, math.inf if k == nseg - 1 else 1.0)
-        qx = ax + t * dx - px
-        qy = ay + t * dy - py
-        d2 = qx * qx + qy * qy
+    k = lo
+    while k < end:
+        if k == lo or k % BOX_SEGMENTS == 0:
+            b = k // BOX_SEGMENTS
+            gx, gy = 0.0, 0.0
+            below, above = boxes[b, 0] - px, px - boxes[b, 1]
+            if below > gx:
+                gx = below
+            if above > gx:
+                gx = above
+            below, above = boxes[b, 2] - py, py - boxes[b, 3]
+            if below > gy:
+                gy = below
+            if above > gy:
+                gy = above
+            box_d2 = gx * gx + gy * gy
+            if box_d2 > bound or (best >= 0 and box_d2 > best_d2):
+                k = min((b + 1) * BOX_SEGMENTS, end)
+                continue
+        d2, t = _segment_d2(segments, k, px, py)
         if hinted and by_arc and abs(arc[k] - h_start) > HINT_WINDOW_M:
             d2 = math.inf
         if best < 0 or d2 < best_d2 or (d2 != d2 and best_d2 == best_d2):
             best, best_d2, best_t = k, d2, t
+        k += 1
     k = best
     t = _clip(best_t, 0.0, 1.0)
     ax, ay, dx, dy, norm = segments[k, 0], segments[k, 1], segments[k, 2], segments[k, 3], segments[k, 5]
@@ -356,6 +427,7 @@ def _polyline_vehicle(
 @compiled
 def _polyline_batch(
     segments: FloatArray,
+    boxes: FloatArray,
     arc: FloatArray,
     curvature: FloatArray,
     px: FloatArray,
@@ -373,8 +445,10 @@ def _polyline_batch(
     """``_polyline_vehicle`` for each of N vehicles: index (N,), out (4, N) (lateral, heading
     error, curvature, path heading), ahead and ahead_m (N, M)."""
     for i in range(px.shape[0]):
+        seed = hints[i] if hinted else (index[i - 1] if i > 0 else -1)
         k, lateral, heading, curv, path_heading = _polyline_vehicle(
-            segments, arc, curvature, px[i], py[i], yaw[i], hinted, hints[i], w, by_arc, ahead[i], ahead_m[i]
+            segments, boxes, arc, curvature, px[i], py[i], yaw[i], hinted, hints[i], w, by_arc, seed, ahead[i],
+            ahead_m[i],
         )
         index[i] = k
         out[0, i] = lateral
@@ -396,13 +470,15 @@ def _polyline_errors_scalar(
 ) -> PathErrors:
     """``path_errors`` of one vehicle on a polyline (the loop's case): the errors as Python floats
     (the index an int), as ``_analytic_errors_scalar``'s; the preview lists as arrays (M,)."""
-    assert traj.segments is not None and traj.arc_m is not None and traj.curvature is not None
+    assert traj.segments is not None and traj.boxes is not None and traj.arc_m is not None
+    assert traj.curvature is not None
     w, by_arc = _search_width(traj, window)
     n_ahead = traj.preview_segments if preview else 0
     ahead, ahead_m = np.empty(n_ahead), np.empty(n_ahead)
+    h = -1 if hint is None else int(hint)
     k, lateral, heading, curvature, path_heading = _polyline_vehicle(
-        traj.segments, traj.arc_m, traj.curvature, x, y, yaw, hint is not None, 0 if hint is None else int(hint),
-        w, by_arc, ahead, ahead_m,
+        traj.segments, traj.boxes, traj.arc_m, traj.curvature, x, y, yaw, hint is not None, h, w, by_arc, h, ahead,
+        ahead_m,
     )
     return PathErrors(
         lateral,  # type: ignore[arg-type]
@@ -425,7 +501,8 @@ def _polyline_errors(
     preview: bool,
 ) -> PathErrors:
     """``path_errors`` of N vehicles (arrays of any shape) on a polyline: ``_polyline_vehicle`` each."""
-    assert traj.segments is not None and traj.arc_m is not None and traj.curvature is not None
+    assert traj.segments is not None and traj.boxes is not None and traj.arc_m is not None
+    assert traj.curvature is not None
     shape = np.shape(x)
     px = np.ascontiguousarray(np.ravel(x), dtype=np.float64)
     n = len(px)
@@ -442,8 +519,8 @@ def _polyline_errors(
     out = np.empty((4, n))
     ahead, ahead_m = np.empty((n, n_ahead)), np.empty((n, n_ahead))
     _polyline_batch(
-        traj.segments, traj.arc_m, traj.curvature, px, py, yaw_flat, hinted, hints, w, by_arc, index, out, ahead,
-        ahead_m,
+        traj.segments, traj.boxes, traj.arc_m, traj.curvature, px, py, yaw_flat, hinted, hints, w, by_arc, index, out,
+        ahead, ahead_m,
     )
     return PathErrors(
         lateral_m=out[0].reshape(shape),
