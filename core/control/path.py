@@ -303,9 +303,14 @@ def _preview_terms(
     last = preview.shape[1] - 1
     n = 0
     before = curvature
+    # atan(scale before), when the last change kept computed it as its atan(scale after)
+    # (a sampled curve changes at every segment); kept over equal curvatures, where it is
+    # the same but for the sign of a zero, which changes no difference of a change
+    atan_before, known = 0.0, False
     for m in range(ahead.shape[0]):
         after = ahead[m]
         if after != before:
+            known_next = False
             a = ahead_m[m]
             pos = (a if (a >= 0.0 or a != a) else 0.0) * per_sample  # np.maximum(a, 0.0): NaN stays
             if pos < last:
@@ -315,8 +320,11 @@ def _preview_terms(
                 k_lo = lo0 + (lo1 - lo0) * f
                 k_hi = hi0 + (hi1 - hi0) * f
                 k[n] = k_lo + (k_hi - k_lo) * w
-                d[n] = math.atan(after * scale) - math.atan(before * scale)
+                atan_after = math.atan(after * scale)
+                d[n] = atan_after - (atan_before if known else math.atan(before * scale))
                 n += 1
+                atan_before, known_next = atan_after, True
+            known = known_next
         before = after
     return n
 

@@ -422,3 +422,46 @@ def test_the_compiled_search_and_preview_never_compile_in_a_cycle(params: LeanSt
     e = path_errors(traj, 5.0, 0.0, 0.0, np.int64(3))
     path_tracking(e, 0.0, 0.0, 0.0, 1.0, tracker)
     assert (list(search.signatures), list(preview.signatures)) == before
+
+
+def test_one_vehicles_preview_is_the_former_numpy_sum_bit_for_bit(params: LeanSteerParams) -> None:
+    """The compiled terms summed by numpy's dot equal the numpy formulation they replaced, on
+    random curvature lists: runs of one value (a table's arcs), zeros of both signs, every
+    segment a change (a sampled curve), changes behind the vehicle and beyond the horizon."""
+    from core.control.path import PREVIEW_DT_S
+
+    tracker = PathTracker.build(params, PathLQR(q_lateral=1.0, q_heading=1.0, r=1.0), PdGains(1.0, 3.0))
+
+    def numpy_preview(curvature: float, ahead: np.ndarray, ahead_m: np.ndarray, speed: float) -> float:
+        kappa = np.concatenate(([curvature], ahead))
+        nz = np.flatnonzero(kappa[1:] != kappa[:-1])
+        if nz.size == 0:
+            return 0.0
+        v = max(abs(speed), 1e-6)
+        last = tracker.preview.shape[1] - 1
+        pos = np.maximum(ahead_m[nz], 0.0) * (1.0 / (v * PREVIEW_DT_S))
+        keep = pos < last
+        pos, nz = pos[keep], nz[keep]
+        scale = tracker.wheelbase_m / tracker.sin_lambda
+        d = np.arctan(kappa[nz + 1] * scale) - np.arctan(kappa[nz] * scale)
+        j = pos.astype(np.int64)
+        f = pos - j
+        i, w = tracker._bracket(v)
+        lo, hi = tracker.preview[i], tracker.preview[i + 1]
+        k_lo = lo[j] + (lo[j + 1] - lo[j]) * f
+        k_hi = hi[j] + (hi[j + 1] - hi[j]) * f
+        return float((k_lo + (k_hi - k_lo) * w) @ d)
+
+    rng = np.random.default_rng(5)
+    for case in range(300):
+        n = int(rng.integers(1, 400))
+        values = rng.choice([0.0, -0.0, 0.2, -0.2, 0.05], size=n) if case % 3 == 0 else rng.normal(0, 0.1, size=n)
+        if case % 3 == 1:
+            values = np.repeat(values[: max(1, n // 20)], 20)[:n]
+        ahead = np.ascontiguousarray(values, dtype=np.float64)
+        ahead_m = np.cumsum(rng.uniform(0.0, 0.4, size=len(ahead))) - rng.uniform(0.0, 0.3)
+        curvature = float(rng.choice([0.0, -0.0, float(ahead[0]), 0.1]))
+        speed = float(rng.choice([0.0, 0.3, 2.6, 3.0, 7.7, 20.0, -3.0]))
+        got, want = tracker._preview_scalar(curvature, ahead, ahead_m, speed), numpy_preview(
+            curvature, ahead, ahead_m, speed)
+        assert np.float64(got).tobytes() == np.float64(want).tobytes(), (case, got, want)
