@@ -298,7 +298,9 @@ def _preview_terms(
     ``max(ahead_m, 0) * per_sample`` (per_sample = 1 / (v PREVIEW_DT_S)), kept if before the
     kernel's last sample. The kernel: rows ``i``, ``i + 1`` of ``preview`` (the schedule's
     speeds around v) linear between samples, then between the rows at fraction ``w``;
-    d = atan(scale kappa_after) - atan(scale kappa_before), scale = b / sin(lambda).
+    d = atan(scale kappa_after) - atan(scale kappa_before), scale = b / sin(lambda); atan is
+    libm's, as numpy's ``arctan`` of the former numpy version was on x86 without AVX-512
+    (with it, numpy takes SVML's, which may differ in the last bit).
     """
     last = preview.shape[1] - 1
     n = 0

@@ -427,7 +427,10 @@ def test_the_compiled_search_and_preview_never_compile_in_a_cycle(params: LeanSt
 def test_one_vehicles_preview_is_the_former_numpy_sum_bit_for_bit(params: LeanSteerParams) -> None:
     """The compiled terms summed by numpy's dot equal the numpy formulation they replaced, on
     random curvature lists: runs of one value (a table's arcs), zeros of both signs, every
-    segment a change (a sampled curve), changes behind the vehicle and beyond the horizon."""
+    segment a change (a sampled curve), changes behind the vehicle and beyond the horizon.
+
+    atan is libm's here (``math.atan``, what the kernel calls): numpy's ``arctan`` is the same
+    function on x86 without AVX-512 (where the golden runs are made) but SVML's with it."""
     from core.control.path import PREVIEW_DT_S
 
     tracker = PathTracker.build(params, PathLQR(q_lateral=1.0, q_heading=1.0, r=1.0), PdGains(1.0, 3.0))
@@ -443,7 +446,8 @@ def test_one_vehicles_preview_is_the_former_numpy_sum_bit_for_bit(params: LeanSt
         keep = pos < last
         pos, nz = pos[keep], nz[keep]
         scale = tracker.wheelbase_m / tracker.sin_lambda
-        d = np.arctan(kappa[nz + 1] * scale) - np.arctan(kappa[nz] * scale)
+        atan = np.vectorize(math.atan, otypes=[np.float64])
+        d = atan(kappa[nz + 1] * scale) - atan(kappa[nz] * scale)
         j = pos.astype(np.int64)
         f = pos - j
         i, w = tracker._bracket(v)
