@@ -425,7 +425,22 @@ def leansteer_fallen_step(
     return delta, v, omega
 
 
+def store_state(
+    states: Any, row: int, x0: float, x1: float, x2: float, x3: float, x4: float, x5: float, x6: float, x7: float
+) -> None:
+    """A plant's eight states into row ``row`` of the world's ring (``leansteer_advance``, ``segway_advance``)."""
+    states[row, 0] = x0
+    states[row, 1] = x1
+    states[row, 2] = x2
+    states[row, 3] = x3
+    states[row, 4] = x4
+    states[row, 5] = x5
+    states[row, 6] = x6
+    states[row, 7] = x7
+
+
 _wheel_speed = _callee(leansteer_wheel_speed)
+_store_state = _callee(store_state)
 _drive_current = _callee(leansteer_drive_current)
 _drive_force = _callee(leansteer_drive_force)
 _accel = _callee(leansteer_accel)
@@ -495,14 +510,7 @@ def leansteer_advance(
             if fell:
                 fallen = True
         row = (n + 1) % size
-        states[row, 0] = x0
-        states[row, 1] = x1
-        states[row, 2] = x2
-        states[row, 3] = x3
-        states[row, 4] = x4
-        states[row, 5] = x5
-        states[row, 6] = x6
-        states[row, 7] = x7
+        _store_state(states, row, x0, x1, x2, x3, x4, x5, x6, x7)
         inputs[row, 0] = w_set
         inputs[row, 1] = jam_f
         inputs[row, 2] = f_drive
@@ -549,14 +557,7 @@ def segway_advance(
                 x0 = math.copysign(FALLEN_PITCH_RAD, x0)
                 x1 = 0.0
         row = (n + 1) % size
-        states[row, 0] = x0
-        states[row, 1] = x1
-        states[row, 2] = x2
-        states[row, 3] = x3
-        states[row, 4] = x4
-        states[row, 5] = x5
-        states[row, 6] = x6
-        states[row, 7] = x7
+        _store_state(states, row, x0, x1, x2, x3, x4, x5, x6, x7)
         inputs[row, 0] = left
         inputs[row, 1] = right
         inputs[row, 2] = f
