@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import pytest
 from runtime_testkit import escooter_config
@@ -12,14 +15,17 @@ from core.runtime.runtime import LOOP_SLICE_S, Runtime, priority_obtained, sched
 from core.sim.drivers import build_sim_drivers
 
 
+@contextmanager
+def _loop_process(tmp_path: Path, **runtime: Any) -> Iterator[tuple[Runtime, int]]:
+    """A started e-scooter runtime whose loop runs in its own process (stopped after), and that process's pid."""
+    with Runtime(escooter_config(), data_dir=tmp_path, drivers=build_sim_drivers, record=False, **runtime) as rt:
+        assert rt._proc is not None
+        yield rt, rt._proc.pid
+
+
 @pytest.mark.skipif(not hasattr(os, "sched_getscheduler"), reason="needs POSIX scheduling calls")
 def test_the_loop_process_reports_the_scheduling_it_really_has(tmp_path: Path) -> None:
-    rt = Runtime(escooter_config(), data_dir=tmp_path, drivers=build_sim_drivers, record=False,
-                 realtime_priority=True)
-    rt.start()
-    try:
-        assert rt._proc is not None
-        pid = rt._proc.pid
+    with _loop_process(tmp_path, realtime_priority=True) as (rt, pid):
         said = rt.loop_priority
         policy = os.sched_getscheduler(pid)
         if said.startswith("SCHED_FIFO"):
@@ -28,8 +34,6 @@ def test_the_loop_process_reports_the_scheduling_it_really_has(tmp_path: Path) -
             # not obtained: the message says why, and the process is indeed not real-time
             assert policy != os.SCHED_FIFO and "(" in said
             assert priority_obtained(said) == said.startswith("nice")
-    finally:
-        rt.stop()
 
 
 def _run_child(code: str) -> list[str]:
@@ -89,12 +93,7 @@ def test_the_slice_request_leaves_a_real_time_loop_alone() -> None:
 def test_the_loop_process_without_real_time_priority_runs_with_the_slice_it_reports(
     tmp_path: Path, slice_s: float | None
 ) -> None:
-    rt = Runtime(escooter_config(), data_dir=tmp_path, drivers=build_sim_drivers, record=False,
-                 loop_slice_s=slice_s)
-    rt.start()
-    try:
-        assert rt._proc is not None
-        pid = rt._proc.pid
+    with _loop_process(tmp_path, loop_slice_s=slice_s) as (rt, pid):
         said = rt.loop_priority
         assert os.sched_getscheduler(pid) == os.SCHED_OTHER and said.startswith("normal")
         assert not priority_obtained(said)  # a slice is not real-time priority: serve still warns
@@ -107,19 +106,12 @@ def test_the_loop_process_without_real_time_priority_runs_with_the_slice_it_repo
         else:
             assert said.startswith("normal; kernel default slice (")
             assert got is None or abs(got - LOOP_SLICE_S) > 1e-9
-    finally:
-        rt.stop()
 
 
 @pytest.mark.skipif(not hasattr(os, "getsid"), reason="needs POSIX sessions")
 @pytest.mark.parametrize("own_session", [True, False])
 def test_the_loop_process_runs_in_a_session_of_its_own(tmp_path: Path, own_session: bool) -> None:
-    rt = Runtime(escooter_config(), data_dir=tmp_path, drivers=build_sim_drivers, record=False,
-                 own_session=own_session)
-    rt.start()
-    try:
-        assert rt._proc is not None
-        pid = rt._proc.pid
+    with _loop_process(tmp_path, own_session=own_session) as (rt, pid):
         if own_session:
             assert os.getsid(pid) == pid != os.getsid(0)
             assert "own session" in rt.loop_priority
@@ -129,5 +121,3 @@ def test_the_loop_process_runs_in_a_session_of_its_own(tmp_path: Path, own_sessi
         else:
             assert os.getsid(pid) == os.getsid(0) and "own session" not in rt.loop_priority
         assert rt.status().state is not None  # the loop answers across the sessions
-    finally:
-        rt.stop()
