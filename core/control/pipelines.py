@@ -82,10 +82,12 @@ from core.estimation.escooter_kf import (
     wrap_yaw,
 )
 from core.estimation.segway_kf import (
+    AxleAccel,
     OdometryParams,
     OdometryState,
     PitchFilterParams,
     PitchFilterState,
+    axle_accel_step,
     odometry_step,
     pitch_filter_init,
     pitch_filter_step,
@@ -113,8 +115,6 @@ DEFAULT_SPEED_PI = SpeedPI(kp=8.0, ki=2.0, integral_limit_a=15.0)
 DEFAULT_PATH_LQR = PathLQR(q_lateral=1.0, q_heading=1.0, r=1.0)
 """Used when the config has no ``control.path_lqr`` and the trajectory is followed."""
 DEFAULT_MAX_ROLL_REF_DEG = 15.0
-ACCEL_FILTER_GAIN = 0.5
-"""First-order smoothing of the axle acceleration differentiated from the wheel speeds."""
 SEGWAY_SPEED_RAMP_M_S2 = 0.5
 """How fast the segway's speed reference follows a new command in ``run`` (ours)."""
 CATCH_SPEED_TOLERANCE_M_S = 0.2
@@ -483,6 +483,9 @@ class LeanSteerPipeline(_Common):
 # --------------------------------------------------------------------------- segway
 
 
+_NO_AXLE_ACCEL = AxleAccel()
+
+
 @dataclass
 class _SegwayState:
     pitch: PitchFilterState
@@ -491,9 +494,8 @@ class _SegwayState:
     speed_ref_m_s: float = 0.0
     position_ref_m: float = 0.0
     started: bool = False
-    last_speed_m_s: float | None = None
-    last_wheels_t_s: float | None = None
-    accel_m_s2: float | None = None
+    pitch_measured: bool = False  # the pitch filter has stepped on a measurement (its rate is not the initial guess)
+    axle: AxleAccel = _NO_AXLE_ACCEL  # (an immutable named tuple: one default serves every state)
 
 
 class SegwayPipeline(_Common):
@@ -542,7 +544,8 @@ class SegwayPipeline(_Common):
         st = self.state
         accel, gyro = self._imu(frame)
         # wheel odometry first (with the previous pitch rate): it gives the axle's
-        # acceleration, which the pitch filter removes from the accelerometer's tilt
+        # acceleration, which the pitch filter removes from the accelerometer's tilt, and
+        # that acceleration's variance, which it adds to the tilt's (core.estimation.segway_kf)
         w = frame.wheels
         if w is not None:
             speeds = (w.left_speed_rad_s, w.right_speed_rad_s)
@@ -554,20 +557,20 @@ class SegwayPipeline(_Common):
                 except MeasurementError:
                     self._reject("wheels")
                 else:
-                    if st.last_speed_m_s is not None and st.last_wheels_t_s is not None and w.t_s > st.last_wheels_t_s:
-                        raw = (st.odo.speed_m_s - st.last_speed_m_s) / (w.t_s - st.last_wheels_t_s)
-                        prev = raw if st.accel_m_s2 is None else st.accel_m_s2
-                        st.accel_m_s2 = prev + (raw - prev) * ACCEL_FILTER_GAIN
-                    st.last_speed_m_s, st.last_wheels_t_s = st.odo.speed_m_s, w.t_s
+                    if st.pitch_measured:  # a speed made with the initial rate guess is no measurement
+                        R = self.odo_params.wheel_radius_m
+                        st.axle = axle_accel_step(st.axle, st.odo.speed_m_s, w.t_s, R * R * float(st.pitch.P[1, 1]))
             else:
                 self._reject("wheels")
-        axle_accel = st.accel_m_s2 if st.accel_m_s2 is not None else 0.0
-        waiting = not st.started and (accel is None or st.accel_m_s2 is None)
+        axle = st.axle
+        axle_accel = axle.accel_m_s2 if axle.accel_m_s2 is not None else 0.0
+        waiting = not st.started and (accel is None or axle.accel_m_s2 is None)
         if not st.started and not waiting:
             # the first pitch comes from a tilt with the axle's acceleration removed: until
             # two wheel readings gave that acceleration the controller waits (torque 0)
-            st.pitch = pitch_filter_init(self.pitch_params, accel, axle_accel)
-        st.pitch = pitch_filter_step(st.pitch, accel, gyro, dt_s, self.pitch_params, axle_accel)
+            st.pitch = pitch_filter_init(self.pitch_params, accel, axle_accel, axle.var)
+        st.pitch = pitch_filter_step(st.pitch, accel, gyro, dt_s, self.pitch_params, axle_accel, axle.var)
+        st.pitch_measured = st.pitch_measured or accel is not None or gyro is not None
         theta, theta_dot, bias = st.pitch.x.tolist()
         odo = st.odo
         pos, speed = odo.position_m, odo.speed_m_s

@@ -24,8 +24,24 @@ axle accelerates forward at a, so the plain tilt is off by atan(a / g): 18 degre
 3 m/s^2 of a segway released at 10 degrees. Given the axle's acceleration (from the wheel
 odometry) the tilt is taken with it removed, theta_acc = atan2(-a_x + cos(theta-) a,
 a_z - sin(theta-) a) at the predicted pitch theta-. What is left of the error grows the
-tilt's variance with how far the compensated |a| is from g:
-R_tilt = r_tilt^2 + (tilt_accel_gain (|a_comp| - g))^2. The prediction and the two scalar
+tilt's variance with how far the compensated |a| is from g, and with the variance of the
+acceleration taken away (a tilt error of about da / g for an error da):
+R_tilt = r_tilt^2 + (tilt_accel_gain (|a_comp| - g))^2 + var(a) / g^2.
+
+The axle's acceleration is the odometry's ground speed differentiated and smoothed
+(``axle_accel_step``). That speed contains R theta_dot, the filter's own pitch rate, so a
+difference of two speeds carries the rate's noise divided by the 5 ms between them: with
+the gyro's 0.01 rad/s, about 0.6 m/s^2, a tilt error of 3.5 degrees, while the tilt alone
+is good to about 1. Leaving that out of R_tilt made the filter trust a compensated tilt
+that was worse than it believed: from rest, with the wheels not yet turning, the pitch
+estimate was off by up to 7 of its own sigmas and the segway lurched by up to 9 degrees
+(tests/core/estimation/test_segway_kf.py: a start from rest on 20 seeds). ``var(a)`` is
+the difference's noise (2 R^2 P_rate / h^2, smoothed as the value is) and the lag of the
+smoothed value behind the newest difference (their distance, squared): the compensation
+is trusted only as far as it is known. Speeds computed before the filter has measured a
+rate at all (its initial rate is a guess, 0) are not differentiated.
+
+The prediction and the two scalar
 updates are filterpy's ``predict`` and ``update`` written out for three states, compiled
 (``_pitch_kernel``, numba through ``core.estimation.kernel``: one call of a few µs where
 the same arithmetic in Python floats took ~14), equal up to round-off
@@ -77,7 +93,7 @@ class PitchFilterParams:
                   float(self.tilt_accel_gain), float(self.g))
         object.__setattr__(self, "_packed", packed)
         # compile (or load from numba's cache) now, not in the first control cycle
-        _pitch_kernel(np.zeros(3), np.eye(3), 0.01, packed, 0.0, _NO_VECTOR, 0.0, _HAS_ACCEL | _HAS_GYRO,
+        _pitch_kernel(np.zeros(3), np.eye(3), 0.01, packed, 0.0, 0.0, _NO_VECTOR, 0.0, _HAS_ACCEL | _HAS_GYRO,
                       np.empty(3), np.empty((3, 3)))
 
     @classmethod
@@ -120,16 +136,60 @@ def accel_tilt_rad(accel_m_s2: FloatArray, axle_accel_m_s2: float = 0.0, pitch_r
 
 
 def pitch_filter_init(
-    params: PitchFilterParams, accel_m_s2: object | None = None, axle_accel_m_s2: float = 0.0
+    params: PitchFilterParams, accel_m_s2: object | None = None, axle_accel_m_s2: float = 0.0,
+    axle_accel_var: float = 0.0,
 ) -> PitchFilterState:
     """Initial estimate: pitch from one accelerometer sample if given (with the axle's
-    acceleration removed, m/s^2), else upright."""
+    acceleration removed, m/s^2, of variance ``axle_accel_var``, (m/s^2)^2, which widens
+    the initial pitch's), else upright."""
     x = np.zeros(3)
     if accel_m_s2 is not None:
         accel = checked_vector("accel_m_s2", accel_m_s2, 3)
         x[PITCH] = accel_tilt_rad(accel, axle_accel_m_s2, accel_tilt_rad(accel))
-    P = np.diag([params.initial_pitch_std_rad**2, params.initial_rate_std_rad_s**2, params.initial_bias_std_rad_s**2])
+    var0 = params.initial_pitch_std_rad**2 + checked_scalar("axle_accel_var", axle_accel_var) / params.g**2
+    P = np.diag([var0, params.initial_rate_std_rad_s**2, params.initial_bias_std_rad_s**2])
     return PitchFilterState(x=x, P=P)
+
+
+AXLE_ACCEL_SMOOTHING = 0.5
+"""First-order smoothing of the axle acceleration differentiated from the odometry's speeds."""
+
+
+class AxleAccel(NamedTuple):
+    """The axle's forward acceleration from the odometry's speeds, and its variance.
+
+    ``accel_m_s2`` is None until two speeds were differentiated. ``var`` ((m/s^2)^2) is what
+    the pitch filter's tilt takes (module docstring): ``noise_var`` (the differences' noise,
+    smoothed) plus the lag of the value behind the newest difference.
+    """
+
+    accel_m_s2: float | None = None
+    var: float = 0.0
+    noise_var: float = 0.0
+    last_speed_m_s: float | None = None
+    last_t_s: float | None = None
+
+
+def axle_accel_step(state: AxleAccel, speed_m_s: float, t_s: float, speed_var: float) -> AxleAccel:
+    """Take one ground speed (m/s, at ``t_s``, of variance ``speed_var``, (m/s)^2): the new acceleration.
+
+    A speed at a time not after the last one only replaces it. The first difference is
+    taken as it is (its variance that of the difference); later ones are smoothed by
+    ``AXLE_ACCEL_SMOOTHING``.
+    """
+    last, last_t = state.last_speed_m_s, state.last_t_s
+    if last is None or last_t is None or t_s <= last_t:
+        return state._replace(last_speed_m_s=speed_m_s, last_t_s=t_s)
+    h = t_s - last_t
+    raw = (speed_m_s - last) / h
+    raw_var = 2.0 * speed_var / (h * h)
+    prev = state.accel_m_s2
+    if prev is None:
+        return AxleAccel(raw, raw_var, raw_var, speed_m_s, t_s)
+    g = AXLE_ACCEL_SMOOTHING
+    accel = prev + (raw - prev) * g
+    noise_var = (1.0 - g) ** 2 * state.noise_var + g * g * raw_var
+    return AxleAccel(accel, noise_var + (raw - accel) ** 2, noise_var, speed_m_s, t_s)
 
 
 def _process(dt: float, params: PitchFilterParams) -> tuple[FloatArray, FloatArray]:
@@ -183,6 +243,7 @@ def _pitch_kernel(
     dt: float,
     p: tuple[float, float, float, float, float, float],
     a_axle: float,
+    a_axle_var: float,
     accel: tuple[float, float, float],
     gyro_y: float,
     flags: int,
@@ -216,7 +277,7 @@ def _pitch_kernel(
         sp, cp = math.sin(pitch_pred), math.cos(pitch_pred)
         ax, ay, az = accel[0] - cp * a_axle, accel[1], accel[2] - sp * a_axle
         excess = math.sqrt(ax * ax + ay * ay + az * az) - g
-        r = r_tilt**2 + (tilt_gain * excess) ** 2
+        r = r_tilt**2 + (tilt_gain * excess) ** 2 + a_axle_var / (g * g)
         _scalar_update(x, P, 1.0, 0.0, 0.0, math.atan2(-ax, az), r)
     if flags & _HAS_GYRO:
         _scalar_update(x, P, 0.0, 1.0, 1.0, gyro_y, r_gyro**2)
@@ -232,10 +293,12 @@ def pitch_filter_step(
     dt_s: float,
     params: PitchFilterParams,
     axle_accel_m_s2: float = 0.0,
+    axle_accel_var: float = 0.0,
 ) -> PitchFilterState:
     """One predict (dt_s, s) and the updates for the IMU vectors that arrived (3-vectors, SI).
 
-    ``axle_accel_m_s2``: the axle's forward acceleration, removed from the tilt (0 if unknown).
+    ``axle_accel_m_s2``: the axle's forward acceleration, removed from the tilt (0 if unknown);
+    ``axle_accel_var`` its variance ((m/s^2)^2), added to the tilt's (module docstring).
     Raises MeasurementError (ValueError) for a non-finite or wrongly shaped vector before
     anything changes; ``state`` itself is never modified. The predict is ``F P F^T + Q``
     written out for this F (``_process``), the updates ``_scalar_update``: the arithmetic
@@ -243,6 +306,7 @@ def pitch_filter_step(
     """
     dt = checked_dt(dt_s)
     a_axle = checked_scalar("axle_accel_m_s2", axle_accel_m_s2)
+    a_var = checked_scalar("axle_accel_var", axle_accel_var)
     flags = 0
     accel = _NO_VECTOR
     gyro_y = 0.0
@@ -253,7 +317,7 @@ def pitch_filter_step(
         gyro_y = checked_floats("gyro_rad_s", gyro_rad_s, 3)[1]
         flags |= _HAS_GYRO
     x, P = np.empty(3), np.empty((3, 3))
-    _pitch_kernel(state.x, state.P, dt, params._packed, a_axle, accel, gyro_y, flags, x, P)
+    _pitch_kernel(state.x, state.P, dt, params._packed, a_axle, a_var, accel, gyro_y, flags, x, P)
     return PitchFilterState(x, P)
 
 

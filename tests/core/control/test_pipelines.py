@@ -11,7 +11,7 @@ import pytest
 from core.closedloop import run_closed_loop, with_overrides
 from core.config import load_config
 from core.control.pipeline import Pipeline, PipelineOverrides, SensorFrame
-from core.control.pipelines import LeanSteerPipeline, SegwayPipeline, make_pipeline
+from core.control.pipelines import STANDSTILL_SPEED_M_S, LeanSteerPipeline, SegwayPipeline, make_pipeline
 from core.messages import (
     DriveReading,
     ImuSample,
@@ -124,7 +124,11 @@ def test_stop_brakes_to_standstill_while_balancing_segway() -> None:
     v = tr.array("speed_m_s")
     assert not res.metrics.fell
     assert v[np.argmin(np.abs(t - 4.0))] > 1.0  # it was driving at the commanded speed
-    assert abs(v[-1]) < 0.1  # and stopped, balanced
+    # and stopped, balanced: the stop ended at standstill and the wheels were released. The
+    # standstill rule reads the estimated speed (below STANDSTILL_SPEED_M_S); this is the true
+    # one, which the odometry knows to about 0.002 m/s, coasting on once released
+    assert any(e.reason == "controlled stop reached standstill" for e in res.events), res.events
+    assert abs(v[-1]) < STANDSTILL_SPEED_M_S + 0.01
     # the braking never exceeds the stop's deceleration by much (0.8 m/s^2 + the loop's lag)
     decel = -np.diff(v[t >= 4.0]) / np.diff(t[t >= 4.0])
     assert np.percentile(decel, 95) < 2.0 * SEGWAY.safety.stop_decel_m_s2

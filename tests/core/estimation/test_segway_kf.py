@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import itertools
+import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,10 +14,13 @@ from hypothesis import strategies as st
 
 from core.estimation import MeasurementError
 from core.estimation.segway_kf import (
+    AXLE_ACCEL_SMOOTHING,
+    AxleAccel,
     OdometryParams,
     OdometryState,
     PitchFilterParams,
     accel_tilt_rad,
+    axle_accel_step,
     odometry_step,
     pitch_filter_init,
     pitch_filter_step,
@@ -209,3 +215,81 @@ def test_the_compiled_step_never_compiles_in_a_cycle() -> None:
         state = pitch_filter_step(state, accel, gyro, 1, PARAMS, 1)
     assert list(segway_kf._pitch_kernel.signatures) == before
     assert np.all(np.isfinite(state.x)) and np.all(np.isfinite(state.P))
+
+
+# --------------------------------------------------------------------------- the axle's acceleration
+
+
+def test_axle_acceleration_from_speeds_with_its_variance() -> None:
+    a = AxleAccel()
+    a = axle_accel_step(a, 0.0, 0.0, 1e-6)
+    assert a.accel_m_s2 is None  # one speed: nothing to differentiate yet
+    a = axle_accel_step(a, 0.01, 0.005, 1e-6)
+    assert a.accel_m_s2 == pytest.approx(2.0)  # the first difference as it is
+    assert a.var == pytest.approx(2 * 1e-6 / 0.005**2)  # and its noise: two speeds over h^2
+    same = axle_accel_step(a, 5.0, 0.005, 1e-6)  # no time between: no difference taken
+    assert same.accel_m_s2 == a.accel_m_s2 and same.last_speed_m_s == 5.0
+    # a steady 1 m/s^2 after the 2: the value approaches it, the lag term shrinks with it
+    lags = []
+    for k in range(2, 40):
+        a = axle_accel_step(a, 0.01 + 1.0 * 0.005 * (k - 1), 0.005 * k, 0.0)
+        assert a.accel_m_s2 is not None
+        lags.append(a.var - a.noise_var)
+    assert a.accel_m_s2 == pytest.approx(1.0, abs=1e-9)
+    g = AXLE_ACCEL_SMOOTHING
+    assert lags[0] == pytest.approx((1.0 - (2.0 + (1.0 - 2.0) * g)) ** 2)  # (raw - smoothed)^2
+    assert all(b <= a_ for a_, b in itertools.pairwise(lags)) and lags[-1] < 1e-12
+    assert a.noise_var < 1e-12  # noise-free speeds: the differences' noise smoothed away
+
+
+def test_the_compensations_variance_widens_the_tilt_and_the_initial_pitch() -> None:
+    accel, gyro = imu_at(0.0, 0.0, 0.0, axle_accel=1.0)
+    base = pitch_filter_init(PARAMS)
+    sure = pitch_filter_step(base, accel, None, 0.005, PARAMS, axle_accel_m_s2=0.5)
+    doubt = pitch_filter_step(base, accel, None, 0.005, PARAMS, axle_accel_m_s2=0.5, axle_accel_var=1.0)
+    # the same wrong compensation (0.5 of the 1.0 m/s^2) moves the pitch less when it is doubted
+    assert abs(doubt.pitch_rad) < abs(sure.pitch_rad)
+    assert doubt.P[0, 0] > sure.P[0, 0]
+    wide = pitch_filter_init(PARAMS, accel, 1.0, axle_accel_var=0.81)
+    assert wide.P[0, 0] == pytest.approx(PARAMS.initial_pitch_std_rad**2 + 0.81 / G**2)
+    with pytest.raises(MeasurementError):
+        pitch_filter_step(base, accel, gyro, 0.005, PARAMS, axle_accel_var=math.nan)
+
+
+def test_a_start_from_rest_keeps_the_pitch_error_within_its_sigma(tmp_path: Path, configs_dir: Path) -> None:
+    """The segway standing still, 20 seeds: the estimate's pitch error stays within 4 of its own sigmas.
+
+    A consistent filter's error passes 4 sigma with a probability of 6e-5 a sample. Before the
+    compensation's variance was in the tilt's, a start from rest reached 7 sigma (a tilt trusted
+    while the axle's acceleration came from the pitch rate's noise) and lurched by up to 9 degrees.
+    """
+    from mcap.reader import make_reader
+
+    from core.closedloop import run_closed_loop
+    from core.config import load_config
+
+    config = load_config(configs_dir / "segway.yaml")
+    worst: list[tuple[float, int]] = []
+    pitches = []
+    for seed in range(1, 21):
+        path = tmp_path / f"start-{seed}.mcap"
+        res = run_closed_loop(config, duration_s=2.0, seed=seed, record=path)
+        assert not res.metrics.fell
+        pitches.append(res.metrics.max_abs_pitch_deg)
+        estimates: dict[float, dict] = {}
+        truth: dict[float, float] = {}
+        with path.open("rb") as f:
+            for _, channel, message in make_reader(f).iter_messages(topics=["/estimate", "/sim/truth"]):
+                data = json.loads(message.data)
+                if channel.topic == "/estimate":
+                    estimates[round(data["t_s"], 6)] = data  # (the two stamps may differ in the last bit)
+                else:
+                    truth[round(data["t_s"], 6)] = data["pitch_rad"]
+        common = estimates.keys() & truth.keys()
+        assert len(common) > 350  # every control cycle of the 2 s at 200 Hz has both
+        z = max(abs(estimates[t]["pitch_rad"] - truth[t]) / math.sqrt(estimates[t]["covariance_diag"][0])
+                for t in common)
+        worst.append((z, seed))
+    print(f"\n[segway start] largest |pitch error| / sigma {max(worst)[0]:.1f} (seed {max(worst)[1]}); "
+          f"largest pitch {max(pitches):.2f} deg")
+    assert max(worst)[0] < 4.0, worst
