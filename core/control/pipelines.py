@@ -82,6 +82,7 @@ from core.estimation.escooter_kf import (
     wrap_yaw,
 )
 from core.estimation.segway_kf import (
+    AXLE_ACCEL_BASELINE_S,
     AxleAccel,
     OdometryParams,
     OdometryState,
@@ -569,7 +570,10 @@ class SegwayPipeline(_Common):
             # the first pitch comes from a tilt with the axle's acceleration removed: until
             # two wheel readings gave that acceleration the controller waits (torque 0)
             st.pitch = pitch_filter_init(self.pitch_params, accel, axle_accel, axle.var)
-        st.pitch = pitch_filter_step(st.pitch, accel, gyro, dt_s, self.pitch_params, axle_accel, axle.var)
+        # one acceleration serves every cycle of its baseline: its error is shared by their
+        # tilts, so each takes its variance times their number (together they count once)
+        shared_var = axle.var * max(1.0, AXLE_ACCEL_BASELINE_S / dt_s)
+        st.pitch = pitch_filter_step(st.pitch, accel, gyro, dt_s, self.pitch_params, axle_accel, shared_var)
         st.pitch_measured = st.pitch_measured or accel is not None or gyro is not None
         theta, theta_dot, bias = st.pitch.x.tolist()
         odo = st.odo

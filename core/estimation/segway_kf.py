@@ -39,7 +39,11 @@ estimate was off by up to 7 of its own sigmas and the segway lurched by up to 9 
 the difference's noise (2 R^2 P_rate / h^2, smoothed as the value is) and the lag of the
 smoothed value behind the newest difference (their distance, squared): the compensation
 is trusted only as far as it is known. Speeds computed before the filter has measured a
-rate at all (its initial rate is a guess, 0) are not differentiated.
+rate at all (its initial rate is a guess, 0) are not differentiated, nor speeds closer
+together than ``AXLE_ACCEL_BASELINE_S`` (5 ms, the shipped period: at a 1 ms period the
+difference's noise is five times as large). At such a period one acceleration serves
+several cycles; the pipeline gives each cycle's tilt its variance times their number, as
+their errors are one.
 
 The prediction and the two scalar
 updates are filterpy's ``predict`` and ``update`` written out for three states, compiled
@@ -153,6 +157,13 @@ def pitch_filter_init(
 
 AXLE_ACCEL_SMOOTHING = 0.5
 """First-order smoothing of the axle acceleration differentiated from the odometry's speeds."""
+AXLE_ACCEL_BASELINE_S = 0.005
+"""The shortest time over which two speeds are differentiated (s): the shipped period.
+
+The difference's noise grows as 1 / h: at a 1 ms period a first difference was several
+m/s^2 of noise, and the first pitch, compensated by it, started the segway at 27 degrees
+(past the supervisor's limit). Speeds closer together than this are not differentiated:
+the anchor speed is kept until one comes at least this much later."""
 
 
 class AxleAccel(NamedTuple):
@@ -173,14 +184,17 @@ class AxleAccel(NamedTuple):
 def axle_accel_step(state: AxleAccel, speed_m_s: float, t_s: float, speed_var: float) -> AxleAccel:
     """Take one ground speed (m/s, at ``t_s``, of variance ``speed_var``, (m/s)^2): the new acceleration.
 
-    A speed at a time not after the last one only replaces it. The first difference is
-    taken as it is (its variance that of the difference); later ones are smoothed by
+    A speed at a time not after the last one only replaces it; one less than
+    ``AXLE_ACCEL_BASELINE_S`` after it changes nothing. The first difference is taken as it
+    is (its variance that of the difference); later ones are smoothed by
     ``AXLE_ACCEL_SMOOTHING``.
     """
     last, last_t = state.last_speed_m_s, state.last_t_s
     if last is None or last_t is None or t_s <= last_t:
         return state._replace(last_speed_m_s=speed_m_s, last_t_s=t_s)
     h = t_s - last_t
+    if h < AXLE_ACCEL_BASELINE_S - 1e-9:  # (the tolerance: stamps a period apart differ in the last bits)
+        return state
     raw = (speed_m_s - last) / h
     raw_var = 2.0 * speed_var / (h * h)
     prev = state.accel_m_s2

@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 
 from core.estimation import MeasurementError
 from core.estimation.segway_kf import (
+    AXLE_ACCEL_BASELINE_S,
     AXLE_ACCEL_SMOOTHING,
     AxleAccel,
     OdometryParams,
@@ -242,6 +243,15 @@ def test_axle_acceleration_from_speeds_with_its_variance() -> None:
     assert a.noise_var < 1e-12  # noise-free speeds: the differences' noise smoothed away
 
 
+def test_speeds_closer_than_the_baseline_are_not_differentiated() -> None:
+    a = axle_accel_step(AxleAccel(), 0.0, 0.0, 0.0)
+    for k in range(1, 5):  # 1 ms apart: the anchor (0 m/s at 0 s) is kept
+        a = axle_accel_step(a, 0.002 * k, 0.001 * k, 0.0)
+        assert a.accel_m_s2 is None and a.last_t_s == 0.0
+    a = axle_accel_step(a, 0.01, AXLE_ACCEL_BASELINE_S, 0.0)
+    assert a.accel_m_s2 == pytest.approx(2.0) and a.last_t_s == AXLE_ACCEL_BASELINE_S
+
+
 def test_the_compensations_variance_widens_the_tilt_and_the_initial_pitch() -> None:
     accel, gyro = imu_at(0.0, 0.0, 0.0, axle_accel=1.0)
     base = pitch_filter_init(PARAMS)
@@ -256,12 +266,19 @@ def test_the_compensations_variance_widens_the_tilt_and_the_initial_pitch() -> N
         pitch_filter_step(base, accel, gyro, 0.005, PARAMS, axle_accel_var=math.nan)
 
 
-def test_a_start_from_rest_keeps_the_pitch_error_within_its_sigma(tmp_path: Path, configs_dir: Path) -> None:
-    """The segway standing still, 20 seeds: the estimate's pitch error stays within 4 of its own sigmas.
+@pytest.mark.parametrize(("period_s", "seeds", "duration_s"), [(0.005, 20, 2.0), (0.001, 8, 1.0)])
+def test_a_start_from_rest_keeps_the_pitch_error_within_its_sigma(
+    tmp_path: Path, configs_dir: Path, period_s: float, seeds: int, duration_s: float
+) -> None:
+    """The segway standing still: the estimate's pitch error stays within 4 of its own sigmas.
 
     A consistent filter's error passes 4 sigma with a probability of 6e-5 a sample. Before the
-    compensation's variance was in the tilt's, a start from rest reached 7 sigma (a tilt trusted
-    while the axle's acceleration came from the pitch rate's noise) and lurched by up to 9 degrees.
+    compensation's variance was in the tilt's, a start from rest at the shipped 5 ms period
+    reached 7 sigma (a tilt trusted while the axle's acceleration came from the pitch rate's
+    noise) and lurched by up to 9 degrees; at a 1 ms period (the bench's 1 kHz loop), with the
+    variance but differences taken 1 ms apart, a first pitch compensated by a first difference
+    of noise started seed 3 at 27 degrees; with differences over 5 ms but each cycle's tilt
+    taking the shared acceleration's variance as its own, the error reached 5.3 sigma.
     """
     from mcap.reader import make_reader
 
@@ -269,11 +286,13 @@ def test_a_start_from_rest_keeps_the_pitch_error_within_its_sigma(tmp_path: Path
     from core.config import load_config
 
     config = load_config(configs_dir / "segway.yaml")
+    config = config.model_copy(update={"tasks": config.tasks.model_copy(
+        update={"imu_period_s": min(period_s, config.tasks.imu_period_s), "control_period_s": period_s})})
     worst: list[tuple[float, int]] = []
     pitches = []
-    for seed in range(1, 21):
+    for seed in range(1, seeds + 1):
         path = tmp_path / f"start-{seed}.mcap"
-        res = run_closed_loop(config, duration_s=2.0, seed=seed, record=path)
+        res = run_closed_loop(config, duration_s=duration_s, seed=seed, record=path)
         assert not res.metrics.fell
         pitches.append(res.metrics.max_abs_pitch_deg)
         estimates: dict[float, dict] = {}
@@ -286,10 +305,10 @@ def test_a_start_from_rest_keeps_the_pitch_error_within_its_sigma(tmp_path: Path
                 else:
                     truth[round(data["t_s"], 6)] = data["pitch_rad"]
         common = estimates.keys() & truth.keys()
-        assert len(common) > 350  # every control cycle of the 2 s at 200 Hz has both
+        assert len(common) > 0.9 * duration_s / period_s  # (nearly) every control cycle has both
         z = max(abs(estimates[t]["pitch_rad"] - truth[t]) / math.sqrt(estimates[t]["covariance_diag"][0])
                 for t in common)
         worst.append((z, seed))
-    print(f"\n[segway start] largest |pitch error| / sigma {max(worst)[0]:.1f} (seed {max(worst)[1]}); "
-          f"largest pitch {max(pitches):.2f} deg")
+    print(f"\n[segway start, {period_s * 1e3:g} ms] largest |pitch error| / sigma {max(worst)[0]:.1f} "
+          f"(seed {max(worst)[1]}); largest pitch {max(pitches):.2f} deg")
     assert max(worst)[0] < 4.0, worst
