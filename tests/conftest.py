@@ -42,11 +42,14 @@ def shared_reference() -> Path:
 REALTIME_GROUP = "realtime"
 REALTIME_DIRS = tuple(REPO / "tests" / d for d in ("web", "server", "core/runtime", "core/drivers"))
 #: Modules there that need no wall clock: the fake runtime's REST checks (no watchdog, no
-#: sleeps) and the config property test on a SteppedClock. CPU-bound, about a minute
-#: together: on the other worker they balance the two.
+#: sleeps), and the loop's parts, the supervisor, the topics and offline runs, all on a
+#: SteppedClock or given times. CPU-bound, about a minute and a half together: on the other
+#: worker they balance the two.
 NOT_REALTIME = tuple(REPO / "tests" / m for m in (
     "server/test_bad_input.py", "server/test_auth.py", "server/test_autobike_api.py",
     "server/test_panel_routes.py", "core/runtime/test_config_property.py",
+    "core/runtime/test_offline.py", "core/runtime/test_supervisor.py", "core/runtime/test_loop_parts.py",
+    "core/runtime/test_fast_publish.py", "core/runtime/test_topics.py", "core/runtime/test_drive_limits.py",
 ))
 
 
