@@ -556,7 +556,18 @@ function dropControl(reason) {
 }
 
 async function takeControl() {
-  const out = await act($("take-control"), () => api.acquire(clientName(), $("take-over").checked));
+  const takeOver = $("take-over").checked;
+  const out = await act($("take-control"), () =>
+    api.acquire(clientName(), takeOver).catch((err) => {
+      // held by someone else: the server's words are for REST scripts ("send take_over");
+      // here the way to take it is the checkbox beside the button
+      if (err instanceof ApiError && err.status === 409 && !takeOver) {
+        const held = detailText(err.detail).split(";")[0];
+        throw new Error(`${held}. Tick “take over from another operator” and press Take control to take it.`);
+      }
+      throw err;
+    }),
+  );
   if (out === undefined) return;
   S.lease = out.lease;
   S.heartbeatIntervalMs = Math.max(50, Math.min(200, (out.heartbeat_interval_s ?? 0.125) * 1000 * 0.8));

@@ -305,3 +305,29 @@ def test_viser_opens_on_its_own_with_the_same_login(browser: Any, console: Any) 
             time.sleep(0.5)
     finally:
         context.close()
+
+
+def test_a_second_laptop_is_told_how_to_take_control_over(desk: Any, console: Any, browser: Any) -> None:
+    """Control held elsewhere (another laptop, or a tab that crashed holding it): Take control
+    is refused, in the panel's words (the checkbox to tick, not the REST field), and taking
+    over with the checkbox works and tells the first holder."""
+    desk.goto(desk.url.split("#")[0] + "#drive")
+    wait_ready(desk)
+    if desk.locator("#take-control").is_enabled():
+        desk.check("#take-over")
+        desk.click("#take-control")
+    expect(desk.get_by_test_id("link-quality")).to_have_attribute("data-quality", "good", timeout=5000)
+    with panel(browser, console, DESK) as second:
+        second.uncheck("#take-over")
+        second.click("#take-control")
+        refusal = second.get_by_test_id("refusal")
+        expect(refusal).to_contain_text("control is held by", timeout=5000)
+        text = refusal.inner_text()
+        assert "take over from another operator" in text and "take_over" not in text, text
+        expect(second.locator("#release-control")).to_be_disabled()  # it holds nothing
+        second.check("#take-over")
+        take_control(second)
+        expect(second.locator("#release-control")).to_be_enabled()
+        expect(desk.get_by_test_id("refusal")).to_contain_text("Control lost", timeout=5000)
+        second.click("#release-control")
+        expect(second.locator("#take-control")).to_be_enabled(timeout=5000)
