@@ -67,6 +67,10 @@ class DeviceCheck(BaseModel):
     detail: str
 
 
+_READABLE = (Lifecycle.ACTIVE, Lifecycle.INACTIVE)
+"""The states a driver reads in (active first: a loop's drivers are active, and ``in`` tries identity first)."""
+
+
 class BaseDriver:
     """Lifecycle bookkeeping shared by every driver; subclasses do the device work.
 
@@ -143,7 +147,7 @@ class BaseDriver:
         raise DriverError(self.role, self.kind, message)
 
     def _require_readable(self) -> None:
-        if self.lifecycle not in (Lifecycle.INACTIVE, Lifecycle.ACTIVE):
+        if self.lifecycle not in _READABLE:
             raise DriverError(self.role, self.kind, f"read in state {self.lifecycle}")
 
     def _require_active(self) -> None:

@@ -43,7 +43,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from core.config import LeanSteerVehicle, ScooterdeckConfig
-from core.drivers.base import BaseDriver, DeviceCheck, DriverSet
+from core.drivers.base import BaseDriver, DeviceCheck, DriverSet, Lifecycle
 from core.messages import (
     DriveCommand,
     DriveReading,
@@ -57,7 +57,7 @@ from core.messages import (
     WheelsReading,
     trusted,
 )
-from core.sim.physics import ImuConstants, imu_measure
+from core.sim.physics import ImuConstants
 from core.sim.scenarios import ActuatorFault, DriveCondition, Scenario, SensorFault
 from core.sim.world import SEGWAY_IMU_HEIGHT_ABOVE_AXLE_M, LeanSteerPlant, SegwayPlant, SimWorld, Vec3
 
@@ -177,8 +177,12 @@ class _SimSensor(BaseDriver):
         return None
 
     def _begin_read(self, t_s: float) -> SensorFault | None:
-        self._require_readable()
+        """Every read's start: lifecycle, the world advanced to t_s, then the fault active at t_s."""
+        if self.lifecycle is not Lifecycle.ACTIVE:
+            self._require_readable()
         self.world.advance_to(t_s)
+        if not self._faults:  # decided by the scenario, which is frozen: no fault can ever be active
+            return None
         fault = self._fault(t_s)
         if fault is not None and fault.kind == "error":
             self._fail(f"simulated device stopped answering at t = {fault.start_s} s")
@@ -249,48 +253,53 @@ class SimImu(_SimSensor):
 
     def read(self, t_s: float) -> ImuSample | None:
         fault = self._begin_read(t_s)
-        snap = self.world.snapshot_after(self._sampler, self._last_tick)
-        if snap is None:
+        world = self.world
+        due = world.sample_after(self._sampler, self._last_tick)
+        if due is None:
             return None
-        self._last_tick = snap.tick
-        dt = 0.0 if self._last_t is None else max(snap.t_s - self._last_t, 0.0)  # None: first read
-        self._last_t = snap.t_s
+        tick, t, row = due
+        self._last_tick = tick
+        dt = 0.0 if self._last_t is None else max(t - self._last_t, 0.0)  # None: first read
+        self._last_t = t
         if fault is not None and fault.kind == "dropout":
             return None
-        plant = self.world.plant
-        if isinstance(plant, LeanSteerPlant):
-            gyro_true, accel_true = plant.imu_truth(snap, self._offset)
-        else:
-            gyro_true, accel_true = plant.imu_truth(snap, self._offset[2])
         if self._z_row == len(self._z):
             self._z = self._rng.standard_normal((_Normals.BLOCK, 9))
             self._z_row = 0
-        g0, g1, g2, a0, a1, a2 = imu_measure(
-            *gyro_true, *accel_true, self._z, self._z_row, self._walk * math.sqrt(dt), self._bias, self._constants
+        # the truth and the measurement in one compiled call (physics.leansteer_imu_read, segway_imu_read)
+        g0, g1, g2, a0, a1, a2 = world.measure_imu(
+            row, self._offset, self._z, self._z_row, self._walk * math.sqrt(dt), self._bias, self._constants
         )
         self._z_row += 1
         if g0 != g0 or g1 != g1 or g2 != g2 or a0 != a0 or a1 != a1 or a2 != a2:
-            raise ValueError(f"simulated IMU at t = {snap.t_s} s: the true motion is not finite "
+            snap = world.snapshot_after(self._sampler, tick - 1)
+            assert snap is not None
+            plant = world.plant
+            if isinstance(plant, LeanSteerPlant):
+                gyro_true, accel_true = plant.imu_truth(snap, self._offset)
+            else:
+                gyro_true, accel_true = plant.imu_truth(snap, self._offset[2])
+            raise ValueError(f"simulated IMU at t = {t} s: the true motion is not finite "
                              f"(gyro {gyro_true}, specific force {accel_true})")
         gyro = (g0, g1, g2)
         accel = (a0, a1, a2)
         # Python floats computed here: built without validation (core.messages.trusted)
-        sample = trusted(ImuSample, t_s=float(snap.t_s), gyro_rad_s=gyro, accel_m_s2=accel)
+        sample = trusted(ImuSample, t_s=float(t), gyro_rad_s=gyro, accel_m_s2=accel)
         if fault is None:
             self._stuck = sample
             return sample
         if fault.kind == "stuck":
             held = self._stuck or sample
             self._stuck = held
-            return trusted(ImuSample, t_s=float(snap.t_s), gyro_rad_s=held.gyro_rad_s, accel_m_s2=held.accel_m_s2)
+            return trusted(ImuSample, t_s=float(t), gyro_rad_s=held.gyro_rad_s, accel_m_s2=held.accel_m_s2)
         if fault.kind == "nan":
             nan3 = (math.nan, math.nan, math.nan)
-            return trusted(ImuSample, t_s=float(snap.t_s), gyro_rad_s=nan3, accel_m_s2=nan3)
+            return trusted(ImuSample, t_s=float(t), gyro_rad_s=nan3, accel_m_s2=nan3)
         if fault.kind == "spike" and self._spike_now(fault):
             m = float(fault.magnitude)
             return trusted(
                 ImuSample,
-                t_s=float(snap.t_s),
+                t_s=float(t),
                 gyro_rad_s=(gyro[0] + m, gyro[1] + m, gyro[2] + m),
                 accel_m_s2=(accel[0] + m, accel[1] + m, accel[2] + m),
             )
@@ -476,6 +485,8 @@ class SimDrive(_Polled):
             (float(round(cond.fet_temp_c + 0.0, 1)), float(round(cond.motor_temp_c + 0.0, 1)))
             if cond.temp_rise_c_s == 0.0 else None
         )
+        self._per = plant.erpm_per_wheel_rad_s
+        self._max_wheel_rad_s = plant.drive_cfg.max_wheel_speed_rad_s
 
     def _describe(self) -> str:
         return "simulated VESC 6 in current / rpm / brake mode"
@@ -489,22 +500,23 @@ class SimDrive(_Polled):
         wheel = plant.wheel_speed_rad_s(plant.x)
         if fault is not None and fault.kind == "spike" and self._spike_now(fault):
             wheel += fault.magnitude
-        per = plant.erpm_per_wheel_rad_s
+        per = self._per
         scale = self._wheel_scale
         erpm = float(round(wheel / scale * per))
         current = plant.current_a
-        cond = self._cond
-        elapsed = max(0.0, self.world.t_s)
         rest_v = self._rest_v
-        if rest_v is None:
-            rest_v = max(0.0, cond.battery_v - cond.battery_drain_v_s * elapsed)
+        temps = self._temps
+        if rest_v is None or temps is None:
+            cond = self._cond
+            elapsed = max(0.0, self.world.t_s)
+            if rest_v is None:
+                rest_v = max(0.0, cond.battery_v - cond.battery_drain_v_s * elapsed)
+            if temps is None:
+                heat = cond.temp_rise_c_s * elapsed
+                temps = float(round(cond.fet_temp_c + heat, 1)), float(round(cond.motor_temp_c + heat, 1))
         volts = rest_v - 0.02 * current + self._volts_sigma * self._normal()[0]
         # battery current ~ motor current x duty; duty ~ wheel speed / the configured maximum
-        duty = min(1.0, abs(wheel) / plant.drive_cfg.max_wheel_speed_rad_s)
-        temps = self._temps
-        if temps is None:
-            heat = cond.temp_rise_c_s * elapsed
-            temps = float(round(cond.fet_temp_c + heat, 1)), float(round(cond.motor_temp_c + heat, 1))
+        duty = min(1.0, abs(wheel) / self._max_wheel_rad_s)
         reading = trusted(
             DriveReading, t_s=float(t), erpm=erpm, wheel_speed_rad_s=float(erpm / per * scale),
             motor_current_a=float(round(current, 2)), input_voltage_v=float(round(max(0.0, volts), 1)), fault_code=0,
@@ -616,7 +628,9 @@ class SimTruthSource:
         self.world = world
 
     def truth(self, t_s: float) -> SimTruth:
-        return self.world.truth(t_s)
+        world = self.world  # SimWorld.truth(t_s), one call less
+        world.advance_to(t_s)
+        return world.plant.truth(world.t_s)
 
 
 def drivers_for_world(world: SimWorld) -> DriverSet:

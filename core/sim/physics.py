@@ -28,10 +28,16 @@ sources as well (``MODEL_STAMP``: numba alone would not see an edit of the model
 """
 
 from __future__ import annotations
+import __future__
 
+import ast
+import ctypes
+import ctypes.util
 import hashlib
+import inspect
 import math
 import sys
+import textwrap
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import fields
@@ -39,6 +45,7 @@ from operator import itemgetter
 from pathlib import Path
 from typing import Any, Protocol, TypeVar, cast
 
+import llvmlite.binding  # type: ignore[import-untyped]
 import numba  # type: ignore[import-untyped]
 import numpy as np
 from numba.core.caching import FunctionCache  # type: ignore[import-untyped]
@@ -86,6 +93,57 @@ def _kernel(fn: Callable[..., T]) -> Callable[..., T]:
     return dispatcher  # type: ignore[no-any-return]
 
 
+_LIBM_POW_SYMBOL = "scooterdeck_libm_pow"
+
+
+def _libm_pow() -> Any:
+    """libm's ``pow``, callable from compiled code, as CPython's float ``x ** y`` calls it.
+
+    numba multiplies ``x ** 2`` and ``x ** 3`` out, and LLVM turns a call it knows as ``pow``
+    with the exponent 2.0 into ``x * x``: glibc's ``pow`` is not correctly rounded (on 10^6
+    random squares about 800 differ from ``x * x`` in the last bit, cubes a quarter), so both
+    would change the numbers. Here the same libm function that CPython calls is declared
+    under a name of ours, which LLVM does not know and leaves a call; the address is given to
+    the JIT's linker in every process, so the machine code numba caches on disk resolves it
+    when loaded.
+    """
+    libm = ctypes.CDLL(ctypes.util.find_library("m"))
+    llvmlite.binding.add_symbol(_LIBM_POW_SYMBOL, ctypes.cast(libm.pow, ctypes.c_void_p).value)
+    return numba.types.ExternalFunction(_LIBM_POW_SYMBOL, numba.float64(numba.float64, numba.float64))
+
+
+_LIBM_POW = _libm_pow()
+
+
+class _PowToLibm(ast.NodeTransformer):
+    """``a ** b`` -> ``_libm_pow(a, float(b))`` (CPython's float ``**`` converts an int exponent
+    to a float and calls libm's ``pow``; for the finite and infinite bases the model functions
+    see, its special cases give what ``pow`` gives)."""
+
+    def visit_BinOp(self, node: ast.BinOp) -> ast.AST:
+        self.generic_visit(node)
+        if not isinstance(node.op, ast.Pow):
+            return node
+        exponent = ast.Call(func=ast.Name("float", ast.Load()), args=[node.right], keywords=[])
+        return ast.copy_location(ast.Call(func=ast.Name("_libm_pow", ast.Load()), args=[node.left, exponent],
+                                          keywords=[]), node)
+
+
+def _callee_with_libm_pow(fn: Callable[..., T]) -> Callable[..., T]:
+    """``_callee`` of a model function that raises to powers with ``**`` (the IMU kinematics),
+    compiled from its own source with each ``**`` a call of libm's ``pow`` (``_libm_pow``):
+    the same IEEE operations as the interpreter's, the powers included."""
+    tree = ast.parse(textwrap.dedent(inspect.getsource(fn)))
+    definition = tree.body[0]
+    assert isinstance(definition, ast.FunctionDef) and not definition.decorator_list
+    tree = ast.fix_missing_locations(_PowToLibm().visit(tree))
+    ast.increment_lineno(tree, fn.__code__.co_firstlineno - 1)
+    namespace: dict[str, Any] = {**fn.__globals__, "_libm_pow": _LIBM_POW}
+    code = compile(tree, fn.__code__.co_filename, "exec", flags=__future__.annotations.compiler_flag, dont_inherit=True)
+    exec(code, namespace)
+    return _callee(namespace[fn.__name__])
+
+
 def _named_floats(name: str, field_names: tuple[str, ...], doc: str) -> type[tuple[float, ...]]:
     """A named-tuple type of floats that numba types as one, with any field names.
 
@@ -119,8 +177,8 @@ LeanSteerConstants: Any = _named_floats(
 )
 SegwayConstants: Any = _named_floats(
     "SegwayConstants",
-    ("M_W", "M_B", "R", "L", "D", "g", "I_W", "body_pitch_inertia"),
-    "The ``SegwayParams`` values ``segway_terms`` reads, ``body_pitch_inertia`` resolved.",
+    ("M_W", "M_B", "R", "L", "D", "g", "I_W", "body_pitch_inertia", "yaw_inertia"),
+    "The ``SegwayParams`` values ``segway_terms`` and ``yaw_acceleration`` read, the inertias resolved.",
 )
 
 
@@ -619,6 +677,103 @@ def imu_measure(
     )
 
 
+# -- the IMU's truth: the model's kinematics at a sample of the ring ------------------------
+_imu_kinematics = _callee_with_libm_pow(ls.imu_kinematics)
+_rear_contact_acceleration = _callee_with_libm_pow(ls.rear_contact_acceleration)
+_body_imu_kinematics = _callee_with_libm_pow(sg.body_imu_kinematics)
+_yaw_acceleration = _callee(sg.yaw_acceleration)
+_imu_measure = _callee(cast(Any, imu_measure).py_func)
+
+
+@_callee
+def _leansteer_imu_truth(
+    phi: float, phi_dot: float, delta: float, v: float, omega: float, jam: float, f_drive: float, f_side: float,
+    still: bool, off_x: float, off_y: float, off_z: float, p: Any, a: Any,
+) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    accel = _accel(f_drive, v, a)
+    rate = 0.0 if jam else omega
+    # leansteer_rates without the planar rates (Ẋ, Ẏ), which the IMU does not see
+    steer = _steer(delta, v, rate, accel, p)
+    phi_ddot = 0.0 if still else _roll(phi, steer, f_side, p)
+    return _imu_kinematics(  # type: ignore[no-any-return]
+        phi, phi_dot, phi_ddot, steer[2], steer[3], steer[1], _rear_contact_acceleration(delta, v, rate, accel, p),
+        p.lr_m + off_x, off_y, off_z, p.g_m_s2,
+    )
+
+
+@_kernel
+def leansteer_imu_truth(
+    phi: float, phi_dot: float, delta: float, v: float, omega: float, jam: float, f_drive: float, f_side: float,
+    still: bool, off_x: float, off_y: float, off_z: float, c: Any,
+) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """True gyro (rad/s) and specific force (m/s²) in body axes of the lean-steer plant
+    (``LeanSteerPlant.imu_truth``): the state's φ, φ̇, δ, v, ω and the inputs held over its
+    step (jammed 0/1, drive force, side force, N); ``still``: held or fallen (no roll
+    acceleration); the IMU's offset (m) from the rear contact's upright frame, ahead of
+    ``lr_m``; ``c`` from ``leansteer_advance_constants``. The model's ``imu_kinematics`` and
+    ``rear_contact_acceleration``, their powers by libm's ``pow`` as in the interpreter."""
+    return _leansteer_imu_truth(  # type: ignore[no-any-return]
+        phi, phi_dot, delta, v, omega, jam, f_drive, f_side, still, off_x, off_y, off_z,
+        _leansteer_params(c), _leansteer_actuators(c),
+    )
+
+
+@_kernel
+def leansteer_imu_read(
+    states: Any, inputs: Any, row: int, still: bool, off_x: float, off_y: float, off_z: float,
+    z: Any, z_row: int, walk: float, bias: Any, c_imu: Any, c: Any,
+) -> tuple[float, float, float, float, float, float]:
+    """``imu_measure`` of ``leansteer_imu_truth`` at row ``row`` of the world's ring (``SimImu.read``):
+    one call for the truth and the measurement, nothing boxed in between."""
+    g, f = _leansteer_imu_truth(
+        states[row, 3], states[row, 4], states[row, 5], states[row, 6], states[row, 7],
+        inputs[row, 1], inputs[row, 2], inputs[row, 3], still, off_x, off_y, off_z,
+        _leansteer_params(c), _leansteer_actuators(c),
+    )
+    return _imu_measure(g[0], g[1], g[2], f[0], f[1], f[2], z, z_row, walk, bias, c_imu)  # type: ignore[no-any-return]
+
+
+@_callee
+def _segway_imu_truth(
+    theta: float, theta_dot: float, vel: float, psi_dot: float, left: float, right: float, f: float,
+    held: bool, fallen: bool, height_m: float, p: Any, m_x: float,
+) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    theta_ddot, x_ddot = _segway_accelerations(theta, theta_dot, left + right, f, held, p, m_x)
+    if fallen:
+        theta_ddot = 0.0
+    psi_ddot = _yaw_acceleration(left, right, p)
+    return _body_imu_kinematics(  # type: ignore[no-any-return]
+        theta, theta_dot, theta_ddot, x_ddot, vel, psi_dot, psi_ddot, height_m, p.g
+    )
+
+
+@_kernel
+def segway_imu_truth(
+    theta: float, theta_dot: float, vel: float, psi_dot: float, left: float, right: float, f: float,
+    held: bool, fallen: bool, height_m: float, c: Any,
+) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """True gyro (rad/s) and specific force (m/s²) in body axes of the segway (``SegwayPlant.imu_truth``)
+    at ``height_m`` above the axle: the state's θ, θ̇, ẋ, ψ̇ and the torques and push held over its
+    step; ``held`` and ``fallen`` as the plant is; ``c`` from ``segway_advance_constants``.
+    The model's ``body_imu_kinematics``, its powers by libm's ``pow`` as in the interpreter."""
+    return _segway_imu_truth(  # type: ignore[no-any-return]
+        theta, theta_dot, vel, psi_dot, left, right, f, held, fallen, height_m, _segway_params(c), c[_SEGWAY_M_X]
+    )
+
+
+@_kernel
+def segway_imu_read(
+    states: Any, inputs: Any, row: int, held: bool, fallen: bool, height_m: float,
+    z: Any, z_row: int, walk: float, bias: Any, c_imu: Any, c: Any,
+) -> tuple[float, float, float, float, float, float]:
+    """``imu_measure`` of ``segway_imu_truth`` at row ``row`` of the world's ring (``SimImu.read``)."""
+    g, f = _segway_imu_truth(
+        states[row, 0], states[row, 1], states[row, 3], states[row, 5], inputs[row, 0], inputs[row, 1],
+        inputs[row, 2], held, fallen, height_m, _segway_params(c), c[_SEGWAY_M_X],
+    )
+    return _imu_measure(g[0], g[1], g[2], f[0], f[1], f[2], z, z_row, walk, bias, c_imu)  # type: ignore[no-any-return]
+
+
 @contextmanager
 def interpreted() -> Iterator[dict[str, Callable[..., Any]]]:
     """Within: the kernels' own Python source, calling the model's Python functions (for tests
@@ -627,6 +782,8 @@ def interpreted() -> Iterator[dict[str, Callable[..., Any]]]:
     kernels: dict[str, Any] = {
         "leansteer_rk4": leansteer_rk4, "segway_rk4": segway_rk4, "segway_accelerations": segway_accelerations,
         "leansteer_advance": leansteer_advance, "segway_advance": segway_advance, "imu_measure": imu_measure,
+        "leansteer_imu_truth": leansteer_imu_truth, "leansteer_imu_read": leansteer_imu_read,
+        "segway_imu_truth": segway_imu_truth, "segway_imu_read": segway_imu_read,
     }
     callees: dict[str, Any] = {
         "_segway_accelerations": _segway_accelerations, "_segway_rhs": _segway_rhs,
@@ -635,10 +792,14 @@ def interpreted() -> Iterator[dict[str, Callable[..., Any]]]:
         "_leansteer_rk4": _leansteer_rk4, "_segway_rk4": _segway_rk4,
         "_leansteer_params": _leansteer_params, "_leansteer_actuators": _leansteer_actuators,
         "_segway_params": _segway_params, "_quantize": _quantize, "_imu_constants": _imu_constants,
+        "_yaw_acceleration": _yaw_acceleration, "_imu_measure": _imu_measure,
+        "_leansteer_imu_truth": _leansteer_imu_truth, "_segway_imu_truth": _segway_imu_truth,
     }
     swap = {
         "_steer": ls.leansteer_steer_terms, "_roll": ls.leansteer_roll_acceleration,
         "_planar": ls.leansteer_planar_rates, "_segway_terms": sg.segway_terms,
+        "_imu_kinematics": ls.imu_kinematics, "_rear_contact_acceleration": ls.rear_contact_acceleration,
+        "_body_imu_kinematics": sg.body_imu_kinematics,
         **{name: f.py_func for name, f in callees.items()},
     }
     module = globals()
@@ -675,6 +836,8 @@ __all__ = [
     "leansteer_drive_force",
     "leansteer_end_stop",
     "leansteer_fallen_step",
+    "leansteer_imu_read",
+    "leansteer_imu_truth",
     "leansteer_rk4",
     "leansteer_support",
     "leansteer_wheel_speed",
@@ -683,5 +846,7 @@ __all__ = [
     "segway_advance",
     "segway_advance_constants",
     "segway_constants",
+    "segway_imu_read",
+    "segway_imu_truth",
     "segway_rk4",
 ]

@@ -41,14 +41,8 @@ import numpy as np
 
 from core.config import LeanSteerVehicle, ScooterdeckConfig, SegwayVehicle
 from core.messages import DriveMode, SimTruth, trusted
-from core.models.leansteer import (
-    LeanSteerParams,
-    imu_kinematics,
-    leansteer_roll_acceleration,
-    leansteer_steer_terms,
-    rear_contact_acceleration,
-)
-from core.models.segway import SegwayParams, body_imu_kinematics, yaw_acceleration
+from core.models.leansteer import LeanSteerParams
+from core.models.segway import SegwayParams, yaw_acceleration
 from core.sim.physics import (
     DRIVE_BRAKE,
     DRIVE_CURRENT,
@@ -56,15 +50,18 @@ from core.sim.physics import (
     DRIVE_RELEASE,
     DRIVE_RPM,
     LeanSteerActuators,
-    leansteer_accel,
     leansteer_advance,
     leansteer_advance_constants,
     leansteer_constants,
+    leansteer_imu_read,
+    leansteer_imu_truth,
     leansteer_wheel_speed,
     segway_accelerations,
     segway_advance,
     segway_advance_constants,
     segway_constants,
+    segway_imu_read,
+    segway_imu_truth,
 )
 from core.sim.physics import FALLEN_PITCH_RAD as FALLEN_PITCH_RAD  # where they were defined before
 from core.sim.physics import FALLEN_ROLL_RAD as FALLEN_ROLL_RAD
@@ -252,8 +249,11 @@ class LeanSteerPlant:
         s = self.scenario
         x = self.x
         while n0 < n1:
-            i = bisect_right(edges, n0)
-            n = n1 if i == len(edges) else min(n1, edges[i])
+            if edges:
+                i = bisect_right(edges, n0)
+                n = n1 if i == len(edges) else min(n1, edges[i])
+            else:  # nothing in the scenario changes with the time: one stretch
+                n = n1
             t_s = n0 * h
             fault = _fault_at(self._steer_faults, t_s) if self._steer_faults else None
             jam = fault is not None and fault.kind == "stuck"
@@ -263,7 +263,10 @@ class LeanSteerPlant:
                 w_set = max(-self.max_rate, min(self.max_rate, self.steer_cmd))
             else:
                 w_set = 0.0
-            code, value = self._drive_law(t_s)
+            if self._drive_faults:
+                code, value = self._drive_law(t_s)
+            else:
+                code, value = _DRIVE_LAWS.get(self.drive_mode, DRIVE_RELEASE), float(self.drive_value)
             f_side = self.side_force(t_s) if (s.pushes or s.side_force_n) else 0.0
             r = leansteer_advance(
                 *x, n0, n, h, float(w_set), jam, code, float(value), float(f_side),
@@ -307,20 +310,24 @@ class LeanSteerPlant:
 
     # -- what the sensors see -------------------------------------------------------
     def imu_truth(self, snap: Snapshot, offset_m: Vec3) -> tuple[Vec3, Vec3]:
-        """True gyro (rad/s) and specific force (m/s²) in body axes at the snapshot."""
+        """True gyro (rad/s) and specific force (m/s²) in body axes at the snapshot, the IMU at
+        ``offset_m`` (compiled: ``core.sim.physics.leansteer_imu_truth``)."""
         x = snap.state
         _, jam, f_drive, f_side = snap.inputs
-        v = x[6]
-        accel = leansteer_accel(f_drive, v, self._named)
-        rate = 0.0 if jam else x[7]
-        # leansteer_rates without the planar rates (Ẋ, Ẏ), which the IMU does not see
-        steer = leansteer_steer_terms(x[5], v, rate, accel, self.params)
-        psi_dot, psi_ddot, v_r = steer[2], steer[3], steer[1]
-        phi_ddot = 0.0 if self.fallen or self.held else leansteer_roll_acceleration(x[3], steer, f_side, self.params)
-        return imu_kinematics(
-            x[3], x[4], phi_ddot, psi_dot, psi_ddot, v_r,
-            rear_contact_acceleration(x[5], v, rate, accel, self.params),
-            self.params.lr_m + offset_m[0], offset_m[1], offset_m[2], self.params.g_m_s2,
+        return leansteer_imu_truth(  # type: ignore[no-any-return]
+            x[3], x[4], x[5], x[6], x[7], jam, f_drive, f_side, self.fallen or self.held,
+            offset_m[0], offset_m[1], offset_m[2], self._advance_constants,
+        )
+
+    def imu_measured(
+        self, states: np.ndarray, inputs: np.ndarray, row: int, offset_m: Vec3,
+        z: np.ndarray, z_row: int, walk: float, bias: np.ndarray, c_imu: np.ndarray,
+    ) -> tuple[float, float, float, float, float, float]:
+        """``physics.imu_measure`` of ``imu_truth`` at row ``row`` of the world's ring, in one
+        compiled call (``physics.leansteer_imu_read``): the simulated IMU's reading."""
+        return leansteer_imu_read(  # type: ignore[no-any-return]
+            states, inputs, row, self.fallen or self.held, offset_m[0], offset_m[1], offset_m[2],
+            z, z_row, walk, bias, c_imu, self._advance_constants,
         )
 
     def course_rad(self, x: Sequence[float]) -> float:
@@ -467,15 +474,24 @@ class SegwayPlant:
             n0 = n
 
     def imu_truth(self, snap: Snapshot, height_above_axle_m: float) -> tuple[Vec3, Vec3]:
-        """True gyro (rad/s) and specific force (m/s²) in body axes at the snapshot."""
+        """True gyro (rad/s) and specific force (m/s²) in body axes at the snapshot
+        (compiled: ``core.sim.physics.segway_imu_truth``)."""
         x = snap.state
         left, right, f = snap.inputs
-        theta_ddot, x_ddot = self._accelerations(x[0], x[1], left + right, f)
-        if self.fallen:
-            theta_ddot = 0.0
-        psi_ddot = float(yaw_acceleration(left, right, self.params))
-        return body_imu_kinematics(
-            x[0], x[1], theta_ddot, x_ddot, x[3], x[5], psi_ddot, height_above_axle_m, self.params.g
+        return segway_imu_truth(  # type: ignore[no-any-return]
+            x[0], x[1], x[3], x[5], left, right, f, self.held, self.fallen, height_above_axle_m,
+            self._advance_constants,
+        )
+
+    def imu_measured(
+        self, states: np.ndarray, inputs: np.ndarray, row: int, offset_m: Vec3,
+        z: np.ndarray, z_row: int, walk: float, bias: np.ndarray, c_imu: np.ndarray,
+    ) -> tuple[float, float, float, float, float, float]:
+        """As ``LeanSteerPlant.imu_measured``, the IMU ``offset_m[2]`` above the axle
+        (``physics.segway_imu_read``)."""
+        return segway_imu_read(  # type: ignore[no-any-return]
+            states, inputs, row, self.held, self.fallen, offset_m[2], z, z_row, walk, bias, c_imu,
+            self._advance_constants,
         )
 
     def wheel_relative_angles(self, x: Sequence[float]) -> tuple[float, float]:
@@ -534,6 +550,7 @@ class SimWorld:
                 f"{config.name!r}: a {config.vehicle.kind} has no simulator (it is an analysis model)"
             )
         self._n = 0
+        self._advanced_to_s = math.nan  # the latest t_s of advance_to (NaN: none yet)
         self._samplers: list[_Sampler] = []
         # The state after each of the last few steps (row n % len: after step n - 1) and the
         # inputs held over that step, from which the sensors take the sample of their newest
@@ -580,21 +597,40 @@ class SimWorld:
     def snapshot_after(self, sampler_id: int, tick: int) -> Snapshot | None:
         """``snapshot`` if the sensor's newest tick is later than ``tick``, else None (nothing is
         copied out of the ring for a sensor that has no new sample)."""
+        sample = self.sample_after(sampler_id, tick)
+        if sample is None:
+            return None
+        k, t_s, row = sample
+        return Snapshot(k, t_s, self._states[row].tolist(), self._inputs[row].tolist())
+
+    def sample_after(self, sampler_id: int, tick: int) -> tuple[int, float, int] | None:
+        """(tick, its time in s, the ring's row) of the sensor's newest sample point if its tick
+        is later than ``tick``, else None: ``snapshot_after`` without the copy (``measure_imu``
+        reads the row in place)."""
         sampler = self._samplers[sampler_id]
         k = math.floor(self._n / sampler.steps_per_tick + 1e-9)
         if k <= tick:
             return None
         n_k = max(0, math.ceil(k * sampler.steps_per_tick - 1e-9))
-        row = n_k % len(self._states)
-        return Snapshot(k, k * sampler.period_s, self._states[row].tolist(), self._inputs[row].tolist())
+        return k, k * sampler.period_s, n_k % len(self._states)
+
+    def measure_imu(
+        self, row: int, offset_m: Vec3, z: np.ndarray, z_row: int, walk: float, bias: np.ndarray, c_imu: np.ndarray
+    ) -> tuple[float, float, float, float, float, float]:
+        """The simulated IMU's reading of the sample at ring row ``row`` (``SimImu``; see
+        ``physics.imu_measure`` for z, z_row, walk, bias and c_imu)."""
+        return self.plant.imu_measured(self._states, self._inputs, row, offset_m, z, z_row, walk, bias, c_imu)
 
     def advance_to(self, t_s: float) -> None:
         """Step the physics until the world's time reaches t_s (s); earlier or equal t_s: no-op."""
-        n_target = math.floor(t_s * self.rate_hz + 1e-6)
-        if n_target <= self._n:
+        if t_s == self._advanced_to_s:  # every device reads at the cycle's time: once is enough
             return
-        self.plant.advance(self._n, n_target, self.dt_s, self._states, self._inputs)
-        self._n = n_target
+        n_target = math.floor(t_s * self.rate_hz + 1e-6)
+        if n_target > self._n:
+            self.plant.advance(self._n, n_target, self.dt_s, self._states, self._inputs)
+            self._n = n_target
+        # the steps never go back, so the world stays at or past this t_s's step from now on
+        self._advanced_to_s = t_s
 
     def start_at(self, t_s: float) -> None:
         """Begin the world's time at t_s (s) instead of 0, before its first step.
