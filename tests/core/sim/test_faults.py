@@ -189,3 +189,52 @@ def test_wheels_saturated_drive_both_wheels_at_full_torque(segway: ScooterdeckCo
     world = drivers.extra["world"]
     world.advance_to(0.5)
     assert world.plant.torques == (150.0, 150.0)
+
+
+@pytest.mark.parametrize("vehicle", ["escooter", "segway"])
+def test_a_device_without_faults_reads_as_one_whose_faults_never_begin(
+    vehicle: str, escooter: ScooterdeckConfig, segway: ScooterdeckConfig
+) -> None:
+    """A sensor or actuator with no fault in its scenario skips the fault handling (decided once, from
+    the frozen scenario); the same devices with a fault of every kind that begins after the run
+    read, write and step the physics exactly alike, cycle by cycle, in a closed loop."""
+    config = escooter if vehicle == "escooter" else segway
+    roles = ["imu", "gnss", "steering", "drive", "estop"] if vehicle == "escooter" else ["imu", "wheels", "estop"]
+    actuators = ["steering", "drive"] if vehicle == "escooter" else ["wheels"]
+    late = 1e6
+    faults: list[SensorFault | ActuatorFault] = [
+        SensorFault(role=role, kind=kind, start_s=late)  # type: ignore[arg-type]
+        for role in roles for kind in ("dropout", "stuck", "nan", "spike", "error")
+    ]
+    faults += [ActuatorFault(role=role, kind=kind, start_s=late)  # type: ignore[arg-type]
+               for role in actuators for kind in ("stuck", "saturated", "error")]
+    base = dict(initial_roll_deg=1.0, initial_speed_m_s=3.0) if vehicle == "escooter" else dict(initial_pitch_deg=2.0)
+    runs = []
+    for scenario in (Scenario(**base), Scenario(**base, faults=tuple(faults))):  # type: ignore[arg-type]
+        drivers = _run(config, scenario)
+        out: list[str] = []
+        period = config.tasks.control_period_s
+        angle = 0.0
+        for k in range(1, 301):
+            t = k * period
+            for role in roles:
+                reading = _read(drivers, role, t)
+                out.append(role + ":" + ("None" if reading is None else reading.model_dump_json()))  # type: ignore[attr-defined]
+                if role == "imu" and reading is not None:
+                    angle += period * reading.gyro_rad_s[0 if vehicle == "escooter" else 1]  # type: ignore[attr-defined]
+            assert drivers.truth is not None
+            out.append(drivers.truth.truth(t).model_dump_json())
+            if vehicle == "escooter":
+                assert drivers.steering is not None and drivers.drive is not None
+                drivers.steering.write(SteeringCommand(t_s=t, steer_rate_rad_s=-3.0 * angle, enabled=True))
+                drivers.drive.write(DriveCommand(t_s=t, mode="current", value=1.0))
+            else:
+                assert drivers.wheels is not None
+                torque = 20.0 * angle
+                drivers.wheels.write(
+                    WheelsCommand(t_s=t, left_torque_nm=torque, right_torque_nm=torque, released=False)
+                )
+        runs.append(out)
+    clean, faulty = runs
+    assert clean == faulty
+    assert len(set(clean)) > len(clean) // 2  # the readings moved

@@ -15,7 +15,7 @@ from core.models import segway as sg
 from core.models.leansteer import LeanSteerParams
 from core.models.segway import SegwayParams
 from core.sim import Scenario, physics
-from core.sim.world import LeanSteerPlant
+from core.sim.world import LeanSteerPlant, SegwayPlant, Snapshot
 
 CONFIGS = Path(__file__).resolve().parents[3] / "configs"
 N = 400
@@ -192,3 +192,116 @@ def test_the_disk_cache_is_keyed_on_the_model_sources() -> None:
     for module in (ls, sg, physics):
         digest.update(Path(str(module.__file__)).read_bytes())
     assert digest.hexdigest() == physics.MODEL_STAMP
+
+
+def _floats(results: list[Any]) -> str:
+    """repr of nested results as Python floats (the interpreter's may be numpy floats, the same values)."""
+    return repr([tuple(tuple(float(v) for v in part) for part in r) for r in results])
+
+
+def _former_leansteer_imu_truth(
+    x: list[float], inputs: list[float], still: bool, offset: tuple[float, float, float], plant: LeanSteerPlant
+) -> tuple[Any, ...]:
+    """The interpreted composition ``LeanSteerPlant.imu_truth`` was before it was compiled (the oracle)."""
+    p = plant.params
+    _, jam, f_drive, f_side = inputs
+    v = x[6]
+    accel = physics.leansteer_accel(f_drive, v, plant._named)
+    rate = 0.0 if jam else x[7]
+    steer = ls.leansteer_steer_terms(x[5], v, rate, accel, p)
+    phi_ddot = 0.0 if still else ls.leansteer_roll_acceleration(x[3], steer, f_side, p)
+    return ls.imu_kinematics(
+        x[3], x[4], phi_ddot, steer[2], steer[3], steer[1], ls.rear_contact_acceleration(x[5], v, rate, accel, p),
+        p.lr_m + offset[0], offset[1], offset[2], p.g_m_s2,
+    )
+
+
+@pytest.mark.parametrize("config_name", ["escooter", "bicycle-red"])
+def test_leansteer_imu_truth_is_bit_identical_to_python(config_name: str) -> None:
+    """The compiled IMU truth (its powers by libm's pow) gives exactly the floats of the interpreted
+    model functions, where x * x would differ from the interpreter's x ** 2 in the last bit; and the
+    fused read (truth, then the measurement) is ``imu_measure`` of that truth, the bias walked alike."""
+    config = load_config(CONFIGS / f"{config_name}.yaml")
+    plant = LeanSteerPlant(config, Scenario())
+    c = physics.leansteer_advance_constants(plant.constants, plant.actuators)
+    rng = np.random.default_rng(11)
+    cases = []
+    for k in range(4000):
+        x = [float(v) for v in rng.uniform(-1, 1, 8) * (50, 50, 3, 1.3, 4, 0.7, 8, 3)]
+        if k % 9 == 0:
+            x[6] = 0.0  # at rest: the drive's zero force gives an acceleration of exactly 0.0
+        inputs = [0.0, float(k % 5 == 0), 0.0 if k % 3 == 0 else float(rng.normal() * 100),
+                  0.0 if k % 2 == 0 else float(rng.normal() * 50)]
+        offset = (float(rng.normal() * 0.3), float(rng.normal() * 0.1), float(rng.uniform(0.1, 1.2)))
+        cases.append((x, inputs, k % 11 == 0, offset))
+    oracle = [_former_leansteer_imu_truth(x, i, still, off, plant) for x, i, still, off in cases]
+    compiled = [physics.leansteer_imu_truth(x[3], x[4], x[5], x[6], x[7], i[1], i[2], i[3], still, *off, c)
+                for x, i, still, off in cases]
+    with physics.interpreted() as python:
+        interpreted = [python["leansteer_imu_truth"](x[3], x[4], x[5], x[6], x[7], i[1], i[2], i[3], still, *off, c)
+                       for x, i, still, off in cases]
+    assert _floats(compiled) == _floats(interpreted) == _floats(oracle)
+    assert any(x[4] * x[4] != x[4] ** 2 for x, _, _, _ in cases)  # the cases reach pow's last-bit differences
+    # the plant's own method: the state and inputs of a snapshot, held or fallen as the plant is now
+    x, i, _, off = cases[1]
+    assert repr(plant.imu_truth(Snapshot(0, 0.0, x, i), off)) == repr(oracle[1])
+
+    lsb_g, lsb_a = 17.5e-3 * np.pi / 180.0, 0.122e-3 * 9.80665
+    c_imu = np.array([lsb_g, lsb_a, 0.01, 0.04, 0.05, -0.03, 0.02, 0.001, -0.002, 0.003, 0.01, 0.02, -0.01])
+    z = rng.standard_normal((16, 9))
+    states, inputs_ring = np.array([case[0] for case in cases[:64]]), np.array([case[1] for case in cases[:64]])
+    bias_fused, bias_apart = np.array([0.01, -0.02, 0.005]), np.array([0.01, -0.02, 0.005])
+    for row in range(64):
+        _, _, still, off = cases[row]
+        fused = physics.leansteer_imu_read(states, inputs_ring, row, still, *off, z, row % 16, 1e-4, bias_fused,
+                                           c_imu, c)
+        g, f = oracle[row]
+        apart = physics.imu_measure(*g, *f, z, row % 16, 1e-4, bias_apart, c_imu)
+        assert repr(fused) == repr(apart)
+        assert bias_fused.tolist() == bias_apart.tolist()
+
+
+def test_segway_imu_truth_is_bit_identical_to_python() -> None:
+    config = load_config(CONFIGS / "segway.yaml")
+    plant = SegwayPlant(config, Scenario())
+    params = plant.params
+    c = physics.segway_advance_constants(plant.constants, plant.m_x)
+    rng = np.random.default_rng(12)
+    cases = []
+    for k in range(4000):
+        x = [float(v) for v in rng.uniform(-1, 1, 8) * (0.9, 4, 10, 3, 3, 3, 10, 10)]
+        left, right, f = (float(v) for v in rng.normal(size=3) * (10, 10, 30))
+        cases.append((x, [left, right, f], k % 4 == 0, k % 7 == 0, float(rng.uniform(0.0, 0.8))))
+
+    def former(x: list[float], i: list[float], held: bool, fallen: bool, height: float) -> tuple[Any, ...]:
+        """``SegwayPlant.imu_truth`` as it was interpreted (the oracle)."""
+        theta_ddot, x_ddot = physics.segway_accelerations(x[0], x[1], i[0] + i[1], i[2], held, plant.constants,
+                                                          plant.m_x)
+        if fallen:
+            theta_ddot = 0.0
+        psi_ddot = float(sg.yaw_acceleration(i[0], i[1], params))
+        return sg.body_imu_kinematics(x[0], x[1], theta_ddot, x_ddot, x[3], x[5], psi_ddot, height, params.g)
+
+    oracle = [former(*case) for case in cases]
+    compiled = [physics.segway_imu_truth(x[0], x[1], x[3], x[5], *i, held, fallen, h, c)
+                for x, i, held, fallen, h in cases]
+    with physics.interpreted() as python:
+        interpreted = [python["segway_imu_truth"](x[0], x[1], x[3], x[5], *i, held, fallen, h, c)
+                       for x, i, held, fallen, h in cases]
+    assert _floats(compiled) == _floats(interpreted) == _floats(oracle)
+    assert any(x[1] * x[1] != x[1] ** 2 for x, _, _, _, _ in cases)
+    plant.held, plant.fallen = cases[4][2], cases[4][3]
+    assert repr(plant.imu_truth(Snapshot(0, 0.0, cases[4][0], cases[4][1]), cases[4][4])) == repr(oracle[4])
+
+    lsb_g, lsb_a = 17.5e-3 * np.pi / 180.0, 0.122e-3 * 9.80665
+    c_imu = np.array([lsb_g, lsb_a, 0.01, 0.04, 0.05, -0.03, 0.02, 0.001, -0.002, 0.003, 0.01, 0.02, -0.01])
+    z = rng.standard_normal((16, 9))
+    states, inputs_ring = np.array([case[0] for case in cases[:64]]), np.array([case[1] for case in cases[:64]])
+    bias_fused, bias_apart = np.array([0.01, -0.02, 0.005]), np.array([0.01, -0.02, 0.005])
+    for row in range(64):
+        _, _, held, fallen, h = cases[row]
+        fused = physics.segway_imu_read(states, inputs_ring, row, held, fallen, h, z, row % 16, 1e-4, bias_fused,
+                                        c_imu, c)
+        g, f = oracle[row]
+        assert repr(fused) == repr(physics.imu_measure(*g, *f, z, row % 16, 1e-4, bias_apart, c_imu))
+        assert bias_fused.tolist() == bias_apart.tolist()
