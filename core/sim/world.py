@@ -50,6 +50,7 @@ from core.sim.physics import (
     DRIVE_RELEASE,
     DRIVE_RPM,
     LeanSteerActuators,
+    SegwayConstants,
     leansteer_advance,
     leansteer_advance_constants,
     leansteer_constants,
@@ -374,6 +375,8 @@ class SegwayPlant:
         p = self.params
         self.m_x = 2.0 * p.M_W + p.M_B + 2.0 * p.I_W / p.R**2  # mass felt along x with the pitch held
         self._advance_constants = segway_advance_constants(self.constants, self.m_x)
+        # the same values by name (``yaw_inertia`` resolved once instead of at every use)
+        self._named = SegwayConstants(*self.constants)
         s = scenario
         self.x: list[float] = [
             math.radians(s.initial_pitch_deg), math.radians(s.initial_pitch_rate_deg_s),
@@ -389,6 +392,8 @@ class SegwayPlant:
         self.released = True
         self.torques = (0.0, 0.0)
         self._faults = s.actuator_faults("wheels")
+        # a push or a steady force (of any sign, -0.0 included) makes side_force worth calling
+        self._forced = bool(s.pushes) or s.side_force_n != 0.0 or math.copysign(1.0, s.side_force_n) < 0.0
         self._edges: tuple[float, list[int]] | None = None  # (h, _edge_steps)
         # Inputs of the latest step: (C_L, C_R, push force).
         self.inputs: tuple[float, ...] = (0.0, 0.0, 0.0)
@@ -433,7 +438,7 @@ class SegwayPlant:
         return f
 
     def _torques(self, t_s: float) -> tuple[float, float]:
-        fault = _fault_at(self._faults, t_s)
+        fault = _fault_at(self._faults, t_s) if self._faults else None
         if fault is not None and fault.kind == "stuck":
             return self.torques
         lim = self.max_torque
@@ -457,14 +462,17 @@ class SegwayPlant:
         s = self.scenario
         x = self.x
         while n0 < n1:
-            i = bisect_right(edges, n0)
-            n = n1 if i == len(edges) else min(n1, edges[i])
+            if edges:
+                i = bisect_right(edges, n0)
+                n = n1 if i == len(edges) else min(n1, edges[i])
+            else:  # nothing in the scenario changes with the time: one stretch
+                n = n1
             t_s = n0 * h
             self.torques = self._torques(t_s)
             left, right = float(self.torques[0]), float(self.torques[1])
-            f = float(self.side_force(t_s))
+            f = float(self.side_force(t_s)) if self._forced else 0.0
             r = segway_advance(
-                *x, n0, n, h, left, right, f, float(yaw_acceleration(left, right, self.params)),
+                *x, n0, n, h, left, right, f, float(yaw_acceleration(left, right, self._named)),
                 s.release_s is not None and t_s >= s.release_s, self.held, self.fallen, float(self.hold_pitch),
                 states, inputs, self._advance_constants,
             )
