@@ -197,6 +197,11 @@ class LeanSteerPlant:
         self.current_a = 0.0
         self._steer_faults = s.actuator_faults("steering")
         self._drive_faults = s.actuator_faults("drive")
+        # What the stretches and commands read of the scenario (frozen), as plain attributes: a
+        # pydantic model's attribute costs more than the arithmetic around it.
+        self._forced = bool(s.pushes or s.side_force_n)  # side_force worth calling
+        self._release_s = s.release_s
+        self._release_on_command = s.release_on_command
         self._edges: tuple[float, list[int]] | None = None  # (h, _edge_steps)
         # Inputs of the latest step: (ω set-point, jammed 0/1, drive force N, side force N).
         self.inputs: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)
@@ -205,7 +210,7 @@ class LeanSteerPlant:
     def set_steering(self, rate_rad_s: float, enabled: bool) -> None:
         self.steer_cmd = rate_rad_s if math.isfinite(rate_rad_s) else 0.0
         self.steer_enabled = enabled
-        if enabled and self.scenario.release_on_command:
+        if enabled and self._release_on_command:
             self._release()
 
     def set_drive(self, mode: DriveMode, value: float) -> None:
@@ -247,7 +252,7 @@ class LeanSteerPlant:
         if self._edges is None or self._edges[0] != h:
             self._edges = (h, _edge_steps(self.scenario, self._steer_faults + self._drive_faults, h))
         edges = self._edges[1]
-        s = self.scenario
+        release_s = self._release_s
         x = self.x
         while n0 < n1:
             if edges:
@@ -268,10 +273,10 @@ class LeanSteerPlant:
                 code, value = self._drive_law(t_s)
             else:
                 code, value = _DRIVE_LAWS.get(self.drive_mode, DRIVE_RELEASE), float(self.drive_value)
-            f_side = self.side_force(t_s) if (s.pushes or s.side_force_n) else 0.0
+            f_side = self.side_force(t_s) if self._forced else 0.0
             r = leansteer_advance(
                 *x, n0, n, h, float(w_set), jam, code, float(value), float(f_side),
-                s.release_s is not None and t_s >= s.release_s,
+                release_s is not None and t_s >= release_s,
                 self.held, self.caught, self.released_once, self.fallen, float(self.hold_roll),
                 states, inputs, self._advance_constants,
             )
@@ -394,6 +399,8 @@ class SegwayPlant:
         self._faults = s.actuator_faults("wheels")
         # a push or a steady force (of any sign, -0.0 included) makes side_force worth calling
         self._forced = bool(s.pushes) or s.side_force_n != 0.0 or math.copysign(1.0, s.side_force_n) < 0.0
+        self._release_s = s.release_s  # the frozen scenario's, as plain attributes (as LeanSteerPlant's)
+        self._release_on_command = s.release_on_command
         self._edges: tuple[float, list[int]] | None = None  # (h, _edge_steps)
         # Inputs of the latest step: (C_L, C_R, push force).
         self.inputs: tuple[float, ...] = (0.0, 0.0, 0.0)
@@ -414,13 +421,13 @@ class SegwayPlant:
         self.cmd_left = left_nm if math.isfinite(left_nm) else 0.0
         self.cmd_right = right_nm if math.isfinite(right_nm) else 0.0
         self.released = released
-        if not released and self.held and self.scenario.release_on_command:
+        if not released and self.held and self._release_on_command:
             self.held = False
         elif (
             released
             and not self.held
             and not self.fallen
-            and self.scenario.release_on_command
+            and self._release_on_command
             and abs(self.x[0]) < STAND_MAX_PITCH_RAD
             and abs(self.x[3]) < STAND_MAX_SPEED_M_S
         ):
@@ -459,7 +466,7 @@ class SegwayPlant:
         if self._edges is None or self._edges[0] != h:
             self._edges = (h, _edge_steps(self.scenario, self._faults, h))
         edges = self._edges[1]
-        s = self.scenario
+        release_s = self._release_s
         x = self.x
         while n0 < n1:
             if edges:
@@ -473,7 +480,7 @@ class SegwayPlant:
             f = float(self.side_force(t_s)) if self._forced else 0.0
             r = segway_advance(
                 *x, n0, n, h, left, right, f, float(yaw_acceleration(left, right, self._named)),
-                s.release_s is not None and t_s >= s.release_s, self.held, self.fallen, float(self.hold_pitch),
+                release_s is not None and t_s >= release_s, self.held, self.fallen, float(self.hold_pitch),
                 states, inputs, self._advance_constants,
             )
             x[:] = r[:8]
@@ -567,6 +574,7 @@ class SimWorld:
         self._inputs = np.empty((2, len(self.plant.inputs)))
         self._fill_ring()
         self.estop_override: bool | None = None
+        self._estop_presses = self.scenario.estop_presses  # frozen: read once
 
     @property
     def t_s(self) -> float:
@@ -672,5 +680,5 @@ class SimWorld:
         """The e-stop input: the scenario's presses, or ``estop_override`` when set."""
         if self.estop_override is not None:
             return self.estop_override
-        presses = self.scenario.estop_presses
+        presses = self._estop_presses
         return bool(presses) and any(p.active(t_s) for p in presses)
