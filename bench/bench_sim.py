@@ -214,30 +214,37 @@ class _TimedPipeline:
 
 
 class _DeviceTimer:
-    """Adds up the wall time inside the simulated drivers' ``read``/``write`` and the truth source
-    (``time.perf_counter``: ``process_time`` is a system call of about a microsecond here, more
-    than some of the reads it would time)."""
+    """Adds up the wall time inside the simulated drivers' ``read``/``write`` and the truth source,
+    in all and per role (``time.perf_counter``: ``process_time`` is a system call of about a
+    microsecond here, more than some of the reads it would time). The physics runs inside the
+    first read of a cycle (the IMU's), so it counts there."""
 
     def __init__(self) -> None:
         self.wall_s = 0.0
+        self.by_role: dict[str, float] = {}
 
-    def _timed(self, fn: Callable[..., Any]) -> Callable[..., Any]:
+    def _timed(self, fn: Callable[..., Any], role: str) -> Callable[..., Any]:
+        by_role = self.by_role
+        by_role.setdefault(role, 0.0)
+
         def timed(*args: Any) -> Any:
             w0 = time.perf_counter()
             try:
                 return fn(*args)
             finally:
-                self.wall_s += time.perf_counter() - w0
+                spent = time.perf_counter() - w0
+                self.wall_s += spent
+                by_role[role] += spent
 
         return timed
 
     def wrap(self, drivers: Any) -> Any:
         for d in drivers.all():
-            d.read = self._timed(d.read)
+            d.read = self._timed(d.read, d.role)
             if hasattr(d, "write"):
-                d.write = self._timed(d.write)
+                d.write = self._timed(d.write, d.role)
         if drivers.truth is not None:
-            drivers.truth.truth = self._timed(drivers.truth.truth)
+            drivers.truth.truth = self._timed(drivers.truth.truth, "truth")
         return drivers
 
 
@@ -299,9 +306,10 @@ def bench_full_cycle_factor() -> None:
                   f"({sim_s / physics_cpu:.0f}x real time alone), the rest {100 * rest / cpu:.0f} % "
                   f"(devices, supervisor, bus, runner: {sim_s / max(rest, 1e-9):.0f}x real time)")
             cycles = sim_s / config.tasks.control_period_s
+            split = ", ".join(f"{role} {spent / cycles * 1e6:.1f}" for role, spent in devices.by_role.items())
             print(f"  {name}: the simulated devices (reads, writes, truth; physics included) in a run of their "
                   f"own: {100 * devices.wall_s / timed_wall:.0f} % of its wall time, "
-                  f"{devices.wall_s / cycles * 1e6:.1f} µs a control cycle")
+                  f"{devices.wall_s / cycles * 1e6:.1f} µs a control cycle ({split}; the physics in the imu's)")
     finally:
         closedloop.make_pipeline = make
 
