@@ -15,8 +15,11 @@ one call (``leansteer_advance``, ``segway_advance``: the drive current and force
 slide, the end stop, the person's support, each step's state and inputs into the world's
 ring), which is what ``SimWorld.advance_to`` runs; the plant-side functions they compose
 (``leansteer_drive_current``, ``leansteer_support``, ...) are defined here once, in Python,
-and compiled. Model functions that square or cube with ``**`` (the IMU kinematics) are not
-compiled: numba multiplies where CPython calls ``pow``, which can differ in the last bit.
+and compiled. The IMU's truth (``leansteer_imu_truth``, ``segway_imu_truth``; with the
+measurement in one call: ``leansteer_imu_read``, ``segway_imu_read``) is compiled from the
+model's kinematics, which square and cube with ``**``: numba would multiply where CPython
+calls libm's ``pow``, which differs in the last bit, so those functions are compiled from
+their source with each ``**`` a call of that same ``pow`` (``_callee_with_libm_pow``).
 
 The model functions read their parameters as attributes (``p._sin_lambda``, ``p.M_B``);
 numba cannot take the frozen dataclasses, so the kernels get the same values in a tuple
