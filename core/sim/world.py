@@ -57,7 +57,6 @@ from core.sim.physics import (
     leansteer_imu_read,
     leansteer_imu_truth,
     leansteer_wheel_speed,
-    segway_accelerations,
     segway_advance,
     segway_advance_constants,
     segway_constants,
@@ -455,10 +454,6 @@ class SegwayPlant:
         if self.released:
             return 0.0, 0.0
         return max(-lim, min(lim, self.cmd_left)), max(-lim, min(lim, self.cmd_right))
-
-    def _accelerations(self, theta: float, theta_dot: float, c: float, f: float) -> tuple[float, float]:
-        """(θ̈, ẍ); held, the hand takes the body's reaction: θ̈ = 0, ẍ = (C/R + F) / m_x."""
-        return segway_accelerations(theta, theta_dot, c, f, self.held, self.constants, self.m_x)  # type: ignore[no-any-return]
 
     def advance(self, n0: int, n1: int, h: float, states: np.ndarray, inputs: np.ndarray) -> None:
         """Physics steps n0 .. n1 - 1 of h seconds each, compiled (``core.sim.physics.segway_advance``),
