@@ -229,7 +229,7 @@ def rear_contact_acceleration(delta: float, v: float, steer_rate: float, accel: 
     t = p._sin_lambda * tan_delta
     t_dot = p._sin_lambda * steer_rate * (1.0 + tan_delta * tan_delta)
     c_beta = 1.0 / math.sqrt(1.0 + p._k2 * t * t)
-    return accel * c_beta - v * p._k2 * t * t_dot * c_beta**3
+    return accel * c_beta - v * p._k2 * t * t_dot * (c_beta * c_beta * c_beta)  # (products: see imu_kinematics)
 
 
 def leansteer_derivative(
@@ -346,14 +346,18 @@ def imu_kinematics(
     The point sits ``ahead_of_rear_m`` ahead of the rear contact, ``left_m`` left and
     ``height_m`` up in the upright frame; see ``leansteer_imu``.
     """
+    # Squares as products, not ``**``: CPython's float ``**`` calls libm's pow, which is not
+    # correctly rounded, while compiled code (core.sim.physics) multiplies; written as products
+    # the interpreter and the compiled IMU give the same floats.
     s, c = math.sin(phi), math.cos(phi)
+    phi_dot2, psi_dot2 = phi_dot * phi_dot, psi_dot * psi_dot
     r1 = ahead_of_rear_m
     r2 = c * left_m - s * height_m
     r2_dot = -phi_dot * (s * left_m + c * height_m)
-    r2_ddot = -left_m * (c * phi_dot**2 + s * phi_ddot) + height_m * (s * phi_dot**2 - c * phi_ddot)
-    r3_ddot = left_m * (c * phi_ddot - s * phi_dot**2) - height_m * (c * phi_dot**2 + s * phi_ddot)
-    a1 = v_r_dot - 2 * psi_dot * r2_dot - psi_ddot * r2 - psi_dot**2 * r1
-    a2 = v_r * psi_dot + r2_ddot + psi_ddot * r1 - psi_dot**2 * r2
+    r2_ddot = -left_m * (c * phi_dot2 + s * phi_ddot) + height_m * (s * phi_dot2 - c * phi_ddot)
+    r3_ddot = left_m * (c * phi_ddot - s * phi_dot2) - height_m * (c * phi_dot2 + s * phi_ddot)
+    a1 = v_r_dot - 2 * psi_dot * r2_dot - psi_ddot * r2 - psi_dot2 * r1
+    a2 = v_r * psi_dot + r2_ddot + psi_ddot * r1 - psi_dot2 * r2
     f3 = r3_ddot + g_m_s2
     gyro = (phi_dot, psi_dot * s, psi_dot * c)
     accel = (a1, c * a2 + s * f3, -s * a2 + c * f3)

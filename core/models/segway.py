@@ -284,12 +284,13 @@ def body_imu_kinematics(
 ) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
     """Gyro (rad/s) and specific force (m/s²) at ``height_m`` above the axle on the pitching body."""
     s, c = math.sin(theta), math.cos(theta)
+    theta_dot2 = theta_dot * theta_dot  # squares as products (see leansteer.imu_kinematics)
     # Point relative to the axle centre, in the yawing frame: (h sin θ, 0, h cos θ).
     r1 = height_m * s
     r1_dot = height_m * c * theta_dot
-    r1_ddot = height_m * (c * theta_ddot - s * theta_dot**2)
-    r3_ddot = -height_m * (s * theta_ddot + c * theta_dot**2)
-    a1 = x_ddot + r1_ddot - psi_dot**2 * r1
+    r1_ddot = height_m * (c * theta_ddot - s * theta_dot2)
+    r3_ddot = -height_m * (s * theta_ddot + c * theta_dot2)
+    a1 = x_ddot + r1_ddot - psi_dot * psi_dot * r1
     a2 = vel * psi_dot + 2.0 * psi_dot * r1_dot + psi_ddot * r1
     a3 = r3_ddot + g_m_s2
     gyro = (-psi_dot * s, theta_dot, psi_dot * c)

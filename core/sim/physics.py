@@ -17,9 +17,8 @@ ring), which is what ``SimWorld.advance_to`` runs; the plant-side functions they
 (``leansteer_drive_current``, ``leansteer_support``, ...) are defined here once, in Python,
 and compiled. The IMU's truth (``leansteer_imu_truth``, ``segway_imu_truth``; with the
 measurement in one call: ``leansteer_imu_read``, ``segway_imu_read``) is compiled from the
-model's kinematics, which square and cube with ``**``: numba would multiply where CPython
-calls libm's ``pow``, which differs in the last bit, so those functions are compiled from
-their source with each ``**`` a call of that same ``pow`` (``_callee_with_libm_pow``).
+model's kinematics, which square and cube as products, not with ``**``: CPython's float
+``**`` calls libm's ``pow``, which is not correctly rounded, where numba multiplies.
 
 The model functions read their parameters as attributes (``p._sin_lambda``, ``p.M_B``);
 numba cannot take the frozen dataclasses, so the kernels get the same values in a tuple
@@ -31,16 +30,10 @@ sources as well (``MODEL_STAMP``: numba alone would not see an edit of the model
 """
 
 from __future__ import annotations
-import __future__
 
-import ast
-import ctypes
-import ctypes.util
 import hashlib
-import inspect
 import math
 import sys
-import textwrap
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import fields
@@ -48,7 +41,6 @@ from operator import itemgetter
 from pathlib import Path
 from typing import Any, Protocol, TypeVar, cast
 
-import llvmlite.binding  # type: ignore[import-untyped]
 import numba  # type: ignore[import-untyped]
 import numpy as np
 from numba.core.caching import FunctionCache  # type: ignore[import-untyped]
@@ -94,57 +86,6 @@ def _kernel(fn: Callable[..., T]) -> Callable[..., T]:
     dispatcher: Any = numba.njit(nogil=True)(fn)
     dispatcher._cache = _StampedCache(fn)  # type: ignore[no-untyped-call]  # cache=True's, with the stamp
     return dispatcher  # type: ignore[no-any-return]
-
-
-_LIBM_POW_SYMBOL = "scooterdeck_libm_pow"
-
-
-def _libm_pow() -> Any:
-    """libm's ``pow``, callable from compiled code, as CPython's float ``x ** y`` calls it.
-
-    numba multiplies ``x ** 2`` and ``x ** 3`` out, and LLVM turns a call it knows as ``pow``
-    with the exponent 2.0 into ``x * x``: glibc's ``pow`` is not correctly rounded (on 10^6
-    random squares about 800 differ from ``x * x`` in the last bit, cubes a quarter), so both
-    would change the numbers. Here the same libm function that CPython calls is declared
-    under a name of ours, which LLVM does not know and leaves a call; the address is given to
-    the JIT's linker in every process, so the machine code numba caches on disk resolves it
-    when loaded.
-    """
-    libm = ctypes.CDLL(ctypes.util.find_library("m"))
-    llvmlite.binding.add_symbol(_LIBM_POW_SYMBOL, ctypes.cast(libm.pow, ctypes.c_void_p).value)
-    return numba.types.ExternalFunction(_LIBM_POW_SYMBOL, numba.float64(numba.float64, numba.float64))
-
-
-_LIBM_POW = _libm_pow()
-
-
-class _PowToLibm(ast.NodeTransformer):
-    """``a ** b`` -> ``_libm_pow(a, float(b))`` (CPython's float ``**`` converts an int exponent
-    to a float and calls libm's ``pow``; for the finite and infinite bases the model functions
-    see, its special cases give what ``pow`` gives)."""
-
-    def visit_BinOp(self, node: ast.BinOp) -> ast.AST:
-        self.generic_visit(node)
-        if not isinstance(node.op, ast.Pow):
-            return node
-        exponent = ast.Call(func=ast.Name("float", ast.Load()), args=[node.right], keywords=[])
-        return ast.copy_location(ast.Call(func=ast.Name("_libm_pow", ast.Load()), args=[node.left, exponent],
-                                          keywords=[]), node)
-
-
-def _callee_with_libm_pow(fn: Callable[..., T]) -> Callable[..., T]:
-    """``_callee`` of a model function that raises to powers with ``**`` (the IMU kinematics),
-    compiled from its own source with each ``**`` a call of libm's ``pow`` (``_libm_pow``):
-    the same IEEE operations as the interpreter's, the powers included."""
-    tree = ast.parse(textwrap.dedent(inspect.getsource(fn)))
-    definition = tree.body[0]
-    assert isinstance(definition, ast.FunctionDef) and not definition.decorator_list
-    tree = ast.fix_missing_locations(_PowToLibm().visit(tree))
-    ast.increment_lineno(tree, fn.__code__.co_firstlineno - 1)
-    namespace: dict[str, Any] = {**fn.__globals__, "_libm_pow": _LIBM_POW}
-    code = compile(tree, fn.__code__.co_filename, "exec", flags=__future__.annotations.compiler_flag, dont_inherit=True)
-    exec(code, namespace)
-    return _callee(namespace[fn.__name__])
 
 
 def _named_floats(name: str, field_names: tuple[str, ...], doc: str) -> type[tuple[float, ...]]:
@@ -681,9 +622,9 @@ def imu_measure(
 
 
 # -- the IMU's truth: the model's kinematics at a sample of the ring ------------------------
-_imu_kinematics = _callee_with_libm_pow(ls.imu_kinematics)
-_rear_contact_acceleration = _callee_with_libm_pow(ls.rear_contact_acceleration)
-_body_imu_kinematics = _callee_with_libm_pow(sg.body_imu_kinematics)
+_imu_kinematics = _callee(ls.imu_kinematics)
+_rear_contact_acceleration = _callee(ls.rear_contact_acceleration)
+_body_imu_kinematics = _callee(sg.body_imu_kinematics)
 _yaw_acceleration = _callee(sg.yaw_acceleration)
 _imu_measure = _callee(cast(Any, imu_measure).py_func)
 
@@ -714,7 +655,7 @@ def leansteer_imu_truth(
     step (jammed 0/1, drive force, side force, N); ``still``: held or fallen (no roll
     acceleration); the IMU's offset (m) from the rear contact's upright frame, ahead of
     ``lr_m``; ``c`` from ``leansteer_advance_constants``. The model's ``imu_kinematics`` and
-    ``rear_contact_acceleration``, their powers by libm's ``pow`` as in the interpreter."""
+    ``rear_contact_acceleration``, the same operations as the interpreter's."""
     return _leansteer_imu_truth(  # type: ignore[no-any-return]
         phi, phi_dot, delta, v, omega, jam, f_drive, f_side, still, off_x, off_y, off_z,
         _leansteer_params(c), _leansteer_actuators(c),
@@ -758,7 +699,7 @@ def segway_imu_truth(
     """True gyro (rad/s) and specific force (m/s²) in body axes of the segway (``SegwayPlant.imu_truth``)
     at ``height_m`` above the axle: the state's θ, θ̇, ẋ, ψ̇ and the torques and push held over its
     step; ``held`` and ``fallen`` as the plant is; ``c`` from ``segway_advance_constants``.
-    The model's ``body_imu_kinematics``, its powers by libm's ``pow`` as in the interpreter."""
+    The model's ``body_imu_kinematics``, the same operations as the interpreter's."""
     return _segway_imu_truth(  # type: ignore[no-any-return]
         theta, theta_dot, vel, psi_dot, left, right, f, held, fallen, height_m, _segway_params(c), c[_SEGWAY_M_X]
     )

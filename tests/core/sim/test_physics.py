@@ -218,9 +218,10 @@ def _former_leansteer_imu_truth(
 
 @pytest.mark.parametrize("config_name", ["escooter", "bicycle-red"])
 def test_leansteer_imu_truth_is_bit_identical_to_python(config_name: str) -> None:
-    """The compiled IMU truth (its powers by libm's pow) gives exactly the floats of the interpreted
-    model functions, where x * x would differ from the interpreter's x ** 2 in the last bit; and the
-    fused read (truth, then the measurement) is ``imu_measure`` of that truth, the bias walked alike."""
+    """The compiled IMU truth gives exactly the floats of the interpreted model functions (which
+    square as products: the interpreter's x ** 2 calls libm's pow, numba multiplies, and the two
+    differ in the last bit on some of these cases, so a ``**`` back in the model fails this); and
+    the fused read (truth, then the measurement) is ``imu_measure`` of that truth, the bias walked alike."""
     config = load_config(CONFIGS / f"{config_name}.yaml")
     plant = LeanSteerPlant(config, Scenario())
     c = physics.leansteer_advance_constants(plant.constants, plant.actuators)
@@ -289,7 +290,7 @@ def test_segway_imu_truth_is_bit_identical_to_python() -> None:
         interpreted = [python["segway_imu_truth"](x[0], x[1], x[3], x[5], *i, held, fallen, h, c)
                        for x, i, held, fallen, h in cases]
     assert _floats(compiled) == _floats(interpreted) == _floats(oracle)
-    assert any(x[1] * x[1] != x[1] ** 2 for x, _, _, _, _ in cases)
+    assert any(x[1] * x[1] != x[1] ** 2 for x, _, _, _, _ in cases)  # (as for the lean-steer truth)
     plant.held, plant.fallen = cases[4][2], cases[4][3]
     assert repr(plant.imu_truth(Snapshot(0, 0.0, cases[4][0], cases[4][1]), cases[4][4])) == repr(oracle[4])
 
