@@ -41,14 +41,8 @@ import numpy as np
 
 from core.config import LeanSteerVehicle, ScooterdeckConfig, SegwayVehicle
 from core.messages import DriveMode, SimTruth, trusted
-from core.models.leansteer import (
-    LeanSteerParams,
-    imu_kinematics,
-    leansteer_roll_acceleration,
-    leansteer_steer_terms,
-    rear_contact_acceleration,
-)
-from core.models.segway import SegwayParams, body_imu_kinematics, yaw_acceleration
+from core.models.leansteer import LeanSteerParams
+from core.models.segway import SegwayParams, yaw_acceleration
 from core.sim.physics import (
     DRIVE_BRAKE,
     DRIVE_CURRENT,
@@ -56,15 +50,18 @@ from core.sim.physics import (
     DRIVE_RELEASE,
     DRIVE_RPM,
     LeanSteerActuators,
-    leansteer_accel,
+    SegwayConstants,
     leansteer_advance,
     leansteer_advance_constants,
     leansteer_constants,
+    leansteer_imu_read,
+    leansteer_imu_truth,
     leansteer_wheel_speed,
-    segway_accelerations,
     segway_advance,
     segway_advance_constants,
     segway_constants,
+    segway_imu_read,
+    segway_imu_truth,
 )
 from core.sim.physics import FALLEN_PITCH_RAD as FALLEN_PITCH_RAD  # where they were defined before
 from core.sim.physics import FALLEN_ROLL_RAD as FALLEN_ROLL_RAD
@@ -199,6 +196,11 @@ class LeanSteerPlant:
         self.current_a = 0.0
         self._steer_faults = s.actuator_faults("steering")
         self._drive_faults = s.actuator_faults("drive")
+        # What the stretches and commands read of the scenario (frozen), as plain attributes: a
+        # pydantic model's attribute costs more than the arithmetic around it.
+        self._forced = bool(s.pushes or s.side_force_n)  # side_force worth calling
+        self._release_s = s.release_s
+        self._release_on_command = s.release_on_command
         self._edges: tuple[float, list[int]] | None = None  # (h, _edge_steps)
         # Inputs of the latest step: (ω set-point, jammed 0/1, drive force N, side force N).
         self.inputs: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)
@@ -207,7 +209,7 @@ class LeanSteerPlant:
     def set_steering(self, rate_rad_s: float, enabled: bool) -> None:
         self.steer_cmd = rate_rad_s if math.isfinite(rate_rad_s) else 0.0
         self.steer_enabled = enabled
-        if enabled and self.scenario.release_on_command:
+        if enabled and self._release_on_command:
             self._release()
 
     def set_drive(self, mode: DriveMode, value: float) -> None:
@@ -249,11 +251,14 @@ class LeanSteerPlant:
         if self._edges is None or self._edges[0] != h:
             self._edges = (h, _edge_steps(self.scenario, self._steer_faults + self._drive_faults, h))
         edges = self._edges[1]
-        s = self.scenario
+        release_s = self._release_s
         x = self.x
         while n0 < n1:
-            i = bisect_right(edges, n0)
-            n = n1 if i == len(edges) else min(n1, edges[i])
+            if edges:
+                i = bisect_right(edges, n0)
+                n = n1 if i == len(edges) else min(n1, edges[i])
+            else:  # nothing in the scenario changes with the time: one stretch
+                n = n1
             t_s = n0 * h
             fault = _fault_at(self._steer_faults, t_s) if self._steer_faults else None
             jam = fault is not None and fault.kind == "stuck"
@@ -263,11 +268,14 @@ class LeanSteerPlant:
                 w_set = max(-self.max_rate, min(self.max_rate, self.steer_cmd))
             else:
                 w_set = 0.0
-            code, value = self._drive_law(t_s)
-            f_side = self.side_force(t_s) if (s.pushes or s.side_force_n) else 0.0
+            if self._drive_faults:
+                code, value = self._drive_law(t_s)
+            else:
+                code, value = _DRIVE_LAWS.get(self.drive_mode, DRIVE_RELEASE), float(self.drive_value)
+            f_side = self.side_force(t_s) if self._forced else 0.0
             r = leansteer_advance(
                 *x, n0, n, h, float(w_set), jam, code, float(value), float(f_side),
-                s.release_s is not None and t_s >= s.release_s,
+                release_s is not None and t_s >= release_s,
                 self.held, self.caught, self.released_once, self.fallen, float(self.hold_roll),
                 states, inputs, self._advance_constants,
             )
@@ -307,20 +315,24 @@ class LeanSteerPlant:
 
     # -- what the sensors see -------------------------------------------------------
     def imu_truth(self, snap: Snapshot, offset_m: Vec3) -> tuple[Vec3, Vec3]:
-        """True gyro (rad/s) and specific force (m/s²) in body axes at the snapshot."""
+        """True gyro (rad/s) and specific force (m/s²) in body axes at the snapshot, the IMU at
+        ``offset_m`` (compiled: ``core.sim.physics.leansteer_imu_truth``)."""
         x = snap.state
         _, jam, f_drive, f_side = snap.inputs
-        v = x[6]
-        accel = leansteer_accel(f_drive, v, self._named)
-        rate = 0.0 if jam else x[7]
-        # leansteer_rates without the planar rates (Ẋ, Ẏ), which the IMU does not see
-        steer = leansteer_steer_terms(x[5], v, rate, accel, self.params)
-        psi_dot, psi_ddot, v_r = steer[2], steer[3], steer[1]
-        phi_ddot = 0.0 if self.fallen or self.held else leansteer_roll_acceleration(x[3], steer, f_side, self.params)
-        return imu_kinematics(
-            x[3], x[4], phi_ddot, psi_dot, psi_ddot, v_r,
-            rear_contact_acceleration(x[5], v, rate, accel, self.params),
-            self.params.lr_m + offset_m[0], offset_m[1], offset_m[2], self.params.g_m_s2,
+        return leansteer_imu_truth(  # type: ignore[no-any-return]
+            x[3], x[4], x[5], x[6], x[7], jam, f_drive, f_side, self.fallen or self.held,
+            offset_m[0], offset_m[1], offset_m[2], self._advance_constants,
+        )
+
+    def imu_measured(
+        self, states: np.ndarray, inputs: np.ndarray, row: int, offset_m: Vec3,
+        z: np.ndarray, z_row: int, walk: float, bias: np.ndarray, c_imu: np.ndarray,
+    ) -> tuple[float, float, float, float, float, float]:
+        """``physics.imu_measure`` of ``imu_truth`` at row ``row`` of the world's ring, in one
+        compiled call (``physics.leansteer_imu_read``): the simulated IMU's reading."""
+        return leansteer_imu_read(  # type: ignore[no-any-return]
+            states, inputs, row, self.fallen or self.held, offset_m[0], offset_m[1], offset_m[2],
+            z, z_row, walk, bias, c_imu, self._advance_constants,
         )
 
     def course_rad(self, x: Sequence[float]) -> float:
@@ -367,6 +379,8 @@ class SegwayPlant:
         p = self.params
         self.m_x = 2.0 * p.M_W + p.M_B + 2.0 * p.I_W / p.R**2  # mass felt along x with the pitch held
         self._advance_constants = segway_advance_constants(self.constants, self.m_x)
+        # the same values by name (``yaw_inertia`` resolved once instead of at every use)
+        self._named = SegwayConstants(*self.constants)
         s = scenario
         self.x: list[float] = [
             math.radians(s.initial_pitch_deg), math.radians(s.initial_pitch_rate_deg_s),
@@ -382,6 +396,10 @@ class SegwayPlant:
         self.released = True
         self.torques = (0.0, 0.0)
         self._faults = s.actuator_faults("wheels")
+        # a push or a steady force (of any sign, -0.0 included) makes side_force worth calling
+        self._forced = bool(s.pushes) or s.side_force_n != 0.0 or math.copysign(1.0, s.side_force_n) < 0.0
+        self._release_s = s.release_s  # the frozen scenario's, as plain attributes (as LeanSteerPlant's)
+        self._release_on_command = s.release_on_command
         self._edges: tuple[float, list[int]] | None = None  # (h, _edge_steps)
         # Inputs of the latest step: (C_L, C_R, push force).
         self.inputs: tuple[float, ...] = (0.0, 0.0, 0.0)
@@ -402,13 +420,13 @@ class SegwayPlant:
         self.cmd_left = left_nm if math.isfinite(left_nm) else 0.0
         self.cmd_right = right_nm if math.isfinite(right_nm) else 0.0
         self.released = released
-        if not released and self.held and self.scenario.release_on_command:
+        if not released and self.held and self._release_on_command:
             self.held = False
         elif (
             released
             and not self.held
             and not self.fallen
-            and self.scenario.release_on_command
+            and self._release_on_command
             and abs(self.x[0]) < STAND_MAX_PITCH_RAD
             and abs(self.x[3]) < STAND_MAX_SPEED_M_S
         ):
@@ -426,7 +444,7 @@ class SegwayPlant:
         return f
 
     def _torques(self, t_s: float) -> tuple[float, float]:
-        fault = _fault_at(self._faults, t_s)
+        fault = _fault_at(self._faults, t_s) if self._faults else None
         if fault is not None and fault.kind == "stuck":
             return self.torques
         lim = self.max_torque
@@ -437,28 +455,27 @@ class SegwayPlant:
             return 0.0, 0.0
         return max(-lim, min(lim, self.cmd_left)), max(-lim, min(lim, self.cmd_right))
 
-    def _accelerations(self, theta: float, theta_dot: float, c: float, f: float) -> tuple[float, float]:
-        """(θ̈, ẍ); held, the hand takes the body's reaction: θ̈ = 0, ẍ = (C/R + F) / m_x."""
-        return segway_accelerations(theta, theta_dot, c, f, self.held, self.constants, self.m_x)  # type: ignore[no-any-return]
-
     def advance(self, n0: int, n1: int, h: float, states: np.ndarray, inputs: np.ndarray) -> None:
         """Physics steps n0 .. n1 - 1 of h seconds each, compiled (``core.sim.physics.segway_advance``),
         torques held over each step; one call per stretch as in ``LeanSteerPlant.advance``."""
         if self._edges is None or self._edges[0] != h:
             self._edges = (h, _edge_steps(self.scenario, self._faults, h))
         edges = self._edges[1]
-        s = self.scenario
+        release_s = self._release_s
         x = self.x
         while n0 < n1:
-            i = bisect_right(edges, n0)
-            n = n1 if i == len(edges) else min(n1, edges[i])
+            if edges:
+                i = bisect_right(edges, n0)
+                n = n1 if i == len(edges) else min(n1, edges[i])
+            else:  # nothing in the scenario changes with the time: one stretch
+                n = n1
             t_s = n0 * h
             self.torques = self._torques(t_s)
             left, right = float(self.torques[0]), float(self.torques[1])
-            f = float(self.side_force(t_s))
+            f = float(self.side_force(t_s)) if self._forced else 0.0
             r = segway_advance(
-                *x, n0, n, h, left, right, f, float(yaw_acceleration(left, right, self.params)),
-                s.release_s is not None and t_s >= s.release_s, self.held, self.fallen, float(self.hold_pitch),
+                *x, n0, n, h, left, right, f, float(yaw_acceleration(left, right, self._named)),
+                release_s is not None and t_s >= release_s, self.held, self.fallen, float(self.hold_pitch),
                 states, inputs, self._advance_constants,
             )
             x[:] = r[:8]
@@ -467,15 +484,24 @@ class SegwayPlant:
             n0 = n
 
     def imu_truth(self, snap: Snapshot, height_above_axle_m: float) -> tuple[Vec3, Vec3]:
-        """True gyro (rad/s) and specific force (m/s²) in body axes at the snapshot."""
+        """True gyro (rad/s) and specific force (m/s²) in body axes at the snapshot
+        (compiled: ``core.sim.physics.segway_imu_truth``)."""
         x = snap.state
         left, right, f = snap.inputs
-        theta_ddot, x_ddot = self._accelerations(x[0], x[1], left + right, f)
-        if self.fallen:
-            theta_ddot = 0.0
-        psi_ddot = float(yaw_acceleration(left, right, self.params))
-        return body_imu_kinematics(
-            x[0], x[1], theta_ddot, x_ddot, x[3], x[5], psi_ddot, height_above_axle_m, self.params.g
+        return segway_imu_truth(  # type: ignore[no-any-return]
+            x[0], x[1], x[3], x[5], left, right, f, self.held, self.fallen, height_above_axle_m,
+            self._advance_constants,
+        )
+
+    def imu_measured(
+        self, states: np.ndarray, inputs: np.ndarray, row: int, offset_m: Vec3,
+        z: np.ndarray, z_row: int, walk: float, bias: np.ndarray, c_imu: np.ndarray,
+    ) -> tuple[float, float, float, float, float, float]:
+        """As ``LeanSteerPlant.imu_measured``, the IMU ``offset_m[2]`` above the axle
+        (``physics.segway_imu_read``)."""
+        return segway_imu_read(  # type: ignore[no-any-return]
+            states, inputs, row, self.held, self.fallen, offset_m[2], z, z_row, walk, bias, c_imu,
+            self._advance_constants,
         )
 
     def wheel_relative_angles(self, x: Sequence[float]) -> tuple[float, float]:
@@ -534,6 +560,7 @@ class SimWorld:
                 f"{config.name!r}: a {config.vehicle.kind} has no simulator (it is an analysis model)"
             )
         self._n = 0
+        self._advanced_to_s = math.nan  # the latest t_s of advance_to (NaN: none yet)
         self._samplers: list[_Sampler] = []
         # The state after each of the last few steps (row n % len: after step n - 1) and the
         # inputs held over that step, from which the sensors take the sample of their newest
@@ -542,6 +569,7 @@ class SimWorld:
         self._inputs = np.empty((2, len(self.plant.inputs)))
         self._fill_ring()
         self.estop_override: bool | None = None
+        self._estop_presses = self.scenario.estop_presses  # frozen: read once
 
     @property
     def t_s(self) -> float:
@@ -580,21 +608,40 @@ class SimWorld:
     def snapshot_after(self, sampler_id: int, tick: int) -> Snapshot | None:
         """``snapshot`` if the sensor's newest tick is later than ``tick``, else None (nothing is
         copied out of the ring for a sensor that has no new sample)."""
+        sample = self.sample_after(sampler_id, tick)
+        if sample is None:
+            return None
+        k, t_s, row = sample
+        return Snapshot(k, t_s, self._states[row].tolist(), self._inputs[row].tolist())
+
+    def sample_after(self, sampler_id: int, tick: int) -> tuple[int, float, int] | None:
+        """(tick, its time in s, the ring's row) of the sensor's newest sample point if its tick
+        is later than ``tick``, else None: ``snapshot_after`` without the copy (``measure_imu``
+        reads the row in place)."""
         sampler = self._samplers[sampler_id]
         k = math.floor(self._n / sampler.steps_per_tick + 1e-9)
         if k <= tick:
             return None
         n_k = max(0, math.ceil(k * sampler.steps_per_tick - 1e-9))
-        row = n_k % len(self._states)
-        return Snapshot(k, k * sampler.period_s, self._states[row].tolist(), self._inputs[row].tolist())
+        return k, k * sampler.period_s, n_k % len(self._states)
+
+    def measure_imu(
+        self, row: int, offset_m: Vec3, z: np.ndarray, z_row: int, walk: float, bias: np.ndarray, c_imu: np.ndarray
+    ) -> tuple[float, float, float, float, float, float]:
+        """The simulated IMU's reading of the sample at ring row ``row`` (``SimImu``; see
+        ``physics.imu_measure`` for z, z_row, walk, bias and c_imu)."""
+        return self.plant.imu_measured(self._states, self._inputs, row, offset_m, z, z_row, walk, bias, c_imu)
 
     def advance_to(self, t_s: float) -> None:
         """Step the physics until the world's time reaches t_s (s); earlier or equal t_s: no-op."""
-        n_target = math.floor(t_s * self.rate_hz + 1e-6)
-        if n_target <= self._n:
+        if t_s == self._advanced_to_s:  # every device reads at the cycle's time: once is enough
             return
-        self.plant.advance(self._n, n_target, self.dt_s, self._states, self._inputs)
-        self._n = n_target
+        n_target = math.floor(t_s * self.rate_hz + 1e-6)
+        if n_target > self._n:
+            self.plant.advance(self._n, n_target, self.dt_s, self._states, self._inputs)
+            self._n = n_target
+        # the steps never go back, so the world stays at or past this t_s's step from now on
+        self._advanced_to_s = t_s
 
     def start_at(self, t_s: float) -> None:
         """Begin the world's time at t_s (s) instead of 0, before its first step.
@@ -628,5 +675,5 @@ class SimWorld:
         """The e-stop input: the scenario's presses, or ``estop_override`` when set."""
         if self.estop_override is not None:
             return self.estop_override
-        presses = self.scenario.estop_presses
+        presses = self._estop_presses
         return bool(presses) and any(p.active(t_s) for p in presses)
