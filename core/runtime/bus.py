@@ -78,6 +78,21 @@ class Envelope:
         return f"Envelope({self.topic!r}, t_s={self.t_s:.6f}, seq={self.seq}, {self.model_name})"
 
 
+_new = object.__new__
+
+
+def _envelope(topic: str, t_s: float, seq: int, message: BaseModel) -> Envelope:
+    """``Envelope(topic, t_s, seq, message=message)`` without the keyword call and its check (the bus's own)."""
+    env: Envelope = _new(Envelope)
+    env.topic = topic
+    env.t_s = t_s
+    env.seq = seq
+    env._message = message
+    env._json = None
+    env.model_name = type(message).__name__
+    return env
+
+
 _Take = Callable[["Envelope"], None]
 """How the bus hands one envelope to a subscription or tap that takes its topic."""
 _Held = tuple[BaseModel, float | None, int]
@@ -311,6 +326,7 @@ class TopicBus:
         self._seq = itertools.count(1)
         self._strict = strict
         self._sub_lock = threading.Lock()  # only subscribe/unsubscribe take it, never publish
+        self._route_watchers: tuple[Callable[[], None], ...] = ()
 
     # -- publishing -----------------------------------------------------------------
     def publish(self, topic: str, message: BaseModel, t_s: float | None = None) -> Envelope:
@@ -321,12 +337,25 @@ class TopicBus:
 
     def put(self, topic: str, message: BaseModel, t_s: float | None = None) -> None:
         """``publish`` without handing back the envelope (the loop's outbox): what nobody takes costs
-        a sequence number, a count and the topic's newest slot."""
+        a sequence number, a count and the topic's newest slot.
+
+        ``_publish``'s steps in one call (the loop puts about ten messages a cycle): the same
+        sequence number, count, newest slot and delivery, in the same order.
+        """
         route = self._routes.get(topic)
-        if route is None or route:
+        counts = self._counts
+        if route:
+            if t_s is None:
+                t_s = float(getattr(message, "t_s", 0.0))
+            env = _envelope(topic, t_s, next(self._seq), message)
+            counts[topic] = counts.get(topic, 0) + 1
+            self._latest[topic] = env
+            for take in route:
+                take(env)
+            return
+        if route is None:  # outside the registry: refused by a strict bus, else to every catch-all
             self._publish(topic, message, t_s, False)
             return
-        counts = self._counts
         counts[topic] = counts.get(topic, 0) + 1
         self._latest[topic] = (message, t_s, next(self._seq))
 
@@ -342,7 +371,7 @@ class TopicBus:
         if not (route or want):
             self._latest[topic] = (message, t_s, seq)  # a lax bus's unknown topic nobody takes
             return None
-        env = Envelope(topic, t_s, seq, message=message)
+        env = _envelope(topic, t_s, seq, message)
         self._latest[topic] = env
         for take in route:
             take(env)
@@ -443,6 +472,19 @@ class TopicBus:
             self._listened = None
         else:
             self._listened = frozenset(name for sub in subs if sub.topics is not None for name in sub.topics)
+        for callback in self._route_watchers:
+            callback()
+
+    def watch_routes(self, callback: Callable[[], None]) -> None:
+        """Call ``callback()`` now and after every change of who takes what (a subscription or tap
+        came or went), in the thread that made the change, under the subscription lock.
+
+        For a publisher that decides once what its messages need (``BusOutbox``: whether any
+        derived view is taken) instead of asking on every publish.
+        """
+        with self._sub_lock:
+            self._route_watchers = (*self._route_watchers, callback)
+            callback()
 
     def listened(self, topic: str) -> bool:
         """Does any subscription or tap take ``topic`` (one taking every topic counts)?

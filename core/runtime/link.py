@@ -43,7 +43,7 @@ import queue
 import select
 import struct
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from multiprocessing.connection import Connection
 from typing import Any, cast
 
@@ -89,15 +89,30 @@ def attach_doubles(fd: int, n: int) -> Any:
 
 
 class BusOutbox:
-    """Publishes the loop's messages straight onto the bus, with their Foxglove views."""
+    """Publishes the loop's messages straight onto the bus, with their Foxglove views.
+
+    ``emit`` is the bus's own ``put`` while no derived view (``/tf``, ``/gnss/fix``,
+    ``/log``) is taken by anyone: one call per message, nothing asked per message; it
+    becomes the view-making emit when a subscription or tap takes a view
+    (``TopicBus.watch_routes`` says when), and back when none does.
+    """
+
+    emit: Callable[[str, BaseModel], None]
 
     def __init__(self, bus: TopicBus, epoch_ns: int, view_min_interval_s: dict[str, float] | None = None) -> None:
         self.bus = bus
         self.epoch_ns = epoch_ns
         self.view_min_interval_s = view_min_interval_s or {}
         self._last_view: dict[str, float] = {}
+        self.emit = bus.put
+        bus.watch_routes(self._rewire)
 
-    def emit(self, topic: str, message: BaseModel) -> None:
+    def _rewire(self) -> None:
+        """``emit`` as who takes what now requires (the bus calls this under its subscription lock)."""
+        bus = self.bus
+        self.emit = self._emit_with_views if any(map(bus.listened, _VIEW_TOPICS)) else bus.put
+
+    def _emit_with_views(self, topic: str, message: BaseModel) -> None:
         bus = self.bus
         if topic not in DERIVED_FROM or not bus.listened(DERIVED_VIEWS[topic]):  # a view nobody takes is not made
             bus.put(topic, message)  # and a message nobody takes costs next to nothing (TopicBus.put)
@@ -112,6 +127,10 @@ class BusOutbox:
 
     def end_cycle(self) -> None:
         pass
+
+
+_VIEW_TOPICS = tuple(sorted(set(DERIVED_VIEWS.values())))
+"""The derived views' topics: while nobody takes any of them, ``BusOutbox.emit`` is ``TopicBus.put``."""
 
 
 def _read_all(fd: int) -> bytes:

@@ -41,8 +41,9 @@ import statistics
 import time
 import traceback
 from array import array
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from types import MappingProxyType
 from typing import Any, Protocol, runtime_checkable
 
 from pydantic import BaseModel
@@ -385,6 +386,18 @@ _STATE_TEXTS: dict[tuple[Any, Any], str] = {}
 _CONTROL_READS = (("steering", "/steering"), ("drive", "/drive"), ("wheels", "/wheels"), ("estop", "/estop_input"))
 """The sensors the control cycle reads, in order, and the topic of each one's readings."""
 _COMMAND_TOPICS = {"steering": "/cmd/steering", "drive": "/cmd/drive", "wheels": "/cmd/wheels"}
+"""The actuators, in the order a cycle writes them, and the topic of each one's commands."""
+_FAULT = Lifecycle.FAULT
+_NO_ERRORS: Mapping[str, str] = MappingProxyType({})
+"""No driver failed this cycle (``check_readings``' errors, never written to)."""
+_NO_READINGS: Mapping[str, object | None] = MappingProxyType({})
+
+
+def _read_error(exc: Exception) -> str:
+    """What a driver's failed ``read`` is recorded as (``check_readings``' errors)."""
+    if isinstance(exc, DriverError):
+        return f"{exc.kind}: {exc.message}"
+    return f"{type(exc).__name__}: {exc}"
 
 
 class ControlLoop:
@@ -457,6 +470,8 @@ class ControlLoop:
         self._due: dict[str, float] = {}
         self._plan_tasks: object = None  # the TasksConfig that ``_plan`` was made of
         self._plan: tuple[tuple[str, float], ...] = ()  # (task, period s) in the order a step runs them
+        self._io_plan_of: object = None  # the DriverSet that ``_io_plan_cache`` was made of
+        self._io_plan_cache: tuple[tuple[tuple[str, str, Any], ...], tuple[tuple[str, str, Any], ...]] = ((), ())
         self.schedule(0.0)
 
     @staticmethod
@@ -564,15 +579,27 @@ class ControlLoop:
 
     def _read(self, role: str, t_s: float, errors: dict[str, str], d: Any) -> Any:
         """The new reading of driver ``d`` in ``role`` (None: none, or an error kept in ``errors``)."""
-        if d is None or getattr(d, "lifecycle", None) == Lifecycle.FAULT:
+        if d is None or getattr(d, "lifecycle", None) == _FAULT:
             return None
         try:
             return d.read(t_s)
-        except DriverError as exc:
-            errors[role] = f"{exc.kind}: {exc.message}"
         except Exception as exc:  # a driver bug is a driver failure
-            errors[role] = f"{type(exc).__name__}: {exc}"
+            errors[role] = _read_error(exc)
         return None
+
+    def _io_plan(self) -> tuple[tuple[tuple[str, str, Any], ...], tuple[tuple[str, str, Any], ...]]:
+        """(the control cycle's sensors, the actuators) as (role, topic, driver) of each role the
+        drivers have, in ``_CONTROL_READS`` / ``_COMMAND_TOPICS`` order; made once per driver set
+        (``_apply_config`` swaps the whole set), not looked up by name every cycle."""
+        drivers = self.drivers
+        if drivers is not self._io_plan_of:
+            reads = tuple((role, topic, d) for role, topic in _CONTROL_READS if (d := getattr(drivers, role)) is not None)
+            writes = tuple(
+                (role, topic, d) for role, topic in _COMMAND_TOPICS.items() if (d := getattr(drivers, role)) is not None
+            )
+            self._io_plan_cache = (reads, writes)
+            self._io_plan_of = drivers
+        return self._io_plan_cache
 
     # ---------------------------------------------------------------- requests
     def _handle(self, t_s: float, req: Request) -> None:
@@ -780,12 +807,19 @@ class ControlLoop:
 
     # ---------------------------------------------------------------- tasks
     def _imu_task(self, t_s: float) -> None:
-        errors: dict[str, str] = {}
-        sample = self._read("imu", t_s, errors, self.drivers.imu)
-        valid = self.supervisor.check_readings(t_s, {"imu": sample}, errors)
+        d = self.drivers.imu
+        if d is None or getattr(d, "lifecycle", None) == _FAULT:
+            return  # nothing read: nothing to check (``check_readings`` of no reading changes nothing)
+        try:
+            sample = d.read(t_s)
+        except Exception as exc:  # a driver bug is a driver failure
+            self.supervisor.check_readings(t_s, _NO_READINGS, {"imu": _read_error(exc)})
+            return
+        if sample is None:
+            return
+        valid = self.supervisor.check_readings(t_s, {"imu": sample}, _NO_ERRORS)
+        self.outbox.emit("/imu", sample)
         good = valid.get("imu")
-        if sample is not None:
-            self.outbox.emit("/imu", sample)
         if isinstance(good, ImuSample):
             self._imu_new = good
             if self.calibration is not None:
@@ -807,38 +841,52 @@ class ControlLoop:
         lateness = t_s - due_s
         # 1. an e-stop from any thread wins before anything is computed
         sup.service_estop(t_s)
-        # 2. the other sensors
-        errors: dict[str, str] = {}
-        raw: dict[str, Any] = {}
+        # 2. the other sensors: each new reading published as it comes, then all checked
+        reads, writes = self._io_plan()
+        raw: dict[str, Any] = {}  # role -> new reading (roles with none are left out)
+        errors: dict[str, str] | None = None  # made only when a driver fails
         emit = self.outbox.emit
-        drivers = self.drivers
-        for role, topic in _CONTROL_READS:
-            reading = self._read(role, t_s, errors, getattr(drivers, role))
-            raw[role] = reading
+        for role, topic, d in reads:
+            if getattr(d, "lifecycle", None) == _FAULT:
+                continue
+            try:
+                reading = d.read(t_s)
+            except Exception as exc:  # a driver bug is a driver failure
+                if errors is None:
+                    errors = {}
+                errors[role] = _read_error(exc)
+                continue
             if reading is not None:
+                raw[role] = reading
                 emit(topic, reading)
-        valid = sup.check_readings(t_s, raw, errors)
+        valid = sup.check_readings(t_s, raw, _NO_ERRORS if errors is None else errors)
         drive_raw = raw.get("drive")
         if isinstance(drive_raw, DriveReading):  # battery and temperature limits (seam 3)
             self._drive_health_src = drive_raw
             sup.check_drive_limits(t_s, drive_raw)
         # 3. requests (start checks see this cycle's readings) and the operator link
-        hb = self.link.heartbeat_t_s()
+        link = self.link
+        hb = link.heartbeat_t_s()
         if hb is not None and hb != self._heartbeat_seen:
             self._heartbeat_seen = hb
             sup.heartbeat(hb)
-        for req in self.link.requests():
+        for req in link.requests():
             self._handle(t_s, req)
-        self._check_host(t_s)
+        if not (self._host_lost or link.host_alive()):
+            self._check_host(t_s)
         sup.check_cycle(t_s, self.consecutive_overruns)
-        sup.check_deadlines(t_s, self._missed_before)
+        missed_before = self._missed_before
+        if missed_before:  # (none skipped: nothing for the monitor to judge)
+            sup.check_deadlines(t_s, missed_before)
         # 4. estimator + controller
         # positional (t_s, imu, gnss, steering, drive, wheels): a named tuple, made every cycle
-        frame = SensorFrame(t_s, self._imu_new, self._gnss_new, valid.get("steering"),  # type: ignore[arg-type]
-                            valid.get("drive"), valid.get("wheels"))  # type: ignore[arg-type]
+        get = valid.get
+        frame = SensorFrame(t_s, self._imu_new, self._gnss_new, get("steering"), get("drive"),  # type: ignore[arg-type]
+                            get("wheels"))  # type: ignore[arg-type]
         self._imu_new = None
         self._gnss_new = None
-        dt = period_s if self._last_control_t is None else max(1e-6, t_s - self._last_control_t)
+        last = self._last_control_t
+        dt = period_s if last is None else max(1e-6, t_s - last)
         self._last_control_t = t_s
         mode = sup.mode
         command = self.command if mode == "run" else trusted(OperatorCommand, t_s=float(t_s))  # nothing commanded
@@ -850,27 +898,29 @@ class ControlLoop:
         else:
             sup.check_output(t_s, output)
         # 5. actuators: commands only while the supervisor wants them, else cut once
-        if sup.actuators_wanted and output is not None:
+        if output is not None and sup.actuators_wanted:
             if not self._active:
                 try:
                     self._activate()
                 except DriverError as exc:
                     sup.trip(t_s, _fault(f"{exc.role} activate failed: {exc.message}", f"driver:{exc.role}"))
             if self._active and sup.actuators_wanted:
-                self._write(t_s, output)
+                self._write(t_s, output, writes)
         if self._active and not sup.actuators_wanted:
             self._cut(t_s)
-        # 6. publish what was computed
+        # 6. publish what was computed (the outbox as it is now: a write may have changed nothing of it)
+        emit = self.outbox.emit
         if output is not None:
-            self.outbox.emit("/estimate", output.estimate)
-            self.outbox.emit("/controller", output.internals)
+            emit("/estimate", output.estimate)
+            emit("/controller", output.internals)
         truth = self.drivers.truth
         if truth is not None:
             try:
-                self.outbox.emit("/sim/truth", truth.truth(t_s))
+                emit("/sim/truth", truth.truth(t_s))
             except Exception as exc:
                 self.warnings.append(f"truth failed: {exc}")
-        self._calibration_cycle(t_s)
+        if self.calibration is not None:
+            self._calibration_cycle(t_s)
         # 7. timing of this cycle
         compute = self.clock.now() - t_s
         overrun = lateness + compute > period_s
@@ -885,23 +935,23 @@ class ControlLoop:
         self.compute.append(compute)
         self._win_lateness.append(lateness)
         self._win_compute.append(compute)
-        self.outbox.emit(
+        emit(
             "/loop/cycle",
             # the loop's own numbers: built without validation (core.messages.trusted)
             trusted(LoopCycle, t_s=float(t_s), cycle=self.cycle, lateness_s=float(lateness),
-                    compute_s=float(compute), overrun=bool(overrun), missed=self._missed_before),
+                    compute_s=float(compute), overrun=bool(overrun), missed=missed_before),
         )
         self._missed_before = 0
         self.outbox.end_cycle()
 
-    def _write(self, t_s: float, output: PipelineOutput) -> None:
-        drivers = self.drivers
-        writes: tuple[tuple[str, Any, BaseModel | None], ...] = (
-            ("steering", drivers.steering, output.steering), ("drive", drivers.drive, output.drive),
-            ("wheels", drivers.wheels, output.wheels),
-        )
-        for role, d, cmd in writes:
-            if d is None or cmd is None:
+    def _write(self, t_s: float, output: PipelineOutput, writes: tuple[tuple[str, str, Any], ...]) -> None:
+        """Each actuator's command of ``output`` (``writes``: ``_io_plan``'s), published once written;
+        the first driver error trips the supervisor and writes nothing more."""
+        emit = self.outbox.emit
+        on_write = self.on_actuator_write
+        for role, topic, d in writes:
+            cmd = getattr(output, role)
+            if cmd is None:
                 continue
             try:
                 d.write(cmd)
@@ -909,7 +959,9 @@ class ControlLoop:
                 text = exc.message if isinstance(exc, DriverError) else f"{type(exc).__name__}: {exc}"
                 self.supervisor.trip(t_s, _fault(f"{role} driver error: {text}", f"driver:{role}"))
                 return
-            self._wrote(role, cmd)
+            emit(topic, cmd)  # as ``_wrote``
+            if on_write is not None:
+                on_write(role, cmd)
 
     def _telemetry_task(self, t_s: float) -> None:
         lat = sorted(self._win_lateness)
