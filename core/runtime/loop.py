@@ -593,7 +593,9 @@ class ControlLoop:
         (``_apply_config`` swaps the whole set), not looked up by name every cycle."""
         drivers = self.drivers
         if drivers is not self._io_plan_of:
-            reads = tuple((role, topic, d) for role, topic in _CONTROL_READS if (d := getattr(drivers, role)) is not None)
+            reads = tuple(
+                (role, topic, d) for role, topic in _CONTROL_READS if (d := getattr(drivers, role)) is not None
+            )
             writes = tuple(
                 (role, topic, d) for role, topic in _COMMAND_TOPICS.items() if (d := getattr(drivers, role)) is not None
             )
