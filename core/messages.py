@@ -281,7 +281,8 @@ class LoopStats(Message):
 # --------------------------------------------------------------------------- trusted construction
 
 _M = TypeVar("_M", bound=Message)
-_TEMPLATES: dict[type[Message], tuple[dict[str, Any], frozenset[str], tuple[str, ...]]] = {}
+_Template = tuple[dict[str, Any], frozenset[str], tuple[str, ...], frozenset[str]]
+_TEMPLATES: dict[type[Message], _Template] = {}
 _REQUIRED = object()
 # BaseModel's own slot descriptors, set directly: what ``object.__setattr__`` finds for each
 # name through the class's MRO on every call (a frozen model refuses plain attribute sets)
@@ -292,16 +293,17 @@ _SET_EXTRA = BaseModel.__dict__["__pydantic_extra__"].__set__
 _SET_PRIVATE = BaseModel.__dict__["__pydantic_private__"].__set__
 
 
-def _template(cls: type[Message]) -> tuple[dict[str, Any], frozenset[str], tuple[str, ...]]:
-    """Every field in declaration order with its default (or a marker), the required names, all names in order."""
+def _template(cls: type[Message]) -> _Template:
+    """Every field in declaration order with its default (or a marker), the required names, all
+    names in order, and all names as a set (copied for a message given every field)."""
     fields = cls.model_fields
     template = {n: (_REQUIRED if f.is_required() else f.default) for n, f in fields.items()}
-    entry = (template, frozenset(n for n, f in fields.items() if f.is_required()), tuple(fields))
+    entry = (template, frozenset(n for n, f in fields.items() if f.is_required()), tuple(fields), frozenset(fields))
     _TEMPLATES[cls] = entry
     return entry
 
 
-def trusted(cls: type[_M], **values: Any) -> _M:
+def trusted(cls: type[_M], /, **values: Any) -> _M:
     """A message of ``cls`` built WITHOUT validation, for values the loop computed itself.
 
     Validation belongs at the boundaries (drivers, the network, files); inside the cycle
@@ -313,22 +315,25 @@ def trusted(cls: type[_M], **values: Any) -> _M:
     ``1.0``). A missing or unknown field raises TypeError. ``model_construct`` would do the
     same but costs more than the validation it skips (pydantic 2 builds it in Python).
     """
-    entry = _TEMPLATES.get(cls)
-    if entry is None:
+    try:
+        entry = _TEMPLATES[cls]
+    except KeyError:
         entry = _template(cls)
     if tuple(values) == entry[2]:
         data = values  # every field, in declaration order: the call's own kwargs dict is the field dict
+        fields_set = set(entry[3])  # the same set as ``set(values)``, from names already hashed
     else:
-        template, required, _ = entry
+        template, required, _, _ = entry
         data = dict(template)  # field order, which the serializer keeps
         data.update(values)  # an existing key keeps its place
         if len(data) != len(template) or not required <= values.keys():
             unknown = sorted(set(values) - set(template))
             missing = sorted(required - values.keys())
             raise TypeError(f"{cls.__name__}: unknown fields {unknown}, missing fields {missing}")
+        fields_set = set(values)
     message = _NEW(cls)
     _SET_DICT(message, data)
-    _SET_FIELDS_SET(message, set(values))
+    _SET_FIELDS_SET(message, fields_set)
     _SET_EXTRA(message, None)
     _SET_PRIVATE(message, None)
     return message

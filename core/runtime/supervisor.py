@@ -173,6 +173,12 @@ def _finite(*values: float) -> bool:
 _isfinite = math.isfinite
 
 
+_DriveLimits = tuple[
+    float | None, float | None, tuple[tuple[str, str, str, float | None, float | None], ...]
+]
+"""``Supervisor._drive_limits``: battery cut-off start and end (V), the temperatures' limits."""
+
+
 _FLOAT_FIELDS: dict[type, Callable[[dict[str, Any]], tuple[float, ...]]] = {}
 """Per estimate type: the values of its float fields from its ``__dict__``, as one tuple."""
 
@@ -232,7 +238,7 @@ class Supervisor:
         self._staleness_cache: tuple[object, tuple[str, ...], tuple[tuple[str, float], ...]] | None = None
         self._wheel_limit_of: object = None  # the config ``_wheel_limit`` was found in
         self._drive_limits_of: object = None  # the config ``_drive_limits_cache`` was found in
-        self._drive_limits_cache: tuple[float | None, ...] | None = None
+        self._drive_limits_cache: _DriveLimits | None = None
         self._wheel_limit = math.inf
         self.state = S.IDLE
         self.reason = "starting"
@@ -289,8 +295,9 @@ class Supervisor:
 
     @property
     def actuators_wanted(self) -> bool:
-        """Should the actuator drivers be active (commands written) this cycle?"""
-        return self.mode != "hold"
+        """Should the actuator drivers be active (commands written) this cycle? (``mode`` is not "hold")"""
+        state = self.state
+        return state == S.RUNNING or (self._braking and (state == S.STOPPING or state == S.ESTOP))
 
     def status(self, t_s: float) -> SupervisorStatus:
         # the supervisor's own values, of the fields' types: built without validation (``trusted``)
@@ -631,7 +638,7 @@ class Supervisor:
         if not (_isfinite(reading.erpm) and _isfinite(speed) and _isfinite(reading.motor_current_a)
                 and _isfinite(volts)):
             return "drive reading not finite"
-        if abs(speed) > self._max_wheel_speed():
+        if abs(speed) > (self._wheel_limit if self.config is self._wheel_limit_of else self._max_wheel_speed()):
             return f"drive wheel speed {speed:.1f} rad/s out of range"
         if not (0.0 <= volts <= MAX_INPUT_VOLTAGE_V):
             return f"drive input voltage {volts:.1f} V out of range"
@@ -689,7 +696,7 @@ class Supervisor:
         """
         valid: dict[str, object] = {}
         trips: list[Trip] = []
-        for role, message in errors.items():
+        for role, message in errors.items() if errors else ():
             if role == "gnss":
                 trip = self._gnss_problem(t_s, f"gnss driver error: {message}")
                 if trip:
@@ -849,17 +856,12 @@ class Supervisor:
                 trips.append(Trip(S.ESTOP, 0, "stop did not reach standstill in time: drive power cut",
                                   "monitor:stop_timeout"))
         if moving:
-            # one pass over the roles: GNSS staleness goes to the GNSS rule, the others stop
-            gnss_stale: list[str] = []
-            for problem in self._stale(t_s, ignore_gnss=False):
-                if problem.startswith("gnss"):
-                    gnss_stale.append(problem)
-                else:
-                    trips.append(Trip(S.FAULT, 0, problem, "monitor:stale:" + problem.split(" ", 1)[0]))
-            for problem in gnss_stale:
-                trip = self._gnss_problem(t_s, problem)
-                if trip:
-                    trips.append(trip)
+            # ``_stale``'s test of each role, without its texts: they are made only when one is stale
+            seen_t_s, t0 = self.readings.seen_t_s, self._t0
+            for role, stale_after_s in self._staleness_limits():
+                if t_s - seen_t_s.get(role, t0) > stale_after_s:
+                    self._stale_trips(t_s, trips)
+                    break
             steer = self.readings.steering
             if steer is not None and "steering" in self.roles:
                 lim = cfg.safety.steer_stop_limit_deg
@@ -886,6 +888,18 @@ class Supervisor:
             for trip in sorted(trips, key=lambda tr: tr.category):
                 self.trip(t_s, trip)
 
+    def _stale_trips(self, t_s: float, trips: list[Trip]) -> None:
+        """``check_cycle``'s staleness verdicts: GNSS staleness goes to the GNSS rule, the others stop."""
+        gnss_stale: list[str] = []
+        for problem in self._stale(t_s, ignore_gnss=False):
+            if problem.startswith("gnss"):
+                gnss_stale.append(problem)
+            else:
+                trips.append(Trip(S.FAULT, 0, problem, "monitor:stale:" + problem.split(" ", 1)[0]))
+        for problem in gnss_stale:
+            trip = self._gnss_problem(t_s, problem)
+            if trip:
+                trips.append(trip)
 
     # ------------------------------------------------------------------ drive health (seam 3)
     def drive_limit_problems(self) -> list[str]:
@@ -920,7 +934,7 @@ class Supervisor:
         v = reading.input_voltage_v
         if not math.isfinite(v):
             return  # the plausibility monitor (check_readings) already acted on it
-        start, end, fet_start, fet_end, motor_start, motor_end = limits
+        start, end, temperatures = limits
         if end is not None and v < end:
             if self._battery_low_since is None:
                 self._battery_low_since = t_s
@@ -939,12 +953,10 @@ class Supervisor:
                     self._drive_warn("battery",
                                      f"battery low: input voltage {v:.1f} V below the cut-off start {start:g} V "
                                      "(the VESC is limiting current)")
-            elif v > start + BATTERY_HYSTERESIS_V:
+            elif warned and v > start + BATTERY_HYSTERESIS_V:
                 warned.discard("battery")
-        for key, what, temp, t_start, t_end in (
-            ("fet", "FET", reading.fet_temp_c, fet_start, fet_end),
-            ("motor", "motor", reading.motor_temp_c, motor_start, motor_end),
-        ):
+        for key, what, field_name, t_start, t_end in temperatures:  # FET, then motor: those with a limit
+            temp = getattr(reading, field_name)
             if temp is None or not math.isfinite(temp):
                 continue
             if t_start is not None:
@@ -953,7 +965,7 @@ class Supervisor:
                         self._drive_warn(key,
                                          f"{what} temperature {temp:.1f} degC past its limit start {t_start:g} degC "
                                          "(the VESC is limiting current)")
-                elif temp < t_start - TEMP_HYSTERESIS_C:
+                elif warned and temp < t_start - TEMP_HYSTERESIS_C:
                     warned.discard(key)
             if t_end is not None and temp >= t_end and self.state == S.RUNNING:
                 self.trip(t_s, Trip(S.STOPPING, 2,
@@ -961,15 +973,24 @@ class Supervisor:
                                     "(the VESC allows no current)",
                                     f"monitor:{key}_temperature"))
 
-    def _drive_limits(self) -> tuple[float | None, ...] | None:
-        """``motors.drive``'s battery cut-off start and end (V), FET and motor temperature start and end
-        (degC), looked up once per config; None without a drive motor."""
+    def _drive_limits(self) -> _DriveLimits | None:
+        """``motors.drive``'s battery cut-off start and end (V) and its temperature limits, looked up
+        once per config; None without a drive motor.
+
+        The temperatures as (key, name, reading field, start, end) in degC, FET then motor, only
+        those with a start or an end (one with neither is never judged).
+        """
         config = self.config
         if config is not self._drive_limits_of:
             d = config.motors.drive
             self._drive_limits_cache = None if d is None else (
-                d.battery_cut_start_v, d.battery_cut_end_v, d.fet_temp_start_c, d.fet_temp_end_c,
-                d.motor_temp_start_c, d.motor_temp_end_c,
+                d.battery_cut_start_v, d.battery_cut_end_v,
+                tuple(
+                    entry for entry in (
+                        ("fet", "FET", "fet_temp_c", d.fet_temp_start_c, d.fet_temp_end_c),
+                        ("motor", "motor", "motor_temp_c", d.motor_temp_start_c, d.motor_temp_end_c),
+                    ) if entry[3] is not None or entry[4] is not None
+                ),
             )
             self._drive_limits_of = config
         return self._drive_limits_cache
