@@ -900,15 +900,19 @@ class ControlLoop:
         else:
             sup.check_output(t_s, output)
         # 5. actuators: commands only while the supervisor wants them, else cut once
-        if output is not None and sup.actuators_wanted:
+        # (``wanted`` asked again after whatever may have tripped: a failed activation, a write)
+        wanted = sup.actuators_wanted
+        if output is not None and wanted:
             if not self._active:
                 try:
                     self._activate()
                 except DriverError as exc:
                     sup.trip(t_s, _fault(f"{exc.role} activate failed: {exc.message}", f"driver:{exc.role}"))
-            if self._active and sup.actuators_wanted:
+                    wanted = sup.actuators_wanted
+            if self._active and wanted:
                 self._write(t_s, output, writes)
-        if self._active and not sup.actuators_wanted:
+                wanted = sup.actuators_wanted
+        if self._active and not wanted:
             self._cut(t_s)
         # 6. publish what was computed (the outbox as it is now: a write may have changed nothing of it)
         emit = self.outbox.emit
@@ -1078,9 +1082,10 @@ class ControlLoop:
             )
         due = self._due
         clock = self.clock
+        due_by = now + DUE_EPS_S
         for name, period in self._plan:
             due_s = due[name]
-            if due_s > now + DUE_EPS_S:
+            if due_s > due_by:
                 continue
             try:
                 if name == "control":

@@ -100,7 +100,7 @@ class _ScriptedLatch(LocalEstopLatch):
             while estops and estops[0].t_s <= now + DUE_EPS_S:
                 e = estops.popleft()
                 self.request(str(e.args.get("reason", "scripted e-stop")), str(e.args.get("source", "estop:script")))
-        return LocalEstopLatch.pending(self)
+        return self._flag  # ``LocalEstopLatch.pending``
 
 
 class ScriptedLink:
@@ -133,7 +133,10 @@ class ScriptedLink:
         return [r for r in self.replies if not r.ok]
 
     def requests(self) -> Sequence[Request]:
+        queue = self._queue
         now = self._clock.now()
+        if not queue or queue[0].t_s > now + DUE_EPS_S:
+            return ()  # nothing due (most cycles): no list made
         out: list[Request] = []
         while self._queue and self._queue[0].t_s <= now + DUE_EPS_S:
             item = self._queue.popleft()
@@ -292,9 +295,10 @@ def run_offline(
         loop.schedule(t0)
         replies = link.replies
         answered = 0  # replies already looked at for a refusal that ends the run
+        last_due = end + DUE_EPS_S
         while True:
             t_next = loop.next_due_s()
-            if t_next > end + DUE_EPS_S:
+            if t_next > last_due:
                 break
             clock.sleep_until(t_next)
             loop.step(clock.now())
