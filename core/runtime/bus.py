@@ -322,7 +322,7 @@ class TopicBus:
         self._routes: dict[str, tuple[_Take, ...]] = {name: () for name in TOPIC_BY_NAME}
         self._route_any: tuple[_Take, ...] = ()  # a topic outside the registry (strict=False)
         self._latest: dict[str, Envelope | _Held] = {}
-        self._counts: dict[str, int] = {}
+        self._counts: dict[str, int] = dict.fromkeys(TOPIC_BY_NAME, 0)  # 0: not published yet
         self._seq = itertools.count(1)
         self._strict = strict
         self._sub_lock = threading.Lock()  # only subscribe/unsubscribe take it, never publish
@@ -342,21 +342,21 @@ class TopicBus:
         ``_publish``'s steps in one call (the loop puts about ten messages a cycle): the same
         sequence number, count, newest slot and delivery, in the same order.
         """
-        route = self._routes.get(topic)
-        counts = self._counts
+        try:
+            route = self._routes[topic]
+        except KeyError:  # outside the registry: refused by a strict bus, else to every catch-all
+            self._publish(topic, message, t_s, False)
+            return
         if route:
             if t_s is None:
                 t_s = float(getattr(message, "t_s", 0.0))
             env = _envelope(topic, t_s, next(self._seq), message)
-            counts[topic] = counts.get(topic, 0) + 1
+            self._counts[topic] += 1  # (every routed topic has its count: ``_update_listened``)
             self._latest[topic] = env
             for take in route:
                 take(env)
             return
-        if route is None:  # outside the registry: refused by a strict bus, else to every catch-all
-            self._publish(topic, message, t_s, False)
-            return
-        counts[topic] = counts.get(topic, 0) + 1
+        self._counts[topic] += 1
         self._latest[topic] = (message, t_s, next(self._seq))
 
     def _publish(self, topic: str, message: BaseModel, t_s: float | None, want: bool) -> Envelope | None:
@@ -413,8 +413,8 @@ class TopicBus:
         return held.message if isinstance(held, Envelope) else held[0]
 
     def counts(self) -> dict[str, int]:
-        """Messages published per topic since the bus was made."""
-        return dict(self._counts)
+        """Messages published per topic since the bus was made (topics published at least once)."""
+        return {topic: n for topic, n in self._counts.items() if n}
 
     def subscribe(
         self,
@@ -464,6 +464,7 @@ class TopicBus:
                 names |= sub.topics  # a non-strict bus may be asked for topics outside the registry
         routes: dict[str, tuple[_Take, ...]] = {}
         for name in names:
+            self._counts.setdefault(name, 0)  # a routed topic always has its count (``put``)
             spec = TOPIC_BY_NAME.get(name)
             routes[name] = tuple(_take_of(sub, spec) for sub in subs if sub.topics is None or name in sub.topics)
         self._route_any = tuple(_take_of(sub, None) for sub in subs if sub.topics is None)
