@@ -83,6 +83,12 @@ from core.messages import (
 from core.runtime.api import Refused
 
 S = SupervisorState
+# The states as module constants, read by the checks of every cycle: ``S.RUNNING`` goes through
+# the enum class's ``__getattr__`` on Python 3.11 (about 0.15 us), a module constant is a global.
+_IDLE, _CALIBRATING, _READY, _RUNNING = S.IDLE, S.CALIBRATING, S.READY, S.RUNNING
+_STOPPING, _ESTOP, _FAULT = S.STOPPING, S.ESTOP, S.FAULT
+_MOVING_STATES = (_RUNNING, _STOPPING)
+_BRAKING_STATES = (_STOPPING, _ESTOP)  # a stop in one of these may still be braking
 
 # Plausibility limits of the readings (beyond any device's full scale: a value outside is
 # a broken device or link, not motion). LSM9DS1 full scales: 2000 dps = 34.9 rad/s, 16 g.
@@ -102,7 +108,7 @@ BATTERY_STOP_PERSIST_S = 0.5
 BATTERY_HYSTERESIS_V = 0.5
 TEMP_HYSTERESIS_C = 2.0
 
-_STOPPED_STATES = (S.STOPPING, S.ESTOP, S.FAULT)
+_STOPPED_STATES = (_STOPPING, _ESTOP, _FAULT)
 
 SENSOR_ROLES = ("imu", "gnss", "steering", "drive", "wheels")
 ACTUATOR_ROLES = ("steering", "drive", "wheels")
@@ -240,7 +246,7 @@ class Supervisor:
         self._drive_limits_of: object = None  # the config ``_drive_limits_cache`` was found in
         self._drive_limits_cache: _DriveLimits | None = None
         self._wheel_limit = math.inf
-        self.state = S.IDLE
+        self.state = _IDLE
         self.reason = "starting"
         self.stop_category: StopCategory | None = None
         self.since_t_s = t0_s
@@ -280,16 +286,16 @@ class Supervisor:
     # ------------------------------------------------------------------ state queries
     @property
     def latched(self) -> bool:
-        return self.state in (S.ESTOP, S.FAULT)
+        return self.state in (_ESTOP, _FAULT)
 
     @property
     def mode(self) -> PipelineMode:
         """What the pipeline does this cycle."""
-        if self.state == S.RUNNING:
+        if self.state == _RUNNING:
             return "run"
-        if self.state == S.STOPPING and self._braking:
+        if self.state == _STOPPING and self._braking:
             return "catch" if self._caught else "stop"
-        if self.state == S.ESTOP and self._braking:
+        if self.state == _ESTOP and self._braking:
             return "estop"
         return "hold"
 
@@ -297,7 +303,7 @@ class Supervisor:
     def actuators_wanted(self) -> bool:
         """Should the actuator drivers be active (commands written) this cycle? (``mode`` is not "hold")"""
         state = self.state
-        return state == S.RUNNING or (self._braking and (state == S.STOPPING or state == S.ESTOP))
+        return state == _RUNNING or (self._braking and state in _BRAKING_STATES)
 
     def status(self, t_s: float) -> SupervisorStatus:
         # the supervisor's own values, of the fields' types: built without validation (``trusted``)
@@ -316,7 +322,7 @@ class Supervisor:
     @property
     def awaiting_catch(self) -> bool:
         """A controlled stop holds the catch speed and waits for the operator to catch the vehicle."""
-        return self.state == S.STOPPING and self._awaiting_catch and not self._caught
+        return self.state == _STOPPING and self._awaiting_catch and not self._caught
 
     @property
     def operator(self) -> str | None:
@@ -372,31 +378,31 @@ class Supervisor:
 
     def trip(self, t_s: float, trip: Trip) -> bool:
         """Apply a monitor's verdict if it is more severe than the present state; True if applied."""
-        if self.state == S.FAULT:
-            if trip.category == 0 or trip.state == S.FAULT:
+        if self.state == _FAULT:
+            if trip.category == 0 or trip.state == _FAULT:
                 self._note_cause(trip.reason, trip.source, first=False)
             return False
-        moving = self.state in (S.RUNNING, S.STOPPING) or (self.state == S.ESTOP and self._braking)
-        if trip.state == S.FAULT or trip.category == 0:
-            state = S.FAULT if trip.state == S.FAULT else S.ESTOP
-            if self.state == S.ESTOP and self.stop_category == 0 and state == S.ESTOP:
+        moving = self.state in _MOVING_STATES or (self.state == _ESTOP and self._braking)
+        if trip.state == _FAULT or trip.category == 0:
+            state = _FAULT if trip.state == _FAULT else _ESTOP
+            if self.state == _ESTOP and self.stop_category == 0 and state == _ESTOP:
                 return False
             self._braking = False
             self._go(t_s, state, trip.reason, trip.source, 0)
             return True
-        if trip.state == S.ESTOP:
-            if self.state == S.ESTOP:
+        if trip.state == _ESTOP:
+            if self.state == _ESTOP:
                 self._note_cause(trip.reason, trip.source, first=False)
                 return False  # latched already; a stop in progress goes on
             self._braking = moving
             self._stop_deadline_s = t_s + self._stop_timeout(self.config.safety.estop_decel_m_s2)
-            self._go(t_s, S.ESTOP, trip.reason, trip.source, 1)
+            self._go(t_s, _ESTOP, trip.reason, trip.source, 1)
             return True
         # a controlled stop only stops a run
-        if self.state == S.RUNNING:
+        if self.state == _RUNNING:
             self._braking = True
             self._stop_deadline_s = t_s + self._stop_timeout(self.config.safety.stop_decel_m_s2)
-            self._go(t_s, S.STOPPING, trip.reason, trip.source, 2)
+            self._go(t_s, _STOPPING, trip.reason, trip.source, 2)
             return True
         return False
 
@@ -408,14 +414,14 @@ class Supervisor:
         if not requests:
             return False
         self._estop_request_t_s = t_s
-        was_latched = self.state == S.ESTOP
+        was_latched = self.state == _ESTOP
         reason, source = requests[0]
         # Requests drained together latch once; their other reasons (e.g. the one a REST
         # e-stop reads from its body after it latched) go into the reason, not lost.
         others = list(dict.fromkeys(r for r, _ in requests[1:9] if r and r != reason))
         if others:
             reason = f"{reason or 'e-stop'} ({'; '.join(others)})"
-        latched = self.trip(t_s, Trip(S.ESTOP, 1, reason or "e-stop", source or "estop"))
+        latched = self.trip(t_s, Trip(_ESTOP, 1, reason or "e-stop", source or "estop"))
         if was_latched:
             # Requests that come after the latch (another button, or the reason a REST e-stop
             # reads from its body after latching) are kept as notes: no operator's words lost.
@@ -426,10 +432,10 @@ class Supervisor:
     def config_changed(self, t_s: float, config: ScooterdeckConfig) -> None:
         """A new config is in use; IDLE becomes READY once a gyro calibration is present."""
         self.config = config
-        if self.state == S.IDLE and config.calibration.gyro_present:
-            self._go(t_s, S.READY, "gyro calibration present", "config")
-        elif self.state == S.READY and not config.calibration.gyro_present:
-            self._go(t_s, S.IDLE, "gyro calibration missing", "config")
+        if self.state == _IDLE and config.calibration.gyro_present:
+            self._go(t_s, _READY, "gyro calibration present", "config")
+        elif self.state == _READY and not config.calibration.gyro_present:
+            self._go(t_s, _IDLE, "gyro calibration missing", "config")
 
     def boot(self, t_s: float) -> None:
         """Called once the drivers are open: IDLE, or READY with a calibration."""
@@ -437,23 +443,23 @@ class Supervisor:
         self._t0 = t_s
         self.reason = "drivers open"
         if self.config.calibration.gyro_present:
-            self._go(t_s, S.READY, "drivers open, gyro calibration present", "runtime")
+            self._go(t_s, _READY, "drivers open, gyro calibration present", "runtime")
         else:
-            self._go(t_s, S.IDLE, "drivers open, gyro calibration missing", "runtime")
+            self._go(t_s, _IDLE, "drivers open, gyro calibration missing", "runtime")
 
     def start_problems(self, t_s: float, speed_m_s: float, faulted: Sequence[str] = ()) -> list[str]:
         """Every reason the vehicle may not start now (empty: it may)."""
         cfg = self.config
         problems: list[str] = []
-        if self.state != S.READY:
+        if self.state != _READY:
             problems.append(
                 {
-                    S.IDLE: "not ready: no gyro calibration in the config",
-                    S.CALIBRATING: "calibration in progress",
-                    S.RUNNING: "already running",
-                    S.STOPPING: "a stop is in progress",
-                    S.ESTOP: "e-stop latched: reset it first",
-                    S.FAULT: f"fault latched ({self.reason}): reset it first",
+                    _IDLE: "not ready: no gyro calibration in the config",
+                    _CALIBRATING: "calibration in progress",
+                    _RUNNING: "already running",
+                    _STOPPING: "a stop is in progress",
+                    _ESTOP: "e-stop latched: reset it first",
+                    _FAULT: f"fault latched ({self.reason}): reset it first",
                 }.get(self.state, f"state is {self.state}")
             )
         if not cfg.calibration.gyro_present:
@@ -507,19 +513,19 @@ class Supervisor:
         if problems:
             raise Refused("; ".join(problems))
         self._braking = False
-        self._go(t_s, S.RUNNING, f"run started at {speed_m_s:g} m/s", source)
+        self._go(t_s, _RUNNING, f"run started at {speed_m_s:g} m/s", source)
 
     def stop(self, t_s: float, reason: str = "operator stop", source: str = "operator") -> None:
         """A controlled stop (category 2); refused when nothing is running."""
-        if self.state == S.STOPPING:
+        if self.state == _STOPPING:
             return
-        if self.state != S.RUNNING:
+        if self.state != _RUNNING:
             raise Refused(f"nothing to stop: state is {self.state}")
-        self.trip(t_s, Trip(S.STOPPING, 2, reason, source))
+        self.trip(t_s, Trip(_STOPPING, 2, reason, source))
 
     def reset(self, t_s: float, source: str, faulted: Sequence[str] = ()) -> None:
         """Clear a latched ESTOP or FAULT: READY (or IDLE without calibration), never RUNNING."""
-        if self.state not in (S.ESTOP, S.FAULT):
+        if self.state not in (_ESTOP, _FAULT):
             raise Refused(f"nothing to reset: state is {self.state}")
         problems = []
         if self.latch.pending():
@@ -536,21 +542,21 @@ class Supervisor:
             raise Refused("; ".join(problems))
         was = self.state
         self._braking = False
-        target = S.READY if self.config.calibration.gyro_present else S.IDLE
+        target = _READY if self.config.calibration.gyro_present else _IDLE
         self._go(t_s, target, f"{was} reset", source)
 
     def begin_calibration(self, t_s: float, source: str = "operator") -> None:
-        if self.state not in (S.IDLE, S.READY):
+        if self.state not in (_IDLE, _READY):
             raise Refused(f"calibration needs IDLE or READY, state is {self.state}")
         self._calibration_return = self.state
-        self._go(t_s, S.CALIBRATING, "gyro calibration: keep the vehicle still", source)
+        self._go(t_s, _CALIBRATING, "gyro calibration: keep the vehicle still", source)
 
     def end_calibration(self, t_s: float, outcome: str) -> None:
-        if self.state != S.CALIBRATING:
+        if self.state != _CALIBRATING:
             return
-        back = self._calibration_return or S.IDLE
-        if back == S.READY and not self.config.calibration.gyro_present:
-            back = S.IDLE
+        back = self._calibration_return or _IDLE
+        if back == _READY and not self.config.calibration.gyro_present:
+            back = _IDLE
         self._go(t_s, back, f"gyro calibration {outcome}", "calibration")
 
     def set_operator(self, t_s: float, holder: str | None) -> None:
@@ -558,10 +564,10 @@ class Supervisor:
         self._operator = holder
         self._heartbeat_t_s = t_s if holder is not None else None
         if previous is not None and holder is not None:  # a take-over (a release sets None first)
-            during = " during the run" if self.state in (S.RUNNING, S.STOPPING) else ""
+            during = " during the run" if self.state in _MOVING_STATES else ""
             self.note(t_s, f"control taken over by {holder} from {previous}{during}", "operator")
-        if holder is None and previous is not None and self.state == S.RUNNING and self.require_operator:
-            self.trip(t_s, Trip(S.STOPPING, 2, f"operator {previous} released control", "operator"))
+        if holder is None and previous is not None and self.state == _RUNNING and self.require_operator:
+            self.trip(t_s, Trip(_STOPPING, 2, f"operator {previous} released control", "operator"))
 
     def heartbeat(self, t_s: float) -> None:
         if self._operator is not None or not self.require_operator:
@@ -675,8 +681,8 @@ class Supervisor:
 
     def _gnss_problem(self, t_s: float, problem: str) -> Trip | None:
         """GNSS matters only to the path controller: there it stops a run, elsewhere it warns."""
-        if self.config.control.active == "path" and self.state == S.RUNNING:
-            return Trip(S.STOPPING, 2, problem, "monitor:gnss")
+        if self.config.control.active == "path" and self.state == _RUNNING:
+            return Trip(_STOPPING, 2, problem, "monitor:gnss")
         key = "gnss:" + problem.split(":", 1)[0]  # one warning per kind of problem, not per cycle
         if key not in self._warned:
             self._warned.add(key)
@@ -702,9 +708,9 @@ class Supervisor:
                 if trip:
                     trips.append(trip)
             elif role == "estop":
-                trips.append(Trip(S.ESTOP, 1, f"e-stop input driver error: {message}", "driver:estop"))
+                trips.append(Trip(_ESTOP, 1, f"e-stop input driver error: {message}", "driver:estop"))
             else:
-                trips.append(Trip(S.FAULT, 0, f"{role} driver error: {message}", f"driver:{role}"))
+                trips.append(Trip(_FAULT, 0, f"{role} driver error: {message}", f"driver:{role}"))
         checks, seen_t_s = _READING_CHECKS, self.readings.seen_t_s
         newest = vars(self.readings)  # a plain dataclass's attributes: setattr without its call
         for role, reading in readings.items():
@@ -718,7 +724,7 @@ class Supervisor:
                     if trip:
                         trips.append(trip)
                 else:
-                    trips.append(Trip(S.FAULT, 0, why, f"monitor:{role}"))
+                    trips.append(Trip(_FAULT, 0, why, f"monitor:{role}"))
                 continue
             valid[role] = reading
             seen_t_s[role] = t_s
@@ -730,7 +736,7 @@ class Supervisor:
             was = self._hw_estop_pressed
             self._hw_estop_pressed = estop_reading.pressed
             if estop_reading.pressed and not was:
-                trips.append(Trip(S.ESTOP, 1, "hardware e-stop pressed", "estop:hardware"))
+                trips.append(Trip(_ESTOP, 1, "hardware e-stop pressed", "estop:hardware"))
         if trips:
             for trip in sorted(trips, key=lambda tr: tr.category):
                 self.trip(t_s, trip)
@@ -739,8 +745,8 @@ class Supervisor:
     def check_output(self, t_s: float, output: PipelineOutput | None, error: str | None = None) -> None:
         """Check what the pipeline computed: a failure, NaN, roll/pitch limits, standstill."""
         if error is not None:
-            if self.state in (S.RUNNING, S.STOPPING, S.ESTOP):
-                self.trip(t_s, Trip(S.FAULT, 0, f"pipeline failed: {error}", "monitor:pipeline"))
+            if self.state in (_RUNNING, _STOPPING, _ESTOP):
+                self.trip(t_s, Trip(_FAULT, 0, f"pipeline failed: {error}", "monitor:pipeline"))
             elif "pipeline" not in self._warned:
                 self._warned.add("pipeline")
                 self._warn(f"pipeline failed while holding: {error}")
@@ -749,40 +755,40 @@ class Supervisor:
             return
         est = output.estimate
         if not _estimate_finite(est):
-            self.trip(t_s, Trip(S.FAULT, 0, "state estimate not finite", "monitor:estimate"))
+            self.trip(t_s, Trip(_FAULT, 0, "state estimate not finite", "monitor:estimate"))
             return
         self.last_estimate = est
         bad_cmd = _command_problem(output.steering, output.drive, output.wheels)
         if bad_cmd and self.actuators_wanted:
-            self.trip(t_s, Trip(S.FAULT, 0, bad_cmd, "monitor:command"))
+            self.trip(t_s, Trip(_FAULT, 0, bad_cmd, "monitor:command"))
             return
-        moving = self.state in (S.RUNNING, S.STOPPING) or (self.state == S.ESTOP and self._braking)
+        moving = self.state in _MOVING_STATES or (self.state == _ESTOP and self._braking)
         if moving:
             if isinstance(est, LeanSteerEstimate):
                 lim = self.config.safety.max_roll_deg
                 if abs(math.degrees(est.roll_rad)) > lim:
-                    self.trip(t_s, Trip(S.ESTOP, 0,
+                    self.trip(t_s, Trip(_ESTOP, 0,
                                         f"roll {math.degrees(est.roll_rad):.1f} deg beyond the limit {lim:g} deg",
                                         "monitor:roll"))
                     return
             else:
                 lim = self.config.safety.max_pitch_deg
                 if abs(math.degrees(est.pitch_rad)) > lim:
-                    self.trip(t_s, Trip(S.ESTOP, 0,
+                    self.trip(t_s, Trip(_ESTOP, 0,
                                         f"pitch {math.degrees(est.pitch_rad):.1f} deg beyond the limit {lim:g} deg",
                                         "monitor:pitch"))
                     return
-        if self._braking and self.state == S.STOPPING and self._check_catch(t_s, output):
+        if self._braking and self.state == _STOPPING and self._check_catch(t_s, output):
             return
         if self._braking and self.mode in ("stop", "estop"):
             if output.standstill:
                 self._braking = False
-                if self.state == S.STOPPING:
-                    self._go(t_s, S.READY, "controlled stop reached standstill", "supervisor")
+                if self.state == _STOPPING:
+                    self._go(t_s, _READY, "controlled stop reached standstill", "supervisor")
                 else:
                     self.reason = f"{self.reason}; standstill reached, drive power cut"
             elif t_s > self._stop_deadline_s:
-                self.trip(t_s, Trip(S.ESTOP, 0, "stop did not reach standstill in time", "monitor:stop_timeout"))
+                self.trip(t_s, Trip(_ESTOP, 0, "stop did not reach standstill in time", "monitor:stop_timeout"))
 
     def check_deadlines(self, t_s: float, missed: int) -> None:
         """Once per control cycle with the control deadlines skipped just before it.
@@ -794,10 +800,10 @@ class Supervisor:
         little; the longest blind stretch is what lets a vehicle fall.)
         """
         limit = self.config.safety.max_missed_deadlines
-        if missed > limit and (self.state in (S.RUNNING, S.STOPPING) or (self.state == S.ESTOP and self._braking)):
+        if missed > limit and (self.state in _MOVING_STATES or (self.state == _ESTOP and self._braking)):
             period = self.config.tasks.control_period_s
             self.trip(t_s, Trip(
-                S.ESTOP, 1,
+                _ESTOP, 1,
                 f"loop missed {missed} control deadlines in a row ({missed * period * 1e3:.0f} ms without "
                 f"control, limit {limit})",
                 "monitor:deadlines",
@@ -810,7 +816,7 @@ class Supervisor:
         Refused unless a controlled stop is waiting for the catch (``awaiting_catch``).
         """
         if not self.awaiting_catch:
-            what = "the stop is not holding the catch speed yet" if self.state == S.STOPPING else (
+            what = "the stop is not holding the catch speed yet" if self.state == _STOPPING else (
                 f"no stop is waiting for a catch: state is {self.state}")
             raise Refused(what)
         self._caught = True
@@ -823,9 +829,9 @@ class Supervisor:
         if mode == "catch":
             if output.standstill:
                 self._braking = False
-                self._go(t_s, S.READY, "caught by the operator: drive cut, steering centred", "supervisor")
+                self._go(t_s, _READY, "caught by the operator: drive cut, steering centred", "supervisor")
             elif t_s > self._stop_deadline_s:
-                self.trip(t_s, Trip(S.ESTOP, 0, "steering did not centre after the catch", "monitor:catch"))
+                self.trip(t_s, Trip(_ESTOP, 0, "steering did not centre after the catch", "monitor:catch"))
             return True
         if mode == "stop" and output.at_catch_speed and not output.standstill:
             if not self._awaiting_catch:
@@ -837,7 +843,7 @@ class Supervisor:
             elif t_s > self._catch_wait_until_s:
                 # the stop must end even if nobody confirms: brake out of the catch speed and cut
                 wait = self.config.safety.catch_wait_s
-                self.trip(t_s, Trip(S.ESTOP, 1, f"nobody caught the scooter within {wait:g} s", "monitor:catch"))
+                self.trip(t_s, Trip(_ESTOP, 1, f"nobody caught the scooter within {wait:g} s", "monitor:catch"))
                 return True
             self._stop_deadline_s = math.inf  # waits for the operator (the link monitor still runs)
             return True
@@ -847,13 +853,13 @@ class Supervisor:
         """Once per control cycle: staleness, the steering stop limit, loop timing, operator link."""
         cfg = self.config
         trips: list[Trip] = []
-        moving = self.state in (S.RUNNING, S.STOPPING) or (self.state == S.ESTOP and self._braking)
+        moving = self.state in _MOVING_STATES or (self.state == _ESTOP and self._braking)
         if self._braking and t_s > self._stop_deadline_s:
             # whatever the controller does (or fails to compute): the stop ends here
             if self.mode == "catch":
-                trips.append(Trip(S.ESTOP, 0, "steering did not centre after the catch", "monitor:catch"))
+                trips.append(Trip(_ESTOP, 0, "steering did not centre after the catch", "monitor:catch"))
             else:
-                trips.append(Trip(S.ESTOP, 0, "stop did not reach standstill in time: drive power cut",
+                trips.append(Trip(_ESTOP, 0, "stop did not reach standstill in time: drive power cut",
                                   "monitor:stop_timeout"))
         if moving:
             # ``_stale``'s test of each role, without its texts: they are made only when one is stale
@@ -867,22 +873,22 @@ class Supervisor:
                 lim = cfg.safety.steer_stop_limit_deg
                 if abs(math.degrees(steer.angle_rad)) >= lim:
                     trips.append(Trip(
-                        S.ESTOP, 1,
+                        _ESTOP, 1,
                         f"steering angle {math.degrees(steer.angle_rad):.1f} deg reached the stop limit {lim:g} deg",
                         "monitor:steering_limit",
                     ))
             limit = cfg.safety.max_loop_overruns
             if consecutive_overruns >= limit:
                 trips.append(Trip(
-                    S.ESTOP, 1, f"loop overran {consecutive_overruns} consecutive deadlines (limit {limit})",
+                    _ESTOP, 1, f"loop overran {consecutive_overruns} consecutive deadlines (limit {limit})",
                     "monitor:loop",
                 ))
-        if self.require_operator and self.state in (S.RUNNING, S.STOPPING):
+        if self.require_operator and self.state in _MOVING_STATES:
             age = self._heartbeat_age(t_s)
             timeout = cfg.safety.heartbeat_timeout_s
             if age > timeout:
                 text = "no heartbeat yet" if math.isinf(age) else f"no heartbeat for {age:.2f} s"
-                trips.append(Trip(S.ESTOP, 1, f"operator link lost ({text}, timeout {timeout:g} s)",
+                trips.append(Trip(_ESTOP, 1, f"operator link lost ({text}, timeout {timeout:g} s)",
                                   "monitor:heartbeat"))
         if trips:
             for trip in sorted(trips, key=lambda tr: tr.category):
@@ -895,7 +901,7 @@ class Supervisor:
             if problem.startswith("gnss"):
                 gnss_stale.append(problem)
             else:
-                trips.append(Trip(S.FAULT, 0, problem, "monitor:stale:" + problem.split(" ", 1)[0]))
+                trips.append(Trip(_FAULT, 0, problem, "monitor:stale:" + problem.split(" ", 1)[0]))
         for problem in gnss_stale:
             trip = self._gnss_problem(t_s, problem)
             if trip:
@@ -938,8 +944,8 @@ class Supervisor:
         if end is not None and v < end:
             if self._battery_low_since is None:
                 self._battery_low_since = t_s
-            if t_s - self._battery_low_since >= BATTERY_STOP_PERSIST_S and self.state == S.RUNNING:
-                self.trip(t_s, Trip(S.STOPPING, 2,
+            if t_s - self._battery_low_since >= BATTERY_STOP_PERSIST_S and self.state == _RUNNING:
+                self.trip(t_s, Trip(_STOPPING, 2,
                                     f"battery: input voltage {v:.1f} V below the cut-off end {end:g} V",
                                     "monitor:battery"))
         else:
@@ -967,8 +973,8 @@ class Supervisor:
                                          "(the VESC is limiting current)")
                 elif warned and temp < t_start - TEMP_HYSTERESIS_C:
                     warned.discard(key)
-            if t_end is not None and temp >= t_end and self.state == S.RUNNING:
-                self.trip(t_s, Trip(S.STOPPING, 2,
+            if t_end is not None and temp >= t_end and self.state == _RUNNING:
+                self.trip(t_s, Trip(_STOPPING, 2,
                                     f"temperature: {what} {temp:.1f} degC at its limit end {t_end:g} degC "
                                     "(the VESC allows no current)",
                                     f"monitor:{key}_temperature"))
