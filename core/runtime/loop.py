@@ -468,7 +468,7 @@ class ControlLoop:
         self._drive_health_src: DriveReading | None = None  # newest drive reading, faulted or not
         self._drive_health_t = -math.inf
         self._due: dict[str, float] = {}
-        self._plan_tasks: object = None  # the TasksConfig that ``_plan`` was made of
+        self._plan_config: object = None  # the config whose tasks ``_plan`` was made of
         self._plan: tuple[tuple[str, float], ...] = ()  # (task, period s) in the order a step runs them
         self._io_plan_of: object = None  # the DriverSet that ``_io_plan_cache`` was made of
         self._io_plan_cache: tuple[tuple[tuple[str, str, Any], ...], tuple[tuple[str, str, Any], ...]] = ((), ())
@@ -1071,9 +1071,10 @@ class ControlLoop:
         ``run()`` paces this in real time; ``core.runtime.offline`` calls it on a
         ``SteppedClock`` as fast as the CPU allows. Call ``schedule()`` first.
         """
-        tasks = self.config.tasks
-        if tasks is not self._plan_tasks:  # (a config applied in the control task takes effect next step)
-            self._plan_tasks = tasks
+        config = self.config
+        if config is not self._plan_config:  # (a config applied in the control task takes effect next step)
+            self._plan_config = config
+            tasks = config.tasks
             self._plan = (
                 ("imu", tasks.imu_period_s),
                 ("gnss", tasks.gnss_period_s),

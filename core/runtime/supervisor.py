@@ -246,6 +246,8 @@ class Supervisor:
         self._drive_limits_of: object = None  # the config ``_drive_limits_cache`` was found in
         self._drive_limits_cache: _DriveLimits | None = None
         self._wheel_limit = math.inf
+        self._cycle_limits_of: object = None  # the config ``_cycle_limits_cache`` was found in
+        self._cycle_limits_cache: tuple[float, float, float, int, float] = (0.0, 0.0, 0.0, 0, 0.0)
         self.state = _IDLE
         self.reason = "starting"
         self.stop_category: StopCategory | None = None
@@ -591,6 +593,22 @@ class Supervisor:
                 out.append(f"{role} stale: {what} (limit {limit:g} s)")
         return out
 
+    def _cycle_limits(self) -> tuple[float, float, float, int, float]:
+        """``config.safety``'s limits that every cycle checks, looked up once per config: max_roll_deg,
+        max_pitch_deg, steer_stop_limit_deg, max_loop_overruns, heartbeat_timeout_s.
+
+        (Each attribute of a pydantic model is read through ``BaseModel.__getattr__``'s slow path.)
+        """
+        config = self.config
+        if config is not self._cycle_limits_of:
+            safety = config.safety
+            self._cycle_limits_cache = (
+                safety.max_roll_deg, safety.max_pitch_deg, safety.steer_stop_limit_deg, safety.max_loop_overruns,
+                safety.heartbeat_timeout_s,
+            )
+            self._cycle_limits_of = config
+        return self._cycle_limits_cache
+
     def _staleness_limits(self) -> tuple[tuple[str, float], ...]:
         """(role, staleness limit s) of each sensor role this supervisor watches, in SENSOR_ROLES order.
 
@@ -615,9 +633,13 @@ class Supervisor:
             _READING_CHECKS[type(reading)] = check
         return check(self, reading)
 
+    # The checks read a reading's fields from its ``__dict__`` (one attribute read of the model,
+    # then plain dict look-ups: each attribute of a pydantic model goes through its ``__getattr__``
+    # hook, which the interpreter cannot specialize).
     def _imu_invalid(self, reading: ImuSample) -> str | None:
-        gx, gy, gz = reading.gyro_rad_s
-        ax, ay, az = reading.accel_m_s2
+        fields = reading.__dict__
+        gx, gy, gz = fields["gyro_rad_s"]
+        ax, ay, az = fields["accel_m_s2"]
         g, a = MAX_GYRO_RAD_S, MAX_ACCEL_M_S2
         # a plausible reading in one pass (NaN and inf fail every comparison); the verdict below
         if -g <= gx <= g and -g <= gy <= g and -g <= gz <= g and -a <= ax <= a and -a <= ay <= a and -a <= az <= a:
@@ -640,15 +662,16 @@ class Supervisor:
         return None
 
     def _drive_invalid(self, reading: DriveReading) -> str | None:
-        speed, volts = reading.wheel_speed_rad_s, reading.input_voltage_v
-        if not (_isfinite(reading.erpm) and _isfinite(speed) and _isfinite(reading.motor_current_a)
+        fields = reading.__dict__
+        speed, volts = fields["wheel_speed_rad_s"], fields["input_voltage_v"]
+        if not (_isfinite(fields["erpm"]) and _isfinite(speed) and _isfinite(fields["motor_current_a"])
                 and _isfinite(volts)):
             return "drive reading not finite"
         if abs(speed) > (self._wheel_limit if self.config is self._wheel_limit_of else self._max_wheel_speed()):
             return f"drive wheel speed {speed:.1f} rad/s out of range"
         if not (0.0 <= volts <= MAX_INPUT_VOLTAGE_V):
             return f"drive input voltage {volts:.1f} V out of range"
-        if reading.fault_code != 0:
+        if fields["fault_code"] != 0:
             return f"drive controller fault code {reading.fault_code} ({fault_name(reading.fault_code)})"
         return None
 
@@ -662,18 +685,20 @@ class Supervisor:
         return self._wheel_limit
 
     def _wheels_invalid(self, reading: WheelsReading) -> str | None:
-        left, right = reading.left_speed_rad_s, reading.right_speed_rad_s
-        if not (_isfinite(left) and _isfinite(right) and _isfinite(reading.left_angle_rad)
-                and _isfinite(reading.right_angle_rad)):
+        fields = reading.__dict__
+        left, right = fields["left_speed_rad_s"], fields["right_speed_rad_s"]
+        if not (_isfinite(left) and _isfinite(right) and _isfinite(fields["left_angle_rad"])
+                and _isfinite(fields["right_angle_rad"])):
             return "wheel reading not finite"
         if max(abs(left), abs(right)) > MAX_SEGWAY_WHEEL_SPEED_RAD_S:
             return "wheel speed out of range"
         return None
 
     def _gnss_invalid(self, reading: GnssFix) -> str | None:
-        lat, lon, h_acc = reading.lat_deg, reading.lon_deg, reading.h_acc_m
-        if not (_isfinite(lat) and _isfinite(lon) and _isfinite(h_acc) and _isfinite(reading.speed_m_s)
-                and _isfinite(reading.heading_deg)):
+        fields = reading.__dict__
+        lat, lon, h_acc = fields["lat_deg"], fields["lon_deg"], fields["h_acc_m"]
+        if not (_isfinite(lat) and _isfinite(lon) and _isfinite(h_acc) and _isfinite(fields["speed_m_s"])
+                and _isfinite(fields["heading_deg"])):
             return "gnss fix not finite"
         if abs(lat) > 90 or abs(lon) > 180 or h_acc < 0:
             return "gnss fix out of range"
@@ -765,14 +790,14 @@ class Supervisor:
         moving = self.state in _MOVING_STATES or (self.state == _ESTOP and self._braking)
         if moving:
             if isinstance(est, LeanSteerEstimate):
-                lim = self.config.safety.max_roll_deg
+                lim = self._cycle_limits()[0]
                 if abs(math.degrees(est.roll_rad)) > lim:
                     self.trip(t_s, Trip(_ESTOP, 0,
                                         f"roll {math.degrees(est.roll_rad):.1f} deg beyond the limit {lim:g} deg",
                                         "monitor:roll"))
                     return
             else:
-                lim = self.config.safety.max_pitch_deg
+                lim = self._cycle_limits()[1]
                 if abs(math.degrees(est.pitch_rad)) > lim:
                     self.trip(t_s, Trip(_ESTOP, 0,
                                         f"pitch {math.degrees(est.pitch_rad):.1f} deg beyond the limit {lim:g} deg",
@@ -851,7 +876,7 @@ class Supervisor:
 
     def check_cycle(self, t_s: float, consecutive_overruns: int) -> None:
         """Once per control cycle: staleness, the steering stop limit, loop timing, operator link."""
-        cfg = self.config
+        limits = self._cycle_limits()
         trips: list[Trip] = []
         moving = self.state in _MOVING_STATES or (self.state == _ESTOP and self._braking)
         if self._braking and t_s > self._stop_deadline_s:
@@ -870,14 +895,14 @@ class Supervisor:
                     break
             steer = self.readings.steering
             if steer is not None and "steering" in self.roles:
-                lim = cfg.safety.steer_stop_limit_deg
+                lim = limits[2]
                 if abs(math.degrees(steer.angle_rad)) >= lim:
                     trips.append(Trip(
                         _ESTOP, 1,
                         f"steering angle {math.degrees(steer.angle_rad):.1f} deg reached the stop limit {lim:g} deg",
                         "monitor:steering_limit",
                     ))
-            limit = cfg.safety.max_loop_overruns
+            limit = limits[3]
             if consecutive_overruns >= limit:
                 trips.append(Trip(
                     _ESTOP, 1, f"loop overran {consecutive_overruns} consecutive deadlines (limit {limit})",
@@ -885,7 +910,7 @@ class Supervisor:
                 ))
         if self.require_operator and self.state in _MOVING_STATES:
             age = self._heartbeat_age(t_s)
-            timeout = cfg.safety.heartbeat_timeout_s
+            timeout = limits[4]
             if age > timeout:
                 text = "no heartbeat yet" if math.isinf(age) else f"no heartbeat for {age:.2f} s"
                 trips.append(Trip(_ESTOP, 1, f"operator link lost ({text}, timeout {timeout:g} s)",
