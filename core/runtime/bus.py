@@ -350,7 +350,13 @@ class TopicBus:
         if route:
             if t_s is None:
                 t_s = float(getattr(message, "t_s", 0.0))
-            env = _envelope(topic, t_s, next(self._seq), message)
+            env = _new(Envelope)  # ``_envelope``, written out: a call less for each message taken
+            env.topic = topic
+            env.t_s = t_s
+            env.seq = next(self._seq)
+            env._message = message
+            env._json = None
+            env.model_name = type(message).__name__
             self._counts[topic] += 1  # (every routed topic has its count: ``_update_listened``)
             self._latest[topic] = env
             for take in route:

@@ -388,6 +388,7 @@ _CONTROL_READS = (("steering", "/steering"), ("drive", "/drive"), ("wheels", "/w
 _COMMAND_TOPICS = {"steering": "/cmd/steering", "drive": "/cmd/drive", "wheels": "/cmd/wheels"}
 """The actuators, in the order a cycle writes them, and the topic of each one's commands."""
 _FAULT = Lifecycle.FAULT
+_tuple_new = tuple.__new__
 _NO_ERRORS: Mapping[str, str] = MappingProxyType({})
 """No driver failed this cycle (``check_readings``' errors, never written to)."""
 _NO_READINGS: Mapping[str, object | None] = MappingProxyType({})
@@ -881,10 +882,12 @@ class ControlLoop:
         if missed_before:  # (none skipped: nothing for the monitor to judge)
             sup.check_deadlines(t_s, missed_before)
         # 4. estimator + controller
-        # positional (t_s, imu, gnss, steering, drive, wheels): a named tuple, made every cycle
+        # (t_s, imu, gnss, steering, drive, wheels): a named tuple made every cycle, by ``tuple.__new__``
+        # as its own ``__new__`` does, without that Python-level call
         get = valid.get
-        frame = SensorFrame(t_s, self._imu_new, self._gnss_new, get("steering"), get("drive"),  # type: ignore[arg-type]
-                            get("wheels"))  # type: ignore[arg-type]
+        frame: SensorFrame = _tuple_new(
+            SensorFrame, (t_s, self._imu_new, self._gnss_new, get("steering"), get("drive"), get("wheels"))
+        )
         self._imu_new = None
         self._gnss_new = None
         last = self._last_control_t
