@@ -305,6 +305,45 @@ class Tap:
         self._bus.unsubscribe(self)
 
 
+class Collector:
+    """Every message of the chosen topics, in order, in a plain list the publishing thread empties.
+
+    For a consumer in the thread that publishes, which takes everything after each step (an
+    offline run's subscribers): the bus appends each message with the list's own ``append``
+    (no call of ours per message) and nothing is bounded or dropped, so ``each`` must be
+    called between steps. A tap (``Tap``) is for a consumer in another thread.
+    """
+
+    def __init__(self, bus: TopicBus, topics: frozenset[str] | None) -> None:
+        self._bus = bus
+        self.topics = topics
+        self.items: list[Envelope] = []  # the bus appends to this very list (its route holds ``append``)
+
+    def each(self, callback: Callable[[Envelope], None]) -> int:
+        """Give every collected message to ``callback``, oldest first, and forget it; how many.
+
+        As ``Tap.each``: a message published by the callback is given too, and one the
+        callback raised on is not given again.
+        """
+        items = self.items
+        if not items:
+            return 0
+        n = 0
+        try:
+            for env in items:
+                n += 1
+                callback(env)
+        finally:
+            del items[:n]
+        return n
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def close(self) -> None:
+        self._bus.unsubscribe(self)
+
+
 class TopicBus:
     """In-process publish/subscribe over the topic registry; thread-safe, publish never blocks.
 
@@ -317,7 +356,7 @@ class TopicBus:
     """
 
     def __init__(self, *, strict: bool = True) -> None:
-        self._subscribers: tuple[Subscription | Tap, ...] = ()
+        self._subscribers: tuple[Subscription | Tap | Collector, ...] = ()
         self._listened: frozenset[str] | None = frozenset()  # topics someone takes; None: all
         self._routes: dict[str, tuple[_Take, ...]] = {name: () for name in TOPIC_BY_NAME}
         self._route_any: tuple[_Take, ...] = ()  # a topic outside the registry (strict=False)
@@ -451,12 +490,18 @@ class TopicBus:
         self._add(tap)
         return tap
 
-    def _add(self, sub: Subscription | Tap) -> None:
+    def collect(self, topics: Iterable[str] | None = None) -> Collector:
+        """Every message of ``topics`` in publish order, for the publishing thread to take after each step."""
+        collector = Collector(self, None if topics is None else frozenset(topics))
+        self._add(collector)
+        return collector
+
+    def _add(self, sub: Subscription | Tap | Collector) -> None:
         with self._sub_lock:
             self._subscribers = (*self._subscribers, sub)
             self._update_listened()
 
-    def unsubscribe(self, sub: Subscription | Tap) -> None:
+    def unsubscribe(self, sub: Subscription | Tap | Collector) -> None:
         with self._sub_lock:
             self._subscribers = tuple(s for s in self._subscribers if s is not sub)
             self._update_listened()
@@ -507,8 +552,10 @@ class TopicBus:
         return len(self._subscribers)
 
 
-def _take_of(sub: Subscription | Tap, spec: Topic | None) -> _Take:
+def _take_of(sub: Subscription | Tap | Collector, spec: Topic | None) -> _Take:
     """What the bus calls to give ``sub`` one message of a topic with registry entry ``spec``."""
     if isinstance(sub, Tap):
         return sub._take
+    if isinstance(sub, Collector):
+        return sub.items.append
     return sub._take_event if spec is not None and spec.keep == "all" else sub._take_latest

@@ -246,8 +246,9 @@ def run_offline(
     bus = TopicBus()
     outbox = BusOutbox(bus, epoch, VIEW_MIN_INTERVAL_S)
     events: list[SupervisorEvent] = []
-    events_tap = bus.tap(["/supervisor/events"])
-    taps = [(bus.tap(s.topics), s.on_message) for s in subscribers]
+    # collected in this thread and taken after each step (no queue of ours per message)
+    events_tap = bus.collect(["/supervisor/events"])
+    taps = [(bus.collect(s.topics), s.on_message) for s in subscribers]
     recorder: Recorder | None = None
     rec_tap: Tap | None = None
     tmp: Path | None = None

@@ -180,9 +180,10 @@ _isfinite = math.isfinite
 
 
 _DriveLimits = tuple[
-    float | None, float | None, tuple[tuple[str, str, str, float | None, float | None], ...]
+    float | None, float | None, tuple[tuple[str, str, str, float | None, float | None], ...], float,
+    tuple[tuple[str, float], ...],
 ]
-"""``Supervisor._drive_limits``: battery cut-off start and end (V), the temperatures' limits."""
+"""``Supervisor._drive_limits``: battery cut-off start and end (V), the temperatures' limits, the quiet band."""
 
 
 _FLOAT_FIELDS: dict[type, Callable[[dict[str, Any]], tuple[float, ...]]] = {}
@@ -962,10 +963,20 @@ class Supervisor:
         limits = self._drive_limits()
         if limits is None:
             return
-        v = reading.input_voltage_v
+        fields = reading.__dict__
+        v = fields["input_voltage_v"]
+        start, end, temperatures, v_quiet, temperatures_quiet = limits
+        if v > v_quiet and self._battery_low_since is None and not self._drive_warned:
+            # well inside every limit and nothing warned or pending: the checks below would
+            # change nothing (no warning, no stop, no hysteresis to reset); a NaN fails ``>``
+            for field_name, quiet_below in temperatures_quiet:
+                temp = fields[field_name]
+                if temp is not None and not temp < quiet_below:
+                    break
+            else:
+                return
         if not math.isfinite(v):
             return  # the plausibility monitor (check_readings) already acted on it
-        start, end, temperatures = limits
         if end is not None and v < end:
             if self._battery_low_since is None:
                 self._battery_low_since = t_s
@@ -987,7 +998,7 @@ class Supervisor:
             elif warned and v > start + BATTERY_HYSTERESIS_V:
                 warned.discard("battery")
         for key, what, field_name, t_start, t_end in temperatures:  # FET, then motor: those with a limit
-            temp = getattr(reading, field_name)
+            temp = fields[field_name]
             if temp is None or not math.isfinite(temp):
                 continue
             if t_start is not None:
@@ -1009,20 +1020,33 @@ class Supervisor:
         once per config; None without a drive motor.
 
         The temperatures as (key, name, reading field, start, end) in degC, FET then motor, only
-        those with a start or an end (one with neither is never judged).
+        those with a start or an end (one with neither is never judged). Then the quiet band: an
+        input voltage above ``v_quiet`` and each temperature below its ``quiet_below`` (with no
+        warning given and no low battery pending) is one the checks would do nothing with:
+        above the cut-off end and past the start's hysteresis; below the start's hysteresis and
+        the end.
         """
         config = self.config
         if config is not self._drive_limits_of:
             d = config.motors.drive
-            self._drive_limits_cache = None if d is None else (
-                d.battery_cut_start_v, d.battery_cut_end_v,
-                tuple(
+            if d is None:
+                self._drive_limits_cache = None
+            else:
+                start, end = d.battery_cut_start_v, d.battery_cut_end_v
+                temperatures = tuple(
                     entry for entry in (
                         ("fet", "FET", "fet_temp_c", d.fet_temp_start_c, d.fet_temp_end_c),
                         ("motor", "motor", "motor_temp_c", d.motor_temp_start_c, d.motor_temp_end_c),
                     ) if entry[3] is not None or entry[4] is not None
-                ),
-            )
+                )
+                v_quiet = max(-math.inf if end is None else end,
+                              -math.inf if start is None else start + BATTERY_HYSTERESIS_V)
+                temperatures_quiet = tuple(
+                    (field_name, min(math.inf if t_start is None else t_start - TEMP_HYSTERESIS_C,
+                                     math.inf if t_end is None else t_end))
+                    for _, _, field_name, t_start, t_end in temperatures
+                )
+                self._drive_limits_cache = (start, end, temperatures, v_quiet, temperatures_quiet)
             self._drive_limits_of = config
         return self._drive_limits_cache
 

@@ -189,3 +189,50 @@ def test_publish_from_threads_while_subscribers_come_and_go() -> None:
     assert errors == []
     assert bus.counts()["/imu"] == 20000
     assert keeper.poll()[0].t_s == pytest.approx(19.999)
+
+
+def test_collector_takes_every_message_of_its_topics_in_order_and_forgets_what_it_gave() -> None:
+    bus = TopicBus()
+    col = bus.collect(["/imu", "/supervisor/events"])
+    bus.put("/imu", imu(1.0))
+    bus.put("/loop", imu(1.5))  # a topic it does not take
+    bus.publish("/imu", imu(2.0))
+    got: list[tuple[str, float, int]] = []
+    assert col.each(lambda e: got.append((e.topic, e.t_s, e.seq))) == 2
+    assert got == [("/imu", 1.0, 1), ("/imu", 2.0, 3)]  # the untaken /loop still took seq 2
+    assert col.each(lambda e: got.append((e.topic, e.t_s, e.seq))) == 0 and len(col) == 0
+    # a callback that raises: what it was given is gone, the rest stays for the next each
+    for t in (3.0, 4.0, 5.0):
+        bus.put("/imu", imu(t))
+
+    def fail_on_4(env: object) -> None:
+        if getattr(env, "t_s", None) == 4.0:
+            raise RuntimeError("boom")
+
+    with pytest.raises(RuntimeError):
+        col.each(fail_on_4)
+    assert [e.t_s for e in col.items] == [5.0]
+    col.close()
+    bus.put("/imu", imu(6.0))
+    assert [e.t_s for e in col.items] == [5.0] and bus.counts()["/imu"] == 6  # closed: takes nothing more
+
+
+def test_outbox_emit_is_the_bus_put_until_a_derived_view_is_taken() -> None:
+    from core.messages import GnssFix
+    from core.runtime.link import BusOutbox
+
+    bus = TopicBus()
+    outbox = BusOutbox(bus, epoch_ns=0)
+    assert outbox.emit == bus.put  # no view taken: one call per message
+    fix = GnssFix(t_s=1.0, fix_type=3, carr_soln=0, num_sv=12, lat_deg=57.7, lon_deg=12.0, h_acc_m=0.5,
+                  speed_m_s=0.0, heading_deg=0.0)
+    outbox.emit("/gnss", fix)
+    assert bus.counts().get("/gnss/fix") is None
+    tap = bus.tap(["/gnss/fix"])
+    assert outbox.emit != bus.put
+    outbox.emit("/gnss", fix)
+    assert [e.topic for e in tap.drain()] == ["/gnss/fix"]
+    tap.close()
+    assert outbox.emit == bus.put
+    outbox.emit("/gnss", fix)
+    assert bus.counts()["/gnss/fix"] == 1 and bus.counts()["/gnss"] == 3

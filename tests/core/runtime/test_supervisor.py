@@ -503,3 +503,59 @@ def test_staleness_follows_a_new_config_and_new_roles() -> None:
     sup.roles = ("steering", "drive", "estop")  # the imu no longer watched (drivers changed)
     sup.check_cycle(1.5, 0)
     assert sup.state != S.RUNNING and "steering stale" in sup.reason and "imu" not in sup.reason
+
+
+@pytest.mark.parametrize("battery_start_v, fet_start_c", [(34.0, 85.0), (None, None)])
+def test_drive_limits_quiet_band_changes_nothing_the_full_checks_would_do(
+    battery_start_v: float | None, fet_start_c: float | None
+) -> None:
+    """``check_drive_limits``' quiet band (a healthy reading returns at once) against the same checks
+    with the band switched off, on random readings in and around every limit, NaN and inf included:
+    the same warnings, stops, states and pending low battery, reading by reading (with and without
+    the warning levels, whose warnings otherwise keep a low battery out of the band)."""
+    from core.messages import DriveReading
+
+    cfg = escooter_config()
+    assert cfg.motors.drive is not None
+    drive = cfg.motors.drive.model_copy(update={
+        "battery_cut_start_v": battery_start_v, "battery_cut_end_v": 30.0,
+        "fet_temp_start_c": fet_start_c, "fet_temp_end_c": 100.0, "motor_temp_start_c": None,
+        "motor_temp_end_c": 120.0,
+    })
+    cfg = cfg.model_copy(update={"motors": cfg.motors.model_copy(update={"drive": drive})})
+    rng = np.random.default_rng(11)
+    quiet_returns = 0
+    for run in range(40):
+        sups: list[tuple[Supervisor, list[SupervisorEvent], list[str]]] = []
+        for _ in range(2):
+            events: list[SupervisorEvent] = []
+            warnings: list[str] = []
+            sup = Supervisor(cfg, roles=("drive",), emit=events.append, warn=warnings.append)
+            sup.boot(0.0)
+            sup.state = S.RUNNING
+            sups.append((sup, events, warnings))
+        full = sups[1][0]
+        limits = full._drive_limits()
+        assert limits is not None
+        full._drive_limits_cache = (*limits[:3], math.inf, limits[4])  # never quiet: every check runs
+        special = [math.nan, math.inf, -math.inf, None]
+        for i in range(150):
+            t = 0.01 * i
+            healthy = rng.random() < 0.7  # mostly well inside the limits, as a run is
+            volts = float(rng.uniform(34.5, 40.0) if healthy else rng.choice(
+                [rng.uniform(28.0, 37.0), 34.5, 34.0, 30.0, 29.99, math.nan, math.inf]))
+            fet = special[int(rng.integers(4))] if rng.random() < 0.05 else float(
+                rng.uniform(20.0, 83.0) if healthy else rng.choice([rng.uniform(70.0, 105.0), 83.0, 85.0, 100.0]))
+            motor = special[int(rng.integers(4))] if rng.random() < 0.05 else float(
+                rng.uniform(20.0, 119.0) if healthy else rng.uniform(100.0, 125.0))
+            r = DriveReading(t_s=t, erpm=0.0, wheel_speed_rad_s=0.0, motor_current_a=1.0, input_voltage_v=volts,
+                             fet_temp_c=fet, motor_temp_c=motor)
+            before = len(sups[0][1]) + len(sups[0][2])
+            for sup, _, _ in sups:
+                sup.check_drive_limits(t, r)
+            (a, ea, wa), (b, eb, wb) = sups
+            assert [(e.state, e.reason) for e in ea] == [(e.state, e.reason) for e in eb], (run, i)
+            assert wa == wb and a.state == b.state and a._battery_low_since == b._battery_low_since, (run, i)
+            assert a._drive_warned == b._drive_warned
+            quiet_returns += len(ea) + len(wa) == before and a._battery_low_since is None and not a._drive_warned
+    assert quiet_returns > 1000  # the band was taken often enough to matter
