@@ -49,6 +49,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from operator import attrgetter
 from pathlib import Path
 from typing import Any
 
@@ -118,7 +119,7 @@ class ClosedLoopTrace:
     steer_limit_hit: list[bool] = field(default_factory=list)
 
     def array(self, name: str) -> np.ndarray:
-        return np.array([getattr(s, name) for s in self.truth], dtype=np.float64)
+        return np.array(list(map(attrgetter(name), self.truth)), dtype=np.float64)
 
 
 @dataclass(frozen=True)

@@ -754,7 +754,7 @@ class Supervisor:
                 continue
             valid[role] = reading
             seen_t_s[role] = t_s
-            if role == "gnss" and self._warned:
+            if self._warned and role == "gnss":
                 self._warned = {k for k in self._warned if not k.startswith("gnss:")}
             newest[role] = reading
         estop_reading = valid.get("estop")
