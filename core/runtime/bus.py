@@ -12,7 +12,9 @@ Consumers read in one of three ways: ``poll()`` (returns what arrived, never blo
 (an asyncio task waits; the publisher wakes it through ``call_soon_threadsafe`` at most
 once per wake-up, so a fast topic costs an idle event loop one callback per batch).
 A *tap* (``bus.tap()``) is for the recorder: every message of the chosen topics in
-order, in a bounded queue that counts what it had to drop.
+order, in a bounded queue that counts what it had to drop. A *collector* (``bus.collect()``)
+is for a consumer in the publishing thread that takes everything after each step (an
+offline run's subscribers): a plain list the bus appends to, unbounded.
 
 Messages travel as ``Envelope`` objects that hold the model, its JSON bytes or both;
 the missing form is made on first use (the process-isolated loop ships JSON, the server
