@@ -917,7 +917,7 @@ class ControlLoop:
                 wanted = sup.actuators_wanted
         if self._active and not wanted:
             self._cut(t_s)
-        # 6. publish what was computed (the outbox as it is now: a write may have changed nothing of it)
+        # 6. publish what was computed (``emit`` read again, as each publish read it: a view taken since)
         emit = self.outbox.emit
         if output is not None:
             emit("/estimate", output.estimate)
