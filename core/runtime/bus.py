@@ -12,7 +12,9 @@ Consumers read in one of three ways: ``poll()`` (returns what arrived, never blo
 (an asyncio task waits; the publisher wakes it through ``call_soon_threadsafe`` at most
 once per wake-up, so a fast topic costs an idle event loop one callback per batch).
 A *tap* (``bus.tap()``) is for the recorder: every message of the chosen topics in
-order, in a bounded queue that counts what it had to drop.
+order, in a bounded queue that counts what it had to drop. A *collector* (``bus.collect()``)
+is for a consumer in the publishing thread that takes everything after each step (an
+offline run's subscribers): a plain list the bus appends to, unbounded.
 
 Messages travel as ``Envelope`` objects that hold the model, its JSON bytes or both;
 the missing form is made on first use (the process-isolated loop ships JSON, the server
@@ -76,6 +78,21 @@ class Envelope:
 
     def __repr__(self) -> str:
         return f"Envelope({self.topic!r}, t_s={self.t_s:.6f}, seq={self.seq}, {self.model_name})"
+
+
+_new = object.__new__
+
+
+def _envelope(topic: str, t_s: float, seq: int, message: BaseModel) -> Envelope:
+    """``Envelope(topic, t_s, seq, message=message)`` without the keyword call and its check (the bus's own)."""
+    env: Envelope = _new(Envelope)
+    env.topic = topic
+    env.t_s = t_s
+    env.seq = seq
+    env._message = message
+    env._json = None
+    env.model_name = type(message).__name__
+    return env
 
 
 _Take = Callable[["Envelope"], None]
@@ -290,6 +307,45 @@ class Tap:
         self._bus.unsubscribe(self)
 
 
+class Collector:
+    """Every message of the chosen topics, in order, in a plain list the publishing thread empties.
+
+    For a consumer in the thread that publishes, which takes everything after each step (an
+    offline run's subscribers): the bus appends each message with the list's own ``append``
+    (no call of ours per message) and nothing is bounded or dropped, so ``each`` must be
+    called between steps. A tap (``Tap``) is for a consumer in another thread.
+    """
+
+    def __init__(self, bus: TopicBus, topics: frozenset[str] | None) -> None:
+        self._bus = bus
+        self.topics = topics
+        self.items: list[Envelope] = []  # the bus appends to this very list (its route holds ``append``)
+
+    def each(self, callback: Callable[[Envelope], None]) -> int:
+        """Give every collected message to ``callback``, oldest first, and forget it; how many.
+
+        As ``Tap.each``: a message published by the callback is given too, and one the
+        callback raised on is not given again.
+        """
+        items = self.items
+        if not items:
+            return 0
+        n = 0
+        try:
+            for env in items:
+                n += 1
+                callback(env)
+        finally:
+            del items[:n]
+        return n
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def close(self) -> None:
+        self._bus.unsubscribe(self)
+
+
 class TopicBus:
     """In-process publish/subscribe over the topic registry; thread-safe, publish never blocks.
 
@@ -302,15 +358,16 @@ class TopicBus:
     """
 
     def __init__(self, *, strict: bool = True) -> None:
-        self._subscribers: tuple[Subscription | Tap, ...] = ()
+        self._subscribers: tuple[Subscription | Tap | Collector, ...] = ()
         self._listened: frozenset[str] | None = frozenset()  # topics someone takes; None: all
         self._routes: dict[str, tuple[_Take, ...]] = {name: () for name in TOPIC_BY_NAME}
         self._route_any: tuple[_Take, ...] = ()  # a topic outside the registry (strict=False)
         self._latest: dict[str, Envelope | _Held] = {}
-        self._counts: dict[str, int] = {}
+        self._counts: dict[str, int] = dict.fromkeys(TOPIC_BY_NAME, 0)  # 0: not published yet
         self._seq = itertools.count(1)
         self._strict = strict
         self._sub_lock = threading.Lock()  # only subscribe/unsubscribe take it, never publish
+        self._route_watchers: tuple[Callable[[], None], ...] = ()
 
     # -- publishing -----------------------------------------------------------------
     def publish(self, topic: str, message: BaseModel, t_s: float | None = None) -> Envelope:
@@ -321,13 +378,32 @@ class TopicBus:
 
     def put(self, topic: str, message: BaseModel, t_s: float | None = None) -> None:
         """``publish`` without handing back the envelope (the loop's outbox): what nobody takes costs
-        a sequence number, a count and the topic's newest slot."""
-        route = self._routes.get(topic)
-        if route is None or route:
+        a sequence number, a count and the topic's newest slot.
+
+        ``_publish``'s steps in one call (the loop puts about ten messages a cycle): the same
+        sequence number, count, newest slot and delivery, in the same order.
+        """
+        try:
+            route = self._routes[topic]
+        except KeyError:  # outside the registry: refused by a strict bus, else to every catch-all
             self._publish(topic, message, t_s, False)
             return
-        counts = self._counts
-        counts[topic] = counts.get(topic, 0) + 1
+        if route:
+            if t_s is None:
+                t_s = float(getattr(message, "t_s", 0.0))
+            env = _new(Envelope)  # ``_envelope``, written out: a call less for each message taken
+            env.topic = topic
+            env.t_s = t_s
+            env.seq = next(self._seq)
+            env._message = message
+            env._json = None
+            env.model_name = type(message).__name__
+            self._counts[topic] += 1  # (every routed topic has its count: ``_update_listened``)
+            self._latest[topic] = env
+            for take in route:
+                take(env)
+            return
+        self._counts[topic] += 1
         self._latest[topic] = (message, t_s, next(self._seq))
 
     def _publish(self, topic: str, message: BaseModel, t_s: float | None, want: bool) -> Envelope | None:
@@ -342,7 +418,7 @@ class TopicBus:
         if not (route or want):
             self._latest[topic] = (message, t_s, seq)  # a lax bus's unknown topic nobody takes
             return None
-        env = Envelope(topic, t_s, seq, message=message)
+        env = _envelope(topic, t_s, seq, message)
         self._latest[topic] = env
         for take in route:
             take(env)
@@ -384,8 +460,8 @@ class TopicBus:
         return held.message if isinstance(held, Envelope) else held[0]
 
     def counts(self) -> dict[str, int]:
-        """Messages published per topic since the bus was made."""
-        return dict(self._counts)
+        """Messages published per topic since the bus was made (topics published at least once)."""
+        return {topic: n for topic, n in self._counts.items() if n}
 
     def subscribe(
         self,
@@ -416,12 +492,18 @@ class TopicBus:
         self._add(tap)
         return tap
 
-    def _add(self, sub: Subscription | Tap) -> None:
+    def collect(self, topics: Iterable[str] | None = None) -> Collector:
+        """Every message of ``topics`` in publish order, for the publishing thread to take after each step."""
+        collector = Collector(self, None if topics is None else frozenset(topics))
+        self._add(collector)
+        return collector
+
+    def _add(self, sub: Subscription | Tap | Collector) -> None:
         with self._sub_lock:
             self._subscribers = (*self._subscribers, sub)
             self._update_listened()
 
-    def unsubscribe(self, sub: Subscription | Tap) -> None:
+    def unsubscribe(self, sub: Subscription | Tap | Collector) -> None:
         with self._sub_lock:
             self._subscribers = tuple(s for s in self._subscribers if s is not sub)
             self._update_listened()
@@ -435,6 +517,7 @@ class TopicBus:
                 names |= sub.topics  # a non-strict bus may be asked for topics outside the registry
         routes: dict[str, tuple[_Take, ...]] = {}
         for name in names:
+            self._counts.setdefault(name, 0)  # a routed topic always has its count (``put``)
             spec = TOPIC_BY_NAME.get(name)
             routes[name] = tuple(_take_of(sub, spec) for sub in subs if sub.topics is None or name in sub.topics)
         self._route_any = tuple(_take_of(sub, None) for sub in subs if sub.topics is None)
@@ -443,6 +526,19 @@ class TopicBus:
             self._listened = None
         else:
             self._listened = frozenset(name for sub in subs if sub.topics is not None for name in sub.topics)
+        for callback in self._route_watchers:
+            callback()
+
+    def watch_routes(self, callback: Callable[[], None]) -> None:
+        """Call ``callback()`` now and after every change of who takes what (a subscription or tap
+        came or went), in the thread that made the change, under the subscription lock.
+
+        For a publisher that decides once what its messages need (``BusOutbox``: whether any
+        derived view is taken) instead of asking on every publish.
+        """
+        with self._sub_lock:
+            self._route_watchers = (*self._route_watchers, callback)
+            callback()
 
     def listened(self, topic: str) -> bool:
         """Does any subscription or tap take ``topic`` (one taking every topic counts)?
@@ -458,8 +554,10 @@ class TopicBus:
         return len(self._subscribers)
 
 
-def _take_of(sub: Subscription | Tap, spec: Topic | None) -> _Take:
+def _take_of(sub: Subscription | Tap | Collector, spec: Topic | None) -> _Take:
     """What the bus calls to give ``sub`` one message of a topic with registry entry ``spec``."""
     if isinstance(sub, Tap):
         return sub._take
+    if isinstance(sub, Collector):
+        return sub.items.append
     return sub._take_event if spec is not None and spec.keep == "all" else sub._take_latest
