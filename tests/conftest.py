@@ -45,17 +45,22 @@ REALTIME_DIRS = tuple(REPO / "tests" / d for d in ("web", "server", "core/runtim
 #: sleeps), and the loop's parts, the supervisor, the topics and offline runs, all on a
 #: SteppedClock or given times. CPU-bound, about a minute and a half together: on the other
 #: worker they balance the two.
-NOT_REALTIME = tuple(REPO / "tests" / m for m in (
+#: A test id (``module::test``) names one test of a module that otherwise runs in real time:
+#: the API fuzz on the fake runtime (its sibling on the real runtime stays).
+NOT_REALTIME = (
     "server/test_bad_input.py", "server/test_auth.py", "server/test_autobike_api.py",
     "server/test_panel_routes.py", "core/runtime/test_config_property.py",
     "core/runtime/test_offline.py", "core/runtime/test_supervisor.py", "core/runtime/test_loop_parts.py",
     "core/runtime/test_fast_publish.py", "core/runtime/test_topics.py", "core/runtime/test_drive_limits.py",
-))
+    "server/test_fuzz.py::test_fuzz_the_api_on_the_fake_runtime",
+)
 
 
 def _xdist_group(item: pytest.Item) -> str:
     path = Path(str(item.path)).resolve()
-    if path not in NOT_REALTIME and any(path.is_relative_to(d) for d in REALTIME_DIRS):
+    module = path.relative_to(REPO / "tests").as_posix() if path.is_relative_to(REPO / "tests") else ""
+    test = f"{module}::{item.name.split('[')[0]}"
+    if module not in NOT_REALTIME and test not in NOT_REALTIME and any(path.is_relative_to(d) for d in REALTIME_DIRS):
         return REALTIME_GROUP
     return path.relative_to(REPO).as_posix()
 

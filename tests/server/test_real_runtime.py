@@ -212,8 +212,11 @@ def link_loss_scenario(ready: Real) -> None:
     timeout = ready.runtime.config.safety.heartbeat_timeout_s
     assert tripped < timeout + 0.5
     events = ready.client.get("/api/events?limit=20", headers=VIEW).json()["events"]
-    estop = [e for e in events if e["state"] == "ESTOP"][-1]
-    assert estop["reason"].startswith("operator link lost")
+    # the latch itself (from RUNNING): the server's watchdog or the supervisor's own heartbeat
+    # monitor, whichever saw it first; the other one's request, if it came, is a note after it
+    # ("e-stop requested again: ...", state ESTOP from ESTOP)
+    estop = [e for e in events if e["state"] == "ESTOP" and e["previous"] == "RUNNING"][-1]
+    assert estop["reason"].startswith("operator link lost"), events
 
 
 def test_a_stop_is_caught_over_rest(ready: Real) -> None:
