@@ -48,9 +48,12 @@ AUTH = {
 
 
 def fuzz(app: Any, examples: int, roles: tuple[str, ...], budget_s: float) -> tuple[int, set[str], list[str]]:
-    """Every operation in both generation modes, role by role, until ``budget_s`` is used.
+    """Every operation in both generation modes, role by role: the first role always to the end,
+    the others until ``budget_s`` (from the start) is used.
 
     Returns the requests made, the operations exercised with the first role, and failures.
+    (The first role is not cut by the budget: what it covers must not depend on how fast the
+    machine is; a loaded run covered 43 of 50 operations in 40 s.)
     """
     schema = schemathesis.openapi.from_asgi("/openapi.json", app)
     failures: list[str] = []
@@ -81,7 +84,7 @@ def fuzz(app: Any, examples: int, roles: tuple[str, ...], budget_s: float) -> tu
     for role in roles:
         for op in operations:
             for mode in (GenerationMode.POSITIVE, GenerationMode.NEGATIVE):
-                if time.monotonic() > t_end:
+                if role != roles[0] and time.monotonic() > t_end:
                     return calls, covered, failures
                 # Unsatisfiable: no schema-violating request exists (an operation without inputs)
                 with contextlib.suppress(Unsatisfiable):
@@ -99,7 +102,8 @@ def operation_count(app: Any) -> int:
 def test_fuzz_the_api_on_the_fake_runtime(tmp_path: Path, escooter: ScooterdeckConfig) -> None:
     client, _, _, _ = make_served(tmp_path, escooter)
     with client:
-        # (logs) the budget grew with the operations: 29 -> 43 (Autobike routes), 25 s -> 40 s
+        # (logs) the budget grew with the operations: 29 -> 43 (Autobike routes), 25 s -> 40 s; it
+        # bounds the roles after the first (50 operations now)
         calls, covered, failures = fuzz(client.app, examples=8, roles=("operator", "none", "viewer"), budget_s=40)
         assert failures == []
         assert len(covered) == operation_count(client.app)  # every operation, as operator at least
