@@ -216,6 +216,17 @@ def _former_leansteer_imu_truth(
     )
 
 
+def _fused_read_inputs(rng: np.random.Generator, cases: list[Any]) -> tuple[np.ndarray, ...]:
+    """What the fused IMU reads take besides the case: the IMU's constants (the LSM9DS1's LSBs,
+    noise, offsets, calibration), a block of normals, the first 64 cases as the world's ring
+    (states, inputs), and two equal bias vectors, one walked by the fused read, one apart."""
+    lsb_g, lsb_a = 17.5e-3 * np.pi / 180.0, 0.122e-3 * 9.80665
+    c_imu = np.array([lsb_g, lsb_a, 0.01, 0.04, 0.05, -0.03, 0.02, 0.001, -0.002, 0.003, 0.01, 0.02, -0.01])
+    z = rng.standard_normal((16, 9))
+    states, inputs_ring = np.array([case[0] for case in cases[:64]]), np.array([case[1] for case in cases[:64]])
+    return c_imu, z, states, inputs_ring, np.array([0.01, -0.02, 0.005]), np.array([0.01, -0.02, 0.005])
+
+
 @pytest.mark.parametrize("config_name", ["escooter", "bicycle-red"])
 def test_leansteer_imu_truth_is_bit_identical_to_python(config_name: str) -> None:
     """The compiled IMU truth gives exactly the floats of the interpreted model functions (which
@@ -247,11 +258,7 @@ def test_leansteer_imu_truth_is_bit_identical_to_python(config_name: str) -> Non
     x, i, _, off = cases[1]
     assert repr(plant.imu_truth(Snapshot(0, 0.0, x, i), off)) == repr(oracle[1])
 
-    lsb_g, lsb_a = 17.5e-3 * np.pi / 180.0, 0.122e-3 * 9.80665
-    c_imu = np.array([lsb_g, lsb_a, 0.01, 0.04, 0.05, -0.03, 0.02, 0.001, -0.002, 0.003, 0.01, 0.02, -0.01])
-    z = rng.standard_normal((16, 9))
-    states, inputs_ring = np.array([case[0] for case in cases[:64]]), np.array([case[1] for case in cases[:64]])
-    bias_fused, bias_apart = np.array([0.01, -0.02, 0.005]), np.array([0.01, -0.02, 0.005])
+    c_imu, z, states, inputs_ring, bias_fused, bias_apart = _fused_read_inputs(rng, cases)
     for row in range(64):
         _, _, still, off = cases[row]
         fused = physics.leansteer_imu_read(states, inputs_ring, row, still, *off, z, row % 16, 1e-4, bias_fused,
@@ -294,11 +301,7 @@ def test_segway_imu_truth_is_bit_identical_to_python() -> None:
     plant.held, plant.fallen = cases[4][2], cases[4][3]
     assert repr(plant.imu_truth(Snapshot(0, 0.0, cases[4][0], cases[4][1]), cases[4][4])) == repr(oracle[4])
 
-    lsb_g, lsb_a = 17.5e-3 * np.pi / 180.0, 0.122e-3 * 9.80665
-    c_imu = np.array([lsb_g, lsb_a, 0.01, 0.04, 0.05, -0.03, 0.02, 0.001, -0.002, 0.003, 0.01, 0.02, -0.01])
-    z = rng.standard_normal((16, 9))
-    states, inputs_ring = np.array([case[0] for case in cases[:64]]), np.array([case[1] for case in cases[:64]])
-    bias_fused, bias_apart = np.array([0.01, -0.02, 0.005]), np.array([0.01, -0.02, 0.005])
+    c_imu, z, states, inputs_ring, bias_fused, bias_apart = _fused_read_inputs(rng, cases)
     for row in range(64):
         _, _, held, fallen, h = cases[row]
         fused = physics.segway_imu_read(states, inputs_ring, row, held, fallen, h, z, row % 16, 1e-4, bias_fused,
