@@ -396,14 +396,6 @@ class _Polled(_SimSensor):
         self._last_read_t = -math.inf
 
     def _poll(self, t_s: float) -> tuple[bool, SensorFault | None]:
-        if not self._faults:  # _begin_read's fault-free path, one call less a reading
-            if self.lifecycle is not Lifecycle.ACTIVE:
-                self._require_readable()
-            self.world.advance_to(t_s)
-            if t_s <= self._last_read_t:
-                return False, None
-            self._last_read_t = t_s
-            return True, None
         fault = self._begin_read(t_s)
         if t_s <= self._last_read_t:
             return False, fault

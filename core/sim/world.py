@@ -223,7 +223,7 @@ class LeanSteerPlant:
 
     def _drive_law(self, t_s: float) -> tuple[int, float]:
         """The drive's current law at t_s: (``DRIVE_*`` code, its set-point), faults applied."""
-        fault = _fault_at(self._drive_faults, t_s)
+        fault = _fault_at(self._drive_faults, t_s) if self._drive_faults else None
         if fault is not None and fault.kind == "stuck":
             return DRIVE_FIXED, self.current_a
         if fault is not None and fault.kind == "saturated":
@@ -268,10 +268,7 @@ class LeanSteerPlant:
                 w_set = max(-self.max_rate, min(self.max_rate, self.steer_cmd))
             else:
                 w_set = 0.0
-            if self._drive_faults:
-                code, value = self._drive_law(t_s)
-            else:
-                code, value = _DRIVE_LAWS.get(self.drive_mode, DRIVE_RELEASE), float(self.drive_value)
+            code, value = self._drive_law(t_s)
             f_side = self.side_force(t_s) if self._forced else 0.0
             r = leansteer_advance(
                 *x, n0, n, h, float(w_set), jam, code, float(value), float(f_side),
